@@ -1,0 +1,60 @@
+"""asv_safety: safe, robust motion planning for autonomous surface vessels.
+
+The public API::
+
+    from asv_safety import load_scenario, make_controller, simulate, CyberShipII
+
+    scenario = load_scenario("configs/paper.toml")
+    controller = make_controller(scenario, "filter")
+    F, info = controller.step(x_hat, w_hat)
+    result = simulate(scenario, mode="filter", seed=0)
+"""
+
+from .barriers import BarrierSet, Border, CircleObstacle
+from .control import Controller, SolveStatus, StepInfo, make_controller
+from .disturbance import DisturbanceSet, make_flow_field
+from .errors import (
+    AsvSafetyError,
+    AsvSafetyWarning,
+    BackendNotFound,
+    ConfigError,
+    DimensionError,
+    FallbackWarning,
+    SolverError,
+)
+from .model import CyberShipII, VesselParams
+from .planning import Route, plan_route
+from .scenario import MODES, Scenario, load_scenario, scenario_from_dict
+from .simulation import Plant, Result, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AsvSafetyError",
+    "AsvSafetyWarning",
+    "BackendNotFound",
+    "BarrierSet",
+    "Border",
+    "CircleObstacle",
+    "ConfigError",
+    "Controller",
+    "CyberShipII",
+    "DimensionError",
+    "DisturbanceSet",
+    "FallbackWarning",
+    "MODES",
+    "Plant",
+    "Result",
+    "Route",
+    "Scenario",
+    "SolveStatus",
+    "SolverError",
+    "StepInfo",
+    "VesselParams",
+    "load_scenario",
+    "make_controller",
+    "make_flow_field",
+    "plan_route",
+    "scenario_from_dict",
+    "simulate",
+]

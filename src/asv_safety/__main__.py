@@ -1,0 +1,7 @@
+"""``python -m asv_safety``: the command line."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

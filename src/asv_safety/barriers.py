@@ -1,0 +1,227 @@
+r"""Safety functions of obstacles and channel borders, and DCBF helpers.
+
+Obstacle :math:`i` (circle of centre :math:`o_i`, radius :math:`r_i`), with the
+hull radius :math:`r_a`:
+
+.. math::
+
+    h^o_i(p) = \frac{\lVert p - o_i\rVert^2}{(r_i + r_a)^2} - 1 .
+
+Border :math:`j` (line :math:`a x + b y + c = 0`, safe side :math:`\ge 0`),
+with the hull half-diagonal :math:`d_a = \sqrt{w^2 + l^2}/2`:
+
+.. math::
+
+    h^b_j(p) = \frac{a x + b y + c}{\sqrt{a^2 + b^2}} - d_a .
+
+The discrete-time CBF condition along a prediction is
+:math:`h(x_{k+1}) - (1 - \gamma) h(x_k) \ge 0`, :math:`0 < \gamma \le 1`.
+Barrier expressions are written once and evaluated with NumPy or CasADi.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ._ops import CASADI, NUMPY, Ops
+from .errors import ConfigError
+
+__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual"]
+
+
+def _check_finite(what: str, values: Sequence[float]) -> tuple[float, ...]:
+    out = tuple(float(v) for v in values)
+    if not all(math.isfinite(v) for v in out):
+        raise ConfigError(f"{what} must be finite, got {values!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class CircleObstacle:
+    """A circular obstacle.
+
+    Parameters
+    ----------
+    center : tuple of float, length 2
+        Centre ``(o_x, o_y)`` (m).
+    radius : float
+        Radius ``r_i > 0`` (m).
+    """
+
+    center: tuple[float, float]
+    radius: float
+
+    def __post_init__(self) -> None:
+        c = _check_finite("obstacle.center", self.center)
+        if len(c) != 2:
+            raise ConfigError(f"obstacle.center must have two components, got {self.center!r}")
+        (r,) = _check_finite("obstacle.radius", [self.radius])
+        if r <= 0.0:
+            raise ConfigError(f"obstacle.radius must be positive, got {self.radius!r}")
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "radius", r)
+
+
+@dataclass(frozen=True)
+class Border:
+    """A straight channel border ``a x + b y + c = 0``; the safe side is ``>= 0``."""
+
+    a: float
+    b: float
+    c: float
+
+    def __post_init__(self) -> None:
+        a, b, c = _check_finite("border (a, b, c)", [self.a, self.b, self.c])
+        if a == 0.0 and b == 0.0:
+            raise ConfigError("border needs (a, b) != (0, 0)")
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "b", b)
+        object.__setattr__(self, "c", c)
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal pointing into the safe side, shape (2,)."""
+        n = np.array([self.a, self.b])
+        return n / np.linalg.norm(n)
+
+    @property
+    def offset(self) -> float:
+        """``c / sqrt(a^2 + b^2)``: signed distance of the origin."""
+        return self.c / math.hypot(self.a, self.b)
+
+
+@dataclass(frozen=True)
+class Barrier:
+    """One safety function ``h(p)`` of the position, with its DCBF rate.
+
+    Attributes
+    ----------
+    name : str
+        ``"obstacle[i]"`` or ``"border[j]"``.
+    kind : str
+        ``"obstacle"`` or ``"border"``.
+    gamma : float
+        DCBF decay rate in ``(0, 1]``.
+    shape : CircleObstacle or Border
+    margin : float
+        The hull size used: ``r_a`` for obstacles, the half-diagonal for borders.
+    """
+
+    name: str
+    kind: str
+    gamma: float
+    shape: CircleObstacle | Border
+    margin: float
+
+    def expr(self, position: Any, ops: Ops) -> Any:
+        """``h`` at ``position`` (shape (..., 2)) in namespace ``ops``."""
+        px, py = ops.get(position, 0), ops.get(position, 1)
+        if isinstance(self.shape, CircleObstacle):
+            (ox, oy), rr = self.shape.center, self.shape.radius + self.margin
+            return ((px - ox) ** 2 + (py - oy) ** 2) / rr**2 - 1.0
+        s = self.shape
+        return (s.a * px + s.b * py + s.c) / math.hypot(s.a, s.b) - self.margin
+
+    def value(self, position: Any) -> Any:
+        """NumPy ``h``; ``position`` shape (..., 2) -> shape (...)."""
+        return self.expr(np.asarray(position, dtype=float), NUMPY)
+
+    def gradient(self, position: Any) -> np.ndarray:
+        """NumPy gradient ``dh/dp``, shape (..., 2)."""
+        p = np.asarray(position, dtype=float)
+        if isinstance(self.shape, CircleObstacle):
+            rr = self.shape.radius + self.margin
+            return 2.0 * (p - np.array(self.shape.center)) / rr**2
+        n = np.array([self.shape.a, self.shape.b]) / math.hypot(self.shape.a, self.shape.b)
+        return np.broadcast_to(n, p.shape).copy()
+
+
+def dcbf_residual(h_next: Any, h_now: Any, gamma: float) -> Any:
+    """DCBF residual ``h(x_{k+1}) - (1 - gamma) h(x_k)``; safe when ``>= 0``."""
+    return h_next - (1.0 - gamma) * h_now
+
+
+class BarrierSet:
+    """All obstacle and border barriers of a scenario, in a fixed order.
+
+    Obstacles come first (``obstacle[0..]``), then borders (``border[0..]``).
+
+    Parameters
+    ----------
+    obstacles : sequence of CircleObstacle
+    borders : sequence of Border
+    hull_radius : float
+        ``r_a``, the ASV radius used for obstacles and the border margin.
+    gamma_obstacle, gamma_border : float
+        DCBF rates in ``(0, 1]``.
+    """
+
+    def __init__(
+        self,
+        obstacles: Sequence[CircleObstacle],
+        borders: Sequence[Border],
+        hull_radius: float,
+        gamma_obstacle: float = 0.15,
+        gamma_border: float = 0.9,
+    ) -> None:
+        for name, g in (("gamma_obstacle", gamma_obstacle), ("gamma_border", gamma_border)):
+            if not (math.isfinite(g) and 0.0 < g <= 1.0):
+                raise ConfigError(f"controller.{name} must lie in (0, 1], got {g!r}")
+        if not (math.isfinite(hull_radius) and hull_radius >= 0.0):
+            raise ConfigError(f"hull radius must be finite and >= 0, got {hull_radius!r}")
+        self.obstacles = tuple(obstacles)
+        self.borders = tuple(borders)
+        self.hull_radius = float(hull_radius)
+        self.barriers: tuple[Barrier, ...] = tuple(
+            [Barrier(f"obstacle[{i}]", "obstacle", gamma_obstacle, o, hull_radius) for i, o in enumerate(obstacles)]
+            + [Barrier(f"border[{j}]", "border", gamma_border, b, hull_radius) for j, b in enumerate(borders)]
+        )
+
+    def __len__(self) -> int:
+        return len(self.barriers)
+
+    def __iter__(self):
+        return iter(self.barriers)
+
+    @property
+    def names(self) -> list[str]:
+        return [b.name for b in self.barriers]
+
+    @property
+    def gammas(self) -> np.ndarray:
+        """DCBF rates, shape (n,)."""
+        return np.array([b.gamma for b in self.barriers])
+
+    @property
+    def is_obstacle(self) -> np.ndarray:
+        """Boolean mask, shape (n,)."""
+        return np.array([b.kind == "obstacle" for b in self.barriers], dtype=bool)
+
+    def expr(self, position: Any, ops: Ops) -> list[Any]:
+        """All ``h`` values as a list of scalars/arrays in namespace ``ops``."""
+        return [b.expr(position, ops) for b in self.barriers]
+
+    def values(self, position: Any) -> np.ndarray:
+        """NumPy values; ``position`` shape (..., 2) -> shape (..., n)."""
+        p = np.asarray(position, dtype=float)
+        if not self.barriers:
+            return np.zeros(p.shape[:-1] + (0,))
+        return np.stack(self.expr(p, NUMPY), axis=-1)
+
+    def gradients(self, position: Any) -> np.ndarray:
+        """NumPy gradients, ``position`` shape (2,) -> shape (n, 2)."""
+        return np.array([b.gradient(position) for b in self.barriers]).reshape(len(self), 2)
+
+    @cached_property
+    def casadi(self) -> ca.Function:
+        """CasADi Function ``h(p[2]) -> h[n]``."""
+        p = ca.SX.sym("p", 2)
+        out = ca.vertcat(*self.expr(p, CASADI)) if self.barriers else ca.SX(0, 1)
+        return ca.Function("h", [p], [out], ["p"], ["h"])

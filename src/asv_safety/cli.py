@@ -1,0 +1,79 @@
+"""Command line: ``asv-safety run SCENARIO [--mode M] [--out DIR] [--seed N]``.
+
+Bad input (unreadable file, unknown key, unsafe start, invalid value, unknown
+mode) exits with status 2 and one line on stderr, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import AsvSafetyError
+from .scenario import MODES
+
+__all__ = ["main"]
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line (the caller prints it)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _UsageError(message)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="asv-safety", description="Safe robust motion planning for surface vessels.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="simulate one scenario and write summary.json, trajectory.csv, trajectory.png")
+    run.add_argument("scenario", type=Path, help="scenario TOML file")
+    run.add_argument("--mode", choices=MODES, help="controller mode (default: the scenario's)")
+    run.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario name>)")
+    run.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+    return parser
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .io import write_run
+    from .scenario import load_scenario
+    from .simulation import simulate
+
+    scenario = load_scenario(args.scenario)
+    mode = args.mode or scenario.controller.mode
+    if args.seed is not None and args.seed < 0:
+        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
+    out = args.out if args.out is not None else Path("results") / scenario.name
+    result = simulate(scenario, mode=mode, seed=args.seed)
+    summary = write_run(result, out, plot=not args.no_plot)
+    print(f"{scenario.name} / {mode}: safe={summary['safe']} reached_goal={summary['reached_goal']} "
+          f"time_to_goal={summary['time_to_goal']} min_h_obstacle={summary['min_h_obstacle']} "
+          f"min_h_border={summary['min_h_border']} solve_ms_median={summary['solve_ms_median']:.2f} -> {out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``asv-safety`` and ``python -m asv_safety``."""
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return {"run": _cmd_run}[args.command](args)
+    except _UsageError as exc:
+        print(f"asv-safety: error: {exc}", file=sys.stderr)
+        return 2
+    except AsvSafetyError as exc:
+        print(f"asv-safety: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("asv-safety: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,360 @@
+r"""Nominal tracking MPC (``mpc``) and the non-robust MPC-DCBF (``mpc-cbf``).
+
+Both solve, at every step, with the flow estimate :math:`\hat w` held constant
+over the horizon,
+
+.. math::
+
+    \min_{X, F}\; (x_N - r_N)^\top Q_T (x_N - r_N)
+        + \sum_{k=0}^{N-1} (x_k - r_k)^\top Q (x_k - r_k) + \Delta\tilde u_k^\top R\,\Delta\tilde u_k
+
+    \text{s.t.}\quad x_0 = \hat x,\quad x_{k+1} = f_d(x_k, F_k, \hat w),\quad
+    u_{min} \le F_k \le u_{max},
+
+    \text{(mpc-cbf only)}\quad h_i(x_{k+1}) - (1-\gamma_i)\,h_i(x_k) \ge 0,\;
+    k = 0..N-1,\ \forall i,
+
+with :math:`\tilde u_k = F_k - w_F(\psi_k, \hat w)`, :math:`w_F = B_T^{-1}\tau_d`
+and :math:`\Delta\tilde u_0 = \tilde u_0 - \tilde u_{-1}` taken against the
+input applied at the previous step. :math:`r_k` comes from the route
+(``reference = "path"``) or is the goal (``"goal"``). The NLP is built once
+(multiple shooting, CasADi SX, IPOPT or sqpmethod/qrqp) with every
+step-dependent quantity as a parameter and is warm-started from the shifted
+previous solution and multipliers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..barriers import BarrierSet
+from ..errors import ConfigError
+from ..model import NU, NW, NX, CyberShipII
+from .base import SOLUTION_PRESENT, FallbackLadder, SolveStatus, StepInfo, check_step_inputs
+
+__all__ = ["MpcResult", "TrackingMpc", "IPOPT_STATUS_MAP", "nlp_status"]
+
+IPOPT_STATUS_MAP: dict[str, SolveStatus] = {
+    "Solve_Succeeded": SolveStatus.OPTIMAL,
+    "Solved_To_Acceptable_Level": SolveStatus.OPTIMAL_INACCURATE,
+    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+    "Restoration_Failed": SolveStatus.INFEASIBLE,
+    "Maximum_Iterations_Exceeded": SolveStatus.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
+    # sqpmethod
+    "SUCCESS": SolveStatus.OPTIMAL,
+    "Solve_Succeeded ": SolveStatus.OPTIMAL,
+    "MAX_ITER": SolveStatus.MAX_ITER,
+    "Maximum_Iterations_Reached": SolveStatus.MAX_ITER,
+    "Search_Direction_Becomes_Too_Small": SolveStatus.OPTIMAL_INACCURATE,
+}
+"""Native NLP return codes -> :class:`SolveStatus`; unknown codes are solver errors."""
+
+
+def nlp_status(stats: dict[str, Any]) -> SolveStatus:
+    """Map CasADi ``solver.stats()`` onto a :class:`SolveStatus`."""
+    native = str(stats.get("return_status", ""))
+    status = IPOPT_STATUS_MAP.get(native, SolveStatus.SOLVER_ERROR)
+    if status is SolveStatus.SOLVER_ERROR and stats.get("success", False):
+        status = SolveStatus.OPTIMAL
+    return status
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    """Result of one NLP solve.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, 3)
+        Optimal thrust sequence.
+    x : ndarray, shape (N+1, 6)
+        Predicted states (nominal, with the flow estimate).
+    cost : float
+    status : SolveStatus
+    native_status : str
+    iterations : int
+    solve_time : float
+        Wall time of the solver call (s).
+    constraint_values : ndarray, shape (N, n_barriers)
+        DCBF residuals along the prediction (empty when no barrier is enforced).
+    primal_infeasibility : float
+        Largest violation of the NLP's constraints at the returned point.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    status: SolveStatus
+    native_status: str
+    iterations: int
+    solve_time: float
+    constraint_values: np.ndarray
+    primal_infeasibility: float
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        """True when the solution may be applied."""
+        return self.status in SOLUTION_PRESENT
+
+
+def nlp_options(solver: str, max_iter: int = 200) -> dict[str, Any]:
+    """Quiet, warm-start-friendly options for ``ipopt`` or ``sqpmethod``."""
+    if solver == "ipopt":
+        return {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": max_iter,
+            "ipopt.tol": 1e-8,
+            "ipopt.acceptable_tol": 1e-5,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-8,
+            "ipopt.warm_start_mult_bound_push": 1e-8,
+            "ipopt.mu_init": 1e-5,
+        }
+    if solver == "sqpmethod":
+        return {
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+            "max_iter": max_iter,
+            "error_on_fail": False,
+            "tol_pr": 1e-8,
+            "tol_du": 1e-8,
+        }
+    raise ConfigError(f"controller.solver must be 'ipopt' or 'sqpmethod', got {solver!r}")
+
+
+class TrackingMpc:
+    """The ``mpc`` / ``mpc-cbf`` controller.
+
+    Parameters
+    ----------
+    model : CyberShipII
+        The controller's own model instance.
+    barriers : BarrierSet
+    reference : callable
+        ``reference(x_hat) -> ndarray (N+1, 6)``, with a ``reset()`` method.
+    horizon : int
+    dt : float
+    Q, QT, R : array_like
+        Diagonal weights, lengths 6, 6, 3.
+    u_min, u_max : array_like, shape (3,)
+    use_cbf : bool
+        Enforce the DCBF constraints (``mpc-cbf``).
+    solver : {"ipopt", "sqpmethod"}
+    mode : str
+        Name reported by :attr:`mode`.
+    """
+
+    def __init__(self, model: CyberShipII, barriers: BarrierSet, reference: Callable[[np.ndarray], np.ndarray],
+                 horizon: int, dt: float, Q: Any, QT: Any, R: Any, u_min: Any, u_max: Any,
+                 use_cbf: bool, solver: str = "ipopt", mode: str | None = None) -> None:
+        self.model = model
+        self.barriers = barriers
+        self.reference = reference
+        self.N = int(horizon)
+        self.dt = float(dt)
+        self.Q, self.QT, self.R = (np.asarray(v, dtype=float) for v in (Q, QT, R))
+        self.u_min = np.asarray(u_min, dtype=float)
+        self.u_max = np.asarray(u_max, dtype=float)
+        self.use_cbf = use_cbf
+        self.mode = mode or ("mpc-cbf" if use_cbf else "mpc")
+        self.solver_name = solver
+        self.ladder = FallbackLadder(model, self.u_min, self.u_max)
+        t0 = time.perf_counter()
+        self._build()
+        self.build_time = time.perf_counter() - t0
+        self.reset()
+
+    # -- construction ---------------------------------------------------------------
+    def _build(self) -> None:
+        N, nb = self.N, len(self.barriers)
+        fd = self.model.discrete(self.dt)
+        X = ca.SX.sym("X", NX, N + 1)
+        U = ca.SX.sym("U", NU, N)
+        x0 = ca.SX.sym("x0", NX)
+        w = ca.SX.sym("w", NW)
+        ref = ca.SX.sym("ref", NX, N + 1)
+        ut_prev = ca.SX.sym("ut_prev", NU)
+        margin = ca.SX.sym("margin", nb)  # barrier tightening (m or h units), 0 by default
+        Q, QT, R = (ca.DM(np.diag(v)) for v in (self.Q, self.QT, self.R))
+        cost = 0
+        g = [X[:, 0] - x0]
+        ut_last = ut_prev
+        for k in range(N):
+            e = X[:, k] - ref[:, k]
+            ut = U[:, k] - self.model.thrust_equivalent_sym(X[2, k], w)
+            du = ut - ut_last
+            cost += ca.mtimes([e.T, Q, e]) + ca.mtimes([du.T, R, du])
+            ut_last = ut
+            g.append(fd(X[:, k], U[:, k], w) - X[:, k + 1])
+        eN = X[:, N] - ref[:, N]
+        cost += ca.mtimes([eN.T, QT, eN])
+        hfun = self.barriers.casadi
+        gamma = ca.DM(self.barriers.gammas)
+        cbf = []
+        if self.use_cbf and nb:
+            for k in range(N):
+                h0 = hfun(X[0:2, k]) - margin
+                h1 = hfun(X[0:2, k + 1]) - margin
+                cbf.append(h1 - (1.0 - gamma) * h0)
+        self._n_eq = NX * (N + 1)
+        g_all = ca.vertcat(*g, *cbf)
+        z = ca.vertcat(ca.vec(X), ca.vec(U))
+        p = ca.vertcat(x0, w, ca.vec(ref), ut_prev, margin)
+        self._nz, self._np = z.shape[0], p.shape[0]
+        self._solver = ca.nlpsol("tracking_mpc", self.solver_name, {"x": z, "p": p, "f": cost, "g": g_all},
+                                 nlp_options(self.solver_name))
+        n_cbf = g_all.shape[0] - self._n_eq
+        self._lbg = np.concatenate([np.zeros(self._n_eq), np.zeros(n_cbf)])
+        self._ubg = np.concatenate([np.zeros(self._n_eq), np.full(n_cbf, np.inf)])
+        self._lbz = np.concatenate([np.full(NX * (N + 1), -np.inf), np.tile(self.u_min, N)])
+        self._ubz = np.concatenate([np.full(NX * (N + 1), np.inf), np.tile(self.u_max, N)])
+        self._n_cbf = n_cbf
+
+    def reset(self) -> None:
+        """Forget warm starts, the previous input and the reference progress."""
+        self._z0: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+        self._ut_prev: np.ndarray | None = None
+        self.ladder.reset()
+        if hasattr(self.reference, "reset"):
+            self.reference.reset()
+
+    # -- one solve ------------------------------------------------------------------
+    def _initial_guess(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        N = self.N
+        if self._z0 is not None:
+            X = self._z0[: NX * (N + 1)].reshape(N + 1, NX)
+            U = self._z0[NX * (N + 1):].reshape(N, NU)
+            X = np.vstack([X[1:], X[-1:]])
+            X[0] = x0
+            U = np.vstack([U[1:], U[-1:]])
+            return np.concatenate([X.ravel(), U.ravel()])
+        X = np.tile(x0, (N + 1, 1))
+        U = np.zeros((N, NU))
+        for k in range(N):
+            X[k + 1] = self.model.step(X[k], U[k], w, self.dt)
+        return np.concatenate([X.ravel(), U.ravel()])
+
+    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, ut_prev: np.ndarray,
+              margin: np.ndarray | None = None, warm: bool = True) -> MpcResult:
+        """Solve the OCP once.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (6,)
+        w : ndarray, shape (2,)
+            Flow estimate, held constant over the horizon.
+        ref : ndarray, shape (N+1, 6)
+        ut_prev : ndarray, shape (3,)
+            ``F_{-1} - w_F`` of the previous step.
+        margin : ndarray, shape (n_barriers,), optional
+            Tightening subtracted from every barrier.
+        warm : bool
+            Start from the shifted previous solution and multipliers.
+
+        Returns
+        -------
+        MpcResult
+        """
+        N, nb = self.N, len(self.barriers)
+        margin = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
+        p = np.concatenate([x0, w, ref.ravel(), ut_prev, margin])
+        z0 = self._initial_guess(x0, w) if warm else self._initial_guess_cold(x0, w)
+        args: dict[str, Any] = dict(x0=z0, p=p, lbx=self._lbz, ubx=self._ubz, lbg=self._lbg, ubg=self._ubg)
+        if warm and self._lam_g is not None:
+            args["lam_g0"] = self._lam_g
+            args["lam_x0"] = self._lam_x
+        t0 = time.perf_counter()
+        sol = self._solver(**args)
+        elapsed = time.perf_counter() - t0
+        stats = self._solver.stats()
+        status = nlp_status(stats)
+        z = np.array(sol["x"]).ravel()
+        gval = np.array(sol["g"]).ravel()
+        if not np.all(np.isfinite(z)):
+            status = SolveStatus.SOLVER_ERROR
+        viol = float(max(np.max(np.abs(gval[: self._n_eq]), initial=0.0),
+                         np.max(np.maximum(self._lbg[self._n_eq:] - gval[self._n_eq:], 0.0), initial=0.0)))
+        X = z[: NX * (N + 1)].reshape(N + 1, NX)
+        U = z[NX * (N + 1):].reshape(N, NU)
+        if status in SOLUTION_PRESENT:
+            self._z0, self._lam_g, self._lam_x = z, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+        cbf = gval[self._n_eq:].reshape(N, nb) if self._n_cbf else np.zeros((N, 0))
+        return MpcResult(u=U, x=X, cost=float(sol["f"]), status=status,
+                         native_status=str(stats.get("return_status", "")),
+                         iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
+                         constraint_values=cbf, primal_infeasibility=viol)
+
+    def _initial_guess_cold(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        saved, self._z0 = self._z0, None
+        try:
+            return self._initial_guess(x0, w)
+        finally:
+            self._z0 = saved
+
+    # -- the control step -----------------------------------------------------------
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None) -> MpcResult:
+        """Reference, warm start and solve for the current estimate (no fallback)."""
+        ref = self.reference(x)
+        ut_prev = self._ut_prev if self._ut_prev is not None else -self.model.thrust_equivalent(x[2], w)
+        res = self.solve(x, w, ref, ut_prev, margin)
+        if not res.found and self._z0 is not None:
+            # One cold retry: a stale warm start is the usual cause of a failed re-solve.
+            cold = self.solve(x, w, ref, ut_prev, margin, warm=False)
+            if cold.found:
+                res = cold
+        return res
+
+    def commit(self, x: np.ndarray, w: np.ndarray, F: np.ndarray) -> None:
+        """Remember the input actually applied (the next step's ``du`` is taken against it)."""
+        self._ut_prev = F - self.model.thrust_equivalent(x[2], w)
+
+    def step(self, x_hat: Any, w_hat: Any) -> tuple[np.ndarray, StepInfo]:
+        """Thrust for the next period and a :class:`StepInfo`.
+
+        Raises
+        ------
+        DimensionError
+            On wrong shapes or non-finite inputs.
+        """
+        t0 = time.perf_counter()
+        x, w = check_step_inputs(x_hat, w_hat)
+        res = self.plan(x, w)
+        binding, bval = _binding(self.barriers.names, res.constraint_values)
+        if res.found:
+            F = np.clip(res.u[0], self.u_min, self.u_max)
+            self.ladder.accept(res.u)
+            fallback = reason = None
+        else:
+            F, fallback = self.ladder.fallback(x, w)
+            reason = f"{self.solver_name}: {res.native_status or res.status.value}"
+        self.commit(x, w, F)
+        info = StepInfo(status=res.status, solve_time=time.perf_counter() - t0, binding=binding,
+                        binding_value=bval, fallback=fallback, reason=reason,
+                        plan_u=res.u, plan_x=res.x,
+                        extras={"iterations": res.iterations, "nlp_time": res.solve_time, "cost": res.cost})
+        return F, info
+
+
+def _binding(names: list[str], values: np.ndarray) -> tuple[str | None, float]:
+    """The barrier with the smallest residual over the plan."""
+    if values.size == 0:
+        return None, float("nan")
+    k, i = np.unravel_index(int(np.argmin(values)), values.shape)
+    return names[i], float(values[k, i])

@@ -1,0 +1,246 @@
+"""The route through the channel, planned once, and the reference along it.
+
+The navigable water is the box spanned by the scenario, cut by every border's
+half-plane shrunk by the hull half-diagonal plus a clearance, minus every
+obstacle inflated by ``r_i + r_a + clearance``. Obstacles are approximated by
+*circumscribed* polygons, so the polygonal free space lies inside the true
+one. The route is the shortest path of the visibility graph (start, goal and
+the polygon corners; an edge wherever the segment stays in free space),
+found with networkx. When no route exists with the requested clearance, the
+clearance is halved, then dropped; without any route the scenario is refused.
+
+:class:`PathReference` turns the route into the tracking MPC's reference: it
+projects the vessel onto the route, walks ahead at the cruise speed (slowing
+down to rest at the goal) and points the heading along the route.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import TYPE_CHECKING
+
+import networkx as nx
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Point, Polygon, box
+
+from .errors import ConfigError
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
+
+__all__ = ["Route", "plan_route", "PathReference", "GoalReference", "wrap_angle"]
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+@dataclass(frozen=True)
+class Route:
+    """A polyline route.
+
+    Attributes
+    ----------
+    waypoints : ndarray, shape (M, 2)
+        From start to goal.
+    clearance : float
+        The clearance the planner could keep (m).
+    """
+
+    waypoints: np.ndarray
+    clearance: float
+
+    @cached_property
+    def arc(self) -> np.ndarray:
+        """Cumulative arc length at each waypoint, shape (M,)."""
+        seg = np.linalg.norm(np.diff(self.waypoints, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(seg)])
+
+    @property
+    def length(self) -> float:
+        return float(self.arc[-1])
+
+    def point(self, s: np.ndarray | float) -> np.ndarray:
+        """Positions at arc lengths ``s`` (clipped to the route), shape (..., 2)."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        return np.stack([np.interp(s, self.arc, self.waypoints[:, 0]),
+                         np.interp(s, self.arc, self.waypoints[:, 1])], axis=-1)
+
+    def project(self, p: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
+        """Arc length of the point of the route nearest ``p`` within ``[s_lo, s_hi]``."""
+        best_s, best_d = s_lo, math.inf
+        for i in range(len(self.waypoints) - 1):
+            a, b = self.waypoints[i], self.waypoints[i + 1]
+            s0, s1 = self.arc[i], self.arc[i + 1]
+            if s1 < s_lo or s0 > s_hi or s1 <= s0:
+                continue
+            d = b - a
+            t = float(np.clip(np.dot(p - a, d) / np.dot(d, d), 0.0, 1.0))
+            s = float(np.clip(s0 + t * (s1 - s0), max(s0, s_lo), min(s1, s_hi)))
+            q = a + (s - s0) / (s1 - s0) * d
+            dist = float(np.linalg.norm(p - q))
+            if dist < best_d:
+                best_s, best_d = s, dist
+        return best_s
+
+
+def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Polygon:
+    n = np.array([a, b]) / math.hypot(a, b)
+    d = np.array([-n[1], n[0]])
+    p0 = n * (margin - c / math.hypot(a, b))
+    return Polygon([p0 - size * d, p0 + size * d, p0 + size * d + size * n, p0 - size * d + size * n])
+
+
+def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) -> tuple[Polygon, list[Polygon]]:
+    """The polygonal navigable water and the inflated obstacle polygons."""
+    r_a = scenario.vessel.hull_radius
+    pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
+    arr = np.array(pts)
+    pad = 10.0 + max([o.radius for o in scenario.obstacles], default=0.0)
+    region: Polygon = box(arr[:, 0].min() - pad, arr[:, 1].min() - pad, arr[:, 0].max() + pad, arr[:, 1].max() + pad)
+    size = 10.0 * (np.ptp(arr, axis=0).max() + 2 * pad)
+    for bd in scenario.borders:
+        region = region.intersection(_half_plane(bd.a, bd.b, bd.c, r_a + clearance, size))
+    quad = max(2, corner_points // 4)
+    n_vertices = 4 * quad
+    inflate = 1.0 / math.cos(math.pi / n_vertices)  # circumscribe: chords stay outside the circle
+    obstacles = [Point(o.center).buffer((o.radius + r_a + clearance) * inflate, quad_segs=quad)
+                 for o in scenario.obstacles]
+    free = region
+    for poly in obstacles:
+        free = free.difference(poly)
+    return free, obstacles
+
+
+def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+    tol_free = free.buffer(1e-7)
+    s_pt, g_pt = Point(start), Point(goal)
+    if not (tol_free.covers(s_pt) and tol_free.covers(g_pt)):
+        return None
+    nodes = [tuple(start), tuple(goal)]
+    for poly in obstacles:
+        for xy in np.asarray(poly.exterior.coords)[:-1]:
+            if tol_free.covers(Point(xy)):
+                nodes.append(tuple(xy))
+    graph = nx.Graph()
+    graph.add_nodes_from(range(len(nodes)))
+    shapely.prepare(tol_free)
+    for i in range(len(nodes)):
+        for j in range(i + 1, len(nodes)):
+            seg = LineString([nodes[i], nodes[j]])
+            if tol_free.covers(seg):
+                graph.add_edge(i, j, weight=seg.length)
+    try:
+        idx = nx.shortest_path(graph, 0, 1, weight="weight")
+    except nx.NetworkXNoPath:
+        return None
+    return np.array([nodes[i] for i in idx])
+
+
+def plan_route(scenario: Scenario) -> Route:
+    """Plan the collision-free route of a scenario (visibility graph).
+
+    Raises
+    ------
+    ConfigError
+        When no route exists even without clearance.
+    """
+    start = np.array(scenario.start.pose[:2])
+    goal = np.array(scenario.goal.pose[:2])
+    c0 = scenario.route.clearance
+    for clearance in dict.fromkeys([c0, 0.5 * c0, 0.0]):
+        free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
+        path = _visibility_path(free, obstacles, start, goal)
+        if path is not None:
+            return Route(waypoints=path, clearance=clearance)
+    raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
+
+
+class GoalReference:
+    """The paper's reference: the goal pose at rest at every prediction step."""
+
+    def __init__(self, goal: np.ndarray, horizon: int) -> None:
+        self.goal = np.asarray(goal, dtype=float)
+        self.horizon = horizon
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Reference states, shape (N+1, 6), heading unwrapped near ``x``."""
+        ref = np.tile(self.goal, (self.horizon + 1, 1))
+        ref[:, 2] = x[2] + wrap_angle(ref[:, 2] - x[2])
+        return ref
+
+
+class PathReference:
+    """Reference states along a :class:`Route` at a cruise speed.
+
+    Parameters
+    ----------
+    route : Route
+    goal : ndarray, shape (6,)
+    cruise_speed : float
+        Surge speed along the route (m/s).
+    dt : float
+    horizon : int
+    decel : float
+        Deceleration of the speed profile before the goal (m/s^2):
+        ``v(s) = min(cruise_speed, sqrt(2 decel (L - s)))``.
+    heading_lookahead : float
+        The heading points at the route ``heading_lookahead`` metres ahead,
+        which rounds the corners of the polyline.
+    """
+
+    def __init__(self, route: Route, goal: np.ndarray, cruise_speed: float, dt: float, horizon: int,
+                 decel: float = 0.08, heading_lookahead: float = 1.0) -> None:
+        self.route = route
+        self.goal = np.asarray(goal, dtype=float)
+        self.cruise_speed = cruise_speed
+        self.dt = dt
+        self.horizon = horizon
+        self.decel = decel
+        self.heading_lookahead = heading_lookahead
+        self.reset()
+
+    def reset(self) -> None:
+        self.progress = 0.0
+
+    def speed(self, s: np.ndarray | float) -> np.ndarray:
+        """Reference speed at arc length ``s``."""
+        remaining = np.maximum(self.route.length - np.asarray(s, dtype=float), 0.0)
+        return np.minimum(self.cruise_speed, np.sqrt(2.0 * self.decel * remaining))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Reference states, shape (N+1, 6), starting at the vessel's projection."""
+        L = self.route.length
+        # Search near the previous progress so a weaving route is not short-cut; fall back to
+        # the whole route when the vessel is far from that window (a reset, a jump, a big push).
+        near = self.route.project(x[:2], self.progress - 0.5, self.progress + 2.0)
+        anywhere = self.route.project(x[:2])
+        d_near = np.linalg.norm(self.route.point(near) - x[:2])
+        d_any = np.linalg.norm(self.route.point(anywhere) - x[:2])
+        self.progress = near if d_near <= d_any + 1.0 else anywhere
+        s = np.empty(self.horizon + 1)
+        s[0] = self.progress
+        for k in range(self.horizon):
+            # trapezoid on the speed profile keeps the last steps from overshooting the goal
+            v0 = self.speed(s[k])
+            s[k + 1] = min(L, s[k] + self.dt * 0.5 * (v0 + self.speed(s[k] + v0 * self.dt)))
+        pos = self.route.point(s)
+        ahead = self.route.point(s + self.heading_lookahead)
+        # At the goal the lookahead point collapses onto the goal: blend into the goal heading.
+        d = ahead - pos
+        path_heading = np.arctan2(d[:, 1], d[:, 0])
+        blend = np.clip((L - s) / self.heading_lookahead, 0.0, 1.0)
+        heading = self.goal[2] + blend * wrap_angle(path_heading - self.goal[2])
+        heading = np.where(np.linalg.norm(d, axis=1) > 1e-9, heading, self.goal[2])
+        ref = np.zeros((self.horizon + 1, 6))
+        ref[:, 0:2] = pos
+        ref[:, 2] = x[2] + wrap_angle(heading - x[2])
+        ref[:, 3] = self.speed(s)
+        return ref

@@ -1,0 +1,103 @@
+"""Figures drawn from :class:`~asv_safety.simulation.Result` objects only."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: the library never opens a window
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from .scenario import Scenario  # noqa: E402
+from .simulation import Result  # noqa: E402
+
+__all__ = ["draw_channel", "plot_trajectory", "save_figure"]
+
+
+def _extent(scenario: Scenario, results: Sequence[Result] = ()) -> tuple[float, float, float, float]:
+    pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
+    for r in results:
+        pts += list(r.x[:, :2])
+    arr = np.array(pts)
+    (x0, y0), (x1, y1) = arr.min(axis=0) - 1.0, arr.max(axis=0) + 1.0
+    # Horizontal borders bound the view in y.
+    for b in scenario.borders:
+        if b.a == 0.0:
+            yb = -b.c / b.b
+            y0, y1 = min(y0, yb - 0.5), max(y1, yb + 0.5)
+    return x0, x1, y0, y1
+
+
+def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float, float] | None = None,
+                 arrows: bool = True) -> tuple[float, float, float, float]:
+    """Borders, obstacles with their hull-inflated safety circles, flow arrows."""
+    x0, x1, y0, y1 = extent if extent is not None else _extent(scenario)
+    r_a = scenario.vessel.hull_radius
+    xs = np.linspace(x0, x1, 200)
+    for j, b in enumerate(scenario.borders):
+        n = np.hypot(b.a, b.b)
+        if abs(b.b) > 1e-12:
+            ax.plot(xs, -(b.a * xs + b.c) / b.b, color="saddlebrown", lw=2.5, label="border" if j == 0 else None)
+            ax.plot(xs, -(b.a * xs + b.c - r_a * n) / b.b, color="saddlebrown", lw=0.8, ls="--",
+                    label="border - hull margin" if j == 0 else None)
+        else:
+            ax.axvline(-b.c / b.a, color="saddlebrown", lw=2.5)
+    for i, o in enumerate(scenario.obstacles):
+        ax.add_patch(Circle(o.center, o.radius, color="orange", zorder=3, label="obstacle" if i == 0 else None))
+        ax.add_patch(Circle(o.center, o.radius + r_a, fill=False, color="darkorange", ls="--", zorder=3,
+                            label="safety circle (r + r_a)" if i == 0 else None))
+    if arrows and scenario.flow.field != "none":
+        gx, gy = np.meshgrid(np.linspace(x0, x1, 40), np.linspace(y0, y1, 9))
+        field = scenario.flow_field()
+        w = field(np.stack([gx, gy], axis=-1))
+        ax.quiver(gx, gy, w[..., 0], w[..., 1], color="tab:blue", alpha=0.35, width=0.0015, zorder=1)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (north, m)")
+    ax.set_ylabel("y (east, m)")
+    return x0, x1, y0, y1
+
+
+def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 130) -> None:
+    """Save atomically (temporary file, then rename) and close the figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+        plt.close(fig)
+
+
+def plot_trajectory(result: Result, path: str | Path | None = None) -> plt.Figure:
+    """Channel, obstacles, flow, the planned route and the path taken."""
+    sc = result.scenario
+    ext = _extent(sc, [result])
+    width = max(6.0, min(18.0, 0.55 * (ext[1] - ext[0])))
+    fig, ax = plt.subplots(figsize=(width, max(3.0, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.0)))
+    draw_channel(ax, sc, ext)
+    if result.route is not None:
+        wp = result.route.waypoints
+        ax.plot(wp[:, 0], wp[:, 1], color="gray", ls=":", lw=1.5, marker=".", label="planned route")
+    ax.plot(result.x[:, 0], result.x[:, 1], color="tab:green", lw=2, label=f"{result.mode} (true)")
+    ax.plot(*sc.start.pose[:2], "ks", label="start")
+    ax.plot(*sc.goal.pose[:2], "k*", ms=12, label="goal")
+    s = result.summary()
+    ax.set_title(f"{sc.name} / {result.mode}: safe={s['safe']}, reached={s['reached_goal']}, "
+                 f"min h_o={s['min_h_obstacle'] if s['min_h_obstacle'] is None else round(s['min_h_obstacle'], 3)}, "
+                 f"min h_b={s['min_h_border'] if s['min_h_border'] is None else round(s['min_h_border'], 3)}")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4, fontsize=8)
+    if path is not None:
+        save_figure(fig, path)
+    return fig

@@ -1,0 +1,30 @@
+"""Examples are part of the test-suite (short horizons, headless)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+
+from .conftest import ROOT
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_custom_loop_drives_the_controller():
+    log = _load("custom_loop").main(["--mode", "mpc-cbf", "--t-max", "6"])
+    assert len(log) == 30
+    assert all(np.all(np.abs(row["F"]) <= 8.0 + 1e-9) for row in log)
+    assert min(row["h_min"] for row in log) >= 0.0
+    assert log[-1]["x"][0] > log[0]["x"][0] + 0.5  # it moved down the channel
+
+
+def test_run_scenario_writes_files(tmp_path):
+    summary = _load("run_scenario").main(["--mode", "mpc", "--t-max", "2", "--out", str(tmp_path)])
+    assert summary["steps"] == 10
+    assert (tmp_path / "trajectory.png").exists() and (tmp_path / "summary.json").exists()

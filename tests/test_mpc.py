@@ -1,0 +1,81 @@
+"""The tracking MPC and MPC-DCBF controllers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, DimensionError, SolveStatus, make_controller
+from asv_safety.control.base import braking_action
+
+
+@pytest.fixture(scope="module")
+def mpc_cbf(paper):
+    return make_controller(paper, "mpc-cbf")
+
+
+def test_plan_respects_bounds_dynamics_and_dcbf(mpc_cbf, paper):
+    mpc_cbf.reset()
+    x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])  # heading for obstacle 0's hull circle
+    w = paper.flow_field()(x[:2])
+    F, info = mpc_cbf.step(x, w)
+    assert info.status is SolveStatus.OPTIMAL and info.fallback is None
+    U, X = info.plan_u, info.plan_x
+    lo, hi = np.array(paper.controller.u_min), np.array(paper.controller.u_max)
+    assert np.all(U >= lo - 1e-8) and np.all(U <= hi + 1e-8)
+    np.testing.assert_allclose(F, U[0])
+    model, bs = mpc_cbf.model, paper.barrier_set()
+    for k in range(len(U)):
+        np.testing.assert_allclose(X[k + 1], model.step(X[k], U[k], w, 0.2), atol=1e-6)
+        h0, h1 = bs.values(X[k, :2]), bs.values(X[k + 1, :2])
+        assert np.all(h1 - (1 - bs.gammas) * h0 >= -1e-6)
+    assert info.binding in bs.names and info.binding_value >= -1e-6
+
+
+def test_step_rejects_bad_input(mpc_cbf):
+    with pytest.raises(DimensionError, match=r"x_hat must have shape \(6,\)"):
+        mpc_cbf.step(np.zeros(5), np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        mpc_cbf.step(np.full(6, np.nan), np.zeros(2))
+    with pytest.raises(DimensionError, match="w_hat"):
+        mpc_cbf.step(np.zeros(6), np.zeros(3))
+
+
+def test_unknown_mode(paper):
+    with pytest.raises(ConfigError, match="unknown mode 'lqr'"):
+        make_controller(paper, "lqr")
+
+
+def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
+    ctrl = make_controller(paper, "mpc")
+    x, w = paper.x0.copy(), np.zeros(2)
+    F0, info0 = ctrl.step(x, w)
+    assert info0.fallback is None
+    real = ctrl.solve
+
+    def broken(*args, **kwargs):
+        res = real(*args, **kwargs)
+        return type(res)(**{**res.__dict__, "status": SolveStatus.SOLVER_ERROR, "native_status": "injected"})
+
+    monkeypatch.setattr(ctrl, "solve", broken)
+    rungs = []
+    for _ in range(12):
+        F, info = ctrl.step(x, w)
+        assert np.all(np.isfinite(F))
+        rungs.append(info.fallback)
+        assert info.reason is not None and "injected" in info.reason
+    # the shifted previous plan is used while it lasts, then braking
+    assert rungs[: paper.controller.horizon - 1] == ["shifted-plan"] * (paper.controller.horizon - 1)
+    assert set(rungs[paper.controller.horizon - 1:]) == {"brake"}
+    np.testing.assert_allclose(F, braking_action(ctrl.model, x, w, ctrl.u_min, ctrl.u_max))
+
+
+def test_braking_action_slows_the_vessel(paper):
+    from asv_safety import CyberShipII
+
+    model = CyberShipII(paper.vessel)
+    x = np.array([0.0, 2.0, 0.2, 0.8, 0.1, 0.1])
+    lo, hi = np.full(3, -8.0), np.full(3, 8.0)
+    for _ in range(50):
+        x = model.step(x, braking_action(model, x, np.zeros(2), lo, hi), np.zeros(2), 0.2)
+    assert np.linalg.norm(x[3:]) < 0.05
