@@ -33,7 +33,7 @@ BAD_CASES = {
     "gamma zero": ("gamma_border = 0.9", "gamma_border = 0.0", "gamma_border"),
     "inverted bounds": ("u_max = [8.0, 8.0, 8.0]", "u_max = [8.0, -9.0, 8.0]", "u_min[1]"),
     "NaN": ("dt = 0.2", "dt = nan", "controller.dt must be finite"),
-    "unknown mode in file": ('mode = "mpc-cbf"', 'mode = "pid"', "controller.mode"),
+    "unknown mode in file": ('mode = "filter"', 'mode = "pid"', "controller.mode"),
     "malformed TOML": ("[goal]", "[goal", "invalid TOML"),
 }
 

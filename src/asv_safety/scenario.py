@@ -193,8 +193,9 @@ class ControllerConfig:
     """Speed along the route (m/s) for ``reference = "path"``."""
     minmax: str = "vertices"
     """rmpc modes: epigraph over the 4 ``"vertices"`` or the whole ``"grid"``."""
-    solver: str = "ipopt"
-    """NLP solver of the MPC modes: ``"ipopt"`` or ``"sqpmethod"`` (CasADi SQP with qrqp)."""
+    solver: str = "auto"
+    """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
+    (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
     time_budget: float | None = None
     """Wall-time budget of one control step (s); ``None`` means the control period."""
 
@@ -221,7 +222,7 @@ class ControllerConfig:
         _set(self, "reference", _choice("controller.reference", self.reference, ("path", "goal")))
         _set(self, "cruise_speed", _positive("controller.cruise_speed", self.cruise_speed))
         _set(self, "minmax", _choice("controller.minmax", self.minmax, ("vertices", "grid")))
-        _set(self, "solver", _choice("controller.solver", self.solver, ("ipopt", "sqpmethod")))
+        _set(self, "solver", _choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
         if self.time_budget is not None:
             _set(self, "time_budget", _positive("controller.time_budget", self.time_budget))
 

@@ -30,6 +30,13 @@ def make_reference(scenario: Scenario):
     return PathReference(plan_route(scenario), scenario.x_goal, c.cruise_speed, c.dt, c.horizon)
 
 
+def resolve_solver(name: str, *, constrained: bool) -> str:
+    """``"auto"`` -> sqpmethod for bound-only problems, IPOPT when barrier constraints are present."""
+    if name != "auto":
+        return name
+    return "ipopt" if constrained else "sqpmethod"
+
+
 def make_nominal_mpc(scenario: Scenario, *, use_cbf: bool, model: CyberShipII | None = None,
                      mode: str | None = None) -> TrackingMpc:
     """The tracking MPC of a scenario (``use_cbf`` adds the DCBF constraints)."""
@@ -39,7 +46,7 @@ def make_nominal_mpc(scenario: Scenario, *, use_cbf: bool, model: CyberShipII | 
         scenario.barrier_set(),
         make_reference(scenario),
         horizon=c.horizon, dt=c.dt, Q=c.Q, QT=c.QT, R=c.R, u_min=c.u_min, u_max=c.u_max,
-        use_cbf=use_cbf, solver=c.solver, mode=mode,
+        use_cbf=use_cbf, solver=resolve_solver(c.solver, constrained=use_cbf), mode=mode,
     )
 
 

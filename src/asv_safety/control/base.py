@@ -166,6 +166,12 @@ class FallbackLadder:
         self._plan = np.array(plan_u, dtype=float).reshape(-1, NU)
         self._age = 0
 
+    def remaining(self) -> np.ndarray:
+        """The not yet applied rest of the recorded plan, shape (k, 3) (possibly empty)."""
+        if self._plan is None:
+            return np.zeros((0, NU))
+        return self._plan[self._age + 1:].copy()
+
     def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
         """Next input of the ladder and the rung used."""
         if self._plan is not None and self._age + 1 < len(self._plan):

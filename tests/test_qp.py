@@ -1,0 +1,95 @@
+"""QP backends: agreement with an exact active-set reference, KKT residuals, registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from asv_safety import BackendNotFound, make_controller
+from asv_safety.control.qp import CvxpyBackend, available_backends, exact_reference_backend, make_backend
+
+WANTED = ["qpsolvers:daqp", "qpsolvers:osqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
+          "qpsolvers:clarabel", "osqp", "cvxpy", "cvxpy:CLARABEL"]
+BACKENDS = [b for b in WANTED if b in available_backends()]
+
+
+@pytest.fixture(scope="module")
+def flt(paper):
+    return make_controller(paper, "filter").filter
+
+
+def _instance(flt, paper, seed, relaxed):
+    """A filter QP at a random state near the obstacles, with a random nominal sequence."""
+    rng = np.random.default_rng(seed)
+    o = paper.obstacles[rng.integers(len(paper.obstacles))]
+    ang = rng.uniform(0, 2 * np.pi)
+    dist = o.radius + paper.vessel.hull_radius + rng.uniform(0.1, 1.5)
+    p = np.array(o.center) + dist * np.array([np.cos(ang), np.sin(ang)])
+    p[1] = np.clip(p[1], 0.7, 4.3)
+    x = np.concatenate([p, [rng.uniform(-0.5, 0.5)], rng.uniform([0.0, -0.1, -0.2], [0.8, 0.1, 0.2])])
+    U = rng.uniform(-8, 8, (flt.N, 3))
+    w = rng.uniform(-1, 1, 2)
+    JU, b, _ = flt.rows(x, U, w)
+    return flt.problem(JU, b, U, relaxed)
+
+
+def test_registry_lists_and_refuses(paper):
+    assert "qpsolvers:daqp" in BACKENDS and "cvxpy" in BACKENDS and "osqp" in BACKENDS
+    with pytest.raises(BackendNotFound, match="installed: .*qpsolvers:daqp.*pip install"):
+        make_backend("qpsolvers:nonexistent")
+    with pytest.raises(BackendNotFound, match="not available"):
+        make_backend("gurobi")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), relaxed=st.booleans())
+def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, paper):
+    qp = _instance(flt, paper, seed, relaxed=relaxed)
+    ref = exact_reference_backend().solve(qp)
+    if not ref.found:  # a hard first step can be infeasible; the relaxed problem never is
+        qp = _instance(flt, paper, seed, relaxed=True)
+        ref = exact_reference_backend().solve(qp)
+    sol = make_backend(backend).solve(qp)
+    assert ref.found and sol.found
+    scale = 1.0 + np.max(np.abs(ref.x))
+    np.testing.assert_allclose(sol.x, ref.x, atol=1e-4 * scale)
+    assert qp.primal_residual(sol.x) <= 1e-6 * scale
+    assert qp.dual_residual(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))
+    assert qp.complementarity(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_infeasible_is_a_status_not_an_exception(backend, flt, paper):
+    qp = _instance(flt, paper, 7, relaxed=False)
+    # make the hard first step impossible: a row no input can satisfy
+    G = qp.G.copy()
+    G[0, :] = 0.0
+    G[0, 0] = 1.0
+    h = qp.h.copy()
+    h[0] = -100.0  # U_0[0] <= -100 contradicts U_0[0] >= -8
+    bad = type(qp)(qp.P, qp.q, G, h, qp.lb, qp.ub)
+    sol = make_backend(backend).solve(bad)
+    assert not sol.found
+    assert np.all(np.isnan(sol.x))
+
+
+def test_cvxpy_problem_is_dpp_and_built_once(flt, paper):
+    be = CvxpyBackend()
+    qp1, qp2 = _instance(flt, paper, 1, True), _instance(flt, paper, 2, True)
+    be.solve(qp1)
+    problem = be.problem
+    assert problem.is_dpp()
+    be.solve(qp2)
+    assert be.problem is problem  # re-solved, not rebuilt
+    assert len(be._built) == 1
+
+
+def test_native_osqp_is_set_up_once(flt, paper):
+    be = make_backend("osqp")
+    be.solve(_instance(flt, paper, 3, True))
+    solver = be._solver
+    sol = be.solve(_instance(flt, paper, 4, True))
+    assert be._solver is solver and sol.found

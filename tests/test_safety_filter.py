@@ -1,0 +1,179 @@
+"""The robust multi-step CBF safety filter."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from asv_safety import FallbackWarning, SolverError, make_controller, simulate
+from asv_safety.control.safety_filter import RobustCbfFilter
+
+from .conftest import CONFIGS
+
+
+def _filter(paper, robust="vertices", backend="qpsolvers:daqp"):
+    from asv_safety import CyberShipII
+
+    c = paper.controller
+    return RobustCbfFilter(CyberShipII(paper.vessel), paper.barrier_set(), paper.disturbance_set(), c.horizon, c.dt,
+                           c.u_min, c.u_max, robust=robust, backend=backend)
+
+
+@pytest.fixture(scope="module")
+def flt(paper):
+    return _filter(paper)
+
+
+def _numpy_conditions(model, bs, x0, U, W, dt):
+    """DCBF conditions along a NumPy RK4 rollout: shape (N * n_b,) -- independent of CasADi."""
+    x, out = x0, []
+    h_prev = bs.values(x0[:2])
+    for k in range(len(U)):
+        x = model.step(x, U[k], W[k], dt)
+        h = bs.values(x[:2])
+        out.append(h - (1 - bs.gammas) * h_prev)
+        h_prev = h
+    return np.concatenate(out)
+
+
+def _fd_linearization(model, bs, x0, U, W, dt, eps=1e-6):
+    c0 = _numpy_conditions(model, bs, x0, U, W, dt)
+    JU = np.zeros((c0.size, U.size))
+    JW = np.zeros((c0.size, W.size))
+    for j in range(U.size):
+        d = np.zeros(U.size)
+        d[j] = eps
+        JU[:, j] = (_numpy_conditions(model, bs, x0, U + d.reshape(U.shape), W, dt)
+                    - _numpy_conditions(model, bs, x0, U - d.reshape(U.shape), W, dt)) / (2 * eps)
+    for j in range(W.size):
+        d = np.zeros(W.size)
+        d[j] = eps
+        JW[:, j] = (_numpy_conditions(model, bs, x0, U, W + d.reshape(W.shape), dt)
+                    - _numpy_conditions(model, bs, x0, U, W - d.reshape(W.shape), dt)) / (2 * eps)
+    return c0, JU, JW
+
+
+# a state heading straight for obstacle 0, and one far from everything
+RISKY = np.array([3.2, 2.3, 0.0, 0.7, 0.0, 0.0])
+CALM = np.array([8.0, 2.5, 0.0, 0.3, 0.0, 0.0])
+W_HAT = np.array([0.4, -0.3])
+
+
+def _cruise(n, surge=2.0):
+    return np.tile([0.0, surge, surge], (n, 1))  # a pure surge force
+
+
+def test_safe_nominal_plan_is_returned_unchanged(flt):
+    U = _cruise(flt.N, 1.0)
+    res = flt.certify(CALM, U, W_HAT)
+    assert res.rung == "hard" and res.slack_max == 0.0
+    np.testing.assert_allclose(res.u, U, atol=1e-6)
+    assert res.binding_residual > 0.0
+
+
+def test_unsafe_nominal_is_modified_and_every_vertex_row_holds(flt, paper):
+    U = _cruise(flt.N, 8.0)
+    res = flt.certify(RISKY, U, W_HAT)
+    assert res.found and res.modified > 1e-3
+    # independent check: finite-difference linearization of a NumPy rollout, every vertex, every step
+    N = flt.N
+    c0, JU, JW = _fd_linearization(flt.model, paper.barrier_set(), RISKY, res.u_nominal, np.tile(W_HAT, (N, 1)), flt.dt)
+    slack_rows = np.repeat(res.slack, len(paper.barrier_set()))
+    dU = (res.u - res.u_nominal).ravel()
+    for w in paper.disturbance_set().vertices():
+        lin = c0 + JU @ dU + JW @ np.tile(w - W_HAT, N)
+        assert np.all(lin + slack_rows >= -1e-5), (w, lin.min())
+    assert np.all(res.u >= -8 - 1e-9) and np.all(res.u <= 8 + 1e-9)
+    assert res.binding is not None and res.binding_vertex in range(4)
+
+
+def test_casadi_rows_match_the_independent_linearization(flt, paper):
+    U = _cruise(flt.N, 5.0)
+    N = flt.N
+    c_ref, JU_ref, JW_ref = _fd_linearization(flt.model, paper.barrier_set(), RISKY, U, np.tile(W_HAT, (N, 1)), flt.dt)
+    c, JU, JW = (np.asarray(v) for v in flt._data(RISKY, U.ravel(), np.tile(W_HAT, N), np.zeros(6)))
+    np.testing.assert_allclose(c.ravel(), c_ref, atol=1e-9)
+    np.testing.assert_allclose(JU, JU_ref, atol=1e-6)
+    np.testing.assert_allclose(JW, JW_ref, atol=1e-6)
+
+
+def test_grid_and_vertices_give_the_same_solution(paper, flt):
+    grid = _filter(paper, "grid")
+    assert len(grid.points) == 400
+    for x, U in ((RISKY, _cruise(flt.N, 8.0)), (CALM, _cruise(flt.N, 1.0)),
+                 (np.array([10.0, 2.2, 0.3, 0.6, 0.05, 0.1]), _cruise(flt.N, 6.0))):
+        a, b = flt.certify(x, U, W_HAT), grid.certify(x, U, W_HAT)
+        np.testing.assert_allclose(a.rows[1], b.rows[1], atol=1e-12)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-8)
+        # the worst grid point is a corner
+        assert np.allclose(grid.points[b.binding_vertex], flt.points[a.binding_vertex])
+
+
+def test_tube_is_at_least_as_conservative(paper, flt):
+    tube = _filter(paper, "tube")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = RISKY + np.concatenate([rng.normal(0, 0.3, 2), rng.normal(0, 0.2, 4)])
+        U = rng.uniform(-8, 8, (flt.N, 3))
+        w = rng.uniform(-1, 1, 2)
+        JU_v, b_v, _ = flt.rows(x, U, w)
+        JU_t, b_t, _ = tube.rows(x, U, w)
+        np.testing.assert_allclose(JU_t, JU_v)
+        assert np.all(b_t >= b_v - 1e-12)  # same rows, larger right-hand side: a smaller feasible set
+        res = tube.certify(x, U, w)
+        if res.found:
+            r = JU_v @ res.u.ravel() + np.repeat(res.slack, len(paper.barrier_set())) - b_v
+            assert np.all(r >= -1e-6)  # tube-feasible is vertex-feasible
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "qpsolvers:osqp", "osqp"])
+def test_backends_agree_on_the_filter(paper, flt, backend):
+    other = _filter(paper, backend=backend)
+    a, b = flt.certify(RISKY, _cruise(flt.N, 8.0), W_HAT), other.certify(RISKY, _cruise(flt.N, 8.0), W_HAT)
+    np.testing.assert_allclose(b.u, a.u, atol=1e-4)
+    assert a.rung == b.rung
+
+
+def test_provoked_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
+    ctrl = make_controller(paper, "filter")
+    x, w = paper.x0.copy(), np.zeros(2)
+    ctrl.step(x, w)
+
+    def crash(problem, initvals=None):
+        raise SolverError("injected crash")
+
+    monkeypatch.setattr(ctrl.filter.backend, "solve", crash)
+    rungs = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(12):
+            F, info = ctrl.step(x, w)
+            assert np.all(np.isfinite(F)) and np.all(np.abs(F) <= 8.0)
+            rungs.append(info.fallback)
+            assert "injected crash" in info.reason
+    assert any(issubclass(c.category, FallbackWarning) for c in caught)
+    assert rungs[0] == "shifted-plan" and rungs[-1] == "brake"
+
+
+def test_infeasible_hard_step_uses_the_relaxed_rung(paper, flt):
+    # already inside obstacle 0's safety circle, moving in: the first-step condition cannot hold
+    x = np.array([4.2, 2.0, 0.0, 0.9, 0.0, 0.0])
+    res = flt.certify(x, _cruise(flt.N, 8.0), W_HAT)
+    assert res.rung == "relaxed" and res.slack[0] > 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, robust", [("paper", "vertices"), ("paper", "tube"), ("narrows", "vertices"),
+                                          ("slalom", "tube")])
+def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust):
+    from asv_safety import load_scenario
+
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    sc = sc.replace(filter=dataclasses.replace(sc.filter, robust=robust))
+    res = simulate(sc, mode="filter")
+    assert res.h.min() >= 0.0, res.summary()
+    assert res.reached_goal, res.summary()
+    assert res.summary()["fallbacks"] == 0
