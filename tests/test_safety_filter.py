@@ -78,11 +78,13 @@ def test_unsafe_nominal_is_modified_and_every_vertex_row_holds(flt, paper):
     U = _cruise(flt.N, 8.0)
     res = flt.certify(RISKY, U, W_HAT)
     assert res.found and res.modified > 1e-3
-    # independent check: finite-difference linearization of a NumPy rollout, every vertex, every step
+    # independent check: finite-difference linearization of a NumPy rollout at the filter's last
+    # linearization point, every vertex, every step
     N = flt.N
-    c0, JU, JW = _fd_linearization(flt.model, paper.barrier_set(), RISKY, res.u_nominal, np.tile(W_HAT, (N, 1)), flt.dt)
+    U_lin = res.extras["u_linearization"]
+    c0, JU, JW = _fd_linearization(flt.model, paper.barrier_set(), RISKY, U_lin, np.tile(W_HAT, (N, 1)), flt.dt)
     slack_rows = np.repeat(res.slack, len(paper.barrier_set()))
-    dU = (res.u - res.u_nominal).ravel()
+    dU = (res.u - U_lin).ravel()
     for w in paper.disturbance_set().vertices():
         lin = c0 + JU @ dU + JW @ np.tile(w - W_HAT, N)
         assert np.all(lin + slack_rows >= -1e-5), (w, lin.min())
@@ -125,6 +127,7 @@ def test_tube_is_at_least_as_conservative(paper, flt):
         assert np.all(b_t >= b_v - 1e-12)  # same rows, larger right-hand side: a smaller feasible set
         res = tube.certify(x, U, w)
         if res.found:
+            JU_v, b_v, _ = flt.rows(x, res.extras["u_linearization"], w)  # the rows the answer was solved on
             r = JU_v @ res.u.ravel() + np.repeat(res.slack, len(paper.barrier_set())) - b_v
             assert np.all(r >= -1e-6)  # tube-feasible is vertex-feasible
 
@@ -156,6 +159,17 @@ def test_provoked_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypa
             assert "injected crash" in info.reason
     assert any(issubclass(c.category, FallbackWarning) for c in caught)
     assert rungs[0] == "shifted-plan" and rungs[-1] == "brake"
+
+
+def test_relinearization_tightens_a_plan_through_an_obstacle(paper):
+    one, two = _filter(paper), _filter(paper)
+    one.iterations = 1
+    U = _cruise(one.N, 8.0)
+    a, b = one.certify(RISKY, U, W_HAT), two.certify(RISKY, U, W_HAT)
+    assert b.extras["iterations"] == 2
+    # the second round is linearized at the first answer, which stays out of the obstacle
+    assert b.slack_max <= a.slack_max + 1e-9
+    np.testing.assert_allclose(b.extras["u_linearization"], a.u, atol=1e-9)
 
 
 def test_infeasible_hard_step_uses_the_relaxed_rung(paper, flt):

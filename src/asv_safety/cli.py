@@ -37,7 +37,44 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario name>)")
     run.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+
+    cmp_ = sub.add_parser("compare", help="run several modes on the same scenario and seed, side by side")
+    cmp_.add_argument("scenario", type=Path, help="scenario TOML file")
+    cmp_.add_argument("--modes", type=_modes, default=list(MODES),
+                      help=f"comma-separated modes (default: {','.join(MODES)})")
+    cmp_.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario>-compare)")
+    cmp_.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    cmp_.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
+    cmp_.add_argument("--no-plot", action="store_true", help="skip the figures")
     return parser
+
+
+def _modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in MODES]
+    if not modes or bad:
+        raise argparse.ArgumentTypeError(f"unknown mode {bad[0] if bad else text!r} (choose from {', '.join(MODES)})")
+    return modes
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import compare
+    from .scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.seed is not None and args.seed < 0:
+        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.t_max is not None and not args.t_max > 0:
+        raise _UsageError(f"--t-max must be positive, got {args.t_max}")
+    out = args.out if args.out is not None else Path("results") / f"{scenario.name}-compare"
+    results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot)
+    for r in results:
+        s = r.summary()
+        print(f"{r.mode:>10}: safe={s['safe']} reached_goal={s['reached_goal']} time_to_goal={s['time_to_goal']} "
+              f"min_h_obstacle={s['min_h_obstacle']:.4f} min_h_border={s['min_h_border']:.4f} "
+              f"solve_ms_median={s['solve_ms_median']:.2f}")
+    print(f"-> {out}")
+    return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -63,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     try:
         args = parser.parse_args(argv)
-        return {"run": _cmd_run}[args.command](args)
+        return {"run": _cmd_run, "compare": _cmd_compare}[args.command](args)
     except _UsageError as exc:
         print(f"asv-safety: error: {exc}", file=sys.stderr)
         return 2

@@ -101,3 +101,66 @@ def plot_trajectory(result: Result, path: str | Path | None = None) -> plt.Figur
     if path is not None:
         save_figure(fig, path)
     return fig
+
+
+_COLORS = {"mpc": "tab:gray", "mpc-cbf": "tab:red", "rmpc-hard": "tab:purple", "rmpc-cbf": "tab:green",
+           "filter": "tab:blue"}
+
+
+def _tightest(results: Sequence[Result]) -> np.ndarray:
+    """Position of the smallest barrier value over every run (where the inset zooms in)."""
+    best, where = np.inf, results[0].x[0, :2]
+    for r in results:
+        if r.h.size:
+            k = int(np.argmin(np.min(r.h, axis=1)))
+            if r.h[k].min() < best:
+                best, where = r.h[k].min(), r.x[k, :2]
+    return where
+
+
+def plot_comparison(results: Sequence[Result], path: str | Path | None = None, zoom: float = 1.6) -> plt.Figure:
+    """Overlay of the true trajectories on the channel, with an inset on the tightest passage."""
+    sc = results[0].scenario
+    ext = _extent(sc, results)
+    width = max(8.0, min(18.0, 0.6 * (ext[1] - ext[0])))
+    fig, ax = plt.subplots(figsize=(width, max(3.5, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.5)))
+    draw_channel(ax, sc, ext)
+    for r in results:
+        ax.plot(r.x[:, 0], r.x[:, 1], color=_COLORS.get(r.mode), lw=1.8, label=r.mode)
+    ax.plot(*sc.start.pose[:2], "ks")
+    ax.plot(*sc.goal.pose[:2], "k*", ms=12)
+    c = _tightest(results)
+    inset = ax.inset_axes((0.62, 1.08, 0.36, 0.9))
+    draw_channel(inset, sc, (c[0] - zoom, c[0] + zoom, c[1] - 0.6 * zoom, c[1] + 0.6 * zoom), arrows=False)
+    for r in results:
+        inset.plot(r.x[:, 0], r.x[:, 1], color=_COLORS.get(r.mode), lw=1.5)
+    inset.set_title("tightest passage", fontsize=8)
+    inset.tick_params(labelsize=7)
+    inset.set_xlabel("")
+    inset.set_ylabel("")
+    ax.indicate_inset_zoom(inset, edgecolor="black")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=6, fontsize=8)
+    ax.set_title(f"{sc.name}: true trajectories")
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+def plot_speed_thrust(results: Sequence[Result], path: str | Path | None = None) -> plt.Figure:
+    """Speed over time and the three thrusts over time for each mode (the paper's Fig. 6)."""
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    for r in results:
+        col = _COLORS.get(r.mode)
+        axes[0].plot(r.t, np.hypot(r.x[:, 3], r.x[:, 4]), color=col, label=r.mode)
+        for j in range(3):
+            axes[j + 1].step(r.t[: r.steps], r.F[:, j], where="post", color=col, lw=1.0)
+    axes[0].set_ylabel("speed (m/s)")
+    for j in range(3):
+        axes[j + 1].set_ylabel(f"f{j + 1} (N)")
+    axes[-1].set_xlabel("t (s)")
+    axes[0].legend(ncol=5, fontsize=8)
+    for a in axes:
+        a.grid(alpha=0.3)
+    if path is not None:
+        save_figure(fig, path)
+    return fig

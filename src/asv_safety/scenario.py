@@ -193,6 +193,9 @@ class ControllerConfig:
     """Speed along the route (m/s) for ``reference = "path"``."""
     minmax: str = "vertices"
     """rmpc modes: epigraph over the 4 ``"vertices"`` or the whole ``"grid"``."""
+    robust_prediction: str = "vertices"
+    """rmpc modes: barrier constraints on the ``"nominal"`` prediction only (the paper) or also on one
+    prediction per disturbance ``"vertices"`` (robust constraints)."""
     solver: str = "auto"
     """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
     (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
@@ -222,6 +225,8 @@ class ControllerConfig:
         _set(self, "reference", _choice("controller.reference", self.reference, ("path", "goal")))
         _set(self, "cruise_speed", _positive("controller.cruise_speed", self.cruise_speed))
         _set(self, "minmax", _choice("controller.minmax", self.minmax, ("vertices", "grid")))
+        _set(self, "robust_prediction",
+             _choice("controller.robust_prediction", self.robust_prediction, ("nominal", "vertices")))
         _set(self, "solver", _choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
         if self.time_budget is not None:
             _set(self, "time_budget", _positive("controller.time_budget", self.time_budget))
@@ -239,8 +244,10 @@ class FilterConfig:
     """Steps checked by the filter; ``None`` uses the MPC horizon."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
-    slack_penalty: float = 1.0e4
-    """Linear and quadratic penalty on constraint slacks."""
+    slack_penalty: float = 1.0e5
+    """Linear and quadratic penalty on constraint slacks (large enough to be exact)."""
+    iterations: int = 2
+    """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
 
     def __post_init__(self) -> None:
         _set(self, "robust", _choice("filter.robust", self.robust, ("vertices", "grid", "tube")))
@@ -254,6 +261,7 @@ class FilterConfig:
             _set(self, "horizon", _int("filter.horizon", self.horizon, 1))
         _set(self, "first_step_weight", _positive("filter.first_step_weight", self.first_step_weight))
         _set(self, "slack_penalty", _positive("filter.slack_penalty", self.slack_penalty))
+        _set(self, "iterations", _int("filter.iterations", self.iterations, 1))
 
 
 @dataclass(frozen=True)

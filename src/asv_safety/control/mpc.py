@@ -83,8 +83,9 @@ class MpcResult:
     iterations : int
     solve_time : float
         Wall time of the solver call (s).
-    constraint_values : ndarray, shape (N, n_barriers)
-        DCBF residuals along the prediction (empty when no barrier is enforced).
+    constraint_values : ndarray, shape (n_predictions * N, n_barriers)
+        Barrier constraint residuals along the prediction(s), nominal first
+        (empty when no barrier is enforced).
     primal_infeasibility : float
         Largest violation of the NLP's constraints at the returned point.
     """
@@ -120,6 +121,7 @@ def nlp_options(solver: str, max_iter: int = 200) -> dict[str, Any]:
             "ipopt.warm_start_bound_push": 1e-8,
             "ipopt.warm_start_mult_bound_push": 1e-8,
             "ipopt.mu_init": 1e-5,
+            "ipopt.mu_strategy": "adaptive",
         }
     if solver == "sqpmethod":
         return {
@@ -138,7 +140,10 @@ def nlp_options(solver: str, max_iter: int = 200) -> dict[str, Any]:
 
 
 class TrackingMpc:
-    """The ``mpc`` / ``mpc-cbf`` controller.
+    """The predictive controllers ``mpc``, ``mpc-cbf``, ``rmpc-hard`` and ``rmpc-cbf``.
+
+    One NLP builder serves all four: the options below select the paper's
+    variants (see :mod:`asv_safety.control.rmpc` for the min-max modes).
 
     Parameters
     ----------
@@ -153,15 +158,25 @@ class TrackingMpc:
         Diagonal weights, lengths 6, 6, 3.
     u_min, u_max : array_like, shape (3,)
     use_cbf : bool
-        Enforce the DCBF constraints (``mpc-cbf``).
+        Enforce barrier constraints along the prediction(s).
     solver : {"ipopt", "sqpmethod"}
-    mode : str
+    mode : str, optional
         Name reported by :attr:`mode`.
+    hard : bool
+        Barrier constraints as hard state constraints ``h(x_{k+1}) >= 0``
+        instead of DCBF conditions (``rmpc-hard``).
+    minmax_points : ndarray, shape (n_w, 2), optional
+        Epigraph ``t_k >= L(x_k, u_k, w)`` for every listed disturbance
+        (``rmpc`` modes); ``None`` for the nominal cost.
+    robust_points : ndarray, shape (n_v, 2), optional
+        Extra predictions, one per listed constant disturbance, sharing the
+        inputs; the barrier constraints hold on each of them as well.
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, reference: Callable[[np.ndarray], np.ndarray],
                  horizon: int, dt: float, Q: Any, QT: Any, R: Any, u_min: Any, u_max: Any,
-                 use_cbf: bool, solver: str = "ipopt", mode: str | None = None) -> None:
+                 use_cbf: bool, solver: str = "ipopt", mode: str | None = None, *, hard: bool = False,
+                 minmax_points: np.ndarray | None = None, robust_points: np.ndarray | None = None) -> None:
         self.model = model
         self.barriers = barriers
         self.reference = reference
@@ -171,6 +186,9 @@ class TrackingMpc:
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.use_cbf = use_cbf
+        self.hard = hard
+        self.minmax_points = None if minmax_points is None else np.asarray(minmax_points, dtype=float).reshape(-1, NW)
+        self.robust_points = None if robust_points is None else np.asarray(robust_points, dtype=float).reshape(-1, NW)
         self.mode = mode or ("mpc-cbf" if use_cbf else "mpc")
         self.solver_name = solver
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
@@ -180,6 +198,11 @@ class TrackingMpc:
         self.reset()
 
     # -- construction ---------------------------------------------------------------
+    @property
+    def n_predictions(self) -> int:
+        """Nominal prediction plus one per robust point."""
+        return 1 + (0 if self.robust_points is None else len(self.robust_points))
+
     def _build(self) -> None:
         N, nb = self.N, len(self.barriers)
         fd = self.model.discrete(self.dt)
@@ -188,70 +211,112 @@ class TrackingMpc:
         x0 = ca.SX.sym("x0", NX)
         w = ca.SX.sym("w", NW)
         ref = ca.SX.sym("ref", NX, N + 1)
-        ut_prev = ca.SX.sym("ut_prev", NU)
-        margin = ca.SX.sym("margin", nb)  # barrier tightening (m or h units), 0 by default
+        F_prev = ca.SX.sym("F_prev", NU)  # input applied over the previous period
+        psi_prev = ca.SX.sym("psi_prev")  # heading when it was applied
+        margin = ca.SX.sym("margin", nb)  # barrier tightening, 0 by default
         Q, QT, R = (ca.DM(np.diag(v)) for v in (self.Q, self.QT, self.R))
-        cost = 0
-        g = [X[:, 0] - x0]
-        ut_last = ut_prev
-        for k in range(N):
+        wF = self.model.thrust_equivalent_sym
+
+        def stage_cost(k: int, wk: Any) -> Any:
+            # L(x_k, u_k, w): tracking + increment of u~ = F - w_F(psi, w), the same w in u~_k and u~_{k-1}
             e = X[:, k] - ref[:, k]
-            ut = U[:, k] - self.model.thrust_equivalent_sym(X[2, k], w)
-            du = ut - ut_last
-            cost += ca.mtimes([e.T, Q, e]) + ca.mtimes([du.T, R, du])
-            ut_last = ut
-            g.append(fd(X[:, k], U[:, k], w) - X[:, k + 1])
+            ut_last = F_prev - wF(psi_prev, wk) if k == 0 else U[:, k - 1] - wF(X[2, k - 1], wk)
+            du = (U[:, k] - wF(X[2, k], wk)) - ut_last
+            return ca.mtimes([e.T, Q, e]) + ca.mtimes([du.T, R, du])
+
         eN = X[:, N] - ref[:, N]
-        cost += ca.mtimes([eN.T, QT, eN])
+        terminal = ca.mtimes([eN.T, QT, eN])
+        blocks = [ca.vec(X), ca.vec(U)]
+        g_eq = [X[:, 0] - x0] + [fd(X[:, k], U[:, k], w) - X[:, k + 1] for k in range(N)]
+        g_ineq: list[Any] = []
+        if self.minmax_points is None:
+            cost = sum(stage_cost(k, w) for k in range(N)) + terminal
+        else:
+            T = ca.SX.sym("t", N)
+            blocks.append(T)
+            for k in range(N):
+                for wp in self.minmax_points:
+                    g_ineq.append(T[k] - stage_cost(k, ca.DM(wp)))
+            cost = ca.sum1(T) + terminal
+        self._n_epi = len(g_ineq)
+        predictions = [X]
+        for wv in [] if self.robust_points is None else self.robust_points:
+            Xv = ca.SX.sym("Xv", NX, N + 1)
+            blocks.append(ca.vec(Xv))
+            g_eq += [Xv[:, 0] - x0] + [fd(Xv[:, k], U[:, k], ca.DM(wv)) - Xv[:, k + 1] for k in range(N)]
+            predictions.append(Xv)
+        self._n_eq = sum(int(g.shape[0]) for g in g_eq)
         hfun = self.barriers.casadi
         gamma = ca.DM(self.barriers.gammas)
         cbf = []
         if self.use_cbf and nb:
-            for k in range(N):
-                h0 = hfun(X[0:2, k]) - margin
-                h1 = hfun(X[0:2, k + 1]) - margin
-                cbf.append(h1 - (1.0 - gamma) * h0)
-        self._n_eq = NX * (N + 1)
-        g_all = ca.vertcat(*g, *cbf)
-        z = ca.vertcat(ca.vec(X), ca.vec(U))
-        p = ca.vertcat(x0, w, ca.vec(ref), ut_prev, margin)
+            for Xp in predictions:
+                for k in range(N):
+                    h0 = hfun(Xp[0:2, k]) - margin
+                    h1 = hfun(Xp[0:2, k + 1]) - margin
+                    cbf.append(h1 if self.hard else h1 - (1.0 - gamma) * h0)
+        self._n_cbf = sum(int(c.shape[0]) for c in cbf)
+        g_all = ca.vertcat(*g_eq, *g_ineq, *cbf)
+        z = ca.vertcat(*blocks)
+        p = ca.vertcat(x0, w, ca.vec(ref), F_prev, psi_prev, margin)
         self._nz, self._np = z.shape[0], p.shape[0]
-        self._solver = ca.nlpsol("tracking_mpc", self.solver_name, {"x": z, "p": p, "f": cost, "g": g_all},
-                                 nlp_options(self.solver_name))
-        n_cbf = g_all.shape[0] - self._n_eq
-        self._lbg = np.concatenate([np.zeros(self._n_eq), np.zeros(n_cbf)])
-        self._ubg = np.concatenate([np.zeros(self._n_eq), np.full(n_cbf, np.inf)])
-        self._lbz = np.concatenate([np.full(NX * (N + 1), -np.inf), np.tile(self.u_min, N)])
-        self._ubz = np.concatenate([np.full(NX * (N + 1), np.inf), np.tile(self.u_max, N)])
-        self._n_cbf = n_cbf
+        self._solver = ca.nlpsol(f"{self.mode.replace('-', '_')}_nlp", self.solver_name,
+                                 {"x": z, "p": p, "f": cost, "g": g_all}, nlp_options(self.solver_name))
+        n_in = self._n_epi + self._n_cbf
+        self._lbg = np.zeros(self._n_eq + n_in)
+        self._ubg = np.concatenate([np.zeros(self._n_eq), np.full(n_in, np.inf)])
+        nX, nU = NX * (N + 1), NU * N
+        n_extra = self._nz - nX - nU
+        self._lbz = np.concatenate([np.full(nX, -np.inf), np.tile(self.u_min, N), np.full(n_extra, -np.inf)])
+        self._ubz = np.concatenate([np.full(nX, np.inf), np.tile(self.u_max, N), np.full(n_extra, np.inf)])
+        self._n_t = 0 if self.minmax_points is None else N
 
     def reset(self) -> None:
         """Forget warm starts, the previous input and the reference progress."""
         self._z0: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
-        self._ut_prev: np.ndarray | None = None
+        self._prev: tuple[np.ndarray, float] | None = None
         self.ladder.reset()
         if hasattr(self.reference, "reset"):
             self.reference.reset()
 
     # -- one solve ------------------------------------------------------------------
+    def _split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``z`` -> X (N+1, 6), U (N, 3), t (n_t,), robust predictions (n_v, N+1, 6)."""
+        N = self.N
+        nX, nU = NX * (N + 1), NU * N
+        X = z[:nX].reshape(N + 1, NX)
+        U = z[nX:nX + nU].reshape(N, NU)
+        t = z[nX + nU:nX + nU + self._n_t]
+        Xv = z[nX + nU + self._n_t:].reshape(-1, N + 1, NX)
+        return X, U, t, Xv
+
     def _initial_guess(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
         N = self.N
+        shift = lambda a: np.concatenate([a[1:], a[-1:]], axis=0)  # noqa: E731
         if self._z0 is not None:
-            X = self._z0[: NX * (N + 1)].reshape(N + 1, NX)
-            U = self._z0[NX * (N + 1):].reshape(N, NU)
-            X = np.vstack([X[1:], X[-1:]])
+            X, U, t, Xv = self._split(self._z0)
+            X, U, t = shift(X), shift(U), shift(t) if t.size else t
             X[0] = x0
-            U = np.vstack([U[1:], U[-1:]])
-            return np.concatenate([X.ravel(), U.ravel()])
-        X = np.tile(x0, (N + 1, 1))
+            Xv = np.array([shift(xv) for xv in Xv]).reshape(Xv.shape)
+            if Xv.size:
+                Xv[:, 0] = x0
+            return np.concatenate([X.ravel(), U.ravel(), t, Xv.ravel()])
         U = np.zeros((N, NU))
-        for k in range(N):
-            X[k + 1] = self.model.step(X[k], U[k], w, self.dt)
-        return np.concatenate([X.ravel(), U.ravel()])
 
-    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, ut_prev: np.ndarray,
+        def rollout(wk: np.ndarray) -> np.ndarray:
+            Xr = np.tile(x0, (N + 1, 1))
+            for k in range(N):
+                Xr[k + 1] = self.model.step(Xr[k], U[k], wk, self.dt)
+            return Xr
+
+        X = rollout(w)
+        Xv = [rollout(wv) for wv in ([] if self.robust_points is None else self.robust_points)]
+        t = np.zeros(self._n_t)
+        return np.concatenate([X.ravel(), U.ravel(), t] + [xv.ravel() for xv in Xv])
+
+    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
               margin: np.ndarray | None = None, warm: bool = True) -> MpcResult:
         """Solve the OCP once.
 
@@ -261,8 +326,10 @@ class TrackingMpc:
         w : ndarray, shape (2,)
             Flow estimate, held constant over the horizon.
         ref : ndarray, shape (N+1, 6)
-        ut_prev : ndarray, shape (3,)
-            ``F_{-1} - w_F`` of the previous step.
+        F_prev : ndarray, shape (3,)
+            Input applied over the previous period (``F_{-1}``).
+        psi_prev : float
+            Heading at which it was applied (``u~_{-1} = F_{-1} - w_F(psi_prev, w)``).
         margin : ndarray, shape (n_barriers,), optional
             Tightening subtracted from every barrier.
         warm : bool
@@ -274,7 +341,7 @@ class TrackingMpc:
         """
         N, nb = self.N, len(self.barriers)
         margin = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
-        p = np.concatenate([x0, w, ref.ravel(), ut_prev, margin])
+        p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin])
         z0 = self._initial_guess(x0, w) if warm else self._initial_guess_cold(x0, w)
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self._lbz, ubx=self._ubz, lbg=self._lbg, ubg=self._ubg)
         if warm and self._lam_g is not None:
@@ -291,11 +358,11 @@ class TrackingMpc:
             status = SolveStatus.SOLVER_ERROR
         viol = float(max(np.max(np.abs(gval[: self._n_eq]), initial=0.0),
                          np.max(np.maximum(self._lbg[self._n_eq:] - gval[self._n_eq:], 0.0), initial=0.0)))
-        X = z[: NX * (N + 1)].reshape(N + 1, NX)
-        U = z[NX * (N + 1):].reshape(N, NU)
+        X, U, _, _ = self._split(z)
         if status in SOLUTION_PRESENT:
             self._z0, self._lam_g, self._lam_x = z, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
-        cbf = gval[self._n_eq:].reshape(N, nb) if self._n_cbf else np.zeros((N, 0))
+        start = self._n_eq + self._n_epi
+        cbf = (gval[start:].reshape(self.n_predictions * N, nb) if self._n_cbf else np.zeros((N, 0)))
         return MpcResult(u=U, x=X, cost=float(sol["f"]), status=status,
                          native_status=str(stats.get("return_status", "")),
                          iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
@@ -312,18 +379,19 @@ class TrackingMpc:
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None) -> MpcResult:
         """Reference, warm start and solve for the current estimate (no fallback)."""
         ref = self.reference(x)
-        ut_prev = self._ut_prev if self._ut_prev is not None else -self.model.thrust_equivalent(x[2], w)
-        res = self.solve(x, w, ref, ut_prev, margin)
+        # at start-up the thrusters are taken to hold the previous "net" input u~ = 0 against the flow
+        F_prev, psi_prev = self._prev if self._prev is not None else (self.model.thrust_equivalent(x[2], w), x[2])
+        res = self.solve(x, w, ref, F_prev, psi_prev, margin)
         if not res.found and self._z0 is not None:
             # One cold retry: a stale warm start is the usual cause of a failed re-solve.
-            cold = self.solve(x, w, ref, ut_prev, margin, warm=False)
+            cold = self.solve(x, w, ref, F_prev, psi_prev, margin, warm=False)
             if cold.found:
                 res = cold
         return res
 
     def commit(self, x: np.ndarray, w: np.ndarray, F: np.ndarray) -> None:
         """Remember the input actually applied (the next step's ``du`` is taken against it)."""
-        self._ut_prev = F - self.model.thrust_equivalent(x[2], w)
+        self._prev = (np.array(F, dtype=float), float(x[2]))
 
     def step(self, x_hat: Any, w_hat: Any) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period and a :class:`StepInfo`.

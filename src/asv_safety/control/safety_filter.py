@@ -153,12 +153,16 @@ class RobustCbfFilter:
     robust : {"vertices", "grid", "tube"}
     backend : str or QpBackend
     first_step_weight, slack_penalty : float
+    iterations : int
+        Linearize-and-solve rounds (1 = a single QP; 2 re-linearizes once at its answer).
+    relinearize_tol : float
+        Skip the next round when the answer moved less than this (N) from the linearization point.
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet, horizon: int,
                  dt: float, u_min: Any, u_max: Any, robust: str = "vertices",
                  backend: str | QpBackend = "qpsolvers:daqp", first_step_weight: float = 10.0,
-                 slack_penalty: float = 1.0e4) -> None:
+                 slack_penalty: float = 1.0e5, iterations: int = 2, relinearize_tol: float = 0.05) -> None:
         if robust not in ("vertices", "grid", "tube"):
             raise ConfigError(f"filter.robust must be 'vertices', 'grid' or 'tube', got {robust!r}")
         self.model, self.barriers, self.disturbance = model, barriers, disturbance
@@ -166,6 +170,9 @@ class RobustCbfFilter:
         self.u_min, self.u_max = np.asarray(u_min, dtype=float), np.asarray(u_max, dtype=float)
         self.backend = make_backend(backend) if isinstance(backend, str) else backend
         self.first_step_weight, self.slack_penalty = float(first_step_weight), float(slack_penalty)
+        if iterations < 1:
+            raise ConfigError(f"filter.iterations must be >= 1, got {iterations!r}")
+        self.iterations, self.relinearize_tol = int(iterations), float(relinearize_tol)
         self.points = disturbance.points("grid" if robust == "grid" else "vertices")
         t0 = time.perf_counter()
         self._data = self._build_data_function()
@@ -212,9 +219,9 @@ class RobustCbfFilter:
         self._box_center, self._box_radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
 
     # -- per step ---------------------------------------------------------------------------
-    def rows(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None
+    def rows(self, x: np.ndarray, U_lin: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Linearized robust constraints ``J_U U + s_k >= b``.
+        """Linearized robust constraints ``J_U U + s_k >= b``, linearized at the sequence ``U_lin``.
 
         Returns
         -------
@@ -225,7 +232,7 @@ class RobustCbfFilter:
         """
         N, nb = self.N, len(self.barriers)
         mu = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
-        Ubar = U_nom.ravel()
+        Ubar = np.asarray(U_lin, dtype=float).ravel()
         c, JU, JW = self._data(x, Ubar, np.tile(w_hat, N), mu)
         c, JU, JW = np.asarray(c).ravel(), np.asarray(JU), np.asarray(JW)
         base = JU @ Ubar - c
@@ -243,8 +250,8 @@ class RobustCbfFilter:
         G = -np.hstack([JU, self._S])
         return QpProblem(self._P, q, G, -b, self._lb, self._ub_relaxed if relaxed else self._ub_hard)
 
-    def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None
-                ) -> FilterResult:
+    def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
+                U_lin: np.ndarray | None = None) -> FilterResult:
         """Filter a nominal sequence.
 
         Parameters
@@ -252,14 +259,21 @@ class RobustCbfFilter:
         x : ndarray, shape (6,)
             Current state estimate.
         U_nom : ndarray, shape (N, 3)
+            The sequence to stay close to.
         w_hat : ndarray, shape (2,)
             Flow estimate: the linearization point of the disturbance.
         margin : ndarray, shape (n_b,), optional
             Tightening subtracted from every barrier.
+        U_lin : ndarray, shape (N, 3), optional
+            Where to linearize first (default ``U_nom``). A sequence that keeps the
+            vessel out of the obstacles (the shifted previous certified plan) gives
+            tight linearizations; a nominal plan through an obstacle gives loose ones.
 
         Returns
         -------
         FilterResult
+            Its ``rows`` and ``u_linearization`` are those of the last linearization:
+            ``u`` satisfies them (up to the reported slack).
 
         Raises
         ------
@@ -267,28 +281,38 @@ class RobustCbfFilter:
             When the backend crashes (the controller turns it into a fallback).
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
-        t0 = time.perf_counter()
-        JU, b, worst = self.rows(x, U_nom, w_hat, margin)
-        data_time = time.perf_counter() - t0
-        solve_time, rung = 0.0, "failed"
+        U_at = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU),
+                                                    self.u_min, self.u_max)
+        data_time = solve_time = 0.0
         init = np.concatenate([U_nom.ravel(), np.zeros(self.N)])
-        for relaxed in (False, True):
-            qp = self.problem(JU, b, U_nom, relaxed)
-            sol = self.backend.solve(qp, initvals=init)
-            solve_time += sol.solve_time
-            if sol.found:
-                rung = "relaxed" if relaxed else "hard"
+        for it in range(self.iterations):
+            t0 = time.perf_counter()
+            JU, b, worst = self.rows(x, U_at, w_hat, margin)
+            data_time += time.perf_counter() - t0
+            rung = "failed"
+            for relaxed in (False, True):
+                qp = self.problem(JU, b, U_nom, relaxed)
+                sol = self.backend.solve(qp, initvals=init)
+                solve_time += sol.solve_time
+                if sol.found:
+                    rung = "relaxed" if relaxed else "hard"
+                    break
+            if rung == "failed":
+                z = init
                 break
-        if rung == "failed":
-            z = init
-        else:
             z = np.clip(sol.x, qp.lb, qp.ub)  # solver tolerance only; the box is always hard
+            U_new = z[: NU * self.N].reshape(self.N, NU)
+            # Re-linearize at the answer while it is far from the last linearization point.
+            if it + 1 == self.iterations or np.max(np.abs(U_new - U_at)) <= self.relinearize_tol:
+                break
+            U_at = U_new
         U = z[: NU * self.N].reshape(self.N, NU)
         s = np.maximum(z[NU * self.N:], 0.0)
         binding, k, v, resid = self._binding(JU, b, U, s, worst)
         return FilterResult(u=U, u_nominal=U_nom, status=sol.status, rung=rung,
                             slack=s, binding=binding, binding_step=k, binding_vertex=v, binding_residual=resid,
-                            rows=(JU, b), qp=qp, solution=sol, data_time=data_time, solve_time=solve_time)
+                            rows=(JU, b), qp=qp, solution=sol, data_time=data_time, solve_time=solve_time,
+                            extras={"u_linearization": U_at, "iterations": it + 1})
 
     def _binding(self, JU: np.ndarray, b: np.ndarray, U: np.ndarray, s: np.ndarray, worst: np.ndarray | None
                  ) -> tuple[str | None, int, int | None, float]:
@@ -343,8 +367,13 @@ class FilterController:
             U_nom = self._shifted_plan(x, w)
             nominal_source = "shifted-plan"
         fallback = reason = None
+        prev = self.ladder.remaining()
+        U_lin = None
+        if len(prev):
+            # the rest of the last certified plan, padded with its last input: a safe linearization point
+            U_lin = np.vstack([prev, np.repeat(prev[-1:], self.filter.N - len(prev), axis=0)])[: self.filter.N]
         try:
-            fr: FilterResult | None = self.filter.certify(x, U_nom, w, self.margin)
+            fr: FilterResult | None = self.filter.certify(x, U_nom, w, self.margin, U_lin=U_lin)
         except SolverError as exc:
             fr, reason = None, str(exc)
         if fr is not None and fr.found:
@@ -395,5 +424,5 @@ def make_filter_controller(scenario: Any, model: CyberShipII | None = None) -> F
     flt = RobustCbfFilter(model, scenario.barrier_set(), scenario.disturbance_set(),
                           horizon=f.horizon or c.horizon, dt=c.dt, u_min=c.u_min, u_max=c.u_max,
                           robust=f.robust, backend=f.backend, first_step_weight=f.first_step_weight,
-                          slack_penalty=f.slack_penalty)
+                          slack_penalty=f.slack_penalty, iterations=f.iterations)
     return FilterController(nominal, flt)
