@@ -42,7 +42,7 @@ def test_grid_and_vertices_minmax_have_the_same_optimum(rmpc_pair, paper, k):
 
 
 def test_epigraph_is_the_worst_stage_cost(rmpc_pair, paper):
-    """t_k equals max_w L(x_k, u_k, w) at the optimum, checked against an independent NumPy evaluation."""
+    """tracking_k + t_k equals max_w L(x_k, u_k, w) at the optimum (independent NumPy evaluation)."""
     ctrl = rmpc_pair["vertices"]
     x = STATES[1]
     w = paper.flow_field()(x[:2])
@@ -62,7 +62,7 @@ def test_epigraph_is_the_worst_stage_cost(rmpc_pair, paper):
                 U[k - 1] - model.thrust_equivalent(X[k - 1, 2], wp)
             du = U[k] - model.thrust_equivalent(X[k, 2], wp) - prev
             worst = max(worst, e @ Q @ e + du @ R @ du)
-        assert t[k] == pytest.approx(worst, rel=1e-5, abs=1e-7)
+        assert e @ Q @ e + t[k] == pytest.approx(worst, rel=1e-5, abs=1e-7)
 
 
 def test_rmpc_hard_enforces_state_constraints(paper):

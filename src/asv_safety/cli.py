@@ -46,7 +46,30 @@ def _build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     cmp_.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
     cmp_.add_argument("--no-plot", action="store_true", help="skip the figures")
+
+    bench = sub.add_parser("bench", help="time every mode and QP backend on the same recorded states")
+    bench.add_argument("scenario", type=Path, help="scenario TOML file")
+    bench.add_argument("--every", type=int, default=2, help="replay every n-th recorded state")
+    bench.add_argument("--grid-every", type=int, default=20, help="states for the 400-point grid")
+    bench.add_argument("--no-grid", action="store_true", help="skip the grid min-max")
+    bench.add_argument("--no-peer", action="store_true", help="skip the do-mpc peer")
+    bench.add_argument("--out", type=Path, default=Path("results") / "bench", help="output folder")
+    bench.add_argument("--docs", type=Path, default=None, help="also write this performance.md")
     return parser
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import performance_markdown, run_benchmark, write_report
+    from .scenario import load_scenario
+
+    if args.every < 1 or args.grid_every < 1:
+        raise _UsageError("--every and --grid-every must be >= 1")
+    scenario = load_scenario(args.scenario)
+    report = run_benchmark(scenario, every=args.every, grid_every=args.grid_every, include_grid=not args.no_grid,
+                           include_peer=not args.no_peer)
+    write_report(report, args.out, args.docs)
+    print(performance_markdown(report))
+    return 0
 
 
 def _modes(text: str) -> list[str]:
@@ -100,7 +123,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     try:
         args = parser.parse_args(argv)
-        return {"run": _cmd_run, "compare": _cmd_compare}[args.command](args)
+        commands = {"run": _cmd_run, "compare": _cmd_compare, "bench": _cmd_bench}
+        return commands[args.command](args)
     except _UsageError as exc:
         print(f"asv-safety: error: {exc}", file=sys.stderr)
         return 2

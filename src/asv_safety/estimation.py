@@ -1,18 +1,53 @@
-"""State and flow estimation: the estimator slot of the closed loop.
+r"""State and flow estimation: sensors, the EKF, and the estimator slot of the loop.
 
 An estimator receives, at every control instant ``t_k``, the thrust applied
-over the previous period and the measurements available at ``t_k``, and
-returns the estimate ``(x_hat, w_hat)`` the controller will see.
+over the previous period and the measurements available at ``t_k``. It
+returns the estimate ``(x_hat, w_hat)`` that the controller will see, and its
+covariance.
+
+**Sensors** (:class:`Sensors`): GNSS position, compass heading, DVL surge and
+sway speeds, and a gyro yaw rate. Each has its own standard deviation and rate,
+and GNSS has an optional dropout window. Noise is drawn from the run's seeded
+generator. A sensor of rate ``f`` reports at the control instants where
+``floor(t f)`` advances, so rates above the control rate report at every
+instant.
+
+**EKF** (:class:`VesselEKF`, a :class:`filterpy.kalman.ExtendedKalmanFilter`)
+on the augmented state :math:`\xi = [x, y, \psi, u, v, r, w_x, w_y]`:
+
+.. math::
+
+    \xi_{k+1} = \begin{bmatrix} f_d(x_k, F_k, w_k) \\ w_k \end{bmatrix} + \eta_k,
+    \qquad
+    Q = \begin{bmatrix} E \Sigma_g E^\top & 0 \\ 0 & \sigma_{\dot w}^2 \Delta t\, I \end{bmatrix}
+
+The prediction is the vessel model's RK4 step, with the plant's number of
+sub-steps. Its Jacobian :math:`F` and the flow Jacobian :math:`E` come from
+CasADi. Unmodelled forces (gusts, :math:`\Sigma_g = \sigma_g^2 I`) enter
+through :math:`E`, and the flow is a random walk. Measurements are linear
+selections of the state. The heading residual is wrapped to
+:math:`(-\pi, \pi]`, and filterpy's update is the Joseph form.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, Protocol
 
+import casadi as ca
 import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
 
-__all__ = ["Estimator", "PerfectEstimator"]
+from ._ops import CASADI
+from .model import NU, NW, NX, CyberShipII, rk4, vessel_rhs
+from .planning import wrap_angle
+
+__all__ = ["Estimator", "PerfectEstimator", "Sensors", "PerfectSensors", "VesselEKF", "EkfEstimator",
+           "make_estimator", "make_sensors", "position_margins"]
+
+NA = NX + NW
+"""Size of the augmented EKF state."""
 
 
 class Estimator(Protocol):
@@ -24,14 +59,216 @@ class Estimator(Protocol):
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """Estimate at ``t`` given the previous thrust (3,) and the measurements ``z``."""
 
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """Covariance of ``[x_hat, w_hat]``, shape (8, 8), or ``None`` when exact."""
+
+
+class PerfectSensors:
+    """No sensor model: the truth itself (``z = {"state": x, "flow": w}``)."""
+
+    def measure(self, t: float, x: np.ndarray, w: np.ndarray) -> dict[str, Any]:
+        return {"state": np.array(x, dtype=float), "flow": np.array(w, dtype=float)}
+
 
 class PerfectEstimator:
     """Estimator switched off: the controller sees the true state and the true
     flow force at the vessel's position (``z["state"]``, ``z["flow"]``).
     """
 
+    covariance = None
+
     def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
         """Nothing to initialise."""
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         return np.array(z["state"], dtype=float), np.array(z["flow"], dtype=float)
+
+
+class Sensors:
+    """GNSS, compass, DVL and gyro with their own noise, rates and a GNSS dropout window.
+
+    Parameters
+    ----------
+    config : EstimatorConfig
+    rng : numpy.random.Generator
+        The run's seeded generator.
+    """
+
+    CHANNELS = ("position", "heading", "velocity", "yaw_rate")
+
+    def __init__(self, config: Any, rng: np.random.Generator) -> None:
+        self.config = config
+        self.rng = rng
+        self._last_tick = {c: -1 for c in self.CHANNELS}
+
+    def _due(self, channel: str, t: float) -> bool:
+        rate = getattr(self.config, f"rate_{channel}")
+        tick = math.floor(t * rate + 1e-9)
+        if tick > self._last_tick[channel]:
+            self._last_tick[channel] = tick
+            return True
+        return False
+
+    def measure(self, t: float, x: np.ndarray, w: np.ndarray) -> dict[str, Any]:
+        """Measurements available at ``t`` from the true state ``x`` (the flow is not measured)."""
+        c, z = self.config, {}
+        dropout = c.gnss_dropout
+        if self._due("position", t) and not (dropout is not None and dropout[0] <= t < dropout[1]):
+            z["position"] = x[0:2] + c.sigma_position * self.rng.standard_normal(2)
+        if self._due("heading", t):
+            z["heading"] = float(wrap_angle(x[2] + c.sigma_heading * self.rng.standard_normal()))
+        if self._due("velocity", t):
+            z["velocity"] = x[3:5] + c.sigma_velocity * self.rng.standard_normal(2)
+        if self._due("yaw_rate", t):
+            z["yaw_rate"] = float(x[5] + c.sigma_yaw_rate * self.rng.standard_normal())
+        return z
+
+
+class VesselEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the vessel model as its (nonlinear) prediction.
+
+    Parameters
+    ----------
+    model : CyberShipII
+        The estimator's own model instance.
+    dt : float
+        Prediction step (the control period).
+    substeps : int
+        RK4 sub-steps of the prediction.
+    sigma_force : float
+        Standard deviation of the unmodelled earth-frame force per period (N).
+    sigma_flow_rate : float
+        Random-walk intensity of the flow (N / sqrt(s)).
+    """
+
+    def __init__(self, model: CyberShipII, dt: float, substeps: int, sigma_force: float,
+                 sigma_flow_rate: float) -> None:
+        super().__init__(dim_x=NA, dim_z=1, dim_u=NU)
+        self.model, self.dt = model, dt
+        xa, F = ca.SX.sym("xa", NA), ca.SX.sym("F", NU)
+        x, w = xa[:NX], xa[NX:]
+        x_next = rk4(lambda s: vessel_rhs(s, F, w, model.params, CASADI), x, dt, substeps)
+        xa_next = ca.vertcat(x_next, w)
+        self._step = ca.Function("ekf_step", [xa, F], [xa_next, ca.jacobian(xa_next, xa), ca.jacobian(x_next, w)])
+        self.sigma_force, self.sigma_flow_rate = sigma_force, sigma_flow_rate
+
+    def predict_with(self, F_applied: np.ndarray) -> None:
+        """Propagate mean and covariance over one period with the applied thrust."""
+        xa_next, Jx, E = (v.full() for v in self._step(self.x.ravel(), F_applied))
+        self.F = Jx
+        Q = np.zeros((NA, NA))
+        Q[:NX, :NX] = self.sigma_force**2 * (E @ E.T)
+        Q[NX:, NX:] = self.sigma_flow_rate**2 * self.dt * np.eye(NW)
+        self.Q = Q
+        self._next = xa_next.reshape(NA, 1)
+        self.predict(u=F_applied)
+
+    def predict_x(self, u: Any = 0) -> None:
+        """The nonlinear prediction (replaces filterpy's linear ``F x + B u``)."""
+        self.x = self._next
+
+
+def _heading_residual(index: int | None):
+    def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        r = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+        if index is not None:
+            r[index] = wrap_angle(r[index])
+        return r
+
+    return residual
+
+
+class EkfEstimator:
+    """The :class:`Estimator` built on :class:`VesselEKF`.
+
+    Parameters
+    ----------
+    model : CyberShipII
+    config : EstimatorConfig
+    dt : float
+    substeps : int
+    rng : numpy.random.Generator
+        Draws the initial estimate error from the prior (consistency from the start).
+    """
+
+    _ROWS = {"position": [0, 1], "heading": [2], "velocity": [3, 4], "yaw_rate": [5]}
+
+    def __init__(self, model: CyberShipII, config: Any, dt: float, substeps: int,
+                 rng: np.random.Generator | None = None) -> None:
+        self.config = config
+        self.ekf = VesselEKF(model, dt, substeps, config.sigma_force, config.sigma_flow_rate)
+        self.rng = rng
+        c = config
+        self._sigma = {"position": c.sigma_position, "heading": c.sigma_heading, "velocity": c.sigma_velocity,
+                       "yaw_rate": c.sigma_yaw_rate}
+        self.P0 = np.diag(np.array([c.p0_position] * 2 + [c.p0_heading] + [c.p0_velocity] * 2 + [c.p0_yaw_rate]
+                                   + [c.p0_flow] * 2) ** 2)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.ekf.P.copy()
+
+    def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
+        """Prior: the known start with an error drawn from ``P0``; the flow prior is zero."""
+        mean = np.concatenate([np.asarray(x0, dtype=float), np.zeros(NW)])
+        err = np.zeros(NA) if self.rng is None else self.rng.multivariate_normal(np.zeros(NA), self.P0)
+        err[NX:] = 0.0 if self.rng is None else err[NX:]
+        self.ekf.x = (mean + err).reshape(NA, 1)
+        self.ekf.P = self.P0.copy()
+
+    def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        if F_prev is not None:
+            self.ekf.predict_with(np.asarray(F_prev, dtype=float))
+        rows, values, sig = [], [], []
+        for name, idx in self._ROWS.items():
+            if name in z:
+                rows += idx
+                values += list(np.atleast_1d(z[name]))
+                sig += [self._sigma[name]] * len(idx)
+        if rows:
+            H = np.zeros((len(rows), NA))
+            H[np.arange(len(rows)), rows] = 1.0
+            zvec = np.array(values).reshape(-1, 1)
+            R = np.diag(np.array(sig) ** 2)
+            heading_at = rows.index(2) if 2 in rows else None
+            self.ekf.update(zvec, lambda _x, H=H: H, lambda x, H=H: H @ x, R=R,
+                            residual=_heading_residual(heading_at))
+        xa = self.ekf.x.ravel()
+        return xa[:NX].copy(), xa[NX:].copy()
+
+
+def make_sensors(scenario: Any, rng: np.random.Generator) -> Sensors | PerfectSensors:
+    """The sensors of a scenario (perfect when the estimator is off)."""
+    return Sensors(scenario.estimator, rng) if scenario.estimator.enabled else PerfectSensors()
+
+
+def make_estimator(scenario: Any, rng: np.random.Generator) -> Estimator:
+    """The estimator of a scenario (the EKF, or perfect information when disabled)."""
+    if not scenario.estimator.enabled:
+        return PerfectEstimator()
+    return EkfEstimator(CyberShipII(scenario.vessel), scenario.estimator, scenario.controller.dt,
+                        scenario.simulation.substeps, rng)
+
+
+def position_margins(barriers: Any, position: np.ndarray, cov_position: np.ndarray | None, kappa: float) -> np.ndarray:
+    r"""Barrier tightening from position uncertainty: :math:`\mu_i = \kappa \sqrt{\nabla h_i^\top \Sigma_p \nabla h_i}`.
+
+    Parameters
+    ----------
+    barriers : BarrierSet
+    position : ndarray, shape (2,)
+        Estimated position.
+    cov_position : ndarray, shape (2, 2) or None
+        Its covariance; ``None`` (exact knowledge) gives zero margins.
+    kappa : float
+        Number of standard deviations.
+
+    Returns
+    -------
+    ndarray, shape (n_barriers,)
+    """
+    if cov_position is None or kappa == 0.0 or len(barriers) == 0:
+        return np.zeros(len(barriers))
+    G = barriers.gradients(position)
+    return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))

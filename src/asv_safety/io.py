@@ -24,6 +24,17 @@ CSV_COLUMNS = (
 """Header of ``trajectory.csv`` (SPEC section 7)."""
 
 
+def publish(tmp: str | Path, path: Path) -> None:
+    """Rename a finished temporary file over ``path`` with ordinary permissions.
+
+    ``mkstemp`` creates files readable by the owner only; the result keeps the
+    mode of the file it replaces, or gets ``0o644``.
+    """
+    mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
+    os.chmod(tmp, mode)
+    os.replace(tmp, path)
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
     path = Path(path)
@@ -34,7 +45,7 @@ def atomic_write_text(path: str | Path, text: str) -> None:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

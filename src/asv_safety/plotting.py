@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from .io import publish  # noqa: E402
 from .scenario import Scenario  # noqa: E402
 from .simulation import Result  # noqa: E402
 
@@ -74,7 +75,7 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 130) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, path)
+        publish(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
         plt.close(fig)

@@ -144,6 +144,9 @@ class FlowConfig:
     """The constant force of a ``uniform`` field (N)."""
     scale: float = 1.0
     """Multiplier on the ``paper`` field."""
+    gust_sigma: float = 0.0
+    """Plant only: a random earth-frame force, constant over each control period, of this standard
+    deviation (N), drawn from the run's generator and recorded (``gx, gy``); 0 for none."""
 
     def __post_init__(self) -> None:
         _set(self, "field", _choice("flow.field", self.field, ("paper", "uniform", "none")))
@@ -154,6 +157,10 @@ class FlowConfig:
         _set(self, "levels", _int("flow.levels", self.levels, 2))
         _set(self, "value", _vec("flow.value", self.value, 2))
         _set(self, "scale", _num("flow.scale", self.scale))
+        g = _num("flow.gust_sigma", self.gust_sigma)
+        if g < 0.0:
+            raise ConfigError(f"flow.gust_sigma must be >= 0, got {self.gust_sigma!r}")
+        _set(self, "gust_sigma", g)
 
 
 def _diag(where: str, value: Any, n: int) -> tuple[float, ...]:
@@ -266,9 +273,9 @@ class FilterConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """``[estimator]``: state and flow estimation (SPEC section 5)."""
+    """``[estimator]``: sensors and the EKF (SPEC section 5)."""
 
-    enabled: bool = False
+    enabled: bool = True
     """When false, controllers see the true state and the true flow at the vessel."""
     sigma_position: float = 0.05
     """GNSS position noise, standard deviation (m)."""
@@ -278,11 +285,51 @@ class EstimatorConfig:
     """DVL surge/sway noise, standard deviation (m/s)."""
     sigma_yaw_rate: float = 0.01
     """Gyro noise, standard deviation (rad/s)."""
+    rate_position: float = 1.0
+    """GNSS rate (Hz)."""
+    rate_heading: float = 5.0
+    """Compass rate (Hz)."""
+    rate_velocity: float = 5.0
+    """DVL rate (Hz)."""
+    rate_yaw_rate: float = 5.0
+    """Gyro rate (Hz)."""
+    gnss_dropout: tuple[float, float] | None = None
+    """``[t_start, t_end)`` (s) without GNSS, or none."""
+    sigma_force: float = 0.1
+    """EKF process noise: unmodelled earth-frame force per control period, standard deviation (N)."""
+    sigma_flow_rate: float = 0.5
+    """EKF process noise: random-walk intensity of the flow (N / sqrt(s))."""
+    p0_position: float = 0.05
+    """Prior standard deviation of the position (m)."""
+    p0_heading: float = 0.02
+    """Prior standard deviation of the heading (rad)."""
+    p0_velocity: float = 0.02
+    """Prior standard deviation of surge/sway (m/s)."""
+    p0_yaw_rate: float = 0.01
+    """Prior standard deviation of the yaw rate (rad/s)."""
+    p0_flow: float = 1.0
+    """Prior standard deviation of each flow component (N); the flow prior mean is zero."""
+    kappa: float = 2.0
+    """Barrier tightening, in standard deviations of the estimated position along each barrier's gradient."""
+    tighten: bool = True
+    """Apply the tightening in the ``filter`` and rmpc modes (the non-robust baselines never tighten)."""
 
     def __post_init__(self) -> None:
         _set(self, "enabled", _bool("estimator.enabled", self.enabled))
-        for name in ("sigma_position", "sigma_heading", "sigma_velocity", "sigma_yaw_rate"):
+        _set(self, "tighten", _bool("estimator.tighten", self.tighten))
+        for name in ("sigma_position", "sigma_heading", "sigma_velocity", "sigma_yaw_rate", "rate_position",
+                     "rate_heading", "rate_velocity", "rate_yaw_rate", "sigma_force", "sigma_flow_rate",
+                     "p0_position", "p0_heading", "p0_velocity", "p0_yaw_rate", "p0_flow"):
             _set(self, name, _positive(f"estimator.{name}", getattr(self, name)))
+        k = _num("estimator.kappa", self.kappa)
+        if k < 0.0:
+            raise ConfigError(f"estimator.kappa must be >= 0, got {self.kappa!r}")
+        _set(self, "kappa", k)
+        if self.gnss_dropout is not None:
+            a, b = _vec("estimator.gnss_dropout", self.gnss_dropout, 2)
+            if not 0.0 <= a < b:
+                raise ConfigError(f"estimator.gnss_dropout must be [start, end) with 0 <= start < end, got {[a, b]}")
+            _set(self, "gnss_dropout", (a, b))
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from ._ops import NUMPY
 from .control import Controller, make_controller
 from .control.base import StepInfo
 from .disturbance import FlowField
-from .estimation import Estimator, PerfectEstimator
+from .estimation import Estimator, PerfectSensors, make_estimator, make_sensors
 from .model import CyberShipII, rk4, vessel_rhs
 from .planning import Route, plan_route, wrap_angle
 from .scenario import Scenario
@@ -92,6 +92,8 @@ class Result:
     reached_goal: bool
     time_to_goal: float | None
     build_s: float = 0.0
+    P: np.ndarray | None = None
+    """Estimate covariances of ``[x, w]`` at each instant, shape (K+1, 8, 8); ``None`` without estimator."""
     extras: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -148,7 +150,7 @@ class Result:
 
 
 def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = None, *,
-             controller: Controller | None = None, estimator: Estimator | None = None,
+             controller: Controller | None = None, estimator: Estimator | None = None, sensors: Any = None,
              plant: Plant | None = None, t_max: float | None = None) -> Result:
     """Run the closed loop of a scenario.
 
@@ -159,8 +161,9 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
         Controller mode; the scenario's by default. Ignored when ``controller`` is given.
     seed : int, optional
         Seed of the run's random generator; the scenario's by default.
-    controller, estimator, plant : optional
-        Replace the scenario's defaults (e.g. a plant with mismatched parameters).
+    controller, estimator, sensors, plant : optional
+        Replace the scenario's defaults (e.g. a plant with mismatched parameters). An
+        estimator given without sensors gets the scenario's sensors.
     t_max : float, optional
         Override of ``simulation.t_max`` (s).
 
@@ -170,7 +173,8 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     """
     mode = scenario.controller.mode if mode is None else mode
     seed = scenario.simulation.seed if seed is None else int(seed)
-    rng = np.random.default_rng(seed)
+    # independent streams: sensor noise, plant gusts, the estimator's prior draw
+    rng_sensors, rng_gusts, rng_prior = np.random.default_rng(seed).spawn(3)
     dt = scenario.controller.dt
     t0 = time.perf_counter()
     if controller is None:
@@ -181,7 +185,10 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     if plant is None:
         plant = Plant(CyberShipII(scenario.vessel), scenario.flow_field(), dt, scenario.simulation.substeps)
     if estimator is None:
-        estimator = _make_estimator(scenario, rng)
+        estimator = make_estimator(scenario, rng_prior)
+    if sensors is None:
+        sensors = make_sensors(scenario, rng_sensors) if scenario.estimator.enabled else PerfectSensors()
+    gust_sigma = scenario.flow.gust_sigma
     route = getattr(getattr(controller, "reference", None), "route", None)
     if route is None and scenario.controller.reference == "path":
         route = plan_route(scenario)
@@ -192,14 +199,16 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     tol = scenario.goal.tolerance
 
     x = scenario.x0.copy()
-    ts, xs, xhs, whs, ws, gs, Fs, ms, infos = [], [], [], [], [], [], [], [], []
+    ts, xs, xhs, whs, ws, gs, Fs, ms, infos, Ps = [], [], [], [], [], [], [], [], [], []
     estimator.reset(0.0, x, plant.flow(x[:2]))
     F_prev: np.ndarray | None = None
     reached, t_goal = False, None
     for k in range(k_max + 1):
         t = k * dt
         w_true = plant.flow(x[:2])
-        x_hat, w_hat = estimator.step(t, F_prev, {"state": x, "flow": w_true, "rng": rng})
+        x_hat, w_hat = estimator.step(t, F_prev, sensors.measure(t, x, w_true))
+        cov = getattr(estimator, "covariance", None)
+        Ps.append(cov)
         ts.append(t)
         xs.append(x)
         xhs.append(x_hat)
@@ -212,8 +221,8 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
         if k == k_max:
             gs.append(np.zeros(2))
             break
-        F, info = controller.step(x_hat, w_hat)
-        gust = np.zeros(2)
+        F, info = controller.step(x_hat, w_hat, position_cov=None if cov is None else cov[:2, :2])
+        gust = rng_gusts.normal(0.0, gust_sigma, 2) if gust_sigma > 0.0 else np.zeros(2)
         gs.append(gust)
         Fs.append(np.asarray(F, dtype=float))
         ms.append(1e3 * info.solve_time)
@@ -226,12 +235,5 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
         scenario=scenario, mode=mode, seed=seed, t=np.array(ts), x=X, x_hat=np.array(xhs), w_hat=np.array(whs),
         w=np.array(ws), gust=np.array(gs), F=np.array(Fs).reshape(-1, 3), solve_ms=np.array(ms), infos=infos,
         route=route, h=h, reached_goal=reached, time_to_goal=t_goal, build_s=build_s,
+        P=None if any(p is None for p in Ps) else np.array(Ps),
     )
-
-
-def _make_estimator(scenario: Scenario, rng: np.random.Generator) -> Estimator:
-    if scenario.estimator.enabled:
-        from .estimation import make_estimator
-
-        return make_estimator(scenario, rng)
-    return PerfectEstimator()

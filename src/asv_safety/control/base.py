@@ -19,6 +19,7 @@ __all__ = [
     "Controller",
     "braking_action",
     "check_step_inputs",
+    "tightening",
     "FallbackLadder",
 ]
 
@@ -87,8 +88,12 @@ class Controller(Protocol):
     mode: str
     dt: float
 
-    def step(self, x_hat: Any, w_hat: Any) -> tuple[np.ndarray, StepInfo]:
-        """Thrust to apply over the next control period, shape (3,), and a report."""
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
+        """Thrust to apply over the next control period, shape (3,), and a report.
+
+        ``position_cov`` (2, 2), optional: covariance of the position estimate, used by
+        the controllers that tighten their barriers.
+        """
 
     def reset(self) -> None:
         """Forget warm starts and memories (start of a new episode)."""
@@ -111,6 +116,24 @@ def check_step_inputs(x_hat: Any, w_hat: Any) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(w))):
         raise DimensionError("x_hat and w_hat must be finite (got NaN or inf)")
     return x, w
+
+
+def tightening(barriers: Any, x: np.ndarray, position_cov: Any, kappa: float) -> np.ndarray:
+    """Barrier margins from the position covariance (zero without one or with ``kappa = 0``).
+
+    Raises
+    ------
+    DimensionError
+        When ``position_cov`` is not a finite (2, 2) matrix.
+    """
+    from ..estimation import position_margins
+
+    if position_cov is None or kappa == 0.0:
+        return np.zeros(len(barriers))
+    cov = np.asarray(position_cov, dtype=float)
+    if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+        raise DimensionError(f"position_cov must be a finite (2, 2) matrix, got shape {cov.shape}")
+    return position_margins(barriers, x[:2], cov, kappa)
 
 
 def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,

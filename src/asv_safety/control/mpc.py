@@ -36,7 +36,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
-from .base import SOLUTION_PRESENT, FallbackLadder, SolveStatus, StepInfo, check_step_inputs
+from .base import SOLUTION_PRESENT, FallbackLadder, SolveStatus, StepInfo, check_step_inputs, tightening
 
 __all__ = ["MpcResult", "TrackingMpc", "IPOPT_STATUS_MAP", "nlp_status"]
 
@@ -190,6 +190,8 @@ class TrackingMpc:
         self.minmax_points = None if minmax_points is None else np.asarray(minmax_points, dtype=float).reshape(-1, NW)
         self.robust_points = None if robust_points is None else np.asarray(robust_points, dtype=float).reshape(-1, NW)
         self.mode = mode or ("mpc-cbf" if use_cbf else "mpc")
+        self.kappa = 0.0
+        """Barrier tightening in position standard deviations (set > 0 to use ``position_cov``)."""
         self.solver_name = solver
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
         t0 = time.perf_counter()
@@ -217,12 +219,15 @@ class TrackingMpc:
         Q, QT, R = (ca.DM(np.diag(v)) for v in (self.Q, self.QT, self.R))
         wF = self.model.thrust_equivalent_sym
 
-        def stage_cost(k: int, wk: Any) -> Any:
-            # L(x_k, u_k, w): tracking + increment of u~ = F - w_F(psi, w), the same w in u~_k and u~_{k-1}
+        def tracking(k: int) -> Any:
             e = X[:, k] - ref[:, k]
+            return ca.mtimes([e.T, Q, e])
+
+        def increment(k: int, wk: Any) -> Any:
+            # du~' R du~ with u~ = F - w_F(psi, w), the same w in u~_k and u~_{k-1}
             ut_last = F_prev - wF(psi_prev, wk) if k == 0 else U[:, k - 1] - wF(X[2, k - 1], wk)
             du = (U[:, k] - wF(X[2, k], wk)) - ut_last
-            return ca.mtimes([e.T, Q, e]) + ca.mtimes([du.T, R, du])
+            return ca.mtimes([du.T, R, du])
 
         eN = X[:, N] - ref[:, N]
         terminal = ca.mtimes([eN.T, QT, eN])
@@ -230,14 +235,16 @@ class TrackingMpc:
         g_eq = [X[:, 0] - x0] + [fd(X[:, k], U[:, k], w) - X[:, k + 1] for k in range(N)]
         g_ineq: list[Any] = []
         if self.minmax_points is None:
-            cost = sum(stage_cost(k, w) for k in range(N)) + terminal
+            cost = sum(tracking(k) + increment(k, w) for k in range(N)) + terminal
         else:
+            # max_w L = tracking + max_w increment (tracking does not depend on w): the epigraph
+            # variable bounds the w-dependent part only; same optimum, a much smaller Hessian.
             T = ca.SX.sym("t", N)
             blocks.append(T)
             for k in range(N):
                 for wp in self.minmax_points:
-                    g_ineq.append(T[k] - stage_cost(k, ca.DM(wp)))
-            cost = ca.sum1(T) + terminal
+                    g_ineq.append(T[k] - increment(k, ca.DM(wp)))
+            cost = sum(tracking(k) for k in range(N)) + ca.sum1(T) + terminal
         self._n_epi = len(g_ineq)
         predictions = [X]
         for wv in [] if self.robust_points is None else self.robust_points:
@@ -393,8 +400,16 @@ class TrackingMpc:
         """Remember the input actually applied (the next step's ``du`` is taken against it)."""
         self._prev = (np.array(F, dtype=float), float(x[2]))
 
-    def step(self, x_hat: Any, w_hat: Any) -> tuple[np.ndarray, StepInfo]:
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period and a :class:`StepInfo`.
+
+        Parameters
+        ----------
+        x_hat : array_like, shape (6,)
+        w_hat : array_like, shape (2,)
+        position_cov : array_like, shape (2, 2), optional
+            Covariance of the position estimate; with ``kappa > 0`` every barrier
+            is tightened by ``kappa`` standard deviations along its gradient.
 
         Raises
         ------
@@ -403,7 +418,8 @@ class TrackingMpc:
         """
         t0 = time.perf_counter()
         x, w = check_step_inputs(x_hat, w_hat)
-        res = self.plan(x, w)
+        margin = tightening(self.barriers, x, position_cov, self.kappa)
+        res = self.plan(x, w, margin)
         binding, bval = _binding(self.barriers.names, res.constraint_values)
         if res.found:
             F = np.clip(res.u[0], self.u_min, self.u_max)
@@ -416,7 +432,8 @@ class TrackingMpc:
         info = StepInfo(status=res.status, solve_time=time.perf_counter() - t0, binding=binding,
                         binding_value=bval, fallback=fallback, reason=reason,
                         plan_u=res.u, plan_x=res.x,
-                        extras={"iterations": res.iterations, "nlp_time": res.solve_time, "cost": res.cost})
+                        extras={"iterations": res.iterations, "nlp_time": res.solve_time, "cost": res.cost,
+                                "margin_max": float(np.max(margin, initial=0.0))})
         return F, info
 
 

@@ -46,7 +46,7 @@ def make_rmpc_controller(scenario: Any, mode: str, model: CyberShipII | None = N
         raise ConfigError(f"not an rmpc mode: {mode!r}")
     c = scenario.controller
     W = scenario.disturbance_set()
-    return TrackingMpc(
+    ctrl = TrackingMpc(
         model if model is not None else CyberShipII(scenario.vessel),
         scenario.barrier_set(),
         make_reference(scenario),
@@ -56,3 +56,6 @@ def make_rmpc_controller(scenario: Any, mode: str, model: CyberShipII | None = N
         minmax_points=W.points(c.minmax),
         robust_points=W.vertices() if c.robust_prediction == "vertices" else None,
     )
+    e = scenario.estimator
+    ctrl.kappa = e.kappa if (e.enabled and e.tighten) else 0.0
+    return ctrl

@@ -70,7 +70,15 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, FallbackWarning, SolverError
 from ..model import NU, NW, NX, CyberShipII
-from .base import SOLUTION_PRESENT, FallbackLadder, SolveStatus, StepInfo, braking_action, check_step_inputs
+from .base import (
+    SOLUTION_PRESENT,
+    FallbackLadder,
+    SolveStatus,
+    StepInfo,
+    braking_action,
+    check_step_inputs,
+    tightening,
+)
 from .mpc import TrackingMpc
 from .qp import QpBackend, QpProblem, QpSolution, make_backend
 
@@ -335,19 +343,23 @@ class FilterController:
 
     mode = "filter"
 
-    def __init__(self, nominal: TrackingMpc, safety_filter: RobustCbfFilter, margin: np.ndarray | None = None) -> None:
+    def __init__(self, nominal: TrackingMpc, safety_filter: RobustCbfFilter, kappa: float = 0.0) -> None:
         self.nominal = nominal
         self.filter = safety_filter
         self.dt = nominal.dt
         self.model = nominal.model
         self.reference = nominal.reference
-        self.margin = margin
+        self.kappa = kappa
+        """Barrier tightening in position standard deviations (used with ``position_cov``)."""
         self.ladder = FallbackLadder(nominal.model, nominal.u_min, nominal.u_max)
         self.build_time = nominal.build_time + safety_filter.build_time
+        self.last_result: FilterResult | None = None
+        """The filter's full result of the latest step (QP, rows, slack), for diagnostics."""
 
     def reset(self) -> None:
         self.nominal.reset()
         self.ladder.reset()
+        self.last_result = None
 
     def _nominal_sequence(self, res_u: np.ndarray) -> np.ndarray:
         Nf, N = self.filter.N, len(res_u)
@@ -355,11 +367,16 @@ class FilterController:
             return res_u[:Nf]
         return np.vstack([res_u, np.repeat(res_u[-1:], Nf - N, axis=0)])
 
-    def step(self, x_hat: Any, w_hat: Any) -> tuple[np.ndarray, StepInfo]:
-        """Thrust for the next period and a :class:`StepInfo` (``extras`` holds the filter details)."""
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
+        """Thrust for the next period and a :class:`StepInfo` (``extras`` holds the filter details).
+
+        ``position_cov`` (2, 2), optional: with ``kappa > 0`` every barrier is tightened by
+        ``kappa`` standard deviations of the estimated position along its gradient.
+        """
         t0 = time.perf_counter()
         x, w = check_step_inputs(x_hat, w_hat)
-        nom = self.nominal.plan(x, w, self.margin)
+        margin = tightening(self.filter.barriers, x, position_cov, self.kappa)
+        nom = self.nominal.plan(x, w)
         if nom.status in SOLUTION_PRESENT:
             U_nom = self._nominal_sequence(nom.u)
             nominal_source = "mpc"
@@ -373,9 +390,10 @@ class FilterController:
             # the rest of the last certified plan, padded with its last input: a safe linearization point
             U_lin = np.vstack([prev, np.repeat(prev[-1:], self.filter.N - len(prev), axis=0)])[: self.filter.N]
         try:
-            fr: FilterResult | None = self.filter.certify(x, U_nom, w, self.margin, U_lin=U_lin)
+            fr: FilterResult | None = self.filter.certify(x, U_nom, w, margin, U_lin=U_lin)
         except SolverError as exc:
             fr, reason = None, str(exc)
+        self.last_result = fr
         if fr is not None and fr.found:
             F = fr.u[0].copy()
             self.ladder.accept(fr.u)
@@ -402,6 +420,7 @@ class FilterController:
                 "nlp_time": nom.solve_time,
                 "qp_data_time": fr.data_time if fr is not None else 0.0,
                 "qp_solve_time": fr.solve_time if fr is not None else 0.0,
+                "margin_max": float(np.max(margin, initial=0.0)),
             },
         )
         return F, info
@@ -425,4 +444,5 @@ def make_filter_controller(scenario: Any, model: CyberShipII | None = None) -> F
                           horizon=f.horizon or c.horizon, dt=c.dt, u_min=c.u_min, u_max=c.u_max,
                           robust=f.robust, backend=f.backend, first_step_weight=f.first_step_weight,
                           slack_penalty=f.slack_penalty, iterations=f.iterations)
-    return FilterController(nominal, flt)
+    e = scenario.estimator
+    return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0)

@@ -1,0 +1,198 @@
+"""Speed measurements on recorded states, side by side in one run.
+
+The paper scenario is simulated once with the ``filter`` mode (estimator off)
+to record its states. Every controller then replays the same states in order,
+so warm starts behave as in closed loop, and is timed per step. The filter's
+QPs captured during the replay are re-solved by every QP backend, so the
+backends are compared on identical problems. Times are wall-clock; medians and
+95th percentiles are reported, and ratios are taken between numbers measured in
+the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .control import make_controller
+from .control.qp import QpProblem, available_backends, make_backend
+from .io import atomic_write_text
+from .scenario import Scenario
+from .simulation import simulate
+
+__all__ = ["record_states", "run_benchmark", "performance_markdown"]
+
+QP_BACKENDS = ["qpsolvers:daqp", "qpsolvers:quadprog", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:osqp",
+               "qpsolvers:clarabel", "osqp", "cvxpy", "cvxpy:CLARABEL"]
+
+
+def _stats(ms: list[float] | np.ndarray) -> dict[str, float]:
+    a = np.asarray(ms, dtype=float)
+    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "max_ms": float(np.max(a)),
+            "n": int(a.size)}
+
+
+def record_states(scenario: Scenario, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """States and flow estimates seen by the controller in a ``filter`` run, shapes (K, 6) and (K, 2)."""
+    res = simulate(scenario, mode="filter", seed=seed)
+    return res.x_hat[: res.steps], res.w_hat[: res.steps]
+
+
+def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: int = 1) -> dict[str, Any]:
+    """Step a fresh controller through the recorded states; per-step wall times (ms)."""
+    ctrl = make_controller(scenario, mode)
+    step_ms, nlp_ms, qps = [], [], []
+    idx = range(0, len(X), every)
+    for k in idx:
+        t0 = time.perf_counter()
+        _, info = ctrl.step(X[k], W[k])
+        step_ms.append(1e3 * (time.perf_counter() - t0))
+        nlp_ms.append(1e3 * info.extras.get("nlp_time", np.nan))
+        fr = getattr(ctrl, "last_result", None)
+        if fr is not None:
+            qps.append((fr.qp, 1e3 * fr.data_time / fr.extras.get("iterations", 1)))
+    return {"step_ms": step_ms, "nlp_ms": nlp_ms, "qps": qps, "states": list(idx)}
+
+
+def _time_qp_backends(qps: list[QpProblem], repeats: int = 3) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    installed = set(available_backends())
+    reference = None
+    for name in [b for b in QP_BACKENDS if b in installed]:
+        be = make_backend(name)
+        be.solve(qps[0])  # first solve builds (cvxpy) or sets up (osqp); not timed
+        times, xs = [], []
+        for qp in qps:
+            best = np.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                sol = be.solve(qp)
+                best = min(best, time.perf_counter() - t0)
+            times.append(1e3 * best)
+            xs.append(sol.x)
+        X = np.array(xs)
+        if reference is None:
+            reference = X
+        out[name] = {**_stats(times), "max_abs_diff_to_daqp": float(np.nanmax(np.abs(X - reference)))}
+    return out
+
+
+def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, include_grid: bool = True,
+                  include_peer: bool = True, seed: int = 0) -> dict[str, Any]:
+    """Measure everything on the same recorded states; returns a JSON-able dict."""
+    X, W = record_states(scenario, seed)
+    report: dict[str, Any] = {
+        "scenario": scenario.name, "states": int(len(X)), "every": every,
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    flt = _replay(scenario, "filter", X, W, every)
+    report["filter_step"] = _stats(flt["step_ms"])
+    report["nominal_mpc"] = _stats(flt["nlp_ms"])
+    report["filter_qp_data"] = _stats([d for _, d in flt["qps"]])
+    qps = [q for q, _ in flt["qps"]]
+    report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
+    for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
+        report[f"{mode}_step"] = _stats(_replay(scenario, mode, X, W, every)["step_ms"])
+    # rmpc-cbf: nominal vs robust predictions, and grid vs vertices, on the same sparse subset of states
+    nominal_pred = scenario.replace(controller=dataclasses.replace(scenario.controller, robust_prediction="nominal"))
+    report["rmpc-cbf_nominal-prediction_step"] = _stats(_replay(nominal_pred, "rmpc-cbf", X, W, every)["step_ms"])
+    if include_grid:
+        sub = {}
+        for minmax in ("vertices", "grid"):
+            sc = nominal_pred.replace(controller=dataclasses.replace(nominal_pred.controller, minmax=minmax))
+            sub[minmax] = _stats(_replay(sc, "rmpc-cbf", X, W, grid_every)["step_ms"])
+        report["rmpc-cbf_minmax_subset"] = {**sub, "every": grid_every,
+                                            "ratio_grid_over_vertices": sub["grid"]["median_ms"]
+                                            / sub["vertices"]["median_ms"]}
+    if include_peer:
+        try:
+            from .peer_do_mpc import replay_do_mpc
+        except ImportError as exc:
+            report["do_mpc"] = {"skipped": f"do-mpc not installed ({exc}); pip install 'asv_safety[bench]'"}
+        else:
+            report["do_mpc"] = _stats(replay_do_mpc(scenario, X, W, every))
+    f_med = report["filter_step"]["median_ms"]
+    report["ratios"] = {
+        "rmpc-cbf_over_filter": report["rmpc-cbf_step"]["median_ms"] / f_med,
+        "rmpc-cbf_nominal-prediction_over_filter": report["rmpc-cbf_nominal-prediction_step"]["median_ms"] / f_med,
+        "filter_over_mpc": f_med / report["mpc_step"]["median_ms"],
+        "control_period_over_filter": 1e3 * scenario.controller.dt / f_med,
+    }
+    if "median_ms" in report.get("do_mpc", {}):
+        rmpc_med = report["rmpc-cbf_step"]["median_ms"]
+        report["ratios"]["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
+        report["ratios"]["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
+    return report
+
+
+def _row(name: str, s: dict[str, Any]) -> str:
+    return f"| {name} | {s['median_ms']:.3f} | {s['p95_ms']:.3f} | {s['max_ms']:.3f} | {s['n']} |"
+
+
+def performance_markdown(report: dict[str, Any]) -> str:
+    """``docs/performance.md`` from a benchmark report."""
+    L = [
+        "# Performance",
+        "",
+        f"Produced by `benchmarks/bench_filter.py` (also `asv-safety bench`) on {report['date']}, Python "
+        f"{report['machine']['python']}, {report['machine']['processor']}, 2 cores, no GPU. All numbers come from "
+        "one run: the controllers replay the same recorded states of the paper scenario "
+        f"({report['states']} control steps of a `filter` run, every {report['every']}. state), in order, so warm "
+        "starts behave as in closed loop. Wall-clock milliseconds per control step; the machine is shared and noisy, "
+        "so medians and 95th percentiles are reported and ratios are taken within this run only.",
+        "",
+        "## Control steps",
+        "",
+        "| what | median (ms) | p95 (ms) | max (ms) | steps |",
+        "|---|---|---|---|---|",
+        _row("`filter`: whole control step (nominal MPC + linearization + QP)", report["filter_step"]),
+        _row("  nominal tracking MPC inside it (sqpmethod/qrqp, warm-started)", report["nominal_mpc"]),
+        _row("  QP data, one linearization (one CasADi call)", report["filter_qp_data"]),
+        _row("`mpc` (nominal only)", report["mpc_step"]),
+        _row("`mpc-cbf` (IPOPT)", report["mpc-cbf_step"]),
+        _row("`rmpc-hard` (IPOPT, 4 vertices, robust predictions)", report["rmpc-hard_step"]),
+        _row("`rmpc-cbf` (IPOPT, 4 vertices, robust predictions, the default)", report["rmpc-cbf_step"]),
+        _row("`rmpc-cbf` with nominal prediction (the paper's form)", report["rmpc-cbf_nominal-prediction_step"]),
+    ]
+    if "do_mpc" in report and "median_ms" in report["do_mpc"]:
+        L.append(_row("do-mpc multi-stage MPC-DCBF (4 vertex scenarios, n_robust = 1)", report["do_mpc"]))
+    L += ["", "Ratios (medians, same run):", ""]
+    for k, v in report["ratios"].items():
+        L.append(f"- `{k}`: {v:.2f}")
+    if "do_mpc" in report and "skipped" in report["do_mpc"]:
+        L.append(f"- do-mpc peer: {report['do_mpc']['skipped']}")
+    if "rmpc-cbf_minmax_subset" in report:
+        g = report["rmpc-cbf_minmax_subset"]
+        L += ["", f"## Grid vs vertices min-max (`rmpc-cbf`, nominal prediction, every {g['every']}. state)",
+              "", "| minmax | median (ms) | p95 (ms) | max (ms) | steps |", "|---|---|---|---|---|",
+              _row("vertices (4 corners)", g["vertices"]), _row("grid (400 points, paper-literal)", g["grid"]), "",
+              f"Ratio grid / vertices: {g['ratio_grid_over_vertices']:.1f}. Both give the same optimum; the "
+              "test-suite checks cost and first input."]
+    q = report["qp"]
+    title = f"## The filter's QP on every backend ({q['variables']} variables, {q['rows']} rows, the replay's QPs)"
+    L += ["", title, "", "| backend | median (ms) | p95 (ms) | max (ms) | QPs | max abs diff to daqp |",
+          "|---|---|---|---|---|---|"]
+    for name, s in q["backends"].items():
+        L.append(f"| `{name}` | {s['median_ms']:.3f} | {s['p95_ms']:.3f} | {s['max_ms']:.3f} | {s['n']} | "
+                 f"{s['max_abs_diff_to_daqp']:.1e} |")
+    L += ["", "Each QP is solved three times per backend and the fastest is kept, which removes scheduler noise "
+          "from sub-millisecond solves. The first solve of each backend, which builds the cvxpy problem or sets up "
+          "OSQP, is not timed. The default backend is `qpsolvers:daqp`, the fastest exact one. "
+          "`cvxpy` (DPP + OSQP with tight tolerances and polishing) is the readable reference formulation.", ""]
+    return "\n".join(L)
+
+
+def write_report(report: dict[str, Any], out_dir: str | Path, docs: str | Path | None = None) -> None:
+    """``bench.json`` (and ``docs/performance.md`` when ``docs`` is given)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "bench.json", json.dumps(report, indent=2) + "\n")
+    if docs is not None:
+        atomic_write_text(docs, performance_markdown(report))
