@@ -55,7 +55,45 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-peer", action="store_true", help="skip the do-mpc peer")
     bench.add_argument("--out", type=Path, default=Path("results") / "bench", help="output folder")
     bench.add_argument("--docs", type=Path, default=None, help="also write this performance.md")
+
+    camp = sub.add_parser("campaign", help="randomized Monte Carlo episodes in parallel, resumable")
+    camp.add_argument("scenario", type=Path, help="base scenario TOML file")
+    camp.add_argument("--mode", choices=MODES, default=None, help="controller mode (default: the scenario's)")
+    camp.add_argument("--episodes", type=int, default=20, help="number of episodes")
+    camp.add_argument("--jobs", type=int, default=1, help="parallel workers")
+    camp.add_argument("--seed", type=int, default=0, help="campaign seed (episodes derive theirs from it)")
+    camp.add_argument("--flow-offset", type=float, default=0.0,
+                      help="amplitude of a random uniform flow offset per episode (N), kept within the bound")
+    camp.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
+    camp.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario>-campaign)")
+    camp.add_argument("--resume", action="store_true", help="keep the finished episodes in --out, run the rest")
+    camp.add_argument("--backend", choices=("loky", "threading", "dask"), default="loky", help="joblib backend")
+    camp.add_argument("--scheduler", default=None, help="Dask scheduler address (with --backend dask)")
+    camp.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from .campaign import aggregate_markdown, run_campaign
+    from .scenario import load_scenario
+
+    if args.episodes < 1 or args.jobs < 1:
+        raise _UsageError("--episodes and --jobs must be >= 1")
+    if args.seed < 0:
+        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.flow_offset < 0:
+        raise _UsageError(f"--flow-offset must be >= 0, got {args.flow_offset}")
+    if args.scheduler and args.backend != "dask":
+        raise _UsageError("--scheduler needs --backend dask")
+    scenario = load_scenario(args.scenario)
+    mode = args.mode or scenario.controller.mode
+    out = args.out if args.out is not None else Path("results") / f"{scenario.name}-campaign-{mode}"
+    agg = run_campaign(scenario, mode, args.episodes, out, jobs=args.jobs, seed=args.seed, resume=args.resume,
+                       flow_offset=args.flow_offset, t_max=args.t_max, backend=args.backend,
+                       scheduler=args.scheduler, progress=not args.no_progress)
+    print(aggregate_markdown(agg), end="")
+    print(f"-> {out}")
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -123,7 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     try:
         args = parser.parse_args(argv)
-        commands = {"run": _cmd_run, "compare": _cmd_compare, "bench": _cmd_bench}
+        commands = {"run": _cmd_run, "compare": _cmd_compare, "bench": _cmd_bench, "campaign": _cmd_campaign}
         return commands[args.command](args)
     except _UsageError as exc:
         print(f"asv-safety: error: {exc}", file=sys.stderr)

@@ -51,14 +51,17 @@ class FlowField(Protocol):
 
 @dataclass(frozen=True)
 class PaperFlow:
-    """The paper's field ``w = [sin(x + y), sin(x - y)]`` scaled by ``scale``."""
+    """The paper's field ``w = scale [sin(x + y), sin(x - y)] + offset``."""
 
     scale: float = 1.0
     """Multiplier on the force (1 reproduces the paper; peak |w_i| = scale)."""
+    offset: tuple[float, float] = (0.0, 0.0)
+    """A constant earth-frame force added everywhere (N); zero in the paper."""
 
     def expr(self, position: Any, ops: Ops) -> Any:
         px, py = ops.get(position, 0), ops.get(position, 1)
-        return ops.stack([self.scale * ops.sin(px + py), self.scale * ops.sin(px - py)])
+        return ops.stack([self.scale * ops.sin(px + py) + self.offset[0],
+                          self.scale * ops.sin(px - py) + self.offset[1]])
 
     def __call__(self, position: Any) -> np.ndarray:
         return self.expr(np.asarray(position, dtype=float), NUMPY)
@@ -88,7 +91,7 @@ class NoFlow(UniformFlow):
 def make_flow_field(kind: str, *, value: tuple[float, float] = (0.0, 0.0), scale: float = 1.0) -> FlowField:
     """Build a flow field by name: ``"paper"``, ``"uniform"`` or ``"none"``."""
     if kind == "paper":
-        return PaperFlow(scale=scale)
+        return PaperFlow(scale=scale, offset=(float(value[0]), float(value[1])))
     if kind == "uniform":
         return UniformFlow(value=(float(value[0]), float(value[1])))
     if kind == "none":

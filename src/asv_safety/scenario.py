@@ -141,7 +141,7 @@ class FlowConfig:
     levels: int = 20
     """Quantization levels per component (``N_w``)."""
     value: tuple[float, float] = (0.0, 0.0)
-    """The constant force of a ``uniform`` field (N)."""
+    """The constant force of a ``uniform`` field, or the constant offset added to the ``paper`` field (N)."""
     scale: float = 1.0
     """Multiplier on the ``paper`` field."""
     gust_sigma: float = 0.0
@@ -208,6 +208,9 @@ class ControllerConfig:
     (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
     time_budget: float | None = None
     """Wall-time budget of one control step (s); ``None`` means the control period."""
+    enforce_time_budget: bool = True
+    """Discard an optimizer answer that arrives after the budget and apply the fallback ladder
+    (a real-time loop would have to); switch off to measure complete solves (benchmarks, the grid)."""
 
     def __post_init__(self) -> None:
         _set(self, "mode", _choice("controller.mode", self.mode, MODES))
@@ -237,6 +240,14 @@ class ControllerConfig:
         _set(self, "solver", _choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
         if self.time_budget is not None:
             _set(self, "time_budget", _positive("controller.time_budget", self.time_budget))
+        _set(self, "enforce_time_budget", _bool("controller.enforce_time_budget", self.enforce_time_budget))
+
+    @property
+    def budget(self) -> float | None:
+        """The enforced step budget (s), or ``None`` when not enforced."""
+        if not self.enforce_time_budget:
+            return None
+        return self.time_budget if self.time_budget is not None else self.dt
 
 
 @dataclass(frozen=True)

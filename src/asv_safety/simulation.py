@@ -140,6 +140,7 @@ class Result:
             "slack_steps": int(np.sum(slack > 1e-6)),
             "fallbacks": int(sum(fallbacks.values())),
             "fallback_kinds": dict(fallbacks),
+            "fallback_reasons": dict(Counter((i.reason or "").split(" (")[0] for i in self.infos if i.fallback)),
             "statuses": dict(statuses),
             "path_length": path,
             "route_length": self.route.length if self.route is not None else None,

@@ -38,8 +38,11 @@ def resolve_solver(name: str, *, constrained: bool) -> str:
 
 
 def make_nominal_mpc(scenario: Scenario, *, use_cbf: bool, model: CyberShipII | None = None,
-                     mode: str | None = None) -> TrackingMpc:
-    """The tracking MPC of a scenario (``use_cbf`` adds the DCBF constraints)."""
+                     mode: str | None = None, budget: bool = True) -> TrackingMpc:
+    """The tracking MPC of a scenario (``use_cbf`` adds the DCBF constraints).
+
+    ``budget=False`` leaves the step budget to an enclosing controller (the filter's nominal).
+    """
     c = scenario.controller
     return TrackingMpc(
         model if model is not None else CyberShipII(scenario.vessel),
@@ -47,6 +50,7 @@ def make_nominal_mpc(scenario: Scenario, *, use_cbf: bool, model: CyberShipII | 
         make_reference(scenario),
         horizon=c.horizon, dt=c.dt, Q=c.Q, QT=c.QT, R=c.R, u_min=c.u_min, u_max=c.u_max,
         use_cbf=use_cbf, solver=resolve_solver(c.solver, constrained=use_cbf), mode=mode,
+        time_budget=c.budget if budget else None,
     )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import enum
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -20,6 +21,7 @@ __all__ = [
     "braking_action",
     "check_step_inputs",
     "tightening",
+    "over_budget",
     "FallbackLadder",
 ]
 
@@ -116,6 +118,16 @@ def check_step_inputs(x_hat: Any, w_hat: Any) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(w))):
         raise DimensionError("x_hat and w_hat must be finite (got NaN or inf)")
     return x, w
+
+
+def over_budget(t0: float, budget: float | None) -> str | None:
+    """The reason string when more than ``budget`` seconds passed since ``t0``, else ``None``."""
+    if budget is None:
+        return None
+    elapsed = time.perf_counter() - t0
+    if elapsed > budget:
+        return f"time budget exceeded ({1e3 * elapsed:.1f} ms > {1e3 * budget:.1f} ms)"
+    return None
 
 
 def tightening(barriers: Any, x: np.ndarray, position_cov: Any, kappa: float) -> np.ndarray:

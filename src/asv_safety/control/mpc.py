@@ -36,7 +36,15 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
-from .base import SOLUTION_PRESENT, FallbackLadder, SolveStatus, StepInfo, check_step_inputs, tightening
+from .base import (
+    SOLUTION_PRESENT,
+    FallbackLadder,
+    SolveStatus,
+    StepInfo,
+    check_step_inputs,
+    over_budget,
+    tightening,
+)
 
 __all__ = ["MpcResult", "TrackingMpc", "IPOPT_STATUS_MAP", "nlp_status"]
 
@@ -107,10 +115,17 @@ class MpcResult:
         return self.status in SOLUTION_PRESENT
 
 
-def nlp_options(solver: str, max_iter: int = 200) -> dict[str, Any]:
-    """Quiet, warm-start-friendly options for ``ipopt`` or ``sqpmethod``."""
+def nlp_options(solver: str, max_iter: int | None = None, max_wall_time: float | None = None) -> dict[str, Any]:
+    """Quiet, warm-start-friendly options for ``ipopt`` (200 iterations) or ``sqpmethod`` (30).
+
+    A warm-started SQP converges in a few iterations or not at all (it cycles where ``|u|`` is
+    not differentiable, at rest), so its limit is low: the caller falls back quickly.
+    """
+    if max_iter is None:
+        max_iter = 200 if solver == "ipopt" else 30
     if solver == "ipopt":
-        return {
+        extra = {} if max_wall_time is None else {"ipopt.max_wall_time": max_wall_time}
+        return {**extra,
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
@@ -176,7 +191,8 @@ class TrackingMpc:
     def __init__(self, model: CyberShipII, barriers: BarrierSet, reference: Callable[[np.ndarray], np.ndarray],
                  horizon: int, dt: float, Q: Any, QT: Any, R: Any, u_min: Any, u_max: Any,
                  use_cbf: bool, solver: str = "ipopt", mode: str | None = None, *, hard: bool = False,
-                 minmax_points: np.ndarray | None = None, robust_points: np.ndarray | None = None) -> None:
+                 minmax_points: np.ndarray | None = None, robust_points: np.ndarray | None = None,
+                 time_budget: float | None = None) -> None:
         self.model = model
         self.barriers = barriers
         self.reference = reference
@@ -190,6 +206,8 @@ class TrackingMpc:
         self.minmax_points = None if minmax_points is None else np.asarray(minmax_points, dtype=float).reshape(-1, NW)
         self.robust_points = None if robust_points is None else np.asarray(robust_points, dtype=float).reshape(-1, NW)
         self.mode = mode or ("mpc-cbf" if use_cbf else "mpc")
+        self.time_budget = time_budget
+        """Wall-time budget of a step (s); a later answer is discarded for the fallback. ``None``: no budget."""
         self.kappa = 0.0
         """Barrier tightening in position standard deviations (set > 0 to use ``position_cov``)."""
         self.solver_name = solver
@@ -268,7 +286,8 @@ class TrackingMpc:
         p = ca.vertcat(x0, w, ca.vec(ref), F_prev, psi_prev, margin)
         self._nz, self._np = z.shape[0], p.shape[0]
         self._solver = ca.nlpsol(f"{self.mode.replace('-', '_')}_nlp", self.solver_name,
-                                 {"x": z, "p": p, "f": cost, "g": g_all}, nlp_options(self.solver_name))
+                                 {"x": z, "p": p, "f": cost, "g": g_all},
+                                 nlp_options(self.solver_name, max_wall_time=self.time_budget))
         n_in = self._n_epi + self._n_cbf
         self._lbg = np.zeros(self._n_eq + n_in)
         self._ubg = np.concatenate([np.zeros(self._n_eq), np.full(n_in, np.inf)])
@@ -421,13 +440,16 @@ class TrackingMpc:
         margin = tightening(self.barriers, x, position_cov, self.kappa)
         res = self.plan(x, w, margin)
         binding, bval = _binding(self.barriers.names, res.constraint_values)
-        if res.found:
+        late = over_budget(t0, self.time_budget)
+        if res.found and late is None:
             F = np.clip(res.u[0], self.u_min, self.u_max)
             self.ladder.accept(res.u)
             fallback = reason = None
         else:
             F, fallback = self.ladder.fallback(x, w)
-            reason = f"{self.solver_name}: {res.native_status or res.status.value}"
+            if res.status is SolveStatus.TIME_LIMIT:
+                late = f"time budget exceeded ({self.solver_name} stopped at {1e3 * (self.time_budget or 0):.1f} ms)"
+            reason = late if late else f"{self.solver_name}: {res.native_status or res.status.value}"
         self.commit(x, w, F)
         info = StepInfo(status=res.status, solve_time=time.perf_counter() - t0, binding=binding,
                         binding_value=bval, fallback=fallback, reason=reason,

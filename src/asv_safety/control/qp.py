@@ -42,7 +42,8 @@ __all__ = [
 ]
 
 SOLVER_SETTINGS: dict[str, dict[str, Any]] = {
-    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 50000},
+    "osqp": {"eps_abs": 1e-8, "eps_rel": 1e-8, "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9, "polishing": True,
+             "max_iter": 200000},
     "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
     "piqp": {"eps_abs": 1e-9, "eps_rel": 1e-10, "eps_duality_gap_abs": 1e-10, "eps_duality_gap_rel": 1e-10},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8},

@@ -55,6 +55,7 @@ def make_rmpc_controller(scenario: Any, mode: str, model: CyberShipII | None = N
         hard=(mode == "rmpc-hard"),
         minmax_points=W.points(c.minmax),
         robust_points=W.vertices() if c.robust_prediction == "vertices" else None,
+        time_budget=c.budget,
     )
     e = scenario.estimator
     ctrl.kappa = e.kappa if (e.enabled and e.tighten) else 0.0

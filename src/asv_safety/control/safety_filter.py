@@ -77,6 +77,7 @@ from .base import (
     StepInfo,
     braking_action,
     check_step_inputs,
+    over_budget,
     tightening,
 )
 from .mpc import TrackingMpc
@@ -343,7 +344,8 @@ class FilterController:
 
     mode = "filter"
 
-    def __init__(self, nominal: TrackingMpc, safety_filter: RobustCbfFilter, kappa: float = 0.0) -> None:
+    def __init__(self, nominal: TrackingMpc, safety_filter: RobustCbfFilter, kappa: float = 0.0,
+                 time_budget: float | None = None) -> None:
         self.nominal = nominal
         self.filter = safety_filter
         self.dt = nominal.dt
@@ -351,6 +353,8 @@ class FilterController:
         self.reference = nominal.reference
         self.kappa = kappa
         """Barrier tightening in position standard deviations (used with ``position_cov``)."""
+        self.time_budget = time_budget
+        """Wall-time budget of a step (s); a later answer is discarded for the fallback. ``None``: no budget."""
         self.ladder = FallbackLadder(nominal.model, nominal.u_min, nominal.u_max)
         self.build_time = nominal.build_time + safety_filter.build_time
         self.last_result: FilterResult | None = None
@@ -394,12 +398,13 @@ class FilterController:
         except SolverError as exc:
             fr, reason = None, str(exc)
         self.last_result = fr
-        if fr is not None and fr.found:
+        late = over_budget(t0, self.time_budget)
+        if fr is not None and fr.found and late is None:
             F = fr.u[0].copy()
             self.ladder.accept(fr.u)
         else:
             if fr is not None:
-                reason = f"{self.filter.backend.name}: {fr.status.value}"
+                reason = late if fr.found else f"{self.filter.backend.name}: {fr.status.value}"
             F, fallback = self.ladder.fallback(x, w)
             warnings.warn(f"safety filter fell back to {fallback} ({reason})", FallbackWarning, stacklevel=2)
         self.nominal.commit(x, w, F)
@@ -439,10 +444,10 @@ def make_filter_controller(scenario: Any, model: CyberShipII | None = None) -> F
 
     model = model if model is not None else CyberShipII(scenario.vessel)
     c, f = scenario.controller, scenario.filter
-    nominal = make_nominal_mpc(scenario, use_cbf=False, model=model, mode="mpc")
+    nominal = make_nominal_mpc(scenario, use_cbf=False, model=model, mode="mpc", budget=False)
     flt = RobustCbfFilter(model, scenario.barrier_set(), scenario.disturbance_set(),
                           horizon=f.horizon or c.horizon, dt=c.dt, u_min=c.u_min, u_max=c.u_max,
                           robust=f.robust, backend=f.backend, first_step_weight=f.first_step_weight,
                           slack_penalty=f.slack_penalty, iterations=f.iterations)
     e = scenario.estimator
-    return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0)
+    return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0, time_budget=c.budget)

@@ -1,0 +1,109 @@
+"""Monte Carlo campaigns: episodes, parallel runs, interruption and resume, Dask."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, plan_route
+from asv_safety.campaign import TIMING_KEYS, aggregate, generate_episode, read_episodes, run_campaign
+from asv_safety.cli import main
+
+from .conftest import CONFIGS
+
+
+def _no_timing(agg):
+    return {k: v for k, v in agg.items() if k not in TIMING_KEYS}
+
+
+def _no_timing_records(recs):
+    drop = {"solve_ms", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "build_s"}
+    return sorted(({k: v for k, v in r.items() if k not in drop} for r in recs), key=lambda r: r["episode"])
+
+
+def test_episodes_are_deterministic_and_feasible(paper):
+    for i in range(8):
+        a, b = generate_episode(paper, i, 3, flow_offset=0.3), generate_episode(paper, i, 3, flow_offset=0.3)
+        assert a == b
+        assert len(a.obstacles) == len(paper.obstacles)
+        assert a.obstacles != paper.obstacles
+        assert plan_route(a).length > 0  # a collision-free route exists
+        assert np.all(a.barrier_set().values(np.array(a.start.pose[:2])) >= 0)
+        # the field plus its offset stays inside the robust box
+        assert a.flow.scale + np.max(np.abs(a.flow.value)) <= a.flow.bound + 1e-12
+    assert generate_episode(paper, 0, 3) != generate_episode(paper, 0, 4)
+
+
+def test_small_campaign_runs_in_parallel(paper, tmp_path):
+    agg = run_campaign(paper, "filter", 3, tmp_path, jobs=2, t_max=6.0, progress=False)
+    recs = read_episodes(tmp_path / "episodes.jsonl")
+    assert sorted(r["episode"] for r in recs) == [0, 1, 2]
+    assert agg["episodes"] == 3 and agg["violation_rate"] == 0.0
+    for key in ("success_rate", "time_to_goal_median", "solve_ms_p50", "solve_ms_p95", "solve_ms_p99",
+                "slack_rate", "fallback_rate"):
+        assert key in agg
+    rec = recs[0]
+    assert rec["episode_seed"] > 0 and "scenario_data" in rec and rec["scenario_data"]["obstacle"]
+    assert json.loads((tmp_path / "aggregate.json").read_text())["episodes"] == 3
+    with pytest.raises(ConfigError, match="--resume"):
+        run_campaign(paper, "filter", 3, tmp_path, progress=False)
+
+
+@pytest.mark.slow
+def test_interrupted_campaign_resumes_to_the_same_aggregate(tmp_path):
+    args = ["--mode", "filter", "--episodes", "8", "--jobs", "1", "--t-max", "10", "--no-progress"]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["campaign", str(CONFIGS / "paper.toml"), *args, "--out", str(full)]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "asv_safety", "campaign", str(CONFIGS / "paper.toml"), *args,
+                             "--out", str(cut)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(read_episodes(cut / "episodes.jsonl")) < 2:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    kept = read_episodes(cut / "episodes.jsonl")
+    assert 2 <= len(kept) < 8, "the interrupt came too late to test anything"
+    assert proc.returncode != 0
+    assert main(["campaign", str(CONFIGS / "paper.toml"), *args, "--out", str(cut), "--resume"]) == 0
+    a = json.loads((full / "aggregate.json").read_text())
+    b = json.loads((cut / "aggregate.json").read_text())
+    assert _no_timing(a) == _no_timing(b)
+    assert _no_timing_records(read_episodes(full / "episodes.jsonl")) == \
+        _no_timing_records(read_episodes(cut / "episodes.jsonl"))
+
+
+def test_truncated_last_line_is_ignored_on_resume(paper, tmp_path):
+    run_campaign(paper, "mpc", 2, tmp_path, t_max=2.0, progress=False)
+    path = tmp_path / "episodes.jsonl"
+    path.write_text(path.read_text() + '{"episode": 7, "safe": tr')  # killed mid-write
+    agg = run_campaign(paper, "mpc", 3, tmp_path, t_max=2.0, resume=True, progress=False)
+    assert agg["episodes"] == 3
+    assert sorted(r["episode"] for r in read_episodes(path)) == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_gives_the_same_episodes(paper, tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        run_campaign(paper, "mpc", 2, tmp_path / "dask", t_max=3.0, backend="dask", scheduler=cl.scheduler_address,
+                     progress=False)
+    run_campaign(paper, "mpc", 2, tmp_path / "loky", t_max=3.0, jobs=2, progress=False)
+    a = read_episodes(tmp_path / "dask" / "episodes.jsonl")
+    b = read_episodes(tmp_path / "loky" / "episodes.jsonl")
+    assert _no_timing_records(a) == _no_timing_records(b)
+
+
+def test_aggregate_is_order_independent():
+    recs = [{"episode": i, "mode": "filter", "safe": i != 1, "reached_goal": i != 2, "time_to_goal": 10.0 + i,
+             "min_h_obstacle": 0.1 * i, "min_h_border": 0.2, "slack_steps": i % 2, "fallbacks": 0, "steps": 5,
+             "solve_ms": [1.0, 2.0, 3.0]} for i in range(4)]
+    a, b = aggregate(recs), aggregate(recs[::-1])
+    assert a == b
+    assert a["violation_rate"] == 0.25 and a["violations"] == [1] and a["success_rate"] == 0.75

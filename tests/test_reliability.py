@@ -1,0 +1,146 @@
+"""Injected faults never crash the loop; every bad input is a clear error."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from asv_safety import (
+    BackendNotFound,
+    ConfigError,
+    DimensionError,
+    FallbackWarning,
+    SolveStatus,
+    make_controller,
+    scenario_from_dict,
+    simulate,
+)
+from asv_safety.control.qp import QpSolution
+from asv_safety.scenario import _ARRAYS, _TABLES
+
+from .conftest import ROOT
+
+
+def _nan_nlp(ctrl, monkeypatch):
+    real = ctrl._solver
+
+    def solver(**kwargs):
+        sol = real(**kwargs)
+        return {**sol, "x": ca.DM.nan(sol["x"].shape[0], 1)}
+
+    solver.stats = real.stats
+    monkeypatch.setattr(ctrl, "_solver", solver)
+
+
+def test_nan_from_the_nlp_solver_is_a_solver_error_and_falls_back(paper, monkeypatch):
+    ctrl = make_controller(paper, "mpc-cbf")
+    ctrl.step(paper.x0, np.zeros(2))
+    _nan_nlp(ctrl, monkeypatch)
+    F, info = ctrl.step(paper.x0, np.zeros(2))
+    assert info.status is SolveStatus.SOLVER_ERROR and info.fallback == "shifted-plan"
+    assert np.all(np.isfinite(F))
+
+
+def test_nan_from_the_qp_backend_falls_back(paper, monkeypatch):
+    ctrl = make_controller(paper, "filter")
+    ctrl.step(paper.x0, np.zeros(2))
+    real = ctrl.filter.backend.solve
+
+    def nan_solve(problem, initvals=None):
+        sol = real(problem, initvals)
+        return QpSolution(np.full_like(sol.x, np.nan), sol.z, sol.z_box, SolveStatus.OPTIMAL, "injected nan",
+                          sol.solve_time, sol.backend)
+
+    monkeypatch.setattr(ctrl.filter.backend, "solve", nan_solve)
+    with pytest.warns(FallbackWarning, match="shifted-plan"):
+        F, info = ctrl.step(paper.x0, np.zeros(2))
+    assert info.fallback == "shifted-plan" and np.all(np.isfinite(F))
+
+
+@pytest.mark.parametrize("mode", ["mpc", "filter", "rmpc-cbf"])
+def test_step_over_its_time_budget_falls_back_with_the_reason_recorded(paper, mode):
+    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        res = simulate(sc, mode=mode, t_max=1.0)
+    s = res.summary()
+    assert s["fallbacks"] == res.steps  # every step is late
+    assert s["fallback_reasons"] == {"time budget exceeded": res.steps}
+    assert all(np.all(np.isfinite(F)) for F in res.F)
+    assert all(i.reason.startswith("time budget exceeded (") for i in res.infos)
+
+
+def test_budget_can_be_switched_off(paper):
+    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6, enforce_time_budget=False))
+    assert sc.controller.budget is None
+    assert simulate(sc, mode="mpc", t_max=0.6).summary()["fallbacks"] == 0
+
+
+def test_default_budget_is_the_control_period(paper):
+    assert paper.controller.budget == paper.controller.dt
+    assert make_controller(paper, "filter").time_budget == paper.controller.dt
+
+
+BASE = {"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [25.0, 3.0, 0.0]},
+        "border": [{"a": 0.0, "b": 1.0, "c": 0.0}, {"a": 0.0, "b": -1.0, "c": 5.0}]}
+
+
+@pytest.mark.parametrize("table, key, value, match", [
+    ("estimator", "sigma_position", -0.1, "estimator.sigma_position must be positive"),
+    ("estimator", "gnss_dropout", [5.0, 2.0], "gnss_dropout must be"),
+    ("estimator", "kappa", -1.0, "kappa must be >= 0"),
+    ("estimator", "enabled", "yes", "estimator.enabled must be true or false"),
+    ("flow", "gust_sigma", -1.0, "gust_sigma must be >= 0"),
+    ("flow", "bound", float("inf"), "flow.bound must be finite"),
+    ("filter", "robust", "box", "filter.robust must be one of"),
+    ("filter", "backend", "gurobi", "filter.backend must be"),
+    ("filter", "iterations", 0, "filter.iterations must be >= 1"),
+    ("controller", "time_budget", 0.0, "time_budget must be positive"),
+    ("controller", "cruise_speed", -0.5, "cruise_speed must be positive"),
+    ("controller", "R", [0.1, -0.1, 0.01], "controller.R must be non-negative"),
+    ("route", "clearance", -0.1, "route.clearance must be >= 0"),
+    ("simulation", "substeps", 2, "simulation.substeps must be >= 4"),
+    ("goal", "tolerance", 0.0, "goal.tolerance must be positive"),
+    ("vessel", "thrust_matrix", [[1, 0], [0, 1]], "3x3"),
+])
+def test_each_field_is_checked(table, key, value, match):
+    data = {**BASE, table: {**BASE.get(table, {}), key: value}}
+    with pytest.raises(ConfigError, match=re.escape(match) if "[" not in match else match):
+        scenario_from_dict(data)
+
+
+def test_unknown_key_is_rejected_in_every_table():
+    for table in _TABLES:
+        data = {**BASE, table: {**BASE.get(table, {}), "no_such_key": 1}}
+        with pytest.raises(ConfigError, match=rf"\[{table}\] unknown key 'no_such_key'"):
+            scenario_from_dict(data)
+    for array in _ARRAYS:
+        data = {**BASE, array: [{"no_such_key": 1}]}
+        with pytest.raises(ConfigError, match="unknown key 'no_such_key'"):
+            scenario_from_dict(data)
+
+
+def test_every_config_key_is_documented():
+    """Meta-test: each dataclass field of every table appears in docs/scenarios.md."""
+    doc = (ROOT / "docs" / "scenarios.md").read_text()
+    missing = [f"[{t}] {f.name}" for t, cls in {**_TABLES, **_ARRAYS}.items()
+               for f in dataclasses.fields(cls) if f.init and f"`{f.name}`" not in doc]
+    assert not missing, missing
+
+
+def test_api_bad_input(paper):
+    with pytest.raises(ConfigError, match="needs a Scenario"):
+        make_controller({"start": {}}, "mpc")
+    ctrl = make_controller(paper, "filter")
+    with pytest.raises(DimensionError):
+        ctrl.step(np.zeros((2, 3)), np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        ctrl.step(paper.x0, np.array([np.inf, 0.0]))
+    bad = paper.replace(filter=dataclasses.replace(paper.filter, backend="qpsolvers:nonexistent"))
+    with pytest.raises(BackendNotFound, match="installed"):
+        make_controller(bad, "filter")
