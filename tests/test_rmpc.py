@@ -84,8 +84,8 @@ def test_rmpc_hard_enforces_state_constraints(paper):
 
 @pytest.mark.slow
 def test_closed_loop_rmpc_cbf_is_safe_on_a_short_run(paper):
-    res = simulate(paper, mode="rmpc-cbf", t_max=24.0)  # past the first two obstacles
-    assert res.x[-1, 0] > 11.0
+    res = simulate(paper, mode="rmpc-cbf", t_max=30.0)  # past the first two obstacles, estimator on
+    assert res.x[-1, 0] > 12.0
     assert res.h.min() >= 0.0, res.summary()
 
 
