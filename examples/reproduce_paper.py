@@ -13,7 +13,7 @@ import argparse
 from pathlib import Path
 
 from asv_safety import MODES, load_scenario
-from asv_safety.compare import COMPARISON_COLUMNS, compare, comparison_row
+from asv_safety.compare import COMPARISON_COLUMNS, compare, comparison_row, format_cell
 from asv_safety.io import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,13 +24,7 @@ LABELS = {"mpc": "nominal MPC, no barriers", "mpc-cbf": "non-robust MPC-DCBF (pa
 
 
 def _f(v, nd=3):
-    if v is None:
-        return "—"
-    if isinstance(v, bool):
-        return "yes" if v else "**no**"
-    if isinstance(v, float):
-        return f"{v:.{nd}f}"
-    return str(v)
+    return format_cell(v, f".{nd}f")
 
 
 def _outcome(r: dict) -> str:

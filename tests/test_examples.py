@@ -28,3 +28,22 @@ def test_run_scenario_writes_files(tmp_path):
     summary = _load("run_scenario").main(["--mode", "mpc", "--t-max", "2", "--out", str(tmp_path)])
     assert summary["steps"] == 10
     assert (tmp_path / "trajectory.png").exists() and (tmp_path / "summary.json").exists()
+
+
+def test_estimation_study_runs_and_reports(tmp_path, capsys):
+    code = _load("estimation_study").main(["--seeds", "1", "--modes", "filter", "--t-max", "6",
+                                           "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert (tmp_path / "errors.png").exists()
+    assert "rms w_x (N)" in out and "| filter | 0 |" in out
+    assert code == 1  # 6 s is too short to reach the goal: the study says so with its exit status
+
+
+def test_reproduce_paper_writes_its_table(tmp_path):
+    docs = tmp_path / "results.md"
+    rows = _load("reproduce_paper").main(["--modes", "mpc,filter", "--t-max", "4", "--out", str(tmp_path / "cmp"),
+                                          "--docs", str(docs)])
+    text = docs.read_text()
+    assert set(rows) == {"mpc", "filter"}
+    assert "| `filter` |" in text and "## Reading" in text
+    assert (tmp_path / "cmp" / "trajectories.png").exists()

@@ -12,7 +12,7 @@ from .io import atomic_write_text, write_run
 from .scenario import Scenario
 from .simulation import Result, simulate
 
-__all__ = ["COMPARISON_COLUMNS", "comparison_row", "compare", "write_comparison"]
+__all__ = ["COMPARISON_COLUMNS", "comparison_row", "compare", "format_cell", "write_comparison"]
 
 COMPARISON_COLUMNS = [
     "mode", "safe", "min_h_obstacle", "min_h_border", "reached_goal", "time_to_goal", "path_length",
@@ -42,13 +42,14 @@ def compare(scenario: Scenario, modes: Sequence[str], seed: int | None = None, o
     return results
 
 
-def _fmt(v: Any) -> str:
+def format_cell(v: Any, spec: str = ".4g") -> str:
+    """A table cell: ``—`` for missing, yes / **no** for booleans, floats with ``spec``."""
     if v is None:
         return "—"
     if isinstance(v, bool):
         return "yes" if v else "**no**"
     if isinstance(v, float):
-        return f"{v:.4g}"
+        return format(v, spec)
     return str(v)
 
 
@@ -67,7 +68,7 @@ def write_comparison(results: Sequence[Result], out_dir: str | Path, plot: bool 
         w.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v) for k, v in row.items()})
     atomic_write_text(out / "comparison.csv", buf.getvalue())
     md = ["| " + " | ".join(COMPARISON_COLUMNS) + " |", "|" + "---|" * len(COMPARISON_COLUMNS)]
-    md += ["| " + " | ".join(_fmt(row[k]) for k in COMPARISON_COLUMNS) + " |" for row in rows]
+    md += ["| " + " | ".join(format_cell(row[k]) for k in COMPARISON_COLUMNS) + " |" for row in rows]
     sc = results[0].scenario
     head = f"# Comparison on `{sc.name}` (seed {results[0].seed})\n\n"
     atomic_write_text(out / "comparison.md", head + "\n".join(md) + "\n")
