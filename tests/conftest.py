@@ -18,3 +18,14 @@ def paper():
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT
+
+
+def no_budget(scenario):
+    """The scenario without an enforced step budget.
+
+    Tests of formulations and closed-loop safety must not depend on the machine's speed; the budget's
+    own behaviour is tested by injection in ``test_reliability.py``.
+    """
+    import dataclasses
+
+    return scenario.replace(controller=dataclasses.replace(scenario.controller, enforce_time_budget=False))

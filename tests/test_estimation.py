@@ -11,7 +11,7 @@ from scipy.stats import chi2
 from asv_safety import CyberShipII, load_scenario, make_controller, simulate
 from asv_safety.estimation import EkfEstimator, Sensors, position_margins
 
-from .conftest import CONFIGS
+from .conftest import CONFIGS, no_budget
 
 
 def _uniform(paper, value=(0.6, -0.4), **est):
@@ -114,7 +114,7 @@ def test_filter_tightens_with_position_uncertainty(paper):
     assert loose.extras["margin_max"] == 0.0 and tight.extras["margin_max"] > 0.0
     fr = ctrl.last_result
     JU, b = fr.rows
-    assert np.all(JU @ fr.u.ravel() + np.repeat(fr.slack, len(paper.barrier_set())) - b >= -1e-6)
+    assert np.all(JU @ fr.u.ravel() + fr.slack[ctrl.filter._step_of_row] - b >= -1e-6)
     with pytest.raises(ValueError, match="position_cov"):
         ctrl.step(x, np.zeros(2), position_cov=np.eye(3))
 
@@ -122,7 +122,7 @@ def test_filter_tightens_with_position_uncertainty(paper):
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(5))
 def test_filter_with_estimator_is_safe_and_reaches_goal(seed):
-    sc = load_scenario(CONFIGS / "paper.toml")
+    sc = no_budget(load_scenario(CONFIGS / "paper.toml"))
     assert sc.estimator.enabled
     r = simulate(sc, mode="filter", seed=seed)
     assert r.h.min() >= 0.0, r.summary()

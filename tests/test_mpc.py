@@ -8,10 +8,12 @@ import pytest
 from asv_safety import ConfigError, DimensionError, SolveStatus, make_controller
 from asv_safety.control.base import braking_action
 
+from .conftest import no_budget
+
 
 @pytest.fixture(scope="module")
 def mpc_cbf(paper):
-    return make_controller(paper, "mpc-cbf")
+    return make_controller(no_budget(paper), "mpc-cbf")
 
 
 def test_plan_respects_bounds_dynamics_and_dcbf(mpc_cbf, paper):

@@ -12,7 +12,7 @@ from asv_safety import SolveStatus, load_scenario, make_controller, simulate
 from asv_safety.cli import main
 from asv_safety.compare import COMPARISON_COLUMNS
 
-from .conftest import CONFIGS
+from .conftest import CONFIGS, no_budget
 
 STATES = [np.array([0.0, 2.0, 0.0, 0.0, 0.0, 0.0]), np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0]),
           np.array([10.0, 2.2, 0.1, 0.5, 0.05, 0.1])]
@@ -44,7 +44,7 @@ def test_grid_and_vertices_minmax_have_the_same_optimum(rmpc_pair, paper, k):
 
 def test_epigraph_is_the_worst_stage_cost(rmpc_pair, paper):
     """tracking_k + t_k equals max_w L(x_k, u_k, w) at the optimum (independent NumPy evaluation)."""
-    ctrl = rmpc_pair["vertices"]
+    ctrl = rmpc_pair["vertices"]  # built without a budget
     x = STATES[1]
     w = paper.flow_field()(x[:2])
     ctrl.reset()
@@ -67,7 +67,7 @@ def test_epigraph_is_the_worst_stage_cost(rmpc_pair, paper):
 
 
 def test_rmpc_hard_enforces_state_constraints(paper):
-    ctrl = make_controller(paper, "rmpc-hard")
+    ctrl = make_controller(no_budget(paper), "rmpc-hard")
     x = STATES[1]
     F, info = ctrl.step(x, paper.flow_field()(x[:2]))
     assert info.status is SolveStatus.OPTIMAL
@@ -84,7 +84,7 @@ def test_rmpc_hard_enforces_state_constraints(paper):
 
 @pytest.mark.slow
 def test_closed_loop_rmpc_cbf_is_safe_on_a_short_run(paper):
-    res = simulate(paper, mode="rmpc-cbf", t_max=30.0)  # past the first two obstacles, estimator on
+    res = simulate(no_budget(paper), mode="rmpc-cbf", t_max=30.0)  # past the first two obstacles, estimator on
     assert res.x[-1, 0] > 12.0
     assert res.h.min() >= 0.0, res.summary()
 

@@ -11,7 +11,7 @@ import pytest
 from asv_safety import FallbackWarning, SolverError, make_controller, simulate
 from asv_safety.control.safety_filter import RobustCbfFilter
 
-from .conftest import CONFIGS
+from .conftest import CONFIGS, no_budget
 
 
 def _filter(paper, robust="vertices", backend="qpsolvers:daqp"):
@@ -27,8 +27,11 @@ def flt(paper):
     return _filter(paper)
 
 
-def _numpy_conditions(model, bs, x0, U, W, dt):
-    """DCBF conditions along a NumPy RK4 rollout: shape (N * n_b,) -- independent of CasADi."""
+LOOKAHEAD = 4.0  # the filter's default terminal look-ahead (s)
+
+
+def _numpy_conditions(model, bs, x0, U, W, dt, lookahead=LOOKAHEAD):
+    """DCBF conditions along a NumPy RK4 rollout, then the terminal look-ahead rows -- independent of CasADi."""
     x, out = x0, []
     h_prev = bs.values(x0[:2])
     for k in range(len(U)):
@@ -36,6 +39,9 @@ def _numpy_conditions(model, bs, x0, U, W, dt):
         h = bs.values(x[:2])
         out.append(h - (1 - bs.gammas) * h_prev)
         h_prev = h
+    c, s = np.cos(x[2]), np.sin(x[2])
+    ahead = x[:2] + lookahead * np.array([c * x[3] - s * x[4], s * x[3] + c * x[4]])
+    out.append(bs.values(ahead))
     return np.concatenate(out)
 
 
@@ -58,7 +64,7 @@ def _fd_linearization(model, bs, x0, U, W, dt, eps=1e-6):
 
 # a state heading straight for obstacle 0, and one far from everything
 RISKY = np.array([3.2, 2.3, 0.0, 0.7, 0.0, 0.0])
-CALM = np.array([8.0, 2.5, 0.0, 0.3, 0.0, 0.0])
+CALM = np.array([8.0, 2.5, 0.0, 0.1, 0.0, 0.0])  # slow, metres from everything, even 4 s ahead
 W_HAT = np.array([0.4, -0.3])
 
 
@@ -83,7 +89,7 @@ def test_unsafe_nominal_is_modified_and_every_vertex_row_holds(flt, paper):
     N = flt.N
     U_lin = res.extras["u_linearization"]
     c0, JU, JW = _fd_linearization(flt.model, paper.barrier_set(), RISKY, U_lin, np.tile(W_HAT, (N, 1)), flt.dt)
-    slack_rows = np.repeat(res.slack, len(paper.barrier_set()))
+    slack_rows = res.slack[flt._step_of_row]
     dU = (res.u - U_lin).ravel()
     for w in paper.disturbance_set().vertices():
         lin = c0 + JU @ dU + JW @ np.tile(w - W_HAT, N)
@@ -128,7 +134,7 @@ def test_tube_is_at_least_as_conservative(paper, flt):
         res = tube.certify(x, U, w)
         if res.found:
             JU_v, b_v, _ = flt.rows(x, res.extras["u_linearization"], w)  # the rows the answer was solved on
-            r = JU_v @ res.u.ravel() + np.repeat(res.slack, len(paper.barrier_set())) - b_v
+            r = JU_v @ res.u.ravel() + res.slack[tube._step_of_row] - b_v
             assert np.all(r >= -1e-6)  # tube-feasible is vertex-feasible
 
 
@@ -180,13 +186,15 @@ def test_infeasible_hard_step_uses_the_relaxed_rung(paper, flt):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("estimator", [True, False], ids=["ekf", "perfect"])
 @pytest.mark.parametrize("name, robust", [("paper", "vertices"), ("paper", "tube"), ("narrows", "vertices"),
                                           ("slalom", "tube")])
-def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust):
+def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust, estimator):
     from asv_safety import load_scenario
 
-    sc = load_scenario(CONFIGS / f"{name}.toml")
-    sc = sc.replace(filter=dataclasses.replace(sc.filter, robust=robust))
+    sc = no_budget(load_scenario(CONFIGS / f"{name}.toml"))
+    sc = sc.replace(filter=dataclasses.replace(sc.filter, robust=robust),
+                    estimator=dataclasses.replace(sc.estimator, enabled=estimator))
     res = simulate(sc, mode="filter")
     assert res.h.min() >= 0.0, res.summary()
     assert res.reached_goal, res.summary()

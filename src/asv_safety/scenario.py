@@ -266,6 +266,9 @@ class FilterConfig:
     """Linear and quadratic penalty on constraint slacks (large enough to be exact)."""
     iterations: int = 2
     """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
+    lookahead: float = 4.0
+    """Terminal rows ``h(p_N + tau v_N) >= 0``: still safe ``tau`` seconds past the horizon at the
+    final velocity (s); 0 drops them (the plain DCBF chain)."""
 
     def __post_init__(self) -> None:
         _set(self, "robust", _choice("filter.robust", self.robust, ("vertices", "grid", "tube")))
@@ -280,6 +283,10 @@ class FilterConfig:
         _set(self, "first_step_weight", _positive("filter.first_step_weight", self.first_step_weight))
         _set(self, "slack_penalty", _positive("filter.slack_penalty", self.slack_penalty))
         _set(self, "iterations", _int("filter.iterations", self.iterations, 1))
+        la = _num("filter.lookahead", self.lookahead)
+        if la < 0.0:
+            raise ConfigError(f"filter.lookahead must be >= 0, got {self.lookahead!r}")
+        _set(self, "lookahead", la)
 
 
 @dataclass(frozen=True)

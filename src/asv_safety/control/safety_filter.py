@@ -166,12 +166,15 @@ class RobustCbfFilter:
         Linearize-and-solve rounds (1 = a single QP; 2 re-linearizes once at its answer).
     relinearize_tol : float
         Skip the next round when the answer moved less than this (N) from the linearization point.
+    lookahead : float
+        Terminal rows ``h(p_N + tau v_N) >= 0`` with ``tau = lookahead`` (s); 0 drops them.
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet, horizon: int,
                  dt: float, u_min: Any, u_max: Any, robust: str = "vertices",
                  backend: str | QpBackend = "qpsolvers:daqp", first_step_weight: float = 10.0,
-                 slack_penalty: float = 1.0e5, iterations: int = 2, relinearize_tol: float = 0.05) -> None:
+                 slack_penalty: float = 1.0e5, iterations: int = 2, relinearize_tol: float = 0.05,
+                 lookahead: float = 4.0) -> None:
         if robust not in ("vertices", "grid", "tube"):
             raise ConfigError(f"filter.robust must be 'vertices', 'grid' or 'tube', got {robust!r}")
         self.model, self.barriers, self.disturbance = model, barriers, disturbance
@@ -182,6 +185,11 @@ class RobustCbfFilter:
         if iterations < 1:
             raise ConfigError(f"filter.iterations must be >= 1, got {iterations!r}")
         self.iterations, self.relinearize_tol = int(iterations), float(relinearize_tol)
+        if not (np.isfinite(lookahead) and lookahead >= 0.0):
+            raise ConfigError(f"filter.lookahead must be finite and >= 0, got {lookahead!r}")
+        self.lookahead = float(lookahead)
+        self.n_row_steps = self.N + (1 if self.lookahead > 0.0 else 0)
+        """Blocks of n_b rows: one per step, plus the terminal look-ahead block."""
         self.points = disturbance.points("grid" if robust == "grid" else "vertices")
         t0 = time.perf_counter()
         self._data = self._build_data_function()
@@ -205,6 +213,11 @@ class RobustCbfFilter:
             h_next = hfun(x[0:2]) - mu
             rows.append(h_next - (1.0 - gamma) * h_prev)
             h_prev = h_next
+        if self.lookahead > 0.0:
+            # terminal rows: still safe tau seconds past the horizon at the final earth-frame velocity
+            c_, s_ = ca.cos(x[2]), ca.sin(x[2])
+            p_ahead = x[0:2] + self.lookahead * ca.vertcat(c_ * x[3] - s_ * x[4], s_ * x[3] + c_ * x[4])
+            rows.append(hfun(p_ahead) - mu)
         c = ca.vertcat(*rows) if nb else ca.SX(0, 1)
         return ca.Function("cbf_rows", [x0, U, W, mu], [c, ca.jacobian(c, U), ca.jacobian(c, W)],
                            ["x0", "U", "W", "mu"], ["c", "J_U", "J_W"])
@@ -218,9 +231,11 @@ class RobustCbfFilter:
         self._P = np.diag(np.concatenate([2.0 * np.repeat(w, NU), 2.0 * rho * np.ones(N)]))
         self._q_slack = rho * np.ones(N)
         nb = len(self.barriers)
-        self._step_of_row = np.repeat(np.arange(N), nb)
-        self._S = np.zeros((N * nb, N))
-        self._S[np.arange(N * nb), self._step_of_row] = 1.0
+        m = self.n_row_steps * nb
+        # the terminal block shares the last step's slack
+        self._step_of_row = np.minimum(np.repeat(np.arange(self.n_row_steps), nb), N - 1)
+        self._S = np.zeros((m, N))
+        self._S[np.arange(m), self._step_of_row] = 1.0
         self._lb = np.concatenate([np.tile(self.u_min, N), np.zeros(N)])
         self._ub_hard = np.concatenate([np.tile(self.u_max, N), [0.0], np.full(N - 1, np.inf)])
         self._ub_relaxed = np.concatenate([np.tile(self.u_max, N), np.full(N, np.inf)])
@@ -234,9 +249,10 @@ class RobustCbfFilter:
 
         Returns
         -------
-        J_U : ndarray, shape (N n_b, 3N)
-        b : ndarray, shape (N n_b,)
-        worst_point : ndarray of int, shape (N n_b,) or None
+        J_U : ndarray, shape (m, 3N)
+            ``m = N n_b``, plus ``n_b`` terminal look-ahead rows when ``lookahead > 0``.
+        b : ndarray, shape (m,)
+        worst_point : ndarray of int, shape (m,) or None
             Index into :attr:`points` of the disturbance defining each row (``None`` for tube).
         """
         N, nb = self.N, len(self.barriers)
@@ -245,13 +261,14 @@ class RobustCbfFilter:
         c, JU, JW = self._data(x, Ubar, np.tile(w_hat, N), mu)
         c, JU, JW = np.asarray(c).ravel(), np.asarray(JU), np.asarray(JW)
         base = JU @ Ubar - c
-        JWs = JW.reshape(N * nb, N, NW)
+        m = len(c)
+        JWs = JW.reshape(m, N, NW)
         if self.robust == "tube":
             worst = np.sum(JWs @ (self._box_center - w_hat), axis=1) - np.abs(JWs).sum(axis=1) @ self._box_radius
             return JU, base - worst, None
         shift = JWs.sum(axis=1) @ (self.points - w_hat).T  # (rows, points)
         idx = np.argmin(shift, axis=1)
-        return JU, base - shift[np.arange(N * nb), idx], idx
+        return JU, base - shift[np.arange(m), idx], idx
 
     def problem(self, JU: np.ndarray, b: np.ndarray, U_nom: np.ndarray, relaxed: bool) -> QpProblem:
         """The QP for given rows (``relaxed`` frees the first step's slack)."""
@@ -330,6 +347,7 @@ class RobustCbfFilter:
         r = JU @ U.ravel() + s[self._step_of_row] - b
         j = int(np.argmin(r))
         nb = len(self.barriers)
+        # binding_step N is the terminal look-ahead row
         return self.barriers.names[j % nb], j // nb, (None if worst is None else int(worst[j])), float(r[j])
 
 
@@ -448,6 +466,6 @@ def make_filter_controller(scenario: Any, model: CyberShipII | None = None) -> F
     flt = RobustCbfFilter(model, scenario.barrier_set(), scenario.disturbance_set(),
                           horizon=f.horizon or c.horizon, dt=c.dt, u_min=c.u_min, u_max=c.u_max,
                           robust=f.robust, backend=f.backend, first_step_weight=f.first_step_weight,
-                          slack_penalty=f.slack_penalty, iterations=f.iterations)
+                          slack_penalty=f.slack_penalty, iterations=f.iterations, lookahead=f.lookahead)
     e = scenario.estimator
     return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0, time_budget=c.budget)
