@@ -327,7 +327,7 @@ class EstimatorConfig:
     """Prior standard deviation of the yaw rate (rad/s)."""
     p0_flow: float = 1.0
     """Prior standard deviation of each flow component (N); the flow prior mean is zero."""
-    kappa: float = 2.0
+    kappa: float = 3.0
     """Barrier tightening, in standard deviations of the estimated position along each barrier's gradient."""
     tighten: bool = True
     """Apply the tightening in the ``filter`` and rmpc modes (the non-robust baselines never tighten)."""

@@ -228,17 +228,17 @@ class RobustCbfFilter:
         w[0] = self.first_step_weight
         self._omega = w
         rho = self.slack_penalty
-        self._P = np.diag(np.concatenate([2.0 * np.repeat(w, NU), 2.0 * rho * np.ones(N)]))
-        self._q_slack = rho * np.ones(N)
         nb = len(self.barriers)
-        m = self.n_row_steps * nb
-        # the terminal block shares the last step's slack
-        self._step_of_row = np.minimum(np.repeat(np.arange(self.n_row_steps), nb), N - 1)
-        self._S = np.zeros((m, N))
+        ns = self.n_row_steps  # one slack per step, and its own for the terminal block
+        self._P = np.diag(np.concatenate([2.0 * np.repeat(w, NU), 2.0 * rho * np.ones(ns)]))
+        self._q_slack = rho * np.ones(ns)
+        m = ns * nb
+        self._step_of_row = np.repeat(np.arange(ns), nb)
+        self._S = np.zeros((m, ns))
         self._S[np.arange(m), self._step_of_row] = 1.0
-        self._lb = np.concatenate([np.tile(self.u_min, N), np.zeros(N)])
-        self._ub_hard = np.concatenate([np.tile(self.u_max, N), [0.0], np.full(N - 1, np.inf)])
-        self._ub_relaxed = np.concatenate([np.tile(self.u_max, N), np.full(N, np.inf)])
+        self._lb = np.concatenate([np.tile(self.u_min, N), np.zeros(ns)])
+        self._ub_hard = np.concatenate([np.tile(self.u_max, N), [0.0], np.full(ns - 1, np.inf)])
+        self._ub_relaxed = np.concatenate([np.tile(self.u_max, N), np.full(ns, np.inf)])
         lo, hi = np.array(self.disturbance.lower), np.array(self.disturbance.upper)
         self._box_center, self._box_radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
 
@@ -310,7 +310,7 @@ class RobustCbfFilter:
         U_at = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU),
                                                     self.u_min, self.u_max)
         data_time = solve_time = 0.0
-        init = np.concatenate([U_nom.ravel(), np.zeros(self.N)])
+        init = np.concatenate([U_nom.ravel(), np.zeros(self.n_row_steps)])
         for it in range(self.iterations):
             t0 = time.perf_counter()
             JU, b, worst = self.rows(x, U_at, w_hat, margin)
@@ -333,7 +333,7 @@ class RobustCbfFilter:
                 break
             U_at = U_new
         U = z[: NU * self.N].reshape(self.N, NU)
-        s = np.maximum(z[NU * self.N:], 0.0)
+        s = np.maximum(z[NU * self.N:], 0.0)  # per step, then the terminal block's
         binding, k, v, resid = self._binding(JU, b, U, s, worst)
         return FilterResult(u=U, u_nominal=U_nom, status=sol.status, rung=rung,
                             slack=s, binding=binding, binding_step=k, binding_vertex=v, binding_residual=resid,
