@@ -42,7 +42,8 @@ prediction. Border barriers are affine, so for them the linearization is exact.
   conservative.
 
 **QP.** The decision variables are :math:`z = (U, s)` with one slack
-:math:`s_k \ge 0` per step, shared by that step's rows:
+:math:`s_k \ge 0` per step, shared by that step's rows, and one for the terminal
+look-ahead rows (see ``docs/filter.md``):
 
 .. math::
 
@@ -100,8 +101,8 @@ class FilterResult:
         Status of the last QP solved.
     rung : str
         ``"hard"``, ``"relaxed"`` (a QP answer) or ``"failed"`` (no QP answer).
-    slack : ndarray, shape (N,)
-        Slack per step (0 when unused).
+    slack : ndarray, shape (N,) or (N+1,)
+        Slack per step (0 when unused), then the terminal look-ahead block's own.
     binding : str or None
         Barrier of the tightest row.
     binding_step : int
