@@ -210,10 +210,11 @@ class EkfEstimator:
         return self.ekf.P.copy()
 
     def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
-        """Prior: the known start with an error drawn from ``P0``; the flow prior is zero."""
+        """Prior: the known start plus an error drawn from ``P0``; the flow guess is a draw from
+        ``N(0, p0_flow^2)`` (the true flow ``w0`` is not used: nobody measures it).
+        """
         mean = np.concatenate([np.asarray(x0, dtype=float), np.zeros(NW)])
         err = np.zeros(NA) if self.rng is None else self.rng.multivariate_normal(np.zeros(NA), self.P0)
-        err[NX:] = 0.0 if self.rng is None else err[NX:]
         self.ekf.x = (mean + err).reshape(NA, 1)
         self.ekf.P = self.P0.copy()
 
