@@ -33,7 +33,7 @@ import numpy as np
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError
 
-__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual"]
+__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins"]
 
 
 def _check_finite(what: str, values: Sequence[float]) -> tuple[float, ...]:
@@ -225,3 +225,27 @@ class BarrierSet:
         p = ca.SX.sym("p", 2)
         out = ca.vertcat(*self.expr(p, CASADI)) if self.barriers else ca.SX(0, 1)
         return ca.Function("h", [p], [out], ["p"], ["h"])
+
+
+def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: np.ndarray | None,
+                     kappa: float) -> np.ndarray:
+    r"""Barrier tightening from position uncertainty: :math:`\mu_i = \kappa \sqrt{\nabla h_i^\top \Sigma_p \nabla h_i}`.
+
+    Parameters
+    ----------
+    barriers : BarrierSet
+    position : ndarray, shape (2,)
+        Estimated position.
+    cov_position : ndarray, shape (2, 2) or None
+        Its covariance; ``None`` (exact knowledge) gives zero margins.
+    kappa : float
+        Number of standard deviations.
+
+    Returns
+    -------
+    ndarray, shape (n_barriers,)
+    """
+    if cov_position is None or kappa == 0.0 or len(barriers) == 0:
+        return np.zeros(len(barriers))
+    G = barriers.gradients(position)
+    return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))

@@ -40,6 +40,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from ._ops import CASADI
+from .barriers import position_margins  # noqa: F401  (re-exported: the margins the estimate implies)
 from .model import NU, NW, NX, CyberShipII, rk4, vessel_rhs
 from .planning import wrap_angle
 
@@ -250,26 +251,3 @@ def make_estimator(scenario: Any, rng: np.random.Generator) -> Estimator:
         return PerfectEstimator()
     return EkfEstimator(CyberShipII(scenario.vessel), scenario.estimator, scenario.controller.dt,
                         scenario.simulation.substeps, rng)
-
-
-def position_margins(barriers: Any, position: np.ndarray, cov_position: np.ndarray | None, kappa: float) -> np.ndarray:
-    r"""Barrier tightening from position uncertainty: :math:`\mu_i = \kappa \sqrt{\nabla h_i^\top \Sigma_p \nabla h_i}`.
-
-    Parameters
-    ----------
-    barriers : BarrierSet
-    position : ndarray, shape (2,)
-        Estimated position.
-    cov_position : ndarray, shape (2, 2) or None
-        Its covariance; ``None`` (exact knowledge) gives zero margins.
-    kappa : float
-        Number of standard deviations.
-
-    Returns
-    -------
-    ndarray, shape (n_barriers,)
-    """
-    if cov_position is None or kappa == 0.0 or len(barriers) == 0:
-        return np.zeros(len(barriers))
-    G = barriers.gradients(position)
-    return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))

@@ -10,6 +10,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..barriers import position_margins
 from ..errors import DimensionError
 from ..model import NU, NW, NX, CyberShipII
 
@@ -138,8 +139,6 @@ def tightening(barriers: Any, x: np.ndarray, position_cov: Any, kappa: float) ->
     DimensionError
         When ``position_cov`` is not a finite (2, 2) matrix.
     """
-    from ..estimation import position_margins
-
     if position_cov is None or kappa == 0.0:
         return np.zeros(len(barriers))
     cov = np.asarray(position_cov, dtype=float)

@@ -58,7 +58,6 @@ IPOPT_STATUS_MAP: dict[str, SolveStatus] = {
     "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
     # sqpmethod
     "SUCCESS": SolveStatus.OPTIMAL,
-    "Solve_Succeeded ": SolveStatus.OPTIMAL,
     "MAX_ITER": SolveStatus.MAX_ITER,
     "Maximum_Iterations_Reached": SolveStatus.MAX_ITER,
     "Search_Direction_Becomes_Too_Small": SolveStatus.OPTIMAL_INACCURATE,
@@ -318,10 +317,11 @@ class TrackingMpc:
         Xv = z[nX + nU + self._n_t:].reshape(-1, N + 1, NX)
         return X, U, t, Xv
 
-    def _initial_guess(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+    def _initial_guess(self, x0: np.ndarray, w: np.ndarray, warm: bool = True) -> np.ndarray:
+        """The shifted previous solution (``warm``), else a zero-input rollout per prediction."""
         N = self.N
         shift = lambda a: np.concatenate([a[1:], a[-1:]], axis=0)  # noqa: E731
-        if self._z0 is not None:
+        if warm and self._z0 is not None:
             X, U, t, Xv = self._split(self._z0)
             X, U, t = shift(X), shift(U), shift(t) if t.size else t
             X[0] = x0
@@ -368,7 +368,7 @@ class TrackingMpc:
         N, nb = self.N, len(self.barriers)
         margin = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
         p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin])
-        z0 = self._initial_guess(x0, w) if warm else self._initial_guess_cold(x0, w)
+        z0 = self._initial_guess(x0, w, warm)
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self._lbz, ubx=self._ubz, lbg=self._lbg, ubg=self._ubg)
         if warm and self._lam_g is not None:
             args["lam_g0"] = self._lam_g
@@ -393,13 +393,6 @@ class TrackingMpc:
                          native_status=str(stats.get("return_status", "")),
                          iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
                          constraint_values=cbf, primal_infeasibility=viol)
-
-    def _initial_guess_cold(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
-        saved, self._z0 = self._z0, None
-        try:
-            return self._initial_guess(x0, w)
-        finally:
-            self._z0 = saved
 
     # -- the control step -----------------------------------------------------------
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None) -> MpcResult:
