@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from asv_safety import load_scenario, simulate
+from asv_safety.compare import format_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = ["x (m)", "y (m)", "psi (rad)", "u (m/s)", "v (m/s)", "r (rad/s)", "w_x (N)", "w_y (N)"]
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             s = r.summary()
             ok &= bool(s["safe"] and s["reached_goal"])
             print(f"| {mode} | {seed} | {s['safe']} | {s['min_h_obstacle']:.3f} | {s['min_h_border']:.3f} | "
-                  f"{s['reached_goal']} | {s['time_to_goal']} | {s['fallbacks']} |", flush=True)
+                  f"{s['reached_goal']} | {format_cell(s['time_to_goal'], '.1f')} | {s['fallbacks']} |", flush=True)
     return 0 if ok else 1
 
 

@@ -107,3 +107,27 @@ def test_aggregate_is_order_independent():
     a, b = aggregate(recs), aggregate(recs[::-1])
     assert a == b
     assert a["violation_rate"] == 0.25 and a["violations"] == [1] and a["success_rate"] == 0.75
+
+
+# Campaign episodes where an earlier filter crossed a barrier: 22 with the EKF (a 4 s surge
+# look-ahead braked it into a pocket between an obstacle and the bank), 89 with perfect
+# information (no least clearance: it aimed at h = 0 and grazed the bank by 1.8 cm).
+@pytest.mark.slow
+@pytest.mark.parametrize("index, estimator, old", [
+    (22, True, {"lookahead": 4.0}),
+    (89, False, {"min_margin": 0.0}),
+], ids=["pocket-ekf", "bank-perfect"])
+def test_former_campaign_violations_stay_safe(paper, index, estimator, old):
+    import dataclasses
+
+    from asv_safety import simulate
+
+    from .conftest import no_budget
+
+    sc = generate_episode(paper, index, seed=0)
+    sc = no_budget(sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=estimator)))
+    res = simulate(sc, mode="filter", t_max=50.0)
+    assert res.safe, float(res.h.min())
+    # not vacuous: with the earlier setting the same episode comes at least 2 cm closer (it crossed)
+    before = simulate(sc.replace(filter=dataclasses.replace(sc.filter, **old)), mode="filter", t_max=50.0)
+    assert np.min(before.h) < np.min(res.h) - 0.02

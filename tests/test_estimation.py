@@ -9,6 +9,7 @@ import pytest
 from scipy.stats import chi2
 
 from asv_safety import CyberShipII, load_scenario, make_controller, simulate
+from asv_safety.barriers import distance_margins
 from asv_safety.estimation import EkfEstimator, Sensors, position_margins
 
 from .conftest import CONFIGS, no_budget
@@ -104,6 +105,20 @@ def test_margins_are_kappa_sigmas_along_the_gradient(paper):
     np.testing.assert_array_equal(position_margins(bs, p, None, 2.0), 0.0)
 
 
+def test_distance_margins_are_a_clearance_in_metres(paper):
+    bs = paper.barrier_set()
+    p = np.array([3.5, 2.5])
+    mu = distance_margins(bs, p, 0.03)
+    for i, b in enumerate(bs):
+        assert mu[i] == pytest.approx(0.03 * np.linalg.norm(b.gradient(p)))
+        # to first order, h(p) = mu means 3 cm clear: a step of 3 cm down the gradient lowers h by mu
+        g = b.gradient(p) / np.linalg.norm(b.gradient(p))
+        drop = bs.values(p)[i] - bs.values(p - 0.03 * g)[i]
+        assert drop == pytest.approx(mu[i], rel=0.05)
+    np.testing.assert_array_equal(mu[~bs.is_obstacle], 0.03)  # borders: exactly the distance
+    np.testing.assert_array_equal(distance_margins(bs, p, 0.0), 0.0)
+
+
 def test_filter_tightens_with_position_uncertainty(paper):
     ctrl = make_controller(paper, "filter")
     assert ctrl.kappa == paper.estimator.kappa > 0
@@ -111,7 +126,11 @@ def test_filter_tightens_with_position_uncertainty(paper):
     _, loose = ctrl.step(x, np.zeros(2))
     ctrl.reset()
     _, tight = ctrl.step(x, np.zeros(2), position_cov=np.eye(2) * 0.05**2)
-    assert loose.extras["margin_max"] == 0.0 and tight.extras["margin_max"] > 0.0
+    # without a covariance only the least clearance applies; 5 cm of position sigma exceed it
+    floor = distance_margins(paper.barrier_set(), x[:2], paper.filter.min_margin)
+    assert ctrl.min_margin == paper.filter.min_margin > 0.0
+    assert loose.extras["margin_max"] == pytest.approx(floor.max())
+    assert tight.extras["margin_max"] > loose.extras["margin_max"]
     fr = ctrl.last_result
     JU, b = fr.rows
     assert np.all(JU @ fr.u.ravel() + fr.slack[ctrl.filter._step_of_row] - b >= -1e-6)

@@ -27,7 +27,7 @@ def flt(paper):
     return _filter(paper)
 
 
-LOOKAHEAD = 4.0  # the filter's default terminal look-ahead (s)
+LOOKAHEAD = (1.0, 4.0)  # the filter's default terminal look-ahead times (surge, sway), s
 
 
 def _numpy_conditions(model, bs, x0, U, W, dt, lookahead=LOOKAHEAD):
@@ -40,7 +40,8 @@ def _numpy_conditions(model, bs, x0, U, W, dt, lookahead=LOOKAHEAD):
         out.append(h - (1 - bs.gammas) * h_prev)
         h_prev = h
     c, s = np.cos(x[2]), np.sin(x[2])
-    ahead = x[:2] + lookahead * np.array([c * x[3] - s * x[4], s * x[3] + c * x[4]])
+    du, dv = lookahead[0] * x[3], lookahead[1] * x[4]
+    ahead = x[:2] + np.array([c * du - s * dv, s * du + c * dv])
     out.append(bs.values(ahead))
     return np.concatenate(out)
 
@@ -98,11 +99,16 @@ def test_unsafe_nominal_is_modified_and_every_vertex_row_holds(flt, paper):
     assert res.binding is not None and res.binding_vertex in range(4)
 
 
-def test_casadi_rows_match_the_independent_linearization(flt, paper):
-    U = _cruise(flt.N, 5.0)
+# turned and drifting sideways, so the surge and sway look-ahead times both matter
+DRIFTING = np.array([10.0, 3.6, 0.6, 0.4, 0.2, 0.1])
+
+
+@pytest.mark.parametrize("x0", [RISKY, DRIFTING], ids=["risky", "drifting"])
+def test_casadi_rows_match_the_independent_linearization(flt, paper, x0):
+    U = _cruise(flt.N, 5.0) + np.array([2.0, 0.0, 0.0])  # some sway force too
     N = flt.N
-    c_ref, JU_ref, JW_ref = _fd_linearization(flt.model, paper.barrier_set(), RISKY, U, np.tile(W_HAT, (N, 1)), flt.dt)
-    c, JU, JW = (np.asarray(v) for v in flt._data(RISKY, U.ravel(), np.tile(W_HAT, N), np.zeros(6)))
+    c_ref, JU_ref, JW_ref = _fd_linearization(flt.model, paper.barrier_set(), x0, U, np.tile(W_HAT, (N, 1)), flt.dt)
+    c, JU, JW = (np.asarray(v) for v in flt._data(x0, U.ravel(), np.tile(W_HAT, N), np.zeros(6)))
     np.testing.assert_allclose(c.ravel(), c_ref, atol=1e-9)
     np.testing.assert_allclose(JU, JU_ref, atol=1e-6)
     np.testing.assert_allclose(JW, JW_ref, atol=1e-6)
@@ -199,3 +205,25 @@ def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust, estimator):
     assert res.h.min() >= 0.0, res.summary()
     assert res.reached_goal, res.summary()
     assert res.summary()["fallbacks"] == 0
+
+
+def test_lookahead_times_per_axis(paper):
+    from asv_safety import ConfigError, CyberShipII
+
+    c = paper.controller
+    nb = len(paper.barrier_set())
+
+    def make(la):
+        return RobustCbfFilter(CyberShipII(paper.vessel), paper.barrier_set(), paper.disturbance_set(), c.horizon,
+                               c.dt, c.u_min, c.u_max, lookahead=la)
+
+    assert make(2.0).lookahead == (2.0, 2.0)
+    assert make(0.0).rows(CALM, _cruise(c.horizon), W_HAT)[1].size == c.horizon * nb
+    # the terminal rows use each axis' own time: a surge-only look-ahead ignores the sway velocity
+    U = _cruise(c.horizon)
+    surge_only = make((1.0, 0.0)).rows(DRIFTING, U, W_HAT)[1][-nb:]
+    both = make((1.0, 4.0)).rows(DRIFTING, U, W_HAT)[1][-nb:]
+    assert not np.allclose(surge_only, both)
+    for bad in ([1.0, 2.0, 3.0], [-1.0, 1.0], "far", float("nan")):
+        with pytest.raises(ConfigError, match="filter.lookahead"):
+            make(bad)

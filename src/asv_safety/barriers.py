@@ -33,7 +33,8 @@ import numpy as np
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError
 
-__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins"]
+__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
+           "distance_margins"]
 
 
 def _check_finite(what: str, values: Sequence[float]) -> tuple[float, ...]:
@@ -249,3 +250,25 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
         return np.zeros(len(barriers))
     G = barriers.gradients(position)
     return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))
+
+
+def distance_margins(barriers: BarrierSet, position: np.ndarray, distance: float) -> np.ndarray:
+    r"""Margins worth a clearance of ``distance`` metres: :math:`\mu_i = d\,\lVert\nabla h_i(p)\rVert`.
+
+    To first order, :math:`h_i(p) \ge \mu_i` keeps the hull ``distance`` metres clear of
+    barrier :math:`i` (exactly so for a border, whose gradient has unit norm).
+
+    Parameters
+    ----------
+    barriers : BarrierSet
+    position : ndarray, shape (2,)
+    distance : float
+        Clearance (m), >= 0.
+
+    Returns
+    -------
+    ndarray, shape (n_barriers,)
+    """
+    if distance == 0.0 or len(barriers) == 0:
+        return np.zeros(len(barriers))
+    return distance * np.linalg.norm(barriers.gradients(position), axis=1)

@@ -266,9 +266,15 @@ class FilterConfig:
     """Linear and quadratic penalty on constraint slacks (large enough to be exact)."""
     iterations: int = 2
     """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
-    lookahead: float = 4.0
-    """Terminal rows ``h(p_N + tau v_N) >= 0``: still safe ``tau`` seconds past the horizon at the
-    final velocity (s); 0 drops them (the plain DCBF chain)."""
+    lookahead: tuple[float, float] = (1.0, 4.0)
+    """``[tau_u, tau_v]`` (s): terminal rows ``h(p_N + R(psi_N) [tau_u u_N, tau_v v_N]) >= 0``, the
+    final surge and sway velocities extrapolated over their own stopping times. One number sets
+    both; ``0`` drops the rows (the plain DCBF chain)."""
+
+    min_margin: float = 0.03
+    """Least barrier margin, as a clearance (m): the filter aims at least this far from every
+    barrier even when the state is known exactly, for the linearization error it does not bound.
+    The estimator's tightening applies where it is larger."""
 
     def __post_init__(self) -> None:
         _set(self, "robust", _choice("filter.robust", self.robust, ("vertices", "grid", "tube")))
@@ -283,10 +289,17 @@ class FilterConfig:
         _set(self, "first_step_weight", _positive("filter.first_step_weight", self.first_step_weight))
         _set(self, "slack_penalty", _positive("filter.slack_penalty", self.slack_penalty))
         _set(self, "iterations", _int("filter.iterations", self.iterations, 1))
-        la = _num("filter.lookahead", self.lookahead)
-        if la < 0.0:
+        if isinstance(self.lookahead, (list, tuple, np.ndarray)):
+            la = _vec("filter.lookahead", self.lookahead, 2)
+        else:
+            la = (_num("filter.lookahead", self.lookahead),) * 2  # one number: both axes
+        if min(la) < 0.0:
             raise ConfigError(f"filter.lookahead must be >= 0, got {self.lookahead!r}")
         _set(self, "lookahead", la)
+        mm = _num("filter.min_margin", self.min_margin)
+        if mm < 0.0:
+            raise ConfigError(f"filter.min_margin must be >= 0, got {self.min_margin!r}")
+        _set(self, "min_margin", mm)
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..barriers import BarrierSet
+from ..barriers import BarrierSet, distance_margins
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, FallbackWarning, SolverError
 from ..model import NU, NW, NX, CyberShipII
@@ -149,6 +149,17 @@ class FilterResult:
         return float(np.max(np.abs(self.u - self.u_nominal), initial=0.0))
 
 
+def _lookahead_times(value: Any) -> tuple[float, float]:
+    """``(tau_u, tau_v)`` from one number (both axes) or two."""
+    try:
+        la = np.broadcast_to(np.asarray(value, dtype=float), (2,))
+    except (TypeError, ValueError):  # not numbers, or not one or two of them
+        la = None
+    if la is None or not (np.all(np.isfinite(la)) and np.all(la >= 0.0)):
+        raise ConfigError(f"filter.lookahead must be one or two finite numbers >= 0, got {value!r}")
+    return float(la[0]), float(la[1])
+
+
 class RobustCbfFilter:
     """The robust multi-step CBF-QP (see the module docstring).
 
@@ -167,15 +178,17 @@ class RobustCbfFilter:
         Linearize-and-solve rounds (1 = a single QP; 2 re-linearizes once at its answer).
     relinearize_tol : float
         Skip the next round when the answer moved less than this (N) from the linearization point.
-    lookahead : float
-        Terminal rows ``h(p_N + tau v_N) >= 0`` with ``tau = lookahead`` (s); 0 drops them.
+    lookahead : float or (float, float)
+        ``(tau_u, tau_v)`` (s): terminal rows ``h(p_N + R(psi_N) [tau_u u_N, tau_v v_N]) >= 0``,
+        the surge and sway velocities at the end of the horizon extrapolated over their own
+        stopping times. A single number is used for both axes; ``(0, 0)`` drops the rows.
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet, horizon: int,
                  dt: float, u_min: Any, u_max: Any, robust: str = "vertices",
                  backend: str | QpBackend = "qpsolvers:daqp", first_step_weight: float = 10.0,
                  slack_penalty: float = 1.0e5, iterations: int = 2, relinearize_tol: float = 0.05,
-                 lookahead: float = 4.0) -> None:
+                 lookahead: float | tuple[float, float] = (1.0, 4.0)) -> None:
         if robust not in ("vertices", "grid", "tube"):
             raise ConfigError(f"filter.robust must be 'vertices', 'grid' or 'tube', got {robust!r}")
         self.model, self.barriers, self.disturbance = model, barriers, disturbance
@@ -186,10 +199,9 @@ class RobustCbfFilter:
         if iterations < 1:
             raise ConfigError(f"filter.iterations must be >= 1, got {iterations!r}")
         self.iterations, self.relinearize_tol = int(iterations), float(relinearize_tol)
-        if not (np.isfinite(lookahead) and lookahead >= 0.0):
-            raise ConfigError(f"filter.lookahead must be finite and >= 0, got {lookahead!r}")
-        self.lookahead = float(lookahead)
-        self.n_row_steps = self.N + (1 if self.lookahead > 0.0 else 0)
+        self.lookahead = _lookahead_times(lookahead)
+        """``(tau_u, tau_v)``: surge and sway look-ahead times (s)."""
+        self.n_row_steps = self.N + (1 if max(self.lookahead) > 0.0 else 0)
         """Blocks of n_b rows: one per step, plus the terminal look-ahead block."""
         self.points = disturbance.points("grid" if robust == "grid" else "vertices")
         t0 = time.perf_counter()
@@ -214,10 +226,13 @@ class RobustCbfFilter:
             h_next = hfun(x[0:2]) - mu
             rows.append(h_next - (1.0 - gamma) * h_prev)
             h_prev = h_next
-        if self.lookahead > 0.0:
-            # terminal rows: still safe tau seconds past the horizon at the final earth-frame velocity
+        if max(self.lookahead) > 0.0:
+            # terminal rows: still safe where the final body velocities lead within their own
+            # stopping times (surge brakes in about a second, a sideways drift takes seconds)
+            tu, tv = self.lookahead
             c_, s_ = ca.cos(x[2]), ca.sin(x[2])
-            p_ahead = x[0:2] + self.lookahead * ca.vertcat(c_ * x[3] - s_ * x[4], s_ * x[3] + c_ * x[4])
+            du, dv = tu * x[3], tv * x[4]
+            p_ahead = x[0:2] + ca.vertcat(c_ * du - s_ * dv, s_ * du + c_ * dv)
             rows.append(hfun(p_ahead) - mu)
         c = ca.vertcat(*rows) if nb else ca.SX(0, 1)
         return ca.Function("cbf_rows", [x0, U, W, mu], [c, ca.jacobian(c, U), ca.jacobian(c, W)],
@@ -251,7 +266,7 @@ class RobustCbfFilter:
         Returns
         -------
         J_U : ndarray, shape (m, 3N)
-            ``m = N n_b``, plus ``n_b`` terminal look-ahead rows when ``lookahead > 0``.
+            ``m = N n_b``, plus ``n_b`` terminal look-ahead rows when a look-ahead time is positive.
         b : ndarray, shape (m,)
         worst_point : ndarray of int, shape (m,) or None
             Index into :attr:`points` of the disturbance defining each row (``None`` for tube).
@@ -364,7 +379,7 @@ class FilterController:
     mode = "filter"
 
     def __init__(self, nominal: TrackingMpc, safety_filter: RobustCbfFilter, kappa: float = 0.0,
-                 time_budget: float | None = None) -> None:
+                 time_budget: float | None = None, min_margin: float = 0.0) -> None:
         self.nominal = nominal
         self.filter = safety_filter
         self.dt = nominal.dt
@@ -372,6 +387,10 @@ class FilterController:
         self.reference = nominal.reference
         self.kappa = kappa
         """Barrier tightening in position standard deviations (used with ``position_cov``)."""
+        if not (np.isfinite(min_margin) and min_margin >= 0.0):
+            raise ConfigError(f"filter.min_margin must be finite and >= 0, got {min_margin!r}")
+        self.min_margin = float(min_margin)
+        """Least margin, as a clearance (m), also with an exact state (see :func:`distance_margins`)."""
         self.time_budget = time_budget
         """Wall-time budget of a step (s); a later answer is discarded for the fallback. ``None``: no budget."""
         self.ladder = FallbackLadder(nominal.model, nominal.u_min, nominal.u_max)
@@ -398,7 +417,9 @@ class FilterController:
         """
         t0 = time.perf_counter()
         x, w = check_step_inputs(x_hat, w_hat)
-        margin = tightening(self.filter.barriers, x, position_cov, self.kappa)
+        # the larger of the estimate's tightening and the least clearance, barrier by barrier
+        margin = np.maximum(tightening(self.filter.barriers, x, position_cov, self.kappa),
+                            distance_margins(self.filter.barriers, x[:2], self.min_margin))
         nom = self.nominal.plan(x, w)
         if nom.status in SOLUTION_PRESENT:
             U_nom = self._nominal_sequence(nom.u)
@@ -469,4 +490,5 @@ def make_filter_controller(scenario: Any, model: CyberShipII | None = None) -> F
                           robust=f.robust, backend=f.backend, first_step_weight=f.first_step_weight,
                           slack_penalty=f.slack_penalty, iterations=f.iterations, lookahead=f.lookahead)
     e = scenario.estimator
-    return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0, time_budget=c.budget)
+    return FilterController(nominal, flt, kappa=e.kappa if (e.enabled and e.tighten) else 0.0, time_budget=c.budget,
+                            min_margin=f.min_margin)
