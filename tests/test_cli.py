@@ -79,3 +79,17 @@ def test_run_paper_mpc_cbf_reaches_goal_and_writes_files(tmp_path):
     h = load_scenario(CONFIGS / "paper.toml").barrier_set().values(np.column_stack([cols["x"], cols["y"]]))
     assert s["min_h_obstacle"] == pytest.approx(h[:, :4].min(), abs=1e-12)
     assert s["min_h_border"] == pytest.approx(h[:, 4:].min(), abs=1e-12)
+
+
+def test_run_line_without_obstacles(tmp_path, capsys):
+    import re
+
+    text = re.sub(r"\[\[obstacle\]\]\ncenter = \[[^\]]*\]\nradius = [0-9.]+\n\n", "", GOOD)
+    assert "[[obstacle]]" not in text
+    p = tmp_path / "open.toml"
+    p.write_text(text.replace("t_max = 90.0", "t_max = 0.6"))
+    assert main(["run", str(p), "--out", str(tmp_path / "out"), "--no-plot"]) == 0
+    line = capsys.readouterr().out.strip()
+    # a metric that does not apply reads "-", and floats are rounded for reading
+    assert "min_h_obstacle=- " in line and "time_to_goal=- " in line
+    assert re.search(r"min_h_border=\d+\.\d{4} ", line), line

@@ -131,11 +131,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot)
     for r in results:
         s = r.summary()
-        print(f"{r.mode:>10}: safe={s['safe']} reached_goal={s['reached_goal']} time_to_goal={s['time_to_goal']} "
-              f"min_h_obstacle={s['min_h_obstacle']:.4f} min_h_border={s['min_h_border']:.4f} "
-              f"solve_ms_median={s['solve_ms_median']:.2f}")
+        print(f"{r.mode:>10}: {_summary_line(s)}")
     print(f"-> {out}")
     return 0
+
+
+def _summary_line(s: dict) -> str:
+    """The headline metrics of a run's summary, one line (``-`` where a metric does not apply)."""
+    def f(key: str, spec: str) -> str:
+        v = s[key]
+        return "-" if v is None else (str(v) if isinstance(v, bool) else format(v, spec))
+
+    return (f"safe={s['safe']} reached_goal={s['reached_goal']} time_to_goal={f('time_to_goal', '.1f')} "
+            f"min_h_obstacle={f('min_h_obstacle', '.4f')} min_h_border={f('min_h_border', '.4f')} "
+            f"solve_ms_median={f('solve_ms_median', '.2f')}")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -150,9 +159,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else Path("results") / scenario.name
     result = simulate(scenario, mode=mode, seed=args.seed)
     summary = write_run(result, out, plot=not args.no_plot)
-    print(f"{scenario.name} / {mode}: safe={summary['safe']} reached_goal={summary['reached_goal']} "
-          f"time_to_goal={summary['time_to_goal']} min_h_obstacle={summary['min_h_obstacle']} "
-          f"min_h_border={summary['min_h_border']} solve_ms_median={summary['solve_ms_median']:.2f} -> {out}")
+    print(f"{scenario.name} / {mode}: {_summary_line(summary)} -> {out}")
     return 0
 
 
