@@ -59,6 +59,27 @@ def _positive(where: str, value: Any) -> float:
     return v
 
 
+def _nonnegative(where: str, value: Any) -> float:
+    v = _num(where, value)
+    if v < 0.0:
+        raise ConfigError(f"{where} must be >= 0, got {value!r}")
+    return v
+
+
+def lookahead_times(value: Any) -> tuple[float, float]:
+    """``filter.lookahead`` as ``(tau_u, tau_v)``: one number (both axes) or two, each finite and >= 0.
+
+    Raises
+    ------
+    ConfigError
+    """
+    if isinstance(value, (list, tuple, np.ndarray)):
+        tu, tv = _vec("filter.lookahead", value, 2)
+    else:
+        tu = tv = _num("filter.lookahead", value)
+    return _nonnegative("filter.lookahead", tu), _nonnegative("filter.lookahead", tv)
+
+
 def _int(where: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ConfigError(f"{where} must be an integer, got {value!r}")
@@ -150,17 +171,11 @@ class FlowConfig:
 
     def __post_init__(self) -> None:
         _set(self, "field", _choice("flow.field", self.field, ("paper", "uniform", "none")))
-        b = _num("flow.bound", self.bound)
-        if b < 0.0:
-            raise ConfigError(f"flow.bound must be >= 0, got {self.bound!r}")
-        _set(self, "bound", b)
+        _set(self, "bound", _nonnegative("flow.bound", self.bound))
         _set(self, "levels", _int("flow.levels", self.levels, 2))
         _set(self, "value", _vec("flow.value", self.value, 2))
         _set(self, "scale", _num("flow.scale", self.scale))
-        g = _num("flow.gust_sigma", self.gust_sigma)
-        if g < 0.0:
-            raise ConfigError(f"flow.gust_sigma must be >= 0, got {self.gust_sigma!r}")
-        _set(self, "gust_sigma", g)
+        _set(self, "gust_sigma", _nonnegative("flow.gust_sigma", self.gust_sigma))
 
 
 def _diag(where: str, value: Any, n: int) -> tuple[float, ...]:
@@ -289,17 +304,8 @@ class FilterConfig:
         _set(self, "first_step_weight", _positive("filter.first_step_weight", self.first_step_weight))
         _set(self, "slack_penalty", _positive("filter.slack_penalty", self.slack_penalty))
         _set(self, "iterations", _int("filter.iterations", self.iterations, 1))
-        if isinstance(self.lookahead, (list, tuple, np.ndarray)):
-            la = _vec("filter.lookahead", self.lookahead, 2)
-        else:
-            la = (_num("filter.lookahead", self.lookahead),) * 2  # one number: both axes
-        if min(la) < 0.0:
-            raise ConfigError(f"filter.lookahead must be >= 0, got {self.lookahead!r}")
-        _set(self, "lookahead", la)
-        mm = _num("filter.min_margin", self.min_margin)
-        if mm < 0.0:
-            raise ConfigError(f"filter.min_margin must be >= 0, got {self.min_margin!r}")
-        _set(self, "min_margin", mm)
+        _set(self, "lookahead", lookahead_times(self.lookahead))
+        _set(self, "min_margin", _nonnegative("filter.min_margin", self.min_margin))
 
 
 @dataclass(frozen=True)
@@ -352,10 +358,7 @@ class EstimatorConfig:
                      "rate_heading", "rate_velocity", "rate_yaw_rate", "sigma_force", "sigma_flow_rate",
                      "p0_position", "p0_heading", "p0_velocity", "p0_yaw_rate", "p0_flow"):
             _set(self, name, _positive(f"estimator.{name}", getattr(self, name)))
-        k = _num("estimator.kappa", self.kappa)
-        if k < 0.0:
-            raise ConfigError(f"estimator.kappa must be >= 0, got {self.kappa!r}")
-        _set(self, "kappa", k)
+        _set(self, "kappa", _nonnegative("estimator.kappa", self.kappa))
         if self.gnss_dropout is not None:
             a, b = _vec("estimator.gnss_dropout", self.gnss_dropout, 2)
             if not 0.0 <= a < b:
@@ -373,10 +376,7 @@ class RouteConfig:
     """Vertices of the polygon approximating each inflated obstacle circle."""
 
     def __post_init__(self) -> None:
-        c = _num("route.clearance", self.clearance)
-        if c < 0.0:
-            raise ConfigError(f"route.clearance must be >= 0, got {self.clearance!r}")
-        _set(self, "clearance", c)
+        _set(self, "clearance", _nonnegative("route.clearance", self.clearance))
         _set(self, "corner_points", _int("route.corner_points", self.corner_points, 6))
 
 

@@ -71,6 +71,7 @@ from ..barriers import BarrierSet, distance_margins
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, FallbackWarning, SolverError
 from ..model import NU, NW, NX, CyberShipII
+from ..scenario import lookahead_times
 from .base import (
     SOLUTION_PRESENT,
     FallbackLadder,
@@ -149,17 +150,6 @@ class FilterResult:
         return float(np.max(np.abs(self.u - self.u_nominal), initial=0.0))
 
 
-def _lookahead_times(value: Any) -> tuple[float, float]:
-    """``(tau_u, tau_v)`` from one number (both axes) or two."""
-    try:
-        la = np.broadcast_to(np.asarray(value, dtype=float), (2,))
-    except (TypeError, ValueError):  # not numbers, or not one or two of them
-        la = None
-    if la is None or not (np.all(np.isfinite(la)) and np.all(la >= 0.0)):
-        raise ConfigError(f"filter.lookahead must be one or two finite numbers >= 0, got {value!r}")
-    return float(la[0]), float(la[1])
-
-
 class RobustCbfFilter:
     """The robust multi-step CBF-QP (see the module docstring).
 
@@ -199,7 +189,7 @@ class RobustCbfFilter:
         if iterations < 1:
             raise ConfigError(f"filter.iterations must be >= 1, got {iterations!r}")
         self.iterations, self.relinearize_tol = int(iterations), float(relinearize_tol)
-        self.lookahead = _lookahead_times(lookahead)
+        self.lookahead = lookahead_times(lookahead)
         """``(tau_u, tau_v)``: surge and sway look-ahead times (s)."""
         self.n_row_steps = self.N + (1 if max(self.lookahead) > 0.0 else 0)
         """Blocks of n_b rows: one per step, plus the terminal look-ahead block."""
