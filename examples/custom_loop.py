@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         w_here = flow(x[:2])
         F, info = controller.step(x, w_here)  # perfect state/flow knowledge in this loop
         log.append({"t": k * dt, "x": x.copy(), "F": F, "status": info.status.value,
-                    "binding": info.binding, "ms": 1e3 * info.solve_time,
+                    "binding": info.binding, "ms": 1e3 * info.step_time,
                     "h_min": float(barriers.values(x[:2]).min())})
         h = dt / sub
         for _ in range(sub):  # explicit midpoint, flow re-evaluated along the path

@@ -10,7 +10,7 @@ import pytest
 
 from asv_safety import BarrierSet, Border, CircleObstacle, ConfigError, DisturbanceSet
 from asv_safety._ops import CASADI
-from asv_safety.disturbance import PaperFlow, make_flow_field
+from asv_safety.disturbance import FlowConfig, PaperFlow, make_flow_field
 
 
 def test_paper_flow_matches_magnitude_and_angle_form():
@@ -26,10 +26,11 @@ def test_paper_flow_matches_magnitude_and_angle_form():
 
 
 def test_uniform_and_none_fields():
-    np.testing.assert_allclose(make_flow_field("uniform", value=(0.3, -0.2))(np.zeros((4, 2))), [[0.3, -0.2]] * 4)
-    np.testing.assert_allclose(make_flow_field("none")([3.0, 4.0]), [0.0, 0.0])
+    uniform = make_flow_field(FlowConfig(field="uniform", value=(0.3, -0.2)))
+    np.testing.assert_allclose(uniform(np.zeros((4, 2))), [[0.3, -0.2]] * 4)
+    np.testing.assert_allclose(make_flow_field(FlowConfig(field="none"))([3.0, 4.0]), [0.0, 0.0])
     with pytest.raises(ConfigError, match="flow.field"):
-        make_flow_field("tidal")
+        FlowConfig(field="tidal")
 
 
 def test_quantized_set_holds_the_corners():
@@ -81,8 +82,10 @@ def test_obstacle_barrier_is_convex_so_linearization_is_a_lower_bound(barriers):
 
 
 def test_barrier_validation():
-    with pytest.raises(ConfigError, match=r"\(0, 1\]"):
-        BarrierSet([], [], 0.6, gamma_obstacle=0.0)
+    from asv_safety.control import ControllerConfig
+
+    with pytest.raises(ConfigError, match=r"controller.gamma_obstacle must lie in \(0, 1\]"):
+        ControllerConfig(gamma_obstacle=0.0)
     with pytest.raises(ConfigError, match=r"\(a, b\) != \(0, 0\)"):
         Border(0.0, 0.0, 1.0)
     with pytest.raises(ConfigError, match="radius must be positive"):

@@ -9,8 +9,8 @@ import pytest
 from scipy.stats import chi2
 
 from asv_safety import CyberShipII, load_scenario, make_controller, simulate
-from asv_safety.barriers import distance_margins
-from asv_safety.estimation import EkfEstimator, Sensors, position_margins
+from asv_safety.barriers import distance_margins, position_margins
+from asv_safety.estimation import EkfEstimator, Sensors
 
 from .conftest import CONFIGS, no_budget
 
@@ -89,7 +89,7 @@ def test_ekf_jacobian_matches_finite_differences(paper):
 
 def test_heading_residual_is_wrapped(paper):
     est = EkfEstimator(CyberShipII(paper.vessel), paper.estimator, 0.2, 4)
-    est.reset(0.0, np.array([0.0, 2.0, np.pi - 0.01, 0, 0, 0]), np.zeros(2))
+    est.reset(0.0, np.array([0.0, 2.0, np.pi - 0.01, 0, 0, 0]))
     x_hat, _ = est.step(0.0, None, {"heading": -np.pi + 0.01})  # 0.02 rad away across the cut
     assert abs(x_hat[2] - (np.pi - 0.01)) < 0.03
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from asv_safety import ConfigError, DimensionError, SolveStatus, make_controller
-from asv_safety.control.base import braking_action
+from asv_safety import ConfigError, DimensionError, FallbackCause, FallbackWarning, SolveStatus, make_controller
+from asv_safety.control import braking_action
 
 from .conftest import no_budget
 
@@ -53,19 +53,20 @@ def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
     x, w = paper.x0.copy(), np.zeros(2)
     F0, info0 = ctrl.step(x, w)
     assert info0.fallback is None
-    real = ctrl.solve
+    real = ctrl.problem.solve
 
     def broken(*args, **kwargs):
         res = real(*args, **kwargs)
         return type(res)(**{**res.__dict__, "status": SolveStatus.SOLVER_ERROR, "native_status": "injected"})
 
-    monkeypatch.setattr(ctrl, "solve", broken)
+    monkeypatch.setattr(ctrl.problem, "solve", broken)
     rungs = []
     for _ in range(12):
-        F, info = ctrl.step(x, w)
+        with pytest.warns(FallbackWarning, match="mpc: fell back"):
+            F, info = ctrl.step(x, w)
         assert np.all(np.isfinite(F))
-        rungs.append(info.fallback)
-        assert info.reason is not None and "injected" in info.reason
+        rungs.append(info.fallback.rung)
+        assert info.fallback.cause is FallbackCause.SOLVER_ERROR and "injected" in info.fallback.detail
     # the shifted previous plan is used while it lasts, then braking
     assert rungs[: paper.controller.horizon - 1] == ["shifted-plan"] * (paper.controller.horizon - 1)
     assert set(rungs[paper.controller.horizon - 1:]) == {"brake"}

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from asv_safety import ConfigError, plan_route, scenario_from_dict
-from asv_safety.planning import PathReference, wrap_angle
+from asv_safety.model import wrap_angle
+from asv_safety.planning import PathReference
 
 
 def _densify(route, step=0.02):

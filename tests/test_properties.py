@@ -7,7 +7,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from asv_safety import BarrierSet, Border, CircleObstacle, CyberShipII, DisturbanceSet
-from asv_safety.control.safety_filter import RobustCbfFilter
+from asv_safety.control import ControllerConfig, FilterConfig, RobustCbfFilter
 
 MODEL = CyberShipII()
 
@@ -36,11 +36,12 @@ def instances(draw):
 @given(inst=instances())
 def test_filter_output_is_bounded_finite_and_certified_when_slack_free(inst):
     bs, N, robust, bound, x, U, w = inst
-    flt = RobustCbfFilter(MODEL, bs, DisturbanceSet.symmetric(bound, 5), N, 0.2, [-8] * 3, [8] * 3, robust=robust)
+    flt = RobustCbfFilter(MODEL, bs, DisturbanceSet.symmetric(bound, 5), ControllerConfig(horizon=N),
+                          FilterConfig(robust=robust))
     res = flt.certify(x, U, w)
     assert np.all(np.isfinite(res.u))
     assert np.all(res.u >= -8.0 - 1e-9) and np.all(res.u <= 8.0 + 1e-9)
     if res.found and res.slack_max <= 1e-9:
         # recompute the rows where the filter last linearized; the answer must satisfy all of them
-        JU, b, _ = flt.rows(x, res.extras["u_linearization"], w)
+        JU, b, _ = flt.rows(x, res.u_linearization, w)
         assert np.all(JU @ res.u.ravel() - b >= -1e-6 * (1 + np.abs(b)))

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from asv_safety import BackendNotFound, make_controller
-from asv_safety.control.qp import CvxpyBackend, available_backends, exact_reference_backend, make_backend
+from asv_safety.control.qp_backends import CvxpyBackend, available_backends, exact_reference_backend, make_backend
 
 WANTED = ["qpsolvers:daqp", "qpsolvers:osqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
           "qpsolvers:clarabel", "osqp", "cvxpy", "cvxpy:CLARABEL"]
@@ -63,6 +63,8 @@ def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, pa
     assert qp.primal_residual(sol.x) <= 1e-6 * scale
     assert qp.dual_residual(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))
     assert qp.complementarity(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))
+    # the same optimal value (a convex QP has one), relative to its size
+    assert qp.objective(sol.x) == pytest.approx(qp.objective(ref.x), rel=1e-5, abs=1e-5 * scale**2)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -14,6 +14,7 @@ from asv_safety import (
     BackendNotFound,
     ConfigError,
     DimensionError,
+    FallbackCause,
     FallbackWarning,
     SolveStatus,
     make_controller,
@@ -27,22 +28,23 @@ from .conftest import ROOT
 
 
 def _nan_nlp(ctrl, monkeypatch):
-    real = ctrl._solver
+    real = ctrl.problem.solver
 
     def solver(**kwargs):
         sol = real(**kwargs)
         return {**sol, "x": ca.DM.nan(sol["x"].shape[0], 1)}
 
     solver.stats = real.stats
-    monkeypatch.setattr(ctrl, "_solver", solver)
+    monkeypatch.setattr(ctrl.problem, "solver", solver)
 
 
 def test_nan_from_the_nlp_solver_is_a_solver_error_and_falls_back(paper, monkeypatch):
     ctrl = make_controller(paper, "mpc-cbf")
     ctrl.step(paper.x0, np.zeros(2))
     _nan_nlp(ctrl, monkeypatch)
-    F, info = ctrl.step(paper.x0, np.zeros(2))
-    assert info.status is SolveStatus.SOLVER_ERROR and info.fallback == "shifted-plan"
+    with pytest.warns(FallbackWarning, match="mpc-cbf: fell back to shifted-plan"):
+        F, info = ctrl.step(paper.x0, np.zeros(2))
+    assert info.status is SolveStatus.SOLVER_ERROR and info.fallback.rung == "shifted-plan"
     assert np.all(np.isfinite(F))
 
 
@@ -59,7 +61,7 @@ def test_nan_from_the_qp_backend_falls_back(paper, monkeypatch):
     monkeypatch.setattr(ctrl.filter.backend, "solve", nan_solve)
     with pytest.warns(FallbackWarning, match="shifted-plan"):
         F, info = ctrl.step(paper.x0, np.zeros(2))
-    assert info.fallback == "shifted-plan" and np.all(np.isfinite(F))
+    assert info.fallback.rung == "shifted-plan" and np.all(np.isfinite(F))
 
 
 @pytest.mark.parametrize("mode", ["mpc", "filter", "rmpc-cbf"])
@@ -70,9 +72,9 @@ def test_step_over_its_time_budget_falls_back_with_the_reason_recorded(paper, mo
         res = simulate(sc, mode=mode, t_max=1.0)
     s = res.summary()
     assert s["fallbacks"] == res.steps  # every step is late
-    assert s["fallback_reasons"] == {"time budget exceeded": res.steps}
+    assert s["fallback_causes"] == {"deadline": res.steps}
     assert all(np.all(np.isfinite(F)) for F in res.F)
-    assert all(i.reason.startswith("time budget exceeded (") for i in res.infos)
+    assert all(i.fallback.cause is FallbackCause.DEADLINE for i in res.infos)
 
 
 def test_budget_can_be_switched_off(paper):
@@ -98,6 +100,7 @@ BASE = {"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [25.0, 3.0, 0.0]},
     ("flow", "gust_sigma", -1.0, "gust_sigma must be >= 0"),
     ("flow", "bound", float("inf"), "flow.bound must be finite"),
     ("filter", "robust", "box", "filter.robust must be one of"),
+    ("filter", "relinearize_tol", -1.0, "filter.relinearize_tol must be >= 0"),
     ("filter", "backend", "gurobi", "filter.backend must be"),
     ("filter", "iterations", 0, "filter.iterations must be >= 1"),
     ("filter", "lookahead", [1.0, -4.0], "filter.lookahead must be >= 0"),

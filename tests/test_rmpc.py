@@ -36,7 +36,7 @@ def test_grid_and_vertices_minmax_have_the_same_optimum(rmpc_pair, paper, k):
     res = {}
     for name, ctrl in rmpc_pair.items():
         ctrl.reset()
-        res[name] = ctrl.solve(x, w, ctrl.reference(x), np.zeros(3), x[2], warm=False)
+        res[name] = ctrl.problem.solve(x, w, ctrl.reference(x), np.zeros(3), x[2], warm=False)
         assert res[name].status is SolveStatus.OPTIMAL
     assert res["grid"].cost == pytest.approx(res["vertices"].cost, rel=1e-6)
     np.testing.assert_allclose(res["grid"].u[0], res["vertices"].u[0], atol=1e-4)
@@ -49,10 +49,10 @@ def test_epigraph_is_the_worst_stage_cost(rmpc_pair, paper):
     w = paper.flow_field()(x[:2])
     ctrl.reset()
     ref = ctrl.reference(x)
-    res = ctrl.solve(x, w, ref, np.zeros(3), x[2], warm=False)
-    _, U, t, _ = ctrl._split(ctrl._z0)
+    res = ctrl.problem.solve(x, w, ref, np.zeros(3), x[2], warm=False)
+    _, U, t, _ = ctrl.problem.layout.split(ctrl.problem._z0)
     X = res.x
-    Q, R = np.diag(ctrl.Q), np.diag(ctrl.R)
+    Q, R = np.diag(paper.controller.Q), np.diag(paper.controller.R)
     grid = paper.disturbance_set().grid()
     model = ctrl.model
     for k in range(ctrl.N):

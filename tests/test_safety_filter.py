@@ -9,17 +9,16 @@ import numpy as np
 import pytest
 
 from asv_safety import FallbackWarning, SolverError, make_controller, simulate
-from asv_safety.control.safety_filter import RobustCbfFilter
+from asv_safety.control import FilterConfig, RobustCbfFilter
 
 from .conftest import CONFIGS, no_budget
 
 
-def _filter(paper, robust="vertices", backend="qpsolvers:daqp"):
+def _filter(paper, robust="vertices", backend="qpsolvers:daqp", **settings):
     from asv_safety import CyberShipII
 
-    c = paper.controller
-    return RobustCbfFilter(CyberShipII(paper.vessel), paper.barrier_set(), paper.disturbance_set(), c.horizon, c.dt,
-                           c.u_min, c.u_max, robust=robust, backend=backend)
+    return RobustCbfFilter(CyberShipII(paper.vessel), paper.barrier_set(), paper.disturbance_set(), paper.controller,
+                           FilterConfig(robust=robust, backend=backend, **settings))
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +87,7 @@ def test_unsafe_nominal_is_modified_and_every_vertex_row_holds(flt, paper):
     # independent check: finite-difference linearization of a NumPy rollout at the filter's last
     # linearization point, every vertex, every step
     N = flt.N
-    U_lin = res.extras["u_linearization"]
+    U_lin = res.u_linearization
     c0, JU, JW = _fd_linearization(flt.model, paper.barrier_set(), RISKY, U_lin, np.tile(W_HAT, (N, 1)), flt.dt)
     slack_rows = res.slack[flt._step_of_row]
     dU = (res.u - U_lin).ravel()
@@ -108,7 +107,7 @@ def test_casadi_rows_match_the_independent_linearization(flt, paper, x0):
     U = _cruise(flt.N, 5.0) + np.array([2.0, 0.0, 0.0])  # some sway force too
     N = flt.N
     c_ref, JU_ref, JW_ref = _fd_linearization(flt.model, paper.barrier_set(), x0, U, np.tile(W_HAT, (N, 1)), flt.dt)
-    c, JU, JW = (np.asarray(v) for v in flt._data(x0, U.ravel(), np.tile(W_HAT, N), np.zeros(6)))
+    c, JU, JW = flt.data(x0, U.ravel(), np.tile(W_HAT, N), np.zeros(6))
     np.testing.assert_allclose(c.ravel(), c_ref, atol=1e-9)
     np.testing.assert_allclose(JU, JU_ref, atol=1e-6)
     np.testing.assert_allclose(JW, JW_ref, atol=1e-6)
@@ -139,7 +138,7 @@ def test_tube_is_at_least_as_conservative(paper, flt):
         assert np.all(b_t >= b_v - 1e-12)  # same rows, larger right-hand side: a smaller feasible set
         res = tube.certify(x, U, w)
         if res.found:
-            JU_v, b_v, _ = flt.rows(x, res.extras["u_linearization"], w)  # the rows the answer was solved on
+            JU_v, b_v, _ = flt.rows(x, res.u_linearization, w)  # the rows the answer was solved on
             r = JU_v @ res.u.ravel() + res.slack[tube._step_of_row] - b_v
             assert np.all(r >= -1e-6)  # tube-feasible is vertex-feasible
 
@@ -167,21 +166,20 @@ def test_provoked_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypa
         for _ in range(12):
             F, info = ctrl.step(x, w)
             assert np.all(np.isfinite(F)) and np.all(np.abs(F) <= 8.0)
-            rungs.append(info.fallback)
-            assert "injected crash" in info.reason
+            rungs.append(info.fallback.rung)
+            assert info.fallback.cause.value == "solver_error" and "injected crash" in info.fallback.detail
     assert any(issubclass(c.category, FallbackWarning) for c in caught)
     assert rungs[0] == "shifted-plan" and rungs[-1] == "brake"
 
 
 def test_relinearization_tightens_a_plan_through_an_obstacle(paper):
-    one, two = _filter(paper), _filter(paper)
-    one.iterations = 1
+    one, two = _filter(paper, iterations=1), _filter(paper)
     U = _cruise(one.N, 8.0)
     a, b = one.certify(RISKY, U, W_HAT), two.certify(RISKY, U, W_HAT)
-    assert b.extras["iterations"] == 2
+    assert b.iterations == 2
     # the second round is linearized at the first answer, which stays out of the obstacle
     assert b.slack_max <= a.slack_max + 1e-9
-    np.testing.assert_allclose(b.extras["u_linearization"], a.u, atol=1e-9)
+    np.testing.assert_allclose(b.u_linearization, a.u, atol=1e-9)
 
 
 def test_infeasible_hard_step_uses_the_relaxed_rung(paper, flt):
@@ -208,14 +206,13 @@ def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust, estimator):
 
 
 def test_lookahead_times_per_axis(paper):
-    from asv_safety import ConfigError, CyberShipII
+    from asv_safety import ConfigError
 
     c = paper.controller
     nb = len(paper.barrier_set())
 
     def make(la):
-        return RobustCbfFilter(CyberShipII(paper.vessel), paper.barrier_set(), paper.disturbance_set(), c.horizon,
-                               c.dt, c.u_min, c.u_max, lookahead=la)
+        return _filter(paper, lookahead=la)
 
     assert make(2.0).lookahead == (2.0, 2.0)
     assert make(0.0).rows(CALM, _cruise(c.horizon), W_HAT)[1].size == c.horizon * nb

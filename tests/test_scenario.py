@@ -7,7 +7,7 @@ import math
 import pytest
 
 from asv_safety import ConfigError, load_scenario, scenario_from_dict
-from asv_safety.scenario import ControllerConfig
+from asv_safety.control import ControllerConfig
 
 from .conftest import CONFIGS
 

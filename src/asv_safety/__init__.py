@@ -10,8 +10,10 @@ The public API::
     result = simulate(scenario, mode="filter", seed=0)
 """
 
+import logging as _logging
+
 from .barriers import BarrierSet, Border, CircleObstacle
-from .control import Controller, SolveStatus, StepInfo, make_controller
+from .control import MODES, Controller, Fallback, FallbackCause, SolveStatus, StepInfo, make_controller
 from .disturbance import DisturbanceSet, make_flow_field
 from .errors import (
     AsvSafetyError,
@@ -24,10 +26,13 @@ from .errors import (
 )
 from .model import CyberShipII, VesselParams
 from .planning import Route, plan_route
-from .scenario import MODES, Scenario, load_scenario, scenario_from_dict
+from .scenario import Scenario, load_scenario, scenario_from_dict
 from .simulation import Plant, Result, simulate
 
 __version__ = "0.1.0"
+
+# The library's one logger; applications decide where its records go.
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
 __all__ = [
     "AsvSafetyError",
@@ -41,6 +46,8 @@ __all__ = [
     "CyberShipII",
     "DimensionError",
     "DisturbanceSet",
+    "Fallback",
+    "FallbackCause",
     "FallbackWarning",
     "MODES",
     "Plant",

@@ -22,7 +22,7 @@ Barrier expressions are written once and evaluated with NumPy or CasADi.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -30,18 +30,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError
 
 __all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
            "distance_margins"]
-
-
-def _check_finite(what: str, values: Sequence[float]) -> tuple[float, ...]:
-    out = tuple(float(v) for v in values)
-    if not all(math.isfinite(v) for v in out):
-        raise ConfigError(f"{what} must be finite, got {values!r}")
-    return out
 
 
 @dataclass(frozen=True)
@@ -60,14 +54,8 @@ class CircleObstacle:
     radius: float
 
     def __post_init__(self) -> None:
-        c = _check_finite("obstacle.center", self.center)
-        if len(c) != 2:
-            raise ConfigError(f"obstacle.center must have two components, got {self.center!r}")
-        (r,) = _check_finite("obstacle.radius", [self.radius])
-        if r <= 0.0:
-            raise ConfigError(f"obstacle.radius must be positive, got {self.radius!r}")
-        object.__setattr__(self, "center", c)
-        object.__setattr__(self, "radius", r)
+        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2))
+        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius))
 
 
 @dataclass(frozen=True)
@@ -79,23 +67,10 @@ class Border:
     c: float
 
     def __post_init__(self) -> None:
-        a, b, c = _check_finite("border (a, b, c)", [self.a, self.b, self.c])
-        if a == 0.0 and b == 0.0:
-            raise ConfigError("border needs (a, b) != (0, 0)")
-        object.__setattr__(self, "a", a)
-        object.__setattr__(self, "b", b)
-        object.__setattr__(self, "c", c)
-
-    @property
-    def normal(self) -> np.ndarray:
-        """Unit normal pointing into the safe side, shape (2,)."""
-        n = np.array([self.a, self.b])
-        return n / np.linalg.norm(n)
-
-    @property
-    def offset(self) -> float:
-        """``c / sqrt(a^2 + b^2)``: signed distance of the origin."""
-        return self.c / math.hypot(self.a, self.b)
+        for name in ("a", "b", "c"):
+            check.set_field(self, name, check.number(f"border.{name}", getattr(self, name)))
+        if self.a == 0.0 and self.b == 0.0:
+            raise ConfigError("border needs (a, b) != (0, 0)", field="border.a")
 
 
 @dataclass(frozen=True)
@@ -111,24 +86,24 @@ class Barrier:
     gamma : float
         DCBF decay rate in ``(0, 1]``.
     shape : CircleObstacle or Border
-    margin : float
-        The hull size used: ``r_a`` for obstacles, the half-diagonal for borders.
+    inflation : float
+        The hull size added to the shape: ``r_a`` for obstacles, the half-diagonal for borders.
     """
 
     name: str
     kind: str
     gamma: float
     shape: CircleObstacle | Border
-    margin: float
+    inflation: float
 
     def expr(self, position: Any, ops: Ops) -> Any:
         """``h`` at ``position`` (shape (..., 2)) in namespace ``ops``."""
         px, py = ops.get(position, 0), ops.get(position, 1)
         if isinstance(self.shape, CircleObstacle):
-            (ox, oy), rr = self.shape.center, self.shape.radius + self.margin
+            (ox, oy), rr = self.shape.center, self.shape.radius + self.inflation
             return ((px - ox) ** 2 + (py - oy) ** 2) / rr**2 - 1.0
         s = self.shape
-        return (s.a * px + s.b * py + s.c) / math.hypot(s.a, s.b) - self.margin
+        return (s.a * px + s.b * py + s.c) / math.hypot(s.a, s.b) - self.inflation
 
     def value(self, position: Any) -> Any:
         """NumPy ``h``; ``position`` shape (..., 2) -> shape (...)."""
@@ -138,7 +113,7 @@ class Barrier:
         """NumPy gradient ``dh/dp``, shape (..., 2)."""
         p = np.asarray(position, dtype=float)
         if isinstance(self.shape, CircleObstacle):
-            rr = self.shape.radius + self.margin
+            rr = self.shape.radius + self.inflation
             return 2.0 * (p - np.array(self.shape.center)) / rr**2
         n = np.array([self.shape.a, self.shape.b]) / math.hypot(self.shape.a, self.shape.b)
         return np.broadcast_to(n, p.shape).copy()
@@ -159,9 +134,9 @@ class BarrierSet:
     obstacles : sequence of CircleObstacle
     borders : sequence of Border
     hull_radius : float
-        ``r_a``, the ASV radius used for obstacles and the border margin.
+        ``r_a``, the ASV radius used for obstacles and the border margin (>= 0).
     gamma_obstacle, gamma_border : float
-        DCBF rates in ``(0, 1]``.
+        DCBF rates in ``(0, 1]`` (a scenario's are checked by its controller settings).
     """
 
     def __init__(
@@ -172,11 +147,6 @@ class BarrierSet:
         gamma_obstacle: float = 0.15,
         gamma_border: float = 0.9,
     ) -> None:
-        for name, g in (("gamma_obstacle", gamma_obstacle), ("gamma_border", gamma_border)):
-            if not (math.isfinite(g) and 0.0 < g <= 1.0):
-                raise ConfigError(f"controller.{name} must lie in (0, 1], got {g!r}")
-        if not (math.isfinite(hull_radius) and hull_radius >= 0.0):
-            raise ConfigError(f"hull radius must be finite and >= 0, got {hull_radius!r}")
         self.obstacles = tuple(obstacles)
         self.borders = tuple(borders)
         self.hull_radius = float(hull_radius)
@@ -188,11 +158,15 @@ class BarrierSet:
     def __len__(self) -> int:
         return len(self.barriers)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[Barrier]:
         return iter(self.barriers)
+
+    def __repr__(self) -> str:
+        return f"BarrierSet({len(self.obstacles)} obstacles, {len(self.borders)} borders, r_a={self.hull_radius:.3f})"
 
     @property
     def names(self) -> list[str]:
+        """Barrier names, in order (``obstacle[i]`` then ``border[j]``)."""
         return [b.name for b in self.barriers]
 
     @property

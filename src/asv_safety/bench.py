@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from ._files import atomic_write_text
 from .control import make_controller
-from .control.qp import QpProblem, available_backends, make_backend
-from .io import atomic_write_text
+from .control.qp import QpProblem
+from .control.qp_backends import available_backends, make_backend
 from .scenario import Scenario
 from .simulation import simulate
 
@@ -57,7 +58,7 @@ def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: 
         nlp_ms.append(1e3 * info.extras.get("nlp_time", np.nan))
         fr = getattr(ctrl, "last_result", None)
         if fr is not None:
-            qps.append((fr.qp, 1e3 * fr.data_time / fr.extras.get("iterations", 1)))
+            qps.append((fr.qp, 1e3 * fr.data_time / fr.iterations))
     return {"step_ms": step_ms, "nlp_ms": nlp_ms, "qps": qps, "states": list(idx)}
 
 

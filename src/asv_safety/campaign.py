@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from ._files import atomic_write_text
 from .barriers import CircleObstacle
 from .errors import ConfigError
-from .io import atomic_write_text
 from .planning import plan_route
 from .scenario import Scenario
 

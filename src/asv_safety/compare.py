@@ -8,7 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .io import atomic_write_text, write_run
+from ._files import atomic_write_text
+from .io import write_run
 from .scenario import Scenario
 from .simulation import Result, simulate
 

@@ -26,10 +26,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from . import _checks as check
 from ._ops import NUMPY, Ops
 from .errors import ConfigError
 
 __all__ = [
+    "FLOW_FIELDS",
+    "FlowConfig",
     "FlowField",
     "PaperFlow",
     "UniformFlow",
@@ -59,11 +62,13 @@ class PaperFlow:
     """A constant earth-frame force added everywhere (N); zero in the paper."""
 
     def expr(self, position: Any, ops: Ops) -> Any:
+        """``[w_x, w_y]`` at ``position`` in namespace ``ops``."""
         px, py = ops.get(position, 0), ops.get(position, 1)
         return ops.stack([self.scale * ops.sin(px + py) + self.offset[0],
                           self.scale * ops.sin(px - py) + self.offset[1]])
 
     def __call__(self, position: Any) -> np.ndarray:
+        """NumPy evaluation: shape (..., 2) -> (..., 2)."""
         return self.expr(np.asarray(position, dtype=float), NUMPY)
 
 
@@ -74,10 +79,12 @@ class UniformFlow:
     value: tuple[float, float] = (0.0, 0.0)
 
     def expr(self, position: Any, ops: Ops) -> Any:
+        """The constant force, broadcast over ``position``."""
         px = ops.get(position, 0)
         return ops.stack([self.value[0] + 0.0 * px, self.value[1] + 0.0 * px])
 
     def __call__(self, position: Any) -> np.ndarray:
+        """NumPy evaluation: shape (..., 2) -> (..., 2)."""
         return self.expr(np.asarray(position, dtype=float), NUMPY)
 
 
@@ -88,15 +95,52 @@ class NoFlow(UniformFlow):
     value: tuple[float, float] = field(default=(0.0, 0.0), init=False)
 
 
-def make_flow_field(kind: str, *, value: tuple[float, float] = (0.0, 0.0), scale: float = 1.0) -> FlowField:
-    """Build a flow field by name: ``"paper"``, ``"uniform"`` or ``"none"``."""
-    if kind == "paper":
-        return PaperFlow(scale=scale, offset=(float(value[0]), float(value[1])))
-    if kind == "uniform":
-        return UniformFlow(value=(float(value[0]), float(value[1])))
-    if kind == "none":
-        return NoFlow()
-    raise ConfigError(f"flow.field must be 'paper', 'uniform' or 'none', got {kind!r}")
+FLOW_FIELDS = ("paper", "uniform", "none")
+"""Names of the flow fields of ``[flow] field``."""
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """``[flow]``: the true flow field and the controllers' uncertainty set."""
+
+    field: str = "paper"
+    """``"paper"``, ``"uniform"`` or ``"none"``."""
+    bound: float = math.sqrt(2.0)
+    """Half-width of the disturbance box per component (N)."""
+    levels: int = 20
+    """Quantization levels per component (``N_w``)."""
+    value: tuple[float, float] = (0.0, 0.0)
+    """The constant force of a ``uniform`` field, or the constant offset added to the ``paper`` field (N)."""
+    scale: float = 1.0
+    """Multiplier on the ``paper`` field."""
+    gust_sigma: float = 0.0
+    """Plant only: a random earth-frame force, constant over each control period, of this standard
+    deviation (N), drawn from the run's generator and recorded (``gx, gy``); 0 for none."""
+
+    def __post_init__(self) -> None:
+        check.set_field(self, "field", check.choice("flow.field", self.field, FLOW_FIELDS))
+        check.set_field(self, "bound", check.nonnegative("flow.bound", self.bound))
+        check.set_field(self, "levels", check.integer("flow.levels", self.levels, 2))
+        check.set_field(self, "value", check.vector("flow.value", self.value, 2))
+        check.set_field(self, "scale", check.number("flow.scale", self.scale))
+        check.set_field(self, "gust_sigma", check.nonnegative("flow.gust_sigma", self.gust_sigma))
+
+    def flow_field(self) -> FlowField:
+        """The true flow field of the plant."""
+        return make_flow_field(self)
+
+    def disturbance_set(self) -> DisturbanceSet:
+        """The controllers' quantized uncertainty box ``[-bound, bound]^2``."""
+        return DisturbanceSet.symmetric(self.bound, self.levels)
+
+
+def make_flow_field(config: FlowConfig) -> FlowField:
+    """The flow field a :class:`FlowConfig` describes."""
+    if config.field == "paper":
+        return PaperFlow(scale=config.scale, offset=config.value)
+    if config.field == "uniform":
+        return UniformFlow(value=config.value)
+    return NoFlow()
 
 
 @dataclass(frozen=True)
@@ -116,24 +160,17 @@ class DisturbanceSet:
     levels: int = 20
 
     def __post_init__(self) -> None:
-        lo = tuple(float(v) for v in self.lower)
-        hi = tuple(float(v) for v in self.upper)
-        if len(lo) != 2 or len(hi) != 2:
-            raise ConfigError("disturbance bounds must have two components")
-        if not all(math.isfinite(v) for v in lo + hi):
-            raise ConfigError("disturbance bounds must be finite")
-        if any(a > b for a, b in zip(lo, hi, strict=False)):
+        lo = check.vector("disturbance lower bound", self.lower, 2)
+        hi = check.vector("disturbance upper bound", self.upper, 2)
+        if any(a > b for a, b in zip(lo, hi, strict=True)):
             raise ConfigError(f"disturbance lower bound {lo} exceeds upper bound {hi}")
-        if isinstance(self.levels, bool) or not isinstance(self.levels, int) or self.levels < 2:
-            raise ConfigError(f"flow.levels must be an integer >= 2, got {self.levels!r}")
-        object.__setattr__(self, "lower", lo)
-        object.__setattr__(self, "upper", hi)
+        check.set_field(self, "levels", check.integer("disturbance levels", self.levels, 2))
+        check.set_field(self, "lower", lo)
+        check.set_field(self, "upper", hi)
 
     @classmethod
     def symmetric(cls, bound: float, levels: int = 20, center: tuple[float, float] = (0.0, 0.0)) -> DisturbanceSet:
-        """The box ``center +- bound`` in each component."""
-        if not math.isfinite(bound) or bound < 0.0:
-            raise ConfigError(f"flow.bound must be finite and >= 0, got {bound!r}")
+        """The box ``center +- bound`` in each component (``bound >= 0``)."""
         return cls(
             lower=(center[0] - bound, center[1] - bound),
             upper=(center[0] + bound, center[1] + bound),

@@ -23,7 +23,35 @@ class AsvSafetyError(Exception):
 
 
 class ConfigError(AsvSafetyError, ValueError):
-    """A scenario, a configuration value or an API argument is invalid."""
+    """A scenario, a configuration value or an API argument is invalid.
+
+    Parameters
+    ----------
+    message : str
+        One line naming the field (``"obstacle[2].radius must be positive, got -1"``).
+    field : str, optional
+        The dotted path of the offending field (``"obstacle.radius"``), when there is one.
+    """
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+    def within(self, table: str, indexed: str) -> ConfigError:
+        """The same error located in one element of an array of tables.
+
+        ``ConfigError("obstacle.radius ...").within("obstacle", "obstacle[2]")`` reads
+        ``"obstacle[2].radius ..."``.
+        """
+        text = str(self)
+        if text.startswith(table + "."):
+            text = indexed + text[len(table):]
+        elif not text.startswith(indexed):
+            text = f"{indexed}: {text}"
+        field = self.field
+        if field is not None and field.startswith(table + "."):
+            field = indexed + field[len(table):]
+        return ConfigError(text, field=field or indexed)
 
 
 class DimensionError(AsvSafetyError, ValueError):

@@ -32,30 +32,95 @@ selections of the state. The heading residual is wrapped to
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from . import _checks as check
 from ._ops import CASADI
-from .barriers import position_margins  # noqa: F401  (re-exported: the margins the estimate implies)
-from .model import NU, NW, NX, CyberShipII, rk4, vessel_rhs
-from .planning import wrap_angle
+from .errors import ConfigError
+from .model import NU, NW, NX, CyberShipII, rk4, vessel_rhs, wrap_angle
 
-__all__ = ["Estimator", "PerfectEstimator", "Sensors", "PerfectSensors", "VesselEKF", "EkfEstimator",
-           "make_estimator", "make_sensors", "position_margins"]
+__all__ = ["EstimatorConfig", "Estimator", "PerfectEstimator", "Sensors", "PerfectSensors", "VesselEKF",
+           "EkfEstimator", "make_estimator", "make_sensors"]
 
 NA = NX + NW
 """Size of the augmented EKF state."""
 
 
-class Estimator(Protocol):
-    """``reset(t, x0, w0)`` once, then ``step(t, F_prev, z) -> (x_hat, w_hat)`` every period."""
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """``[estimator]``: sensors and the EKF."""
 
-    def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
-        """Start an episode at ``t`` from the prior ``x0`` (6,) and ``w0`` (2,)."""
+    enabled: bool = True
+    """When false, controllers see the true state and the true flow at the vessel."""
+    sigma_position: float = 0.05
+    """GNSS position noise, standard deviation (m)."""
+    sigma_heading: float = 0.01
+    """Compass noise, standard deviation (rad)."""
+    sigma_velocity: float = 0.02
+    """DVL surge/sway noise, standard deviation (m/s)."""
+    sigma_yaw_rate: float = 0.01
+    """Gyro noise, standard deviation (rad/s)."""
+    rate_position: float = 1.0
+    """GNSS rate (Hz)."""
+    rate_heading: float = 5.0
+    """Compass rate (Hz)."""
+    rate_velocity: float = 5.0
+    """DVL rate (Hz)."""
+    rate_yaw_rate: float = 5.0
+    """Gyro rate (Hz)."""
+    gnss_dropout: tuple[float, float] | None = None
+    """``[t_start, t_end)`` (s) without GNSS, or none."""
+    sigma_force: float = 0.1
+    """EKF process noise: unmodelled earth-frame force per control period, standard deviation (N)."""
+    sigma_flow_rate: float = 0.5
+    """EKF process noise: random-walk intensity of the flow (N / sqrt(s))."""
+    p0_position: float = 0.05
+    """Prior standard deviation of the position (m)."""
+    p0_heading: float = 0.02
+    """Prior standard deviation of the heading (rad)."""
+    p0_velocity: float = 0.02
+    """Prior standard deviation of surge/sway (m/s)."""
+    p0_yaw_rate: float = 0.01
+    """Prior standard deviation of the yaw rate (rad/s)."""
+    p0_flow: float = 1.0
+    """Prior standard deviation of each flow component (N); the flow prior mean is zero."""
+    kappa: float = 3.0
+    """Barrier tightening, in standard deviations of the estimated position along each barrier's gradient."""
+    tighten: bool = True
+    """Apply the tightening in the ``filter`` and rmpc modes (the non-robust baselines never tighten)."""
+
+    def __post_init__(self) -> None:
+        check.set_field(self, "enabled", check.boolean("estimator.enabled", self.enabled))
+        check.set_field(self, "tighten", check.boolean("estimator.tighten", self.tighten))
+        for name in ("sigma_position", "sigma_heading", "sigma_velocity", "sigma_yaw_rate", "rate_position",
+                     "rate_heading", "rate_velocity", "rate_yaw_rate", "sigma_force", "sigma_flow_rate",
+                     "p0_position", "p0_heading", "p0_velocity", "p0_yaw_rate", "p0_flow"):
+            check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
+        check.set_field(self, "kappa", check.nonnegative("estimator.kappa", self.kappa))
+        if self.gnss_dropout is not None:
+            a, b = check.vector("estimator.gnss_dropout", self.gnss_dropout, 2)
+            if not 0.0 <= a < b:
+                raise ConfigError(f"estimator.gnss_dropout must be [start, end) with 0 <= start < end, got {[a, b]}",
+                                  field="estimator.gnss_dropout")
+            check.set_field(self, "gnss_dropout", (a, b))
+
+    @property
+    def tightening_kappa(self) -> float:
+        """The ``kappa`` the robust controllers use: 0 when the estimator or the tightening is off."""
+        return self.kappa if (self.enabled and self.tighten) else 0.0
+
+
+class Estimator(Protocol):
+    """``reset(t, x0)`` once, then ``step(t, F_prev, z) -> (x_hat, w_hat)`` every period."""
+
+    def reset(self, t: float, x0: np.ndarray) -> None:
+        """Start an episode at ``t`` from the prior mean ``x0`` (6,); the flow is not known."""
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """Estimate at ``t`` given the previous thrust (3,) and the measurements ``z``."""
@@ -69,6 +134,7 @@ class PerfectSensors:
     """No sensor model: the truth itself (``z = {"state": x, "flow": w}``)."""
 
     def measure(self, t: float, x: np.ndarray, w: np.ndarray) -> dict[str, Any]:
+        """The true state and the true flow at the vessel."""
         return {"state": np.array(x, dtype=float), "flow": np.array(w, dtype=float)}
 
 
@@ -79,10 +145,11 @@ class PerfectEstimator:
 
     covariance = None
 
-    def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
+    def reset(self, t: float, x0: np.ndarray) -> None:
         """Nothing to initialise."""
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """The truth the perfect sensors pass on."""
         return np.array(z["state"], dtype=float), np.array(z["flow"], dtype=float)
 
 
@@ -98,7 +165,7 @@ class Sensors:
 
     CHANNELS = ("position", "heading", "velocity", "yaw_rate")
 
-    def __init__(self, config: Any, rng: np.random.Generator) -> None:
+    def __init__(self, config: EstimatorConfig, rng: np.random.Generator) -> None:
         self.config = config
         self.rng = rng
         self._last_tick = {c: -1 for c in self.CHANNELS}
@@ -170,7 +237,7 @@ class VesselEKF(ExtendedKalmanFilter):
         self.x = self._next
 
 
-def _heading_residual(index: int | None):
+def _heading_residual(index: int | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         r = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
         if index is not None:
@@ -195,7 +262,7 @@ class EkfEstimator:
 
     _ROWS = {"position": [0, 1], "heading": [2], "velocity": [3, 4], "yaw_rate": [5]}
 
-    def __init__(self, model: CyberShipII, config: Any, dt: float, substeps: int,
+    def __init__(self, model: CyberShipII, config: EstimatorConfig, dt: float, substeps: int,
                  rng: np.random.Generator | None = None) -> None:
         self.config = config
         self.ekf = VesselEKF(model, dt, substeps, config.sigma_force, config.sigma_flow_rate)
@@ -208,11 +275,12 @@ class EkfEstimator:
 
     @property
     def covariance(self) -> np.ndarray:
+        """Covariance of ``[x_hat, w_hat]``, shape (8, 8)."""
         return self.ekf.P.copy()
 
-    def reset(self, t: float, x0: np.ndarray, w0: np.ndarray) -> None:
+    def reset(self, t: float, x0: np.ndarray) -> None:
         """Prior: the known start plus an error drawn from ``P0``; the flow guess is a draw from
-        ``N(0, p0_flow^2)`` (the true flow ``w0`` is not used: nobody measures it).
+        ``N(0, p0_flow^2)`` (nobody measures the flow).
         """
         mean = np.concatenate([np.asarray(x0, dtype=float), np.zeros(NW)])
         err = np.zeros(NA) if self.rng is None else self.rng.multivariate_normal(np.zeros(NA), self.P0)
@@ -220,6 +288,7 @@ class EkfEstimator:
         self.ekf.P = self.P0.copy()
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Predict with the thrust applied since the last instant, then update with ``z``."""
         if F_prev is not None:
             self.ekf.predict_with(np.asarray(F_prev, dtype=float))
         rows, values, sig = [], [], []

@@ -6,13 +6,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._files import atomic_write_text
 from .simulation import Result
 
 __all__ = ["CSV_COLUMNS", "atomic_write_text", "write_trajectory_csv", "read_trajectory_csv", "write_summary",
@@ -21,34 +20,7 @@ __all__ = ["CSV_COLUMNS", "atomic_write_text", "write_trajectory_csv", "read_tra
 CSV_COLUMNS = (
     "t,x,y,psi,u,v,r,x_hat,y_hat,psi_hat,u_hat,v_hat,r_hat,wx_hat,wy_hat,wx,wy,gx,gy,f1,f2,f3,solve_ms"
 ).split(",")
-"""Header of ``trajectory.csv`` (SPEC section 7)."""
-
-
-def publish(tmp: str | Path, path: Path) -> None:
-    """Rename a finished temporary file over ``path`` with ordinary permissions.
-
-    ``mkstemp`` creates files readable by the owner only; the result keeps the
-    mode of the file it replaces, or gets ``0o644``.
-    """
-    mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
-    os.chmod(tmp, mode)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+"""Header of ``trajectory.csv``: truth, estimate, flow, gust, thrust, step time (ms)."""
 
 
 def _cell(v: float) -> str:

@@ -31,6 +31,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError, DimensionError
 
@@ -46,6 +47,7 @@ __all__ = [
     "damping_force",
     "flow_in_body",
     "rk4",
+    "wrap_angle",
 ]
 
 NX, NU, NW = 6, 3, 2
@@ -60,12 +62,9 @@ THRUST_MATRICES: dict[str, Callable[[float, float], list[list[float]]]] = {
 """Named thrust allocation matrices ``B_T(lx, ly)``."""
 
 
-def _finite(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"vessel.{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"vessel.{name} must be finite, got {value!r}")
-    return float(value)
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
 @dataclass(frozen=True)
@@ -136,30 +135,24 @@ class VesselParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name != "thrust_matrix":
-                object.__setattr__(self, f.name, _finite(f.name, getattr(self, f.name)))
-        for name in ("m", "Iz", "length", "beam"):
-            if getattr(self, name) <= 0.0:
-                raise ConfigError(f"vessel.{name} must be positive, got {getattr(self, name)!r}")
+            if f.name in ("m", "Iz", "length", "beam"):
+                check.set_field(self, f.name, check.positive(f"vessel.{f.name}", getattr(self, f.name)))
+            elif f.name != "thrust_matrix":
+                check.set_field(self, f.name, check.number(f"vessel.{f.name}", getattr(self, f.name)))
         tm = self.thrust_matrix
         if isinstance(tm, str):
-            if tm not in THRUST_MATRICES:
-                raise ConfigError(
-                    f"vessel.thrust_matrix must be one of {sorted(THRUST_MATRICES)} "
-                    f"or a 3x3 matrix, got {tm!r}"
-                )
+            check.choice("vessel.thrust_matrix", tm, sorted(THRUST_MATRICES))
         else:
-            try:
-                arr = np.array(tm, dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise ConfigError(f"vessel.thrust_matrix is not a numeric matrix: {exc}") from exc
-            if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
-                raise ConfigError("vessel.thrust_matrix must be a finite 3x3 matrix")
-            object.__setattr__(self, "thrust_matrix", tuple(tuple(float(v) for v in row) for row in arr))
+            if not isinstance(tm, (list, tuple, np.ndarray)) or len(tm) != 3:
+                raise ConfigError(f"vessel.thrust_matrix must be a name or a 3x3 matrix, got {tm!r}",
+                                  field="vessel.thrust_matrix")
+            rows = tuple(check.vector(f"vessel.thrust_matrix[{i}]", row, 3) for i, row in enumerate(tm))
+            check.set_field(self, "thrust_matrix", rows)
         if abs(np.linalg.det(self.B_T)) < 1e-9:
-            raise ConfigError("vessel.thrust_matrix must be invertible")
+            raise ConfigError("vessel.thrust_matrix must be invertible", field="vessel.thrust_matrix")
         if np.linalg.eigvalsh(0.5 * (self.M + self.M.T)).min() <= 0.0:
-            raise ConfigError("vessel inertia M = M_RB + M_A must be positive definite")
+            raise ConfigError("vessel inertia M = M_RB + M_A must be positive definite (check m, Iz, xg and the "
+                              "added masses)", field="vessel.m")
 
     @property
     def B_T(self) -> np.ndarray:

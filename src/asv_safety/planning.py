@@ -26,17 +26,28 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon, box
 
+from . import _checks as check
 from .errors import ConfigError
+from .model import wrap_angle
 
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["Route", "plan_route", "PathReference", "GoalReference", "wrap_angle"]
+__all__ = ["RouteConfig", "Route", "plan_route", "PathReference", "GoalReference"]
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+@dataclass(frozen=True)
+class RouteConfig:
+    """``[route]``: the collision-free route planned once per scenario."""
+
+    clearance: float = 0.3
+    """Extra distance (m) kept from every inflated obstacle and border when possible."""
+    corner_points: int = 16
+    """Vertices of the polygon approximating each inflated obstacle circle."""
+
+    def __post_init__(self) -> None:
+        check.set_field(self, "clearance", check.nonnegative("route.clearance", self.clearance))
+        check.set_field(self, "corner_points", check.integer("route.corner_points", self.corner_points, 6, 256))
 
 
 @dataclass(frozen=True)
@@ -47,12 +58,12 @@ class Route:
     ----------
     waypoints : ndarray, shape (M, 2)
         From start to goal.
-    clearance : float
-        The clearance the planner could keep (m).
     """
 
     waypoints: np.ndarray
-    clearance: float
+
+    def __repr__(self) -> str:
+        return f"Route({len(self.waypoints)} waypoints, {self.length:.2f} m)"
 
     @cached_property
     def arc(self) -> np.ndarray:
@@ -62,6 +73,7 @@ class Route:
 
     @property
     def length(self) -> float:
+        """Total length (m)."""
         return float(self.arc[-1])
 
     def point(self, s: np.ndarray | float) -> np.ndarray:
@@ -156,7 +168,7 @@ def plan_route(scenario: Scenario) -> Route:
         free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
         path = _visibility_path(free, obstacles, start, goal)
         if path is not None:
-            return Route(waypoints=path, clearance=clearance)
+            return Route(waypoints=path)
     raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
 
 
@@ -208,6 +220,7 @@ class PathReference:
         self.reset()
 
     def reset(self) -> None:
+        """Start again from the beginning of the route."""
         self.progress = 0.0
 
     def speed(self, s: np.ndarray | float) -> np.ndarray:

@@ -6,18 +6,18 @@ import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
 
-matplotlib.use("Agg")  # headless: the library never opens a window
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.patches import Circle  # noqa: E402
+from ._files import publish
+from .simulation import Result
 
-from .io import publish  # noqa: E402
-from .scenario import Scenario  # noqa: E402
-from .simulation import Result  # noqa: E402
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 __all__ = ["draw_channel", "plot_trajectory", "save_figure"]
 
@@ -67,8 +67,12 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
     return x0, x1, y0, y1
 
 
-def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 130) -> None:
-    """Save atomically (temporary file, then rename) and close the figure."""
+def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> None:
+    """Save atomically (temporary file, then rename).
+
+    Figures are made with :class:`matplotlib.figure.Figure`, not pyplot, so the library
+    neither switches the user's backend nor keeps figures alive in pyplot's registry.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
@@ -78,15 +82,15 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 130) -> None:
         publish(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-        plt.close(fig)
 
 
-def plot_trajectory(result: Result, path: str | Path | None = None) -> plt.Figure:
+def plot_trajectory(result: Result, path: str | Path | None = None) -> Figure:
     """Channel, obstacles, flow, the planned route and the path taken."""
     sc = result.scenario
     ext = _extent(sc, [result])
     width = max(6.0, min(18.0, 0.55 * (ext[1] - ext[0])))
-    fig, ax = plt.subplots(figsize=(width, max(3.0, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.0)))
+    fig = Figure(figsize=(width, max(3.0, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.0)))
+    ax = fig.subplots()
     draw_channel(ax, sc, ext)
     if result.route is not None:
         wp = result.route.waypoints
@@ -119,12 +123,13 @@ def _tightest(results: Sequence[Result]) -> np.ndarray:
     return where
 
 
-def plot_comparison(results: Sequence[Result], path: str | Path | None = None, zoom: float = 1.6) -> plt.Figure:
+def plot_comparison(results: Sequence[Result], path: str | Path | None = None, zoom: float = 1.6) -> Figure:
     """Overlay of the true trajectories on the channel, with an inset on the tightest passage."""
     sc = results[0].scenario
     ext = _extent(sc, results)
     width = max(8.0, min(18.0, 0.6 * (ext[1] - ext[0])))
-    fig, ax = plt.subplots(figsize=(width, max(3.5, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.5)))
+    fig = Figure(figsize=(width, max(3.5, width * (ext[3] - ext[2]) / (ext[1] - ext[0]) + 1.5)))
+    ax = fig.subplots()
     draw_channel(ax, sc, ext)
     for r in results:
         ax.plot(r.x[:, 0], r.x[:, 1], color=_COLORS.get(r.mode), lw=1.8, label=r.mode)
@@ -147,9 +152,10 @@ def plot_comparison(results: Sequence[Result], path: str | Path | None = None, z
     return fig
 
 
-def plot_speed_thrust(results: Sequence[Result], path: str | Path | None = None) -> plt.Figure:
+def plot_speed_thrust(results: Sequence[Result], path: str | Path | None = None) -> Figure:
     """Speed over time and the three thrusts over time for each mode (the paper's Fig. 6)."""
-    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    fig = Figure(figsize=(10, 9))
+    axes = fig.subplots(4, 1, sharex=True)
     for r in results:
         col = _COLORS.get(r.mode)
         axes[0].plot(r.t, np.hypot(r.x[:, 3], r.x[:, 4]), color=col, label=r.mode)

@@ -1,30 +1,49 @@
-"""What every controller shares: the step protocol, statuses and the fallback ladder."""
+"""What every controller shares: statuses, the typed fallback, and the ONE control step.
+
+Every mode runs :meth:`PredictiveController.step`:
+
+1. check the inputs (``x_hat``, ``w_hat``, ``position_cov``);
+2. compute the barrier margins (tightening from the position covariance);
+3. ``plan``: the mode's own optimizer, which always returns a :class:`Plan`;
+4. the time budget: an answer later than the budget is not applied;
+5. accept the plan's first input, or take the next rung of the :class:`FallbackLadder`
+   (a :class:`Fallback` record, a :class:`~asv_safety.errors.FallbackWarning` and a log record);
+6. ``commit`` the applied input;
+7. report a :class:`StepInfo`.
+"""
 
 from __future__ import annotations
 
+import abc
 import enum
+import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..barriers import position_margins
-from ..errors import DimensionError
-from ..model import NU, NW, NX, CyberShipII
+from ..barriers import BarrierSet, position_margins
+from ..errors import ConfigError, DimensionError, FallbackWarning
+from ..model import NW, NX, CyberShipII
+from .fallback import FallbackLadder
 
 __all__ = [
     "SolveStatus",
     "SOLUTION_PRESENT",
+    "FallbackCause",
+    "Fallback",
+    "Plan",
     "StepInfo",
     "Controller",
-    "braking_action",
+    "PredictiveController",
     "check_step_inputs",
     "tightening",
-    "over_budget",
-    "FallbackLadder",
 ]
+
+logger = logging.getLogger(__name__)
 
 
 class SolveStatus(enum.Enum):
@@ -42,6 +61,82 @@ SOLUTION_PRESENT = frozenset({SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURAT
 """Statuses whose solution may be applied."""
 
 
+class FallbackCause(enum.Enum):
+    """Why a step could not apply its optimizer's answer."""
+
+    INFEASIBLE = "infeasible"
+    ITERATION_LIMIT = "iteration_limit"
+    SOLVER_ERROR = "solver_error"
+    DEADLINE = "deadline"
+
+    @classmethod
+    def of(cls, status: SolveStatus) -> FallbackCause:
+        """The cause a failed status stands for."""
+        return {SolveStatus.INFEASIBLE: cls.INFEASIBLE, SolveStatus.MAX_ITER: cls.ITERATION_LIMIT,
+                SolveStatus.TIME_LIMIT: cls.DEADLINE}.get(status, cls.SOLVER_ERROR)
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """A fallback taken by one control step.
+
+    Attributes
+    ----------
+    rung : str
+        ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``.
+    cause : FallbackCause
+    detail : str
+        What the optimizer said (native status, exception text, the late time).
+    """
+
+    rung: str
+    cause: FallbackCause
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, str]:
+        """JSON-able form (``summary.json``)."""
+        return {"rung": self.rung, "cause": self.cause.value, "detail": self.detail}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a mode's optimizer proposes for one step (always returned, never ``None``).
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, 3) or None
+        Input sequence; its first row is applied when ``found``.
+    x : ndarray, shape (N+1, 6) or None
+        Its prediction.
+    status : SolveStatus
+    found : bool
+        The answer may be applied.
+    cause : FallbackCause or None
+        Why not, when not ``found``.
+    detail : str
+        The optimizer's own words (native status, exception text).
+    binding : str or None
+        Barrier of the tightest constraint of the plan.
+    binding_value : float
+        Its residual (>= 0 when satisfied; ``nan`` without barriers).
+    slack_max : float
+        Largest slack the plan uses.
+    extras : dict
+        Mode-specific diagnostics, copied into :attr:`StepInfo.extras`.
+    """
+
+    u: np.ndarray | None
+    x: np.ndarray | None
+    status: SolveStatus
+    found: bool
+    cause: FallbackCause | None = None
+    detail: str = ""
+    binding: str | None = None
+    binding_value: float = math.nan
+    slack_max: float = 0.0
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
 @dataclass(frozen=True)
 class StepInfo:
     """What a controller reports about one control step.
@@ -50,7 +145,7 @@ class StepInfo:
     ----------
     status : SolveStatus
         Status of the controller's own optimizer (for ``filter``: of the QP).
-    solve_time : float
+    step_time : float
         Wall time of the whole control step (s), every solver included.
     binding : str or None
         Barrier with the smallest constraint residual along the plan
@@ -59,11 +154,8 @@ class StepInfo:
         That residual (>= 0 when satisfied; ``nan`` without barriers).
     slack_max : float
         Largest constraint slack used (0 for hard-constrained controllers).
-    fallback : str or None
-        ``None`` when the optimizer's answer was applied, otherwise the rung of
-        the fallback ladder used: ``"shifted-plan"`` or ``"brake"``.
-    reason : str or None
-        Why a fallback was needed.
+    fallback : Fallback or None
+        ``None`` when the optimizer's answer was applied.
     plan_u : ndarray, shape (N, 3) or None
         Input sequence the step committed to (first row applied).
     plan_x : ndarray, shape (N+1, 6) or None
@@ -73,15 +165,19 @@ class StepInfo:
     """
 
     status: SolveStatus
-    solve_time: float
+    step_time: float
     binding: str | None = None
     binding_value: float = math.nan
     slack_max: float = 0.0
-    fallback: str | None = None
-    reason: str | None = None
+    fallback: Fallback | None = None
     plan_u: np.ndarray | None = None
     plan_x: np.ndarray | None = None
     extras: dict[str, Any] = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        fb = "" if self.fallback is None else f", fallback={self.fallback.rung} ({self.fallback.cause.value})"
+        return (f"StepInfo(status={self.status.value}, step_time={1e3 * self.step_time:.2f} ms, "
+                f"binding={self.binding}, slack_max={self.slack_max:.3g}{fb})")
 
 
 @runtime_checkable
@@ -102,114 +198,138 @@ class Controller(Protocol):
         """Forget warm starts and memories (start of a new episode)."""
 
 
-def check_step_inputs(x_hat: Any, w_hat: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Validate ``step`` arguments: shapes (6,) and (2,), finite.
+def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,) and (2, 2).
 
     Raises
     ------
     DimensionError
-        On a wrong shape or a non-finite entry (both are ``ValueError``).
+        On a wrong shape.
+    ConfigError
+        On a value that is not a real finite number (both are ``ValueError``).
     """
-    x = np.asarray(x_hat, dtype=float)
-    w = np.asarray(w_hat, dtype=float)
-    if x.shape != (NX,):
-        raise DimensionError(f"x_hat must have shape ({NX},), got {x.shape}")
-    if w.shape != (NW,):
-        raise DimensionError(f"w_hat must have shape ({NW},), got {w.shape}")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(w))):
-        raise DimensionError("x_hat and w_hat must be finite (got NaN or inf)")
-    return x, w
+    x = _real_array("x_hat", x_hat, (NX,))
+    w = _real_array("w_hat", w_hat, (NW,))
+    cov = None if position_cov is None else _real_array("position_cov", position_cov, (2, 2))
+    return x, w, cov
 
 
-def over_budget(t0: float, budget: float | None) -> str | None:
-    """The reason string when more than ``budget`` seconds passed since ``t0``, else ``None``."""
-    if budget is None:
-        return None
-    elapsed = time.perf_counter() - t0
-    if elapsed > budget:
-        return f"time budget exceeded ({1e3 * elapsed:.1f} ms > {1e3 * budget:.1f} ms)"
-    return None
+def _real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name} must be an array of real numbers of shape {shape}: {exc}", field=name) from None
+    if arr.shape != shape:
+        raise DimensionError(f"{name} must have shape {shape}, got {arr.shape}")
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        where = np.unravel_index(int(bad[0]), shape)
+        raise ConfigError(f"{name}{list(where)} must be finite, got {arr[where]!r}", field=name)
+    return arr
 
 
-def tightening(barriers: Any, x: np.ndarray, position_cov: Any, kappa: float) -> np.ndarray:
-    """Barrier margins from the position covariance (zero without one or with ``kappa = 0``).
-
-    Raises
-    ------
-    DimensionError
-        When ``position_cov`` is not a finite (2, 2) matrix.
-    """
+def tightening(barriers: BarrierSet, x: np.ndarray, position_cov: np.ndarray | None, kappa: float) -> np.ndarray:
+    """Barrier margins from the position covariance (zero without one or with ``kappa = 0``)."""
     if position_cov is None or kappa == 0.0:
         return np.zeros(len(barriers))
-    cov = np.asarray(position_cov, dtype=float)
-    if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
-        raise DimensionError(f"position_cov must be a finite (2, 2) matrix, got shape {cov.shape}")
-    return position_margins(barriers, x[:2], cov, kappa)
+    return position_margins(barriers, x[:2], position_cov, kappa)
 
 
-def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
-                   gain: float = 20.0) -> np.ndarray:
-    r"""The documented last-resort action: hold the heading and slow down.
-
-    .. math::
-
-        \tau = -K\nu - \tau_d(\psi, w), \qquad F = \mathrm{clip}(B_T^{-1}\tau, u_{min}, u_{max})
-
-    with :math:`K = \mathrm{gain}\cdot I`: the body velocities, yaw rate
-    included, are damped towards zero and the estimated flow is cancelled, so
-    the vessel comes to rest where it is with its heading held.
+class PredictiveController(abc.ABC):
+    """Base of every mode: the one control step around a mode's ``plan`` and ``commit``.
 
     Parameters
     ----------
+    mode : str
+        The name reported by :attr:`mode`.
     model : CyberShipII
-    x : ndarray, shape (6,)
-    w : ndarray, shape (2,)
-    u_min, u_max : ndarray, shape (3,)
-    gain : float
-        Velocity feedback gain (N per m/s).
-
-    Returns
-    -------
-    ndarray, shape (3,)
-    """
-    nu = x[3:6]
-    tau = -gain * nu * np.array([1.0, 1.0, 0.2]) - model.thrust_equivalent(x[2], w) @ model.B_T.T
-    return np.clip(model.B_T_inv @ tau, u_min, u_max)
-
-
-class FallbackLadder:
-    """The shifted previous plan, then braking.
-
-    Keeps the last input sequence that was applied from a successful solve.
-    ``fallback()`` returns its next unused input while there is one, then the
-    braking action.
+        The controller's own model instance.
+    barriers : BarrierSet
+    dt : float
+        Control period (s).
+    u_min, u_max : array_like, shape (3,)
+    kappa : float
+        Barrier tightening in position standard deviations (used with ``position_cov``).
+    time_budget : float or None
+        Wall-time budget of a step (s); a later answer is not applied. ``None``: no budget.
     """
 
-    def __init__(self, model: CyberShipII, u_min: np.ndarray, u_max: np.ndarray) -> None:
+    def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet, dt: float, u_min: Any, u_max: Any,
+                 kappa: float = 0.0, time_budget: float | None = None) -> None:
+        self.mode = mode
         self.model = model
+        self.barriers = barriers
+        self.dt = float(dt)
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
-        self.reset()
+        self.kappa = float(kappa)
+        self.time_budget = time_budget
+        self.ladder = FallbackLadder(model, self.u_min, self.u_max)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(mode={self.mode!r}, dt={self.dt}, barriers={len(self.barriers)}, "
+                f"kappa={self.kappa}, time_budget={self.time_budget})")
+
+    @abc.abstractmethod
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray) -> Plan:
+        """The mode's optimizer: a :class:`Plan` for the checked estimate and the margins."""
+
+    @abc.abstractmethod
+    def commit(self, x: np.ndarray, F: np.ndarray) -> None:
+        """Remember the input applied at state ``x`` (warm starts, input increments)."""
+
+    def margins(self, x: np.ndarray, position_cov: np.ndarray | None) -> np.ndarray:
+        """Barrier margins for this step (the covariance tightening by default)."""
+        return tightening(self.barriers, x, position_cov, self.kappa)
 
     def reset(self) -> None:
-        self._plan: np.ndarray | None = None
-        self._age = 0
+        """Forget the fallback ladder's plan (modes extend this)."""
+        self.ladder.reset()
 
-    def accept(self, plan_u: np.ndarray) -> None:
-        """Record a plan whose first input is being applied now."""
-        self._plan = np.array(plan_u, dtype=float).reshape(-1, NU)
-        self._age = 0
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
+        """Thrust for the next period, shape (3,), and a :class:`StepInfo`.
 
-    def remaining(self) -> np.ndarray:
-        """The not yet applied rest of the recorded plan, shape (k, 3) (possibly empty)."""
-        if self._plan is None:
-            return np.zeros((0, NU))
-        return self._plan[self._age + 1:].copy()
+        Parameters
+        ----------
+        x_hat : array_like, shape (6,)
+            State estimate.
+        w_hat : array_like, shape (2,)
+            Earth-frame flow force estimate (N).
+        position_cov : array_like, shape (2, 2), optional
+            Covariance of the position estimate; with ``kappa > 0`` every barrier is
+            tightened by ``kappa`` standard deviations along its gradient.
 
-    def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
-        """Next input of the ladder and the rung used."""
-        if self._plan is not None and self._age + 1 < len(self._plan):
-            self._age += 1
-            return self._plan[self._age].copy(), "shifted-plan"
-        self._plan = None
-        return braking_action(self.model, x, w, self.u_min, self.u_max), "brake"
+        Raises
+        ------
+        DimensionError, ConfigError
+            On a wrong shape or a non-finite entry.
+        """
+        t0 = time.perf_counter()
+        x, w, cov = check_step_inputs(x_hat, w_hat, position_cov)
+        margin = self.margins(x, cov)
+        plan = self.plan(x, w, margin)
+        elapsed = time.perf_counter() - t0
+        fallback = None
+        if not plan.found:
+            fallback = (plan.cause or FallbackCause.SOLVER_ERROR, plan.detail)
+        elif self.time_budget is not None and elapsed > self.time_budget:
+            fallback = (FallbackCause.DEADLINE,
+                        f"time budget exceeded ({1e3 * elapsed:.1f} ms > {1e3 * self.time_budget:.1f} ms)")
+        if fallback is None and plan.u is not None:
+            F = np.clip(plan.u[0], self.u_min, self.u_max)
+            self.ladder.accept(plan.u)
+            record = None
+        else:
+            cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
+            F, rung = self.ladder.fallback(x, w)
+            record = Fallback(rung, cause, detail)
+            message = f"{self.mode}: fell back to {rung} ({record.cause.value}: {record.detail})"
+            logger.warning(message)
+            warnings.warn(message, FallbackWarning, stacklevel=2)
+        self.commit(x, F)
+        info = StepInfo(status=plan.status, step_time=time.perf_counter() - t0, binding=plan.binding,
+                        binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,
+                        fallback=record, plan_u=plan.u, plan_x=plan.x,
+                        extras={**plan.extras, "margin_max": float(np.max(margin, initial=0.0))})
+        return F, info

@@ -1,0 +1,94 @@
+"""Mode -> builder: ``make_controller(scenario, mode, route=...)``.
+
+The only place that knows how each mode is assembled from a scenario's
+settings. Nothing in :mod:`asv_safety.control` imports it back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..model import CyberShipII
+from ..planning import GoalReference, PathReference, Route, plan_route
+from .base import Controller
+from .certify import RobustCbfFilter
+from .filter_mode import FilterController
+from .mpc import MpcController, build_tracking_problem
+from .ocp import MODES, BarrierKind
+from .rmpc import RMPC_MODES, build_rmpc_problem
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
+
+__all__ = ["make_controller", "make_reference"]
+
+
+def make_reference(scenario: Scenario, route: Route | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """The reference generator the scenario asks for: along ``route`` (planned if not given) or the goal."""
+    c = scenario.controller
+    if c.reference == "goal":
+        return GoalReference(scenario.x_goal, c.horizon)
+    return PathReference(plan_route(scenario) if route is None else route, scenario.x_goal, c.cruise_speed, c.dt,
+                         c.horizon)
+
+
+def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, budget: bool = True) -> MpcController:
+    c = scenario.controller
+    kind = BarrierKind.DCBF if mode == "mpc-cbf" else BarrierKind.NONE
+    limit = c.budget if budget else None
+    barriers = scenario.barrier_set()
+    problem = build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=limit)
+    return MpcController(mode, model, barriers, reference, c, problem, time_budget=limit)
+
+
+def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:
+    c = scenario.controller
+    barriers = scenario.barrier_set()
+    problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c, max_wall_time=c.budget)
+    return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
+                         time_budget=c.budget)
+
+
+def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
+    nominal = _mpc(scenario, "mpc", model, reference, budget=False)
+    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), scenario.controller, scenario.filter)
+    return FilterController(nominal, flt, kappa=scenario.estimator.tightening_kappa,
+                            time_budget=scenario.controller.budget)
+
+
+def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,
+                    route: Route | None = None) -> Controller:
+    """Build the controller of ``mode`` (default: the scenario's) for a scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    mode : str, optional
+        One of ``mpc``, ``mpc-cbf``, ``rmpc-hard``, ``rmpc-cbf``, ``filter``.
+    model : CyberShipII, optional
+        The controller's model; by default a new instance with the scenario's
+        vessel parameters (the plant always has its own instance).
+    route : Route, optional
+        The route to track (``reference = "path"``); planned from the scenario when not given.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown mode or an invalid scenario.
+    """
+    if not hasattr(scenario, "controller") or not hasattr(scenario, "barrier_set"):
+        raise ConfigError(f"make_controller needs a Scenario, got {type(scenario).__name__}")
+    mode = scenario.controller.mode if mode is None else mode
+    if mode not in MODES:
+        raise ConfigError(f"unknown mode {mode!r} (choose from {', '.join(MODES)})", field="mode")
+    model = CyberShipII(scenario.vessel) if model is None else model
+    reference = make_reference(scenario, route)
+    if mode in RMPC_MODES:
+        return _rmpc(scenario, mode, model, reference)
+    if mode == "filter":
+        return _filter(scenario, model, reference)
+    return _mpc(scenario, mode, model, reference)

@@ -1,0 +1,78 @@
+"""The fallback ladder: the shifted previous plan, then braking."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..model import NU, CyberShipII
+
+__all__ = ["FallbackLadder", "braking_action"]
+
+
+def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
+                   gain: float = 20.0) -> np.ndarray:
+    r"""The documented last-resort action: hold the heading and slow down.
+
+    .. math::
+
+        \tau = -K\nu - \tau_d(\psi, w), \qquad F = \mathrm{clip}(B_T^{-1}\tau, u_{min}, u_{max})
+
+    with :math:`K = \mathrm{diag}(g, g, 0.2 g)`, :math:`g` = ``gain``: the body velocities, yaw
+    rate included, are damped towards zero and the estimated flow is cancelled, so the vessel
+    comes to rest where it is with its heading held.
+
+    Parameters
+    ----------
+    model : CyberShipII
+    x : ndarray, shape (6,)
+    w : ndarray, shape (2,)
+    u_min, u_max : ndarray, shape (3,)
+    gain : float
+        Velocity feedback gain (N per m/s).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+    """
+    nu = x[3:6]
+    tau = -gain * nu * np.array([1.0, 1.0, 0.2]) - model.thrust_equivalent(x[2], w) @ model.B_T.T
+    return np.clip(model.B_T_inv @ tau, u_min, u_max)
+
+
+class FallbackLadder:
+    """The shifted previous plan, then braking.
+
+    Keeps the last input sequence that was applied from a successful solve.
+    ``fallback()`` returns its next unused input while there is one, then the
+    braking action.
+    """
+
+    def __init__(self, model: CyberShipII, u_min: np.ndarray, u_max: np.ndarray) -> None:
+        self.model = model
+        self.u_min = np.asarray(u_min, dtype=float)
+        self.u_max = np.asarray(u_max, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the recorded plan."""
+        self._plan: np.ndarray | None = None
+        self._age = 0
+
+    def accept(self, plan_u: np.ndarray) -> None:
+        """Record a plan whose first input is being applied now."""
+        self._plan = np.array(plan_u, dtype=float).reshape(-1, NU)
+        self._age = 0
+
+    def remaining(self) -> np.ndarray:
+        """The not yet applied rest of the recorded plan, shape (k, 3) (possibly empty)."""
+        if self._plan is None:
+            return np.zeros((0, NU))
+        return self._plan[self._age + 1:].copy()
+
+    def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
+        """Next input of the ladder and the rung used."""
+        if self._plan is not None and self._age + 1 < len(self._plan):
+            self._age += 1
+            return self._plan[self._age].copy(), "shifted-plan"
+        self._plan = None
+        return braking_action(self.model, x, w, self.u_min, self.u_max), "brake"

@@ -1,0 +1,280 @@
+"""A built NLP and its solve: solver options, native status maps, warm starts.
+
+:class:`NlpProblem` wraps one CasADi ``nlpsol`` built by
+:class:`~asv_safety.control.ocp.OcpBuilder`. It keeps the last solution and
+multipliers, shifts them by one step for the next warm start, and returns an
+:class:`MpcResult` whose status is mapped from the solver's native code
+(unknown codes become ``SOLVER_ERROR``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..model import NU, NX, CyberShipII
+from .base import SOLUTION_PRESENT, SolveStatus
+
+__all__ = ["IPOPT_STATUS_MAP", "SQPMETHOD_STATUS_MAP", "MpcResult", "NlpLayout", "NlpProblem", "nlp_options",
+           "nlp_status"]
+
+IPOPT_STATUS_MAP: dict[str, SolveStatus] = {
+    "Solve_Succeeded": SolveStatus.OPTIMAL,
+    "Solved_To_Acceptable_Level": SolveStatus.OPTIMAL_INACCURATE,
+    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+    "Restoration_Failed": SolveStatus.INFEASIBLE,
+    "Maximum_Iterations_Exceeded": SolveStatus.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
+}
+"""IPOPT's ``return_status`` -> :class:`SolveStatus`."""
+
+SQPMETHOD_STATUS_MAP: dict[str, SolveStatus] = {
+    "SUCCESS": SolveStatus.OPTIMAL,
+    "MAX_ITER": SolveStatus.MAX_ITER,
+    "Maximum_Iterations_Reached": SolveStatus.MAX_ITER,
+    "Search_Direction_Becomes_Too_Small": SolveStatus.OPTIMAL_INACCURATE,
+}
+"""CasADi sqpmethod's ``return_status`` -> :class:`SolveStatus`."""
+
+_STATUS_MAPS = {"ipopt": IPOPT_STATUS_MAP, "sqpmethod": SQPMETHOD_STATUS_MAP}
+
+
+def nlp_status(solver: str, stats: dict[str, Any]) -> SolveStatus:
+    """Map CasADi ``solver.stats()`` of ``solver`` onto a :class:`SolveStatus`."""
+    native = str(stats.get("return_status", ""))
+    status = _STATUS_MAPS.get(solver, {}).get(native, SolveStatus.SOLVER_ERROR)
+    if status is SolveStatus.SOLVER_ERROR and stats.get("success", False):
+        status = SolveStatus.OPTIMAL
+    return status
+
+
+def nlp_options(solver: str, max_iter: int | None = None, max_wall_time: float | None = None) -> dict[str, Any]:
+    """Quiet, warm-start-friendly options for ``ipopt`` (200 iterations) or ``sqpmethod`` (30).
+
+    A warm-started SQP converges in a few iterations or not at all (it cycles where ``|u|`` is
+    not differentiable, at rest), so its limit is low: the caller falls back quickly.
+
+    Raises
+    ------
+    ValueError
+        For another solver name (the controller settings only admit these two).
+    """
+    if max_iter is None:
+        max_iter = 200 if solver == "ipopt" else 30
+    if solver == "ipopt":
+        extra = {} if max_wall_time is None else {"ipopt.max_wall_time": max_wall_time}
+        return {**extra,
+                "print_time": False,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": max_iter,
+                "ipopt.tol": 1e-8,
+                "ipopt.acceptable_tol": 1e-5,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.warm_start_bound_push": 1e-8,
+                "ipopt.warm_start_mult_bound_push": 1e-8,
+                "ipopt.mu_init": 1e-5,
+                "ipopt.mu_strategy": "adaptive",
+                }
+    if solver == "sqpmethod":
+        return {
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+            "max_iter": max_iter,
+            "error_on_fail": False,
+            "tol_pr": 1e-8,
+            "tol_du": 1e-8,
+        }
+    raise ValueError(f"no NLP options for solver {solver!r}")
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    """Result of one NLP solve.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, 3)
+        Optimal thrust sequence.
+    x : ndarray, shape (N+1, 6)
+        Predicted states (nominal, with the flow estimate).
+    cost : float
+    status : SolveStatus
+    native_status : str
+    iterations : int
+    solve_time : float
+        Wall time of the solver call (s).
+    constraint_values : ndarray, shape (n_predictions * N, n_barriers)
+        Barrier constraint residuals along the prediction(s), nominal first
+        (empty when no barrier is enforced).
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    status: SolveStatus
+    native_status: str
+    iterations: int
+    solve_time: float
+    constraint_values: np.ndarray
+
+    @property
+    def found(self) -> bool:
+        """True when the solution may be applied."""
+        return self.status in SOLUTION_PRESENT
+
+
+@dataclass(frozen=True)
+class NlpLayout:
+    """Where each block sits in the NLP's variables ``z`` and constraints ``g``.
+
+    ``z = [vec(X), vec(U), t (n_t), vec(X_v) per extra prediction]``;
+    ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``.
+    """
+
+    N: int
+    n_barriers: int
+    n_z: int
+    n_eq: int
+    n_epigraph: int
+    n_cbf: int
+    n_t: int
+    n_predictions: int
+
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``z`` -> X (N+1, 6), U (N, 3), t (n_t,), extra predictions (n_v, N+1, 6)."""
+        N = self.N
+        nX, nU = NX * (N + 1), NU * N
+        X = z[:nX].reshape(N + 1, NX)
+        U = z[nX:nX + nU].reshape(N, NU)
+        t = z[nX + nU:nX + nU + self.n_t]
+        Xv = z[nX + nU + self.n_t:].reshape(-1, N + 1, NX)
+        return X, U, t, Xv
+
+
+class NlpProblem:
+    """A built NLP with its bounds and warm-start memory.
+
+    Parameters
+    ----------
+    solver : casadi.Function
+        The ``nlpsol`` (parameters ``[x0, w, vec(ref), F_prev, psi_prev, margin]``).
+    layout : NlpLayout
+    solver_name : str
+    model : CyberShipII
+        For the cold initial guess (a zero-input rollout).
+    dt : float
+    u_min, u_max : sequence of float
+    prediction_flows : sequence of ndarray
+        The constant flow of each extra prediction.
+    """
+
+    def __init__(self, solver: ca.Function, layout: NlpLayout, solver_name: str, model: CyberShipII, dt: float,
+                 u_min: Sequence[float], u_max: Sequence[float], prediction_flows: Sequence[np.ndarray]) -> None:
+        self.solver, self.layout, self.solver_name = solver, layout, solver_name
+        self.model, self.dt = model, dt
+        self.prediction_flows = list(prediction_flows)
+        L, N = layout, layout.N
+        n_in = L.n_epigraph + L.n_cbf
+        self.lbg = np.zeros(L.n_eq + n_in)
+        self.ubg = np.concatenate([np.zeros(L.n_eq), np.full(n_in, np.inf)])
+        nX, nU = NX * (N + 1), NU * N
+        n_extra = L.n_z - nX - nU
+        self.lbz = np.concatenate([np.full(nX, -np.inf), np.tile(u_min, N), np.full(n_extra, -np.inf)])
+        self.ubz = np.concatenate([np.full(nX, np.inf), np.tile(u_max, N), np.full(n_extra, np.inf)])
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._z0: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+
+    @property
+    def has_warm_start(self) -> bool:
+        """Whether a previous solution is stored."""
+        return self._z0 is not None
+
+    def initial_guess(self, x0: np.ndarray, w: np.ndarray, warm: bool = True) -> np.ndarray:
+        """The shifted previous solution (``warm``), else a zero-input rollout per prediction."""
+        N = self.layout.N
+        shift = lambda a: np.concatenate([a[1:], a[-1:]], axis=0)  # noqa: E731
+        if warm and self._z0 is not None:
+            X, U, t, Xv = self.layout.split(self._z0)
+            X, U, t = shift(X), shift(U), shift(t) if t.size else t
+            X[0] = x0
+            Xv = np.array([shift(xv) for xv in Xv]).reshape(Xv.shape)
+            if Xv.size:
+                Xv[:, 0] = x0
+            return np.concatenate([X.ravel(), U.ravel(), t, Xv.ravel()])
+        U = np.zeros((N, NU))
+
+        def rollout(wk: np.ndarray) -> np.ndarray:
+            Xr = np.tile(x0, (N + 1, 1))
+            for k in range(N):
+                Xr[k + 1] = self.model.step(Xr[k], U[k], wk, self.dt)
+            return Xr
+
+        X = rollout(w)
+        Xv = [rollout(wv) for wv in self.prediction_flows]
+        t = np.zeros(self.layout.n_t)
+        return np.concatenate([X.ravel(), U.ravel(), t] + [xv.ravel() for xv in Xv])
+
+    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
+              margin: np.ndarray | None = None, warm: bool = True) -> MpcResult:
+        """Solve the OCP once.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (6,)
+        w : ndarray, shape (2,)
+            Flow estimate, held constant over the horizon.
+        ref : ndarray, shape (N+1, 6)
+        F_prev : ndarray, shape (3,)
+            Input applied over the previous period (``F_{-1}``).
+        psi_prev : float
+            Heading at which it was applied (``u~_{-1} = F_{-1} - w_F(psi_prev, w)``).
+        margin : ndarray, shape (n_barriers,), optional
+            Tightening subtracted from every barrier.
+        warm : bool
+            Start from the shifted previous solution and multipliers.
+
+        Returns
+        -------
+        MpcResult
+        """
+        L = self.layout
+        margin = np.zeros(L.n_barriers) if margin is None else np.asarray(margin, dtype=float)
+        p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin])
+        z0 = self.initial_guess(x0, w, warm)
+        args: dict[str, Any] = dict(x0=z0, p=p, lbx=self.lbz, ubx=self.ubz, lbg=self.lbg, ubg=self.ubg)
+        if warm and self._lam_g is not None:
+            args["lam_g0"] = self._lam_g
+            args["lam_x0"] = self._lam_x
+        t0 = time.perf_counter()
+        sol = self.solver(**args)
+        elapsed = time.perf_counter() - t0
+        stats = self.solver.stats()
+        status = nlp_status(self.solver_name, stats)
+        z = np.array(sol["x"]).ravel()
+        gval = np.array(sol["g"]).ravel()
+        if not np.all(np.isfinite(z)):
+            status = SolveStatus.SOLVER_ERROR
+        X, U, _, _ = L.split(z)
+        if status in SOLUTION_PRESENT:
+            self._z0, self._lam_g, self._lam_x = z, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+        start = L.n_eq + L.n_epigraph
+        cbf = gval[start:].reshape(L.n_predictions * L.N, L.n_barriers) if L.n_cbf else np.zeros((L.N, 0))
+        return MpcResult(u=U, x=X, cost=float(sol["f"]), status=status,
+                         native_status=str(stats.get("return_status", "")),
+                         iterations=int(stats.get("iter_count", -1)), solve_time=elapsed, constraint_values=cbf)

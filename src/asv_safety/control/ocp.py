@@ -1,0 +1,273 @@
+r"""The optimal control problem of the predictive modes, built once as a CasADi NLP.
+
+The tracking problem of every MPC mode, with the flow estimate :math:`\hat w`
+held constant over the horizon,
+
+.. math::
+
+    \min_{X, F}\; (x_N - r_N)^\top Q_T (x_N - r_N)
+        + \sum_{k=0}^{N-1} (x_k - r_k)^\top Q (x_k - r_k) + \Delta\tilde u_k^\top R\,\Delta\tilde u_k
+
+    \text{s.t.}\quad x_0 = \hat x,\quad x_{k+1} = f_d(x_k, F_k, \hat w),\quad
+    u_{min} \le F_k \le u_{max},
+
+with :math:`\tilde u_k = F_k - w_F(\psi_k, \hat w)`, :math:`w_F = B_T^{-1}\tau_d`
+and :math:`\Delta\tilde u_0 = \tilde u_0 - \tilde u_{-1}` taken against the input
+applied at the previous step. The barrier kind adds, along every prediction,
+
+- ``dcbf``: :math:`h_i(x_{k+1}) - (1-\gamma_i)\,h_i(x_k) \ge 0` (the paper's DCBF),
+- ``hard``: :math:`h_i(x_{k+1}) \ge 0`,
+
+for :math:`k = 0..N-1` and every barrier :math:`i`, each barrier tightened by a
+margin parameter. :class:`OcpBuilder` holds the symbols and the constraint
+groups; extensions (the min-max epigraph and the robust predictions of
+:mod:`asv_safety.control.rmpc`) add variables and constraints before
+:meth:`OcpBuilder.build` makes the solver, once, with every step-dependent
+quantity (state, flow, reference, previous input, margins) a parameter.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .. import _checks as check
+from ..barriers import BarrierSet, dcbf_residual
+from ..errors import ConfigError
+from ..model import NU, NW, NX, CyberShipII
+from .nlp import NlpLayout, NlpProblem, nlp_options
+
+__all__ = ["MODES", "BarrierKind", "ControllerConfig", "OcpBuilder"]
+
+MODES = ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf", "filter")
+"""Controller modes."""
+
+
+class BarrierKind(enum.Enum):
+    """How the barriers enter the optimal control problem."""
+
+    NONE = "none"
+    DCBF = "dcbf"
+    HARD = "hard"
+
+
+def _diag(where: str, value: Any, n: int) -> tuple[float, ...]:
+    d = check.vector(where, value, n)
+    if any(v < 0.0 for v in d):
+        raise ConfigError(f"{where} must be non-negative (diagonal weights), got {value!r}", field=where)
+    return d
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """``[controller]``: mode, horizon, DCBF rates, costs and bounds."""
+
+    mode: str = "filter"
+    """One of :data:`MODES`."""
+    dt: float = 0.2
+    """Control period and prediction step (s)."""
+    horizon: int = 10
+    """Prediction horizon ``N`` (steps)."""
+    gamma_obstacle: float = 0.15
+    """DCBF rate of obstacle barriers, in (0, 1]."""
+    gamma_border: float = 0.9
+    """DCBF rate of border barriers, in (0, 1]."""
+    Q: tuple[float, ...] = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+    """Stage state weight (diagonal, 6)."""
+    QT: tuple[float, ...] = (3.0, 3.0, 3.0, 1.0, 1.0, 1.0)
+    """Terminal state weight (diagonal, 6)."""
+    R: tuple[float, ...] = (0.1, 0.1, 0.01)
+    """Weight on input increments (diagonal, 3)."""
+    u_min: tuple[float, float, float] = (-8.0, -8.0, -8.0)
+    """Lower thrust bounds (N)."""
+    u_max: tuple[float, float, float] = (8.0, 8.0, 8.0)
+    """Upper thrust bounds (N)."""
+    reference: str = "path"
+    """``"path"`` (track the planned route) or ``"goal"`` (the paper's pure regulation)."""
+    cruise_speed: float = 0.5
+    """Speed along the route (m/s) for ``reference = "path"``."""
+    minmax: str = "vertices"
+    """rmpc modes: epigraph over the 4 ``"vertices"`` or the whole ``"grid"``."""
+    robust_prediction: str = "vertices"
+    """rmpc modes: barrier constraints on the ``"nominal"`` prediction only (the paper) or also on one
+    prediction per disturbance ``"vertices"`` (robust constraints)."""
+    solver: str = "auto"
+    """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
+    (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
+    time_budget: float | None = None
+    """Wall-time budget of one control step (s); ``None`` means the control period."""
+    enforce_time_budget: bool = True
+    """Discard an optimizer answer that arrives after the budget and apply the fallback ladder
+    (a real-time loop would have to); switch off to measure complete solves (benchmarks, the grid)."""
+
+    def __post_init__(self) -> None:
+        check.set_field(self, "mode", check.choice("controller.mode", self.mode, MODES))
+        check.set_field(self, "dt", check.positive("controller.dt", self.dt))
+        check.set_field(self, "horizon", check.integer("controller.horizon", self.horizon, 1))
+        for name in ("gamma_obstacle", "gamma_border"):
+            check.set_field(self, name, check.unit_rate(f"controller.{name}", getattr(self, name)))
+        check.set_field(self, "Q", _diag("controller.Q", self.Q, 6))
+        check.set_field(self, "QT", _diag("controller.QT", self.QT, 6))
+        check.set_field(self, "R", _diag("controller.R", self.R, 3))
+        lo, hi = check.vector("controller.u_min", self.u_min, 3), check.vector("controller.u_max", self.u_max, 3)
+        for i in range(3):
+            if not lo[i] < hi[i]:
+                raise ConfigError(f"controller.u_min[{i}] = {lo[i]} must be below controller.u_max[{i}] = {hi[i]}",
+                                  field="controller.u_min")
+            if not lo[i] <= 0.0 <= hi[i]:
+                raise ConfigError(f"controller thrust bounds must contain 0 (component {i}: [{lo[i]}, {hi[i]}])",
+                                  field="controller.u_min")
+        check.set_field(self, "u_min", lo)
+        check.set_field(self, "u_max", hi)
+        check.set_field(self, "reference", check.choice("controller.reference", self.reference, ("path", "goal")))
+        check.set_field(self, "cruise_speed", check.positive("controller.cruise_speed", self.cruise_speed))
+        check.set_field(self, "minmax", check.choice("controller.minmax", self.minmax, ("vertices", "grid")))
+        check.set_field(self, "robust_prediction",
+                        check.choice("controller.robust_prediction", self.robust_prediction, ("nominal", "vertices")))
+        check.set_field(self, "solver", check.choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
+        if self.time_budget is not None:
+            check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
+        check.set_field(self, "enforce_time_budget",
+                        check.boolean("controller.enforce_time_budget", self.enforce_time_budget))
+
+    @property
+    def budget(self) -> float | None:
+        """The enforced step budget (s), or ``None`` when not enforced."""
+        if not self.enforce_time_budget:
+            return None
+        return self.time_budget if self.time_budget is not None else self.dt
+
+    def nlp_solver(self, constrained: bool) -> str:
+        """``"auto"`` -> sqpmethod for bound-only problems, IPOPT when barrier constraints are present."""
+        if self.solver != "auto":
+            return self.solver
+        return "ipopt" if constrained else "sqpmethod"
+
+
+class OcpBuilder:
+    """Symbols and constraint groups of the tracking OCP (multiple shooting, CasADi SX).
+
+    Parameters
+    ----------
+    model : CyberShipII
+        The controller's model (its RK4 step over ``config.dt``).
+    barriers : BarrierSet
+    config : ControllerConfig
+    barrier : BarrierKind
+        How the barriers enter (none, the DCBF condition, or the hard state constraint).
+
+    Attributes
+    ----------
+    X, U : casadi.SX
+        States (6, N+1) and inputs (3, N) of the nominal prediction.
+    x0, w, ref, F_prev, psi_prev, margin : casadi.SX
+        The parameters: estimate, flow estimate, reference (6, N+1), previous input and
+        the heading it was applied at, barrier margins (n_b,).
+    """
+
+    def __init__(self, model: CyberShipII, barriers: BarrierSet, config: ControllerConfig,
+                 barrier: BarrierKind) -> None:
+        self.model, self.barriers, self.config, self.barrier = model, barriers, config, barrier
+        N, nb = config.horizon, len(barriers)
+        self.N = N
+        self.fd = model.discrete(config.dt)
+        self.X = ca.SX.sym("X", NX, N + 1)
+        self.U = ca.SX.sym("U", NU, N)
+        self.x0 = ca.SX.sym("x0", NX)
+        self.w = ca.SX.sym("w", NW)
+        self.ref = ca.SX.sym("ref", NX, N + 1)
+        self.F_prev = ca.SX.sym("F_prev", NU)  # input applied over the previous period
+        self.psi_prev = ca.SX.sym("psi_prev")  # heading when it was applied
+        self.margin = ca.SX.sym("margin", nb)  # barrier tightening, 0 by default
+        self.Q, self.QT, self.R = (ca.DM(np.diag(np.asarray(v, dtype=float))) for v in (config.Q, config.QT, config.R))
+        self.blocks: list[Any] = [ca.vec(self.X), ca.vec(self.U)]
+        self.equalities: list[Any] = self.shooting(self.X, self.w)
+        self.inequalities: list[Any] = []  # g >= 0, before the barrier rows (the epigraph)
+        self.predictions: list[Any] = [self.X]
+        self.prediction_flows: list[np.ndarray] = []  # the constant flow of each extra prediction
+        self.n_epigraph = 0  # rows of self.inequalities
+        self.n_t = 0  # epigraph variables, placed right after U
+
+    # -- terms ---------------------------------------------------------------------------
+    def shooting(self, X: Any, w: Any) -> list[Any]:
+        """Initial-state and dynamics equalities of a prediction ``X`` under the constant flow ``w``."""
+        return [X[:, 0] - self.x0] + [self.fd(X[:, k], self.U[:, k], w) - X[:, k + 1] for k in range(self.N)]
+
+    def tracking(self, k: int) -> Any:
+        """``(x_k - r_k)' Q (x_k - r_k)``."""
+        e = self.X[:, k] - self.ref[:, k]
+        return ca.mtimes([e.T, self.Q, e])
+
+    def terminal(self) -> Any:
+        """``(x_N - r_N)' Q_T (x_N - r_N)``."""
+        eN = self.X[:, self.N] - self.ref[:, self.N]
+        return ca.mtimes([eN.T, self.QT, eN])
+
+    def increment(self, k: int, wk: Any) -> Any:
+        """``du~' R du~`` with ``u~ = F - w_F(psi, w)``, the same ``w`` in ``u~_k`` and ``u~_{k-1}``."""
+        wF = self.model.thrust_equivalent_sym
+        U, X = self.U, self.X
+        ut_last = self.F_prev - wF(self.psi_prev, wk) if k == 0 else U[:, k - 1] - wF(X[2, k - 1], wk)
+        du = (U[:, k] - wF(X[2, k], wk)) - ut_last
+        return ca.mtimes([du.T, self.R, du])
+
+    def nominal_cost(self) -> Any:
+        """The tracking cost with the flow estimate."""
+        return sum(self.tracking(k) + self.increment(k, self.w) for k in range(self.N)) + self.terminal()
+
+    # -- extensions --------------------------------------------------------------------------
+    def add_prediction(self, w: Sequence[float]) -> Any:
+        """One more prediction under the constant flow ``w``, sharing the inputs; returns its states."""
+        Xv = ca.SX.sym("Xv", NX, self.N + 1)
+        self.blocks.append(ca.vec(Xv))
+        self.equalities += self.shooting(Xv, ca.DM(np.asarray(w, dtype=float)))
+        self.predictions.append(Xv)
+        self.prediction_flows.append(np.asarray(w, dtype=float))
+        return Xv
+
+    def barrier_rows(self) -> list[Any]:
+        """The barrier constraints (``>= 0``) on every prediction, nominal first."""
+        if self.barrier is BarrierKind.NONE or not len(self.barriers):
+            return []
+        hfun = self.barriers.casadi
+        gamma = ca.DM(self.barriers.gammas)
+        rows = []
+        for Xp in self.predictions:
+            for k in range(self.N):
+                h0 = hfun(Xp[0:2, k]) - self.margin
+                h1 = hfun(Xp[0:2, k + 1]) - self.margin
+                rows.append(h1 if self.barrier is BarrierKind.HARD else dcbf_residual(h1, h0, gamma))
+        return rows
+
+    # -- the solver ----------------------------------------------------------------------------
+    def build(self, cost: Any, name: str, solver: str, max_wall_time: float | None = None) -> NlpProblem:
+        """Make the NLP solver (once) and its layout.
+
+        Parameters
+        ----------
+        cost : casadi.SX
+            The objective (:meth:`nominal_cost`, or the min-max one).
+        name : str
+            The solver's name.
+        solver : {"ipopt", "sqpmethod"}
+        max_wall_time : float, optional
+            IPOPT's wall-time limit (s).
+        """
+        N, nb = self.N, len(self.barriers)
+        cbf = self.barrier_rows()
+        n_eq = sum(int(g.shape[0]) for g in self.equalities)
+        n_cbf = sum(int(c.shape[0]) for c in cbf)
+        g_all = ca.vertcat(*self.equalities, *self.inequalities, *cbf)
+        z = ca.vertcat(*self.blocks)
+        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin)
+        nlp = ca.nlpsol(name, solver, {"x": z, "p": p, "f": cost, "g": g_all},
+                        nlp_options(solver, max_wall_time=max_wall_time))
+        layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
+                           n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions))
+        return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
+                          self.prediction_flows)
