@@ -21,11 +21,11 @@ def root() -> Path:
 
 
 def no_budget(scenario):
-    """The scenario without an enforced step budget.
+    """The scenario with its deadline not enforced (the default, stated explicitly).
 
-    Tests of formulations and closed-loop safety must not depend on the machine's speed; the budget's
-    own behaviour is tested by injection in ``test_reliability.py``.
+    Tests of formulations and closed-loop safety must not depend on the machine's speed; the
+    ``realtime`` behaviour is tested by injection in ``test_reliability.py``.
     """
     import dataclasses
 
-    return scenario.replace(controller=dataclasses.replace(scenario.controller, enforce_time_budget=False))
+    return scenario.replace(controller=dataclasses.replace(scenario.controller, realtime=False))

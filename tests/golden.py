@@ -23,9 +23,9 @@ FIELDS = ("t", "x", "x_hat", "w_hat", "F")
 
 
 def golden_scenario(name: str):
-    """The case's scenario: seed 0, estimator on (as shipped), no wall-clock budget."""
+    """The case's scenario as shipped: seed 0, estimator on, deadline not enforced (the default)."""
     sc = load_scenario(ROOT / "configs" / f"{name}.toml")
-    return sc.replace(controller=dataclasses.replace(sc.controller, enforce_time_budget=False))
+    return sc.replace(controller=dataclasses.replace(sc.controller, realtime=False))
 
 
 def run_case(name: str, mode: str, t_max: float | None = None) -> dict[str, np.ndarray]:

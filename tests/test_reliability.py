@@ -65,8 +65,8 @@ def test_nan_from_the_qp_backend_falls_back(paper, monkeypatch):
 
 
 @pytest.mark.parametrize("mode", ["mpc", "filter", "rmpc-cbf"])
-def test_step_over_its_time_budget_falls_back_with_the_reason_recorded(paper, mode):
-    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6))
+def test_realtime_step_over_its_deadline_falls_back_with_the_cause_recorded(paper, mode):
+    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6, realtime=True))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FallbackWarning)
         res = simulate(sc, mode=mode, t_max=1.0)
@@ -75,17 +75,23 @@ def test_step_over_its_time_budget_falls_back_with_the_reason_recorded(paper, mo
     assert s["fallback_causes"] == {"deadline": res.steps}
     assert all(np.all(np.isfinite(F)) for F in res.F)
     assert all(i.fallback.cause is FallbackCause.DEADLINE for i in res.infos)
+    assert s["deadline_misses"] == res.steps
 
 
-def test_budget_can_be_switched_off(paper):
-    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6, enforce_time_budget=False))
-    assert sc.controller.budget is None
-    assert simulate(sc, mode="mpc", t_max=0.6).summary()["fallbacks"] == 0
+@pytest.mark.parametrize("mode", ["mpc", "filter", "rmpc-cbf"])
+def test_by_default_a_late_step_is_counted_not_discarded(paper, mode):
+    sc = paper.replace(controller=dataclasses.replace(paper.controller, time_budget=1e-6))
+    assert not sc.controller.realtime and sc.controller.wall_time_limit is None
+    res = simulate(sc, mode=mode, t_max=0.6)
+    s = res.summary()
+    assert s["fallbacks"] == 0 and s["deadline_misses"] == res.steps == 3
+    assert all(i.deadline_miss and i.fallback is None for i in res.infos)
 
 
-def test_default_budget_is_the_control_period(paper):
-    assert paper.controller.budget == paper.controller.dt
-    assert make_controller(paper, "filter").time_budget == paper.controller.dt
+def test_default_deadline_is_the_control_period(paper):
+    assert paper.controller.deadline == paper.controller.dt
+    ctrl = make_controller(paper, "filter")
+    assert ctrl.deadline == paper.controller.dt and not ctrl.realtime
 
 
 BASE = {"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [25.0, 3.0, 0.0]},

@@ -22,8 +22,7 @@ STATES = [np.array([0.0, 2.0, 0.0, 0.0, 0.0, 0.0]), np.array([3.0, 2.9, 0.3, 0.5
 def rmpc_pair(paper):
     out = {}
     for minmax in ("vertices", "grid"):
-        sc = paper.replace(controller=dataclasses.replace(paper.controller, minmax=minmax, robust_prediction="nominal",
-                                                          enforce_time_budget=False))
+        sc = paper.replace(controller=dataclasses.replace(paper.controller, minmax=minmax, robust_prediction="nominal"))
         out[minmax] = make_controller(sc, "rmpc-cbf")
     return out
 

@@ -224,3 +224,17 @@ def test_lookahead_times_per_axis(paper):
     for bad in ([1.0, 2.0, 3.0], [-1.0, 1.0], "far", float("nan")):
         with pytest.raises(ConfigError, match="filter.lookahead"):
             make(bad)
+
+
+def test_shield_leaves_a_safe_desired_input_and_modifies_an_unsafe_one(paper):
+    from asv_safety import shield
+
+    sh = shield(paper)
+    F, info = sh.filter(CALM, W_HAT, [0.0, 1.0, 1.0])
+    np.testing.assert_allclose(F, [0.0, 1.0, 1.0], atol=1e-6)
+    assert info.extras["nominal_source"] == "desired" and info.fallback is None
+    sh.reset()
+    F, info = sh.filter(RISKY, W_HAT, [0.0, 8.0, 8.0])  # full ahead into obstacle 0
+    assert info.extras["modified"] > 1.0 and np.all(np.abs(F) <= 8.0 + 1e-9)
+    with pytest.raises(ValueError, match="u_desired"):
+        sh.filter(CALM, W_HAT, [0.0, 1.0])

@@ -13,7 +13,8 @@ The public API::
 import logging as _logging
 
 from .barriers import BarrierSet, Border, CircleObstacle
-from .control import MODES, Controller, Fallback, FallbackCause, SolveStatus, StepInfo, make_controller
+from .control import MODES, Controller, Fallback, FallbackCause, Shield, SolveStatus, StepInfo, make_controller
+from .control import make_shield as shield
 from .disturbance import DisturbanceSet, make_flow_field
 from .errors import (
     AsvSafetyError,
@@ -54,6 +55,7 @@ __all__ = [
     "Result",
     "Route",
     "Scenario",
+    "Shield",
     "SolveStatus",
     "SolverError",
     "StepInfo",
@@ -63,5 +65,6 @@ __all__ = [
     "make_flow_field",
     "plan_route",
     "scenario_from_dict",
+    "shield",
     "simulate",
 ]

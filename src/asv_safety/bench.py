@@ -47,7 +47,6 @@ def record_states(scenario: Scenario, seed: int = 0) -> tuple[np.ndarray, np.nda
 
 def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: int = 1) -> dict[str, Any]:
     """Step a fresh controller through the recorded states; per-step wall times (ms) of complete solves."""
-    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, enforce_time_budget=False))
     ctrl = make_controller(scenario, mode)
     step_ms, nlp_ms, qps = [], [], []
     idx = range(0, len(X), every)

@@ -31,6 +31,11 @@ __all__ = ["Plant", "Recorder", "Result", "simulate", "goal_error"]
 FALLBACK_RECORDS_KEPT = 50
 """At most this many individual fallback records go into ``summary.json`` (all are counted)."""
 
+STALL_WINDOW = 20.0
+"""A run that has not reached its goal is *stalled* when, over its last ``STALL_WINDOW`` seconds, ..."""
+STALL_PROGRESS = 0.25
+"""... the vessel progressed less than this (m) along its route (towards the goal without a route)."""
+
 
 class Plant:
     """Simulation truth.
@@ -123,6 +128,24 @@ class Result:
         """Every barrier ``h >= 0`` at every sample of the true trajectory."""
         return bool(self.h.size == 0 or np.min(self.h) >= 0.0)
 
+    def progress(self, k0: int, k1: int) -> float:
+        """Progress (m) from instant ``k0`` to ``k1``: along the route, or towards the goal without one."""
+        a, b = self.x[k0, :2], self.x[k1, :2]
+        if self.route is not None:
+            return float(self.route.project(b) - self.route.project(a))
+        goal = self.scenario.x_goal[:2]
+        return float(np.linalg.norm(a - goal) - np.linalg.norm(b - goal))
+
+    @property
+    def stalled(self) -> bool:
+        """The goal was not reached and the last :data:`STALL_WINDOW` s brought less than
+        :data:`STALL_PROGRESS` m of progress (never true for a run shorter than the window).
+        """
+        if self.reached_goal or self.t[-1] - self.t[0] < STALL_WINDOW - 1e-9:
+            return False
+        k0 = int(np.searchsorted(self.t, self.t[-1] - STALL_WINDOW - 1e-9))
+        return self.progress(k0, len(self.t) - 1) < STALL_PROGRESS
+
     def summary(self) -> dict[str, Any]:
         """The metrics of ``summary.json``."""
         obst, bord = self.h[:, self.is_obstacle], self.h[:, ~self.is_obstacle]
@@ -141,6 +164,7 @@ class Result:
             "reached_goal": self.reached_goal,
             "time_to_goal": self.time_to_goal,
             "safe": self.safe,
+            "stalled": self.stalled,
             "min_h_obstacle": _min(obst),
             "min_h_border": _min(bord),
             "steps": self.steps,
@@ -155,6 +179,8 @@ class Result:
             "fallback_causes": dict(Counter(f.cause.value for _, f in records)),
             "fallback_records": [{"step": k, "t": float(self.t[k]), **f.as_dict()}
                                  for k, f in records[:FALLBACK_RECORDS_KEPT]],
+            "deadline": self.scenario.controller.deadline,
+            "deadline_misses": int(sum(i.deadline_miss for i in self.infos)),
             "statuses": dict(Counter(i.status.value for i in self.infos)),
             "path_length": path,
             "route_length": self.route.length if self.route is not None else None,

@@ -15,9 +15,9 @@ from .base import (
     StepInfo,
 )
 from .certify import FilterConfig, FilterResult, RobustCbfFilter
-from .factory import make_controller, make_reference
+from .factory import make_controller, make_reference, make_shield
 from .fallback import FallbackLadder, braking_action
-from .filter_mode import FilterController
+from .filter_mode import FilterController, Shield
 from .mpc import MpcController
 from .nlp import MpcResult
 from .ocp import MODES, BarrierKind, ControllerConfig
@@ -39,9 +39,11 @@ __all__ = [
     "PredictiveController",
     "RobustCbfFilter",
     "SOLUTION_PRESENT",
+    "Shield",
     "SolveStatus",
     "StepInfo",
     "braking_action",
     "make_controller",
     "make_reference",
+    "make_shield",
 ]

@@ -5,7 +5,8 @@ Every mode runs :meth:`PredictiveController.step`:
 1. check the inputs (``x_hat``, ``w_hat``, ``position_cov``);
 2. compute the barrier margins (tightening from the position covariance);
 3. ``plan``: the mode's own optimizer, which always returns a :class:`Plan`;
-4. the time budget: an answer later than the budget is not applied;
+4. the deadline: a step later than it is counted as a deadline miss, and with ``realtime``
+   its answer is not applied;
 5. accept the plan's first input, or take the next rung of the :class:`FallbackLadder`
    (a :class:`Fallback` record, a :class:`~asv_safety.errors.FallbackWarning` and a log record);
 6. ``commit`` the applied input;
@@ -40,6 +41,7 @@ __all__ = [
     "Controller",
     "PredictiveController",
     "check_step_inputs",
+    "real_array",
     "tightening",
 ]
 
@@ -156,6 +158,8 @@ class StepInfo:
         Largest constraint slack used (0 for hard-constrained controllers).
     fallback : Fallback or None
         ``None`` when the optimizer's answer was applied.
+    deadline_miss : bool
+        The optimizer answered after the step's deadline (applied anyway unless ``realtime``).
     plan_u : ndarray, shape (N, 3) or None
         Input sequence the step committed to (first row applied).
     plan_x : ndarray, shape (N+1, 6) or None
@@ -170,6 +174,7 @@ class StepInfo:
     binding_value: float = math.nan
     slack_max: float = 0.0
     fallback: Fallback | None = None
+    deadline_miss: bool = False
     plan_u: np.ndarray | None = None
     plan_x: np.ndarray | None = None
     extras: dict[str, Any] = field(default_factory=dict)
@@ -209,13 +214,14 @@ def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
     ConfigError
         On a value that is not a real finite number (both are ``ValueError``).
     """
-    x = _real_array("x_hat", x_hat, (NX,))
-    w = _real_array("w_hat", w_hat, (NW,))
-    cov = None if position_cov is None else _real_array("position_cov", position_cov, (2, 2))
+    x = real_array("x_hat", x_hat, (NX,))
+    w = real_array("w_hat", w_hat, (NW,))
+    cov = None if position_cov is None else real_array("position_cov", position_cov, (2, 2))
     return x, w, cov
 
 
-def _real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+def real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float array of ``shape`` with finite entries, or an error naming ``name``."""
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -251,12 +257,14 @@ class PredictiveController(abc.ABC):
     u_min, u_max : array_like, shape (3,)
     kappa : float
         Barrier tightening in position standard deviations (used with ``position_cov``).
-    time_budget : float or None
-        Wall-time budget of a step (s); a later answer is not applied. ``None``: no budget.
+    deadline : float or None
+        Wall-time deadline of a step (s); a later step is a deadline miss. ``None``: no deadline.
+    realtime : bool
+        Discard an answer that misses the deadline and take the fallback ladder instead.
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet, dt: float, u_min: Any, u_max: Any,
-                 kappa: float = 0.0, time_budget: float | None = None) -> None:
+                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False) -> None:
         self.mode = mode
         self.model = model
         self.barriers = barriers
@@ -264,12 +272,13 @@ class PredictiveController(abc.ABC):
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.kappa = float(kappa)
-        self.time_budget = time_budget
+        self.deadline = deadline
+        self.realtime = realtime
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(mode={self.mode!r}, dt={self.dt}, barriers={len(self.barriers)}, "
-                f"kappa={self.kappa}, time_budget={self.time_budget})")
+                f"kappa={self.kappa}, deadline={self.deadline}, realtime={self.realtime})")
 
     @abc.abstractmethod
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray) -> Plan:
@@ -310,12 +319,13 @@ class PredictiveController(abc.ABC):
         margin = self.margins(x, cov)
         plan = self.plan(x, w, margin)
         elapsed = time.perf_counter() - t0
+        late = self.deadline is not None and elapsed > self.deadline
         fallback = None
         if not plan.found:
             fallback = (plan.cause or FallbackCause.SOLVER_ERROR, plan.detail)
-        elif self.time_budget is not None and elapsed > self.time_budget:
+        elif late and self.realtime:
             fallback = (FallbackCause.DEADLINE,
-                        f"time budget exceeded ({1e3 * elapsed:.1f} ms > {1e3 * self.time_budget:.1f} ms)")
+                        f"deadline missed ({1e3 * elapsed:.1f} ms > {1e3 * (self.deadline or 0.0):.1f} ms)")
         if fallback is None and plan.u is not None:
             F = np.clip(plan.u[0], self.u_min, self.u_max)
             self.ladder.accept(plan.u)
@@ -330,6 +340,6 @@ class PredictiveController(abc.ABC):
         self.commit(x, F)
         info = StepInfo(status=plan.status, step_time=time.perf_counter() - t0, binding=plan.binding,
                         binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,
-                        fallback=record, plan_u=plan.u, plan_x=plan.x,
+                        fallback=record, deadline_miss=late, plan_u=plan.u, plan_x=plan.x,
                         extras={**plan.extras, "margin_max": float(np.max(margin, initial=0.0))})
         return F, info

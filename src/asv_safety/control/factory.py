@@ -16,7 +16,7 @@ from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, plan_route
 from .base import Controller
 from .certify import RobustCbfFilter
-from .filter_mode import FilterController
+from .filter_mode import FilterController, Shield
 from .mpc import MpcController, build_tracking_problem
 from .ocp import MODES, BarrierKind
 from .rmpc import RMPC_MODES, build_rmpc_problem
@@ -24,7 +24,7 @@ from .rmpc import RMPC_MODES, build_rmpc_problem
 if TYPE_CHECKING:
     from ..scenario import Scenario
 
-__all__ = ["make_controller", "make_reference"]
+__all__ = ["make_controller", "make_reference", "make_shield"]
 
 
 def make_reference(scenario: Scenario, route: Route | None = None) -> Callable[[np.ndarray], np.ndarray]:
@@ -36,28 +36,32 @@ def make_reference(scenario: Scenario, route: Route | None = None) -> Callable[[
                          c.horizon)
 
 
-def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, budget: bool = True) -> MpcController:
+def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nominal: bool = False) -> MpcController:
+    """``mpc`` / ``mpc-cbf``; ``nominal``: the filter's nominal (the filter keeps the deadline)."""
     c = scenario.controller
     kind = BarrierKind.DCBF if mode == "mpc-cbf" else BarrierKind.NONE
-    limit = c.budget if budget else None
     barriers = scenario.barrier_set()
-    problem = build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=limit)
-    return MpcController(mode, model, barriers, reference, c, problem, time_budget=limit)
+    problem = build_tracking_problem(model, barriers, c, kind, mode,
+                                     max_wall_time=None if nominal else c.wall_time_limit)
+    return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
+                         realtime=c.realtime)
 
 
 def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:
     c = scenario.controller
     barriers = scenario.barrier_set()
-    problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c, max_wall_time=c.budget)
+    problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
+                                 max_wall_time=c.wall_time_limit)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
-                         time_budget=c.budget)
+                         deadline=c.deadline, realtime=c.realtime)
 
 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
-    nominal = _mpc(scenario, "mpc", model, reference, budget=False)
-    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), scenario.controller, scenario.filter)
-    return FilterController(nominal, flt, kappa=scenario.estimator.tightening_kappa,
-                            time_budget=scenario.controller.budget)
+    c = scenario.controller
+    nominal = _mpc(scenario, "mpc", model, reference, nominal=True)
+    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), c, scenario.filter)
+    return FilterController(nominal, flt, kappa=scenario.estimator.tightening_kappa, deadline=c.deadline,
+                            realtime=c.realtime)
 
 
 def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,
@@ -92,3 +96,17 @@ def make_controller(scenario: Scenario, mode: str | None = None, *, model: Cyber
     if mode == "filter":
         return _filter(scenario, model, reference)
     return _mpc(scenario, mode, model, reference)
+
+
+def make_shield(scenario: Scenario, *, model: CyberShipII | None = None) -> Shield:
+    """A shield for any policy on a scenario: its ``filter`` mode's robust certificate.
+
+    ``shield.filter(x_hat, w_hat, u_desired, position_cov=None) -> (F, info)`` returns the safe
+    thrust nearest the desired one; ``shield.reset()`` between episodes.
+    """
+    if not hasattr(scenario, "controller"):
+        raise ConfigError(f"shield needs a Scenario, got {type(scenario).__name__}")
+    model = CyberShipII(scenario.vessel) if model is None else model
+    route = plan_route(scenario) if scenario.controller.reference == "path" else None
+    controller = _filter(scenario, model, make_reference(scenario, route))
+    return Shield(controller)

@@ -47,14 +47,17 @@ class MpcController(PredictiveController):
         The OCP, built once.
     kappa : float
         Barrier tightening in position standard deviations.
-    time_budget : float or None
-        Wall-time budget of a step (s).
+    deadline : float or None
+        Wall-time deadline of a step (s).
+    realtime : bool
+        Enforce it (discard late answers).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet,
                  reference: Callable[[np.ndarray], np.ndarray], config: ControllerConfig, problem: NlpProblem,
-                 kappa: float = 0.0, time_budget: float | None = None) -> None:
-        super().__init__(mode, model, barriers, config.dt, config.u_min, config.u_max, kappa, time_budget)
+                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False) -> None:
+        super().__init__(mode, model, barriers, config.dt, config.u_min, config.u_max, kappa, deadline,
+                         realtime)
         self.reference = reference
         self.problem = problem
         self.N = config.horizon
@@ -73,8 +76,9 @@ class MpcController(PredictiveController):
         ref = self.reference(x)
         # at start-up the thrusters are taken to hold the previous "net" input u~ = 0 against the flow
         F_prev, psi_prev = self._prev if self._prev is not None else (self.model.thrust_equivalent(x[2], w), x[2])
+        warm = self.problem.has_warm_start
         res = self.problem.solve(x, w, ref, F_prev, psi_prev, margin)
-        if not res.found and self.problem.has_warm_start:
+        if not res.found and warm:
             # One cold retry: a stale warm start is the usual cause of a failed re-solve.
             cold = self.problem.solve(x, w, ref, F_prev, psi_prev, margin, warm=False)
             if cold.found:

@@ -271,7 +271,9 @@ class NlpProblem:
         if not np.all(np.isfinite(z)):
             status = SolveStatus.SOLVER_ERROR
         X, U, _, _ = L.split(z)
-        if status in SOLUTION_PRESENT:
+        # A solution is the next warm start. Without one yet, the last finite iterate is kept
+        # instead: a first solve stopped by its limits then continues next step, never restarts.
+        if status in SOLUTION_PRESENT or (self._z0 is None and np.all(np.isfinite(z))):
             self._z0, self._lam_g, self._lam_x = z, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
         start = L.n_eq + L.n_epigraph
         cbf = gval[start:].reshape(L.n_predictions * L.N, L.n_barriers) if L.n_cbf else np.zeros((L.N, 0))

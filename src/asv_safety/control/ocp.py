@@ -100,10 +100,12 @@ class ControllerConfig:
     """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
     (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
     time_budget: float | None = None
-    """Wall-time budget of one control step (s); ``None`` means the control period."""
-    enforce_time_budget: bool = True
-    """Discard an optimizer answer that arrives after the budget and apply the fallback ladder
-    (a real-time loop would have to); switch off to measure complete solves (benchmarks, the grid)."""
+    """Wall-time deadline of one control step (s); ``None`` means the control period. A step that takes
+    longer is counted as a deadline miss; only with ``realtime`` is its answer discarded."""
+    realtime: bool = False
+    """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
+    is replaced by the fallback ladder. Off by default, so that a simulated run depends only on the
+    scenario and the seed, never on the machine's load (solvers are limited in iterations)."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "mode", check.choice("controller.mode", self.mode, MODES))
@@ -132,15 +134,17 @@ class ControllerConfig:
         check.set_field(self, "solver", check.choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
-        check.set_field(self, "enforce_time_budget",
-                        check.boolean("controller.enforce_time_budget", self.enforce_time_budget))
+        check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
 
     @property
-    def budget(self) -> float | None:
-        """The enforced step budget (s), or ``None`` when not enforced."""
-        if not self.enforce_time_budget:
-            return None
+    def deadline(self) -> float:
+        """The step deadline (s): ``time_budget``, or the control period."""
         return self.time_budget if self.time_budget is not None else self.dt
+
+    @property
+    def wall_time_limit(self) -> float | None:
+        """The solvers' wall-clock limit (s): the deadline with ``realtime``, else ``None``."""
+        return self.deadline if self.realtime else None
 
     def nlp_solver(self, constrained: bool) -> str:
         """``"auto"`` -> sqpmethod for bound-only problems, IPOPT when barrier constraints are present."""
