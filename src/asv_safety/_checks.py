@@ -2,10 +2,12 @@
 
 One typing rule for every value, whether it comes from a TOML file or from
 Python: a number is an ``int`` or a ``float`` (NumPy numeric scalars too), never
-a string or a boolean; a vector is a list, tuple or 1-D array of numbers of the
-stated length; a name is a non-empty printable string. Each check takes the
-field's dotted key (``"controller.horizon"``) so that every message names the
-field as the scenario file spells it.
+a string, a boolean or a complex number, finite and at most
+:data:`MAX_MAGNITUDE` in magnitude (fields with a physical limit have a tighter
+one); an integer is at most :data:`MAX_INTEGER`; a vector is a list, tuple or
+1-D array of numbers of the stated length; a name is a non-empty printable
+string. Each check takes the field's dotted key (``"controller.horizon"``) so
+that every message names the field as the scenario file spells it.
 """
 
 from __future__ import annotations
@@ -18,8 +20,14 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["boolean", "choice", "integer", "label", "nonnegative", "number", "positive", "set_field", "unit_rate",
-           "vector"]
+__all__ = ["MAX_INTEGER", "MAX_MAGNITUDE", "boolean", "choice", "integer", "label", "nonnegative", "number",
+           "positive", "set_field", "unit_rate", "vector"]
+
+MAX_MAGNITUDE = 1e9
+"""No scenario number exceeds this in magnitude: squares and products of such numbers stay far
+from overflow (``1e308``), and no physical quantity of a surface vessel comes near it."""
+MAX_INTEGER = 2**63 - 1
+"""No scenario integer exceeds this (it fits a 64-bit signed integer, as NumPy needs)."""
 
 
 def _fail(where: str, message: str) -> ConfigError:
@@ -27,17 +35,20 @@ def _fail(where: str, message: str) -> ConfigError:
 
 
 def number(where: str, value: Any, *, maximum: float | None = None) -> float:
-    """A finite real number (``int``/``float``, not ``bool``, not a string); optional upper bound."""
+    """A finite real number (``int``/``float``, not ``bool``, not a string) of magnitude at most
+    ``maximum`` (default :data:`MAX_MAGNITUDE`).
+    """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise _fail(where, f"must be a number, got {value!r}")
+        raise _fail(where, f"must be a number, got {_short(value)}")
     try:
         v = float(value)
     except OverflowError:
-        raise _fail(where, f"must be a finite number, got {value!r}") from None
+        raise _fail(where, f"must be a finite number, got {_short(value)}") from None
     if not math.isfinite(v):
         raise _fail(where, f"must be finite, got {value!r}")
-    if maximum is not None and abs(v) > maximum:
-        raise _fail(where, f"must not exceed {maximum:g} in magnitude, got {v!r}")
+    limit = MAX_MAGNITUDE if maximum is None else maximum
+    if abs(v) > limit:
+        raise _fail(where, f"must not exceed {limit:g} in magnitude, got {v:g}")
     return v
 
 
@@ -66,20 +77,21 @@ def unit_rate(where: str, value: Any) -> float:
 
 
 def integer(where: str, value: Any, minimum: int, maximum: int | None = None) -> int:
-    """An integer (not ``bool``) in ``[minimum, maximum]``."""
+    """An integer (not ``bool``) in ``[minimum, maximum]`` (``maximum`` default :data:`MAX_INTEGER`)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise _fail(where, f"must be an integer, got {value!r}")
+        raise _fail(where, f"must be an integer, got {_short(value)}")
     if value < minimum:
-        raise _fail(where, f"must be >= {minimum}, got {value!r}")
-    if maximum is not None and value > maximum:
-        raise _fail(where, f"must be <= {maximum}, got {value!r}")
+        raise _fail(where, f"must be >= {minimum}, got {_short(value)}")
+    limit = MAX_INTEGER if maximum is None else maximum
+    if value > limit:
+        raise _fail(where, f"must be <= {limit}, got {_short(value)}")
     return int(value)
 
 
 def boolean(where: str, value: Any) -> bool:
     """``true`` or ``false``."""
     if not isinstance(value, (bool, np.bool_)):
-        raise _fail(where, f"must be true or false, got {value!r}")
+        raise _fail(where, f"must be true or false, got {_short(value)}")
     return bool(value)
 
 
@@ -90,7 +102,7 @@ def vector(where: str, value: Any, n: int, *, maximum: float | None = None) -> t
             raise _fail(where, f"must be a list of {n} numbers, got an array of shape {value.shape}")
         value = list(value)
     if not isinstance(value, (list, tuple)):
-        raise _fail(where, f"must be a list of {n} numbers, got {value!r}")
+        raise _fail(where, f"must be a list of {n} numbers, got {_short(value)}")
     if len(value) != n:
         raise _fail(where, f"must have {n} components, got {len(value)}")
     return tuple(number(f"{where}[{i}]", v, maximum=maximum) for i, v in enumerate(value))
@@ -100,7 +112,7 @@ def points(where: str, value: Any, *, minimum: int = 1, maximum: float | None = 
            limit: int | None = None) -> tuple[tuple[float, float], ...]:
     """A list of ``[x, y]`` pairs (at least ``minimum``, at most ``limit``)."""
     if not isinstance(value, (list, tuple, np.ndarray)):
-        raise _fail(where, f"must be a list of [x, y] points, got {value!r}")
+        raise _fail(where, f"must be a list of [x, y] points, got {_short(value)}")
     if len(value) < minimum:
         raise _fail(where, f"must hold at least {minimum} points, got {len(value)}")
     if limit is not None and len(value) > limit:
@@ -112,19 +124,25 @@ def choice(where: str, value: Any, choices: Sequence[str]) -> str:
     """One of the listed strings."""
     if not isinstance(value, str) or value not in choices:
         hint = _did_you_mean(value, choices)
-        raise _fail(where, f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}{hint}")
+        raise _fail(where, f"must be one of {', '.join(repr(c) for c in choices)}, got {_short(value)}{hint}")
     return value
 
 
 def label(where: str, value: Any, *, max_length: int = 200) -> str:
     """A non-empty printable string of at most ``max_length`` characters."""
     if not isinstance(value, str) or not value:
-        raise _fail(where, f"must be a non-empty string, got {value!r}")
+        raise _fail(where, f"must be a non-empty string, got {_short(value)}")
     if len(value) > max_length:
         raise _fail(where, f"must be at most {max_length} characters long, got {len(value)}")
     if not value.isprintable():
-        raise _fail(where, f"must be printable text, got {value!r}")
+        raise _fail(where, f"must be printable text, got {_short(value)}")
     return value
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a message stays one short line)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def set_field(obj: Any, name: str, value: Any) -> None:
@@ -149,7 +167,7 @@ def unknown_keys(prefix: str, given: Sequence[str], allowed: Sequence[str], *, n
     """
     unknown = sorted(str(k) for k in set(given) - set(allowed))
     if unknown:
-        key = unknown[0]
+        key = unknown[0] if len(unknown[0]) <= 60 else unknown[0][:57] + "..."
         hint = _did_you_mean(key, allowed)
         raise ConfigError(f"{prefix} unknown {noun} {key!r}{hint} (allowed: {', '.join(sorted(allowed))})",
                           field=f"{table}.{key}" if table else key)

@@ -33,6 +33,7 @@ import numpy as np
 from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError
+from .limits import MAX_COORDINATE
 
 __all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
            "distance_margins"]
@@ -54,8 +55,8 @@ class CircleObstacle:
     radius: float
 
     def __post_init__(self) -> None:
-        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2))
-        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius))
+        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2, maximum=MAX_COORDINATE))
+        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius, maximum=MAX_COORDINATE))
 
 
 @dataclass(frozen=True)
@@ -69,8 +70,15 @@ class Border:
     def __post_init__(self) -> None:
         for name in ("a", "b", "c"):
             check.set_field(self, name, check.number(f"border.{name}", getattr(self, name)))
+        norm = math.hypot(self.a, self.b)
         if self.a == 0.0 and self.b == 0.0:
             raise ConfigError("border needs (a, b) != (0, 0)", field="border.a")
+        if norm < 1e-9:
+            raise ConfigError(f"border.a and b must have a norm of at least 1e-9 (scale the line), got {norm:g}",
+                              field="border.a")
+        if abs(self.c) / norm > MAX_COORDINATE:
+            raise ConfigError(f"border.c puts the line {abs(self.c) / norm:g} m from the origin (|c| / |(a, b)|), "
+                              f"beyond the limit of {MAX_COORDINATE:g} m", field="border.c")
 
 
 @dataclass(frozen=True)

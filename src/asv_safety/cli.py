@@ -11,6 +11,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ._files import check_output_dir, safe_file_name
 from .errors import AsvSafetyError
 from .scenario import MODES
 
@@ -73,6 +74,11 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _out(args: argparse.Namespace, name: str, suffix: str = "") -> Path:
+    """``--out``, or ``results/<name><suffix>`` with the scenario name made a safe file name."""
+    return args.out if args.out is not None else Path("results") / (safe_file_name(name) + suffix)
+
+
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import aggregate_markdown, run_campaign
     from .scenario import load_scenario
@@ -87,7 +93,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         raise _UsageError("--scheduler needs --backend dask")
     scenario = load_scenario(args.scenario)
     mode = args.mode or scenario.controller.mode
-    out = args.out if args.out is not None else Path("results") / f"{scenario.name}-campaign-{mode}"
+    out = check_output_dir(_out(args, scenario.name, f"-campaign-{mode}"))
     agg = run_campaign(scenario, mode, args.episodes, out, jobs=args.jobs, seed=args.seed, resume=args.resume,
                        flow_offset=args.flow_offset, t_max=args.t_max, backend=args.backend,
                        scheduler=args.scheduler, progress=not args.no_progress)
@@ -103,6 +109,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.every < 1 or args.grid_every < 1:
         raise _UsageError("--every and --grid-every must be >= 1")
     scenario = load_scenario(args.scenario)
+    check_output_dir(args.out)
     report = run_benchmark(scenario, every=args.every, grid_every=args.grid_every, include_grid=not args.no_grid,
                            include_peer=not args.no_peer)
     write_report(report, args.out, args.docs)
@@ -127,7 +134,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise _UsageError(f"--seed must be >= 0, got {args.seed}")
     if args.t_max is not None and not args.t_max > 0:
         raise _UsageError(f"--t-max must be positive, got {args.t_max}")
-    out = args.out if args.out is not None else Path("results") / f"{scenario.name}-compare"
+    out = check_output_dir(_out(args, scenario.name, "-compare"))
     results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot)
     for r in results:
         s = r.summary()
@@ -156,7 +163,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     mode = args.mode or scenario.controller.mode
     if args.seed is not None and args.seed < 0:
         raise _UsageError(f"--seed must be >= 0, got {args.seed}")
-    out = args.out if args.out is not None else Path("results") / scenario.name
+    out = check_output_dir(_out(args, scenario.name))
     result = simulate(scenario, mode=mode, seed=args.seed)
     summary = write_run(result, out, plot=not args.no_plot)
     print(f"{scenario.name} / {mode}: {_summary_line(summary)} -> {out}")

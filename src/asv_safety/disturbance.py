@@ -29,6 +29,7 @@ import numpy as np
 from . import _checks as check
 from ._ops import NUMPY, Ops
 from .errors import ConfigError
+from .limits import MAX_LEVELS
 
 __all__ = [
     "FLOW_FIELDS",
@@ -120,7 +121,7 @@ class FlowConfig:
     def __post_init__(self) -> None:
         check.set_field(self, "field", check.choice("flow.field", self.field, FLOW_FIELDS))
         check.set_field(self, "bound", check.nonnegative("flow.bound", self.bound))
-        check.set_field(self, "levels", check.integer("flow.levels", self.levels, 2))
+        check.set_field(self, "levels", check.integer("flow.levels", self.levels, 2, MAX_LEVELS))
         check.set_field(self, "value", check.vector("flow.value", self.value, 2))
         check.set_field(self, "scale", check.number("flow.scale", self.scale))
         check.set_field(self, "gust_sigma", check.nonnegative("flow.gust_sigma", self.gust_sigma))
@@ -164,7 +165,7 @@ class DisturbanceSet:
         hi = check.vector("disturbance upper bound", self.upper, 2)
         if any(a > b for a, b in zip(lo, hi, strict=True)):
             raise ConfigError(f"disturbance lower bound {lo} exceeds upper bound {hi}")
-        check.set_field(self, "levels", check.integer("disturbance levels", self.levels, 2))
+        check.set_field(self, "levels", check.integer("disturbance levels", self.levels, 2, MAX_LEVELS))
         check.set_field(self, "lower", lo)
         check.set_field(self, "upper", hi)
 

@@ -14,6 +14,7 @@ __all__ = [
     "ConfigError",
     "DimensionError",
     "FallbackWarning",
+    "RobustnessWarning",
     "SolverError",
 ]
 
@@ -72,3 +73,7 @@ class AsvSafetyWarning(UserWarning):
 
 class FallbackWarning(AsvSafetyWarning):
     """A controller could not use its optimizer and applied a fallback action."""
+
+
+class RobustnessWarning(AsvSafetyWarning):
+    """A robust mode runs on a scenario whose thrust cannot reject its disturbance set."""

@@ -67,6 +67,10 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
+_DISSIPATIVE = {"surge": ("Xu", "Xuu", "Xuuu"), "sway": ("Yv", "Yvv"), "yaw": ("Nr", "Nrr")}
+"""Each axis's damping on itself: every one <= 0 and not all of an axis 0 (the axis dissipates)."""
+
+
 @dataclass(frozen=True)
 class VesselParams:
     """Physical parameters of CyberShip II (Skjetne, Smogeli & Fossen 2004).
@@ -148,6 +152,13 @@ class VesselParams:
                                   field="vessel.thrust_matrix")
             rows = tuple(check.vector(f"vessel.thrust_matrix[{i}]", row, 3) for i, row in enumerate(tm))
             check.set_field(self, "thrust_matrix", rows)
+        for axis, names in _DISSIPATIVE.items():
+            bad = [n for n in names if getattr(self, n) > 0.0]
+            if bad or all(getattr(self, n) == 0.0 for n in names):
+                raise ConfigError(f"vessel.{bad[0]} must be <= 0 (dissipative {axis} damping; the literature's sign "
+                                  f"is negative), got {getattr(self, bad[0])!r}" if bad else
+                                  f"vessel.{', '.join(names)} are all 0: the {axis} is undamped",
+                                  field=f"vessel.{(bad or names)[0]}")
         if abs(np.linalg.det(self.B_T)) < 1e-9:
             raise ConfigError("vessel.thrust_matrix must be invertible", field="vessel.thrust_matrix")
         if np.linalg.eigvalsh(0.5 * (self.M + self.M.T)).min() <= 0.0:

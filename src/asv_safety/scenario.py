@@ -23,13 +23,15 @@ from typing import Any
 import numpy as np
 
 from . import _checks as check
+from . import limits
+from ._files import read_text_file
 from .barriers import BarrierSet, Border, CircleObstacle
 from .control.certify import FilterConfig
 from .control.ocp import MODES, ControllerConfig
 from .disturbance import DisturbanceSet, FlowConfig, FlowField
 from .errors import ConfigError
 from .estimation import EstimatorConfig
-from .model import VesselParams
+from .model import VesselParams, wrap_angle
 from .planning import RouteConfig
 
 __all__ = [
@@ -38,9 +40,30 @@ __all__ = [
     "GoalConfig",
     "SimulationConfig",
     "Scenario",
+    "goal_error",
     "load_scenario",
     "scenario_from_dict",
 ]
+
+
+def goal_error(x: np.ndarray, goal: np.ndarray) -> float:
+    """6-state error norm with the heading difference wrapped (Algorithm 1's goal test)."""
+    e = np.asarray(x, dtype=float) - goal
+    e[..., 2] = wrap_angle(e[..., 2])
+    return float(np.linalg.norm(e))
+
+
+def _pose(where: str, value: Any) -> tuple[float, float, float]:
+    """``[x, y, psi]`` with the coordinate and heading limits of :mod:`~asv_safety.limits`."""
+    x, y, psi = check.vector(where, value, 3)
+    for i, v in enumerate((x, y)):
+        if abs(v) > limits.MAX_COORDINATE:
+            raise ConfigError(f"{where}[{i}] must not exceed {limits.MAX_COORDINATE:g} m in magnitude, got {v:g}",
+                              field=where)
+    if abs(psi) > limits.MAX_HEADING:
+        raise ConfigError(f"{where}[2] (heading) must not exceed {limits.MAX_HEADING:g} rad in magnitude, "
+                          f"got {psi:g}", field=where)
+    return x, y, psi
 
 
 @dataclass(frozen=True)
@@ -53,8 +76,13 @@ class StartConfig:
     """``[u, v, r]`` (m/s, m/s, rad/s)."""
 
     def __post_init__(self) -> None:
-        check.set_field(self, "pose", check.vector("start.pose", self.pose, 3))
-        check.set_field(self, "velocity", check.vector("start.velocity", self.velocity, 3))
+        check.set_field(self, "pose", _pose("start.pose", self.pose))
+        u, v, r = check.vector("start.velocity", self.velocity, 3)
+        for i, value, bound in ((0, u, limits.MAX_SPEED), (1, v, limits.MAX_SPEED), (2, r, limits.MAX_YAW_RATE)):
+            if abs(value) > bound:
+                raise ConfigError(f"start.velocity[{i}] must not exceed {bound:g} in magnitude, got {value:g}",
+                                  field="start.velocity")
+        check.set_field(self, "velocity", (u, v, r))
 
     @property
     def state(self) -> np.ndarray:
@@ -72,8 +100,9 @@ class GoalConfig:
     """Goal reached when the 6-state error norm is below this (Algorithm 1)."""
 
     def __post_init__(self) -> None:
-        check.set_field(self, "pose", check.vector("goal.pose", self.pose, 3))
-        check.set_field(self, "tolerance", check.positive("goal.tolerance", self.tolerance))
+        check.set_field(self, "pose", _pose("goal.pose", self.pose))
+        check.set_field(self, "tolerance", check.positive("goal.tolerance", self.tolerance,
+                                                          maximum=limits.MAX_COORDINATE))
 
     @property
     def state(self) -> np.ndarray:
@@ -95,15 +124,18 @@ class SimulationConfig:
     def __post_init__(self) -> None:
         check.set_field(self, "t_max", check.positive("simulation.t_max", self.t_max))
         check.set_field(self, "seed", check.integer("simulation.seed", self.seed, 0))
-        check.set_field(self, "substeps", check.integer("simulation.substeps", self.substeps, 4))
+        check.set_field(self, "substeps", check.integer("simulation.substeps", self.substeps, 4,
+                                                        limits.MAX_SUBSTEPS))
 
 
 @dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario.
 
-    Cross-field checks: start and goal must lie inside the channel and outside
-    every hull-inflated obstacle (all barriers ``h >= 0``).
+    Cross-field checks: the resource limits of :mod:`~asv_safety.limits`; start
+    and goal must lie inside the channel and outside every hull-inflated obstacle
+    (all barriers ``h >= 0``), and the goal must be farther from the start than its
+    tolerance.
     """
 
     start: StartConfig
@@ -123,6 +155,7 @@ class Scenario:
         check.set_field(self, "name", check.label("name", self.name))
         check.set_field(self, "borders", tuple(self.borders))
         check.set_field(self, "obstacles", tuple(self.obstacles))
+        limits.check_scenario(self)
         barriers = self.barrier_set()
         for label, pose in (("start", self.start.pose), ("goal", self.goal.pose)):
             h = barriers.values(np.array(pose[:2]))
@@ -133,6 +166,11 @@ class Scenario:
                         f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 with the hull radius)",
                         field=f"{label}.pose",
                     )
+        error = goal_error(self.start.state, self.goal.state)
+        if error <= self.goal.tolerance:
+            raise ConfigError(f"goal.tolerance = {self.goal.tolerance:g} is not below the start's distance to the goal "
+                              f"(6-state error {error:.3g}): the run would end before its first step",
+                              field="goal.tolerance")
 
     def __repr__(self) -> str:
         return (f"Scenario(name={self.name!r}, mode={self.controller.mode!r}, obstacles={len(self.obstacles)}, "
@@ -228,6 +266,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
             raise ConfigError(f"{source}: {key} must be an array of tables ([[{key}]])", field=key)
         parsed = []
         for i, item in enumerate(items):
+            if not isinstance(item, Mapping):
+                raise ConfigError(f"{key}[{i}] must be a table, got {type(item).__name__}", field=f"{key}[{i}]")
             try:
                 parsed.append(_table(cls, item, key))
             except ConfigError as exc:
@@ -239,19 +279,21 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a TOML scenario file.
 
+    Only a regular file of at most :data:`~asv_safety.limits.MAX_FILE_BYTES` bytes of UTF-8
+    text is read (a directory, a FIFO or a device is refused without being opened for reading).
+
     Raises
     ------
     ConfigError
         If the file cannot be read or parsed, or any value is invalid.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"cannot read scenario {str(path)!r}: {exc.strerror or exc}") from exc
+    text = read_text_file(path, "scenario", limits.MAX_FILE_BYTES)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
-    data.setdefault("name", path.stem)
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
+    data.setdefault("name", path.stem[:200] or "scenario")
     return scenario_from_dict(data, source=str(path))

@@ -10,18 +10,23 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import _checks as check
+from . import limits
 from ._ops import NUMPY
 from .control import Controller, StepInfo, make_controller
 from .disturbance import FlowField
+from .errors import RobustnessWarning
 from .estimation import Estimator, make_estimator, make_sensors
-from .model import CyberShipII, rk4, vessel_rhs, wrap_angle
+from .model import CyberShipII, rk4, vessel_rhs
 from .planning import Route, plan_route
+from .scenario import goal_error
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -71,13 +76,6 @@ class Plant:
         g = np.zeros(2) if gust is None else np.asarray(gust, dtype=float)
         F = np.asarray(F, dtype=float)
         return rk4(lambda z: self.derivatives(z, F, g), np.asarray(x, dtype=float), self.dt, self.substeps)
-
-
-def goal_error(x: np.ndarray, goal: np.ndarray) -> float:
-    """6-state error norm with the heading difference wrapped (Algorithm 1)."""
-    e = np.asarray(x, dtype=float) - goal
-    e[..., 2] = wrap_angle(e[..., 2])
-    return float(np.linalg.norm(e))
 
 
 @dataclass
@@ -262,9 +260,25 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     Returns
     -------
     Result
+
+    Raises
+    ------
+    ConfigError
+        On a ``t_max`` or ``seed`` override that is invalid or over the limits of
+        :mod:`~asv_safety.limits`.
+
+    Warns
+    -----
+    RobustnessWarning
+        A robust mode on a scenario whose thrust cannot reject its disturbance set.
     """
     mode = scenario.controller.mode if mode is None else mode
-    seed = scenario.simulation.seed if seed is None else int(seed)
+    seed = scenario.simulation.seed if seed is None else check.integer("seed", seed, 0)
+    if t_max is not None:
+        t_max = check.positive("t_max", t_max)
+        limits.check_run_length(t_max, scenario.controller.dt, scenario.simulation.substeps, where="t_max")
+    if mode in limits.ROBUST_MODES and (why := limits.robust_authority(scenario)) is not None:
+        warnings.warn(f"{scenario.name} / {mode}: {why}", RobustnessWarning, stacklevel=2)
     # independent streams: sensor noise, plant gusts, the estimator's prior draw
     rng_sensors, rng_gusts, rng_prior = np.random.default_rng(seed).spawn(3)
     dt = scenario.controller.dt
@@ -281,7 +295,7 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     sensors = make_sensors(scenario, rng_sensors) if sensors is None else sensors
     controller.reset()
     rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, rng_gusts,
-                                 scenario.simulation.t_max if t_max is None else float(t_max))
+                                 scenario.simulation.t_max if t_max is None else t_max)
     return rec.result(scenario, mode, seed, route, build_s, reached, t_goal)
 
 
