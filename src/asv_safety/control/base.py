@@ -2,7 +2,9 @@
 
 Every mode runs :meth:`PredictiveController.step`:
 
-1. check the inputs (``x_hat``, ``w_hat``, ``position_cov``);
+1. check the inputs (``x_hat``, ``w_hat``, ``position_cov``): real finite numbers of the right
+   shapes, else an error naming the argument; a state or flow estimate beyond the plausibility
+   bounds of :mod:`~asv_safety.limits` skips the optimizer and brakes (``IMPLAUSIBLE_INPUT``);
 2. compute the barrier margins (tightening from the position covariance);
 3. ``plan``: the mode's own optimizer, which always returns a :class:`Plan`;
 4. the deadline: a step later than it is counted as a deadline miss, and with ``realtime``
@@ -26,10 +28,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from .. import limits
 from ..barriers import BarrierSet, position_margins
-from ..errors import ConfigError, DimensionError, FallbackWarning
-from ..model import NW, NX, CyberShipII
-from .fallback import FallbackLadder
+from ..errors import FallbackWarning
+from ..model import CyberShipII
+from .fallback import FallbackLadder, braking_action
+from .inputs import check_step_inputs, implausibility, real_array
 
 __all__ = [
     "SolveStatus",
@@ -41,6 +45,7 @@ __all__ = [
     "Controller",
     "PredictiveController",
     "check_step_inputs",
+    "implausibility",
     "real_array",
     "tightening",
 ]
@@ -57,6 +62,8 @@ class SolveStatus(enum.Enum):
     MAX_ITER = "max_iter"
     TIME_LIMIT = "time_limit"
     SOLVER_ERROR = "solver_error"
+    SKIPPED = "skipped"
+    """The optimizer was not called (an implausible input)."""
 
 
 SOLUTION_PRESENT = frozenset({SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE})
@@ -70,6 +77,8 @@ class FallbackCause(enum.Enum):
     ITERATION_LIMIT = "iteration_limit"
     SOLVER_ERROR = "solver_error"
     DEADLINE = "deadline"
+    IMPLAUSIBLE_INPUT = "implausible_input"
+    """A finite estimate beyond the plausibility bounds: the optimizer is not asked, the vessel brakes."""
 
     @classmethod
     def of(cls, status: SolveStatus) -> FallbackCause:
@@ -203,38 +212,6 @@ class Controller(Protocol):
         """Forget warm starts and memories (start of a new episode)."""
 
 
-def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,) and (2, 2).
-
-    Raises
-    ------
-    DimensionError
-        On a wrong shape.
-    ConfigError
-        On a value that is not a real finite number (both are ``ValueError``).
-    """
-    x = real_array("x_hat", x_hat, (NX,))
-    w = real_array("w_hat", w_hat, (NW,))
-    cov = None if position_cov is None else real_array("position_cov", position_cov, (2, 2))
-    return x, w, cov
-
-
-def real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a float array of ``shape`` with finite entries, or an error naming ``name``."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} must be an array of real numbers of shape {shape}: {exc}", field=name) from None
-    if arr.shape != shape:
-        raise DimensionError(f"{name} must have shape {shape}, got {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        where = np.unravel_index(int(bad[0]), shape)
-        raise ConfigError(f"{name}{list(where)} must be finite, got {arr[where]!r}", field=name)
-    return arr
-
-
 def tightening(barriers: BarrierSet, x: np.ndarray, position_cov: np.ndarray | None, kappa: float) -> np.ndarray:
     """Barrier margins from the position covariance (zero without one or with ``kappa = 0``)."""
     if position_cov is None or kappa == 0.0:
@@ -312,10 +289,16 @@ class PredictiveController(abc.ABC):
         Raises
         ------
         DimensionError, ConfigError
-            On a wrong shape or a non-finite entry.
+            On a wrong shape, an entry that is not a real finite number, or a covariance that
+            is not symmetric positive semi-definite. A finite estimate beyond the plausibility
+            bounds (:func:`implausibility`) is not an error: the step brakes and reports
+            ``FallbackCause.IMPLAUSIBLE_INPUT``.
         """
         t0 = time.perf_counter()
         x, w, cov = check_step_inputs(x_hat, w_hat, position_cov)
+        thrust = float(np.max(np.abs(np.concatenate([self.u_min, self.u_max]))))
+        if (why := implausibility(x, w, thrust, self.model.params, self.dt)) is not None:
+            return self._brake(x, w, thrust, why, t0)
         margin = self.margins(x, cov)
         plan = self.plan(x, w, margin)
         elapsed = time.perf_counter() - t0
@@ -343,3 +326,19 @@ class PredictiveController(abc.ABC):
                         fallback=record, deadline_miss=late, plan_u=plan.u, plan_x=plan.x,
                         extras={**plan.extras, "margin_max": float(np.max(margin, initial=0.0))})
         return F, info
+
+    def _brake(self, x: np.ndarray, w: np.ndarray, thrust: float, why: str, t0: float
+               ) -> tuple[np.ndarray, StepInfo]:
+        """The braking rung for an implausible estimate, computed on the estimate clipped to the bounds."""
+        bounds = np.array([limits.MAX_POSITION, limits.MAX_POSITION, limits.MAX_HEADING, limits.MAX_SPEED,
+                           limits.MAX_SPEED, limits.MAX_YAW_RATE])
+        x_c = np.clip(x, -bounds, bounds)
+        w_c = np.clip(w, -limits.FLOW_THRUST_RATIO * thrust, limits.FLOW_THRUST_RATIO * thrust)
+        F = braking_action(self.model, x_c, w_c, self.u_min, self.u_max)
+        self.ladder.reset()  # the last plan was made for a state this estimate contradicts
+        record = Fallback("brake", FallbackCause.IMPLAUSIBLE_INPUT, why)
+        message = f"{self.mode}: fell back to brake ({record.cause.value}: {why})"
+        logger.warning(message)
+        warnings.warn(message, FallbackWarning, stacklevel=3)
+        self.commit(x_c, F)
+        return F, StepInfo(status=SolveStatus.SKIPPED, step_time=time.perf_counter() - t0, fallback=record)
