@@ -12,9 +12,17 @@ An episode is the base scenario with:
 
 Episodes are independent and deterministic given ``(seed, index)``. They run
 through joblib (processes, or a Dask cluster) and are appended, as they finish,
-to ``episodes.jsonl``: one JSON line per episode, flushed and fsync'ed. An
-interrupted campaign therefore keeps every finished episode, and ``resume``
-skips them.
+to ``episodes.jsonl``: one JSON line per episode, written by one ``write`` on a
+file opened for appending, then fsync'ed. The file is never rewritten: an
+interrupted campaign keeps every finished episode, a line cut by a kill is
+ended with a newline before the next append and ignored when read, and
+``resume`` runs only the missing episodes.
+
+When a campaign starts, ``manifest.json`` records what its episodes depend on
+(the resolved scenario's SHA-256, the mode, the randomization family, the seed,
+the estimator, the flow offset, ``t_max`` and the package version). ``resume``
+refuses any difference with a :class:`~asv_safety.errors.ConfigError` and leaves
+the directory untouched.
 """
 
 from __future__ import annotations
@@ -29,13 +37,29 @@ from typing import Any
 
 import numpy as np
 
-from ._files import atomic_write_text
+from . import _checks as check
+from . import limits
+from ._files import atomic_write_text, check_output_dir
 from .barriers import CircleObstacle
+from .campaign_store import (
+    EPISODES,
+    FAMILY,
+    MANIFEST,
+    append_line,
+    campaign_manifest,
+    check_manifest,
+    open_for_append,
+    prepare,
+    read_episodes,
+    scenario_hash,
+    scenario_to_dict,
+)
 from .errors import ConfigError
 from .planning import plan_route
 from .scenario import Scenario
 
-__all__ = ["generate_episode", "run_episode", "run_campaign", "aggregate", "aggregate_markdown", "read_episodes",
+__all__ = ["EPISODES", "FAMILY", "MANIFEST", "generate_episode", "run_episode", "run_campaign", "aggregate",
+           "aggregate_markdown", "campaign_manifest", "check_manifest", "read_episodes", "scenario_hash",
            "scenario_to_dict"]
 
 
@@ -102,21 +126,14 @@ def generate_episode(base: Scenario, index: int, seed: int = 0, flow_offset: flo
             flow = dataclasses.replace(base.flow, field=field, value=value)
         sim = dataclasses.replace(base.simulation, seed=int(rng.integers(0, 2**31 - 1)))
         try:
-            sc = base.replace(name=f"{base.name}-ep{index}", start=start, goal=goal, obstacles=tuple(obstacles),
-                              flow=flow, simulation=sim)
+            suffix = f"-ep{index}"
+            sc = base.replace(name=base.name[:200 - len(suffix)] + suffix, start=start, goal=goal,
+                              obstacles=tuple(obstacles), flow=flow, simulation=sim)
             plan_route(sc)
         except ConfigError:
             continue
         return sc
     raise ConfigError(f"no feasible episode layout found for episode {index} in {max_tries} draws")
-
-
-def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
-    """A scenario as plain data, in the TOML file's structure (for the episode records)."""
-    d = dataclasses.asdict(sc)
-    d["border"] = d.pop("borders")
-    d["obstacle"] = d.pop("obstacles")
-    return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
 
 
 def run_episode(base: Scenario, mode: str, index: int, seed: int, flow_offset: float = 0.0,
@@ -132,64 +149,54 @@ def run_episode(base: Scenario, mode: str, index: int, seed: int, flow_offset: f
     return json.loads(json.dumps(rec, default=float))
 
 
-def read_episodes(path: str | Path) -> list[dict[str, Any]]:
-    """Finished episodes of a campaign file; a truncated last line (a kill mid-write) is ignored."""
-    out = []
-    p = Path(path)
-    if not p.exists():
-        return out
-    for line in p.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+def _check_arguments(base: Scenario, episodes: int, jobs: int, seed: int, flow_offset: float,
+                     t_max: float | None) -> None:
+    check.integer("episodes", episodes, 1)
+    check.integer("jobs", jobs, 1)
+    check.integer("seed", seed, 0)
+    check.nonnegative("flow_offset", flow_offset)
+    if t_max is not None:
+        limits.check_run_length(check.positive("t_max", t_max), base.controller.dt, base.simulation.substeps,
+                                where="t_max")
 
 
 def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, *, jobs: int = 1, seed: int = 0,
                  resume: bool = False, flow_offset: float = 0.0, t_max: float | None = None,
                  backend: str = "loky", scheduler: str | None = None, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) a campaign; writes ``episodes.jsonl``, ``aggregate.json`` and ``aggregate.md``.
+    """Run (or resume) a campaign; writes ``manifest.json``, ``episodes.jsonl``, ``aggregate.json`` and
+    ``aggregate.md``.
 
     Raises
     ------
     ConfigError
-        On bad arguments, or when ``out_dir`` already holds episodes and ``resume`` is false.
+        On bad arguments; when ``out_dir`` already holds episodes and ``resume`` is false; when
+        ``resume`` finds a campaign started with other settings (:func:`check_manifest`), which it
+        leaves untouched.
     """
     from joblib import Parallel, delayed, parallel_config
 
-    if episodes < 1 or jobs < 1:
-        raise ConfigError("episodes and jobs must be >= 1")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "episodes.jsonl"
-    done = read_episodes(path)
-    if done and not resume:
-        raise ConfigError(f"{path} already holds {len(done)} episodes: use --resume, or another --out")
-    done = [e for e in done if e.get("mode") == mode and e.get("campaign_seed") == seed]
+    _check_arguments(base, episodes, jobs, seed, flow_offset, t_max)
+    out = check_output_dir(out_dir, "out")
+    done = prepare(out, campaign_manifest(base, mode, seed, flow_offset, t_max), resume)
     finished = {e["episode"] for e in done}
     todo = [i for i in range(episodes) if i not in finished]
-    if resume and path.exists():
-        # rewrite without a possibly truncated last line before appending
-        atomic_write_text(path, "".join(json.dumps(e) + "\n" for e in done))
     client = None
     if backend == "dask":
         from dask.distributed import Client
 
         client = Client(scheduler) if scheduler else Client(processes=False)
+    fd = open_for_append(out / EPISODES)
     try:
         with parallel_config(backend=backend, n_jobs=jobs):
             results: Iterable[dict[str, Any]] = Parallel(return_as="generator_unordered")(
                 delayed(run_episode)(base, mode, i, seed, flow_offset, t_max) for i in todo)
             bar = _progress(len(todo), len(finished), episodes, progress)
-            with path.open("a", encoding="utf-8") as fh:
-                for rec in results:
-                    fh.write(json.dumps(rec) + "\n")
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                    done.append(rec)
-                    bar(rec)
+            for rec in results:
+                append_line(fd, json.dumps(rec))
+                done.append(rec)
+                bar(rec)
     finally:
+        os.close(fd)
         if client is not None:
             client.close()
     agg = aggregate(done, episodes)

@@ -1,0 +1,152 @@
+"""Campaign resume: a manifest refuses every mismatch; the episode file is append-only and survives SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from asv_safety.campaign import EPISODES, MANIFEST, read_episodes, scenario_hash
+from asv_safety.cli import main
+
+from .conftest import CONFIGS, ROOT
+
+ARGS = ["--mode", "mpc", "--t-max", "1.0", "--seed", "0", "--jobs", "1", "--no-progress"]
+VARIABLE = {"solve_ms", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "build_s"}
+
+
+def _campaign(scenario, out, *extra):
+    return main(["campaign", str(scenario), *ARGS, *extra, "--out", str(out)])
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished two-episode campaign (made once; each test works on a copy)."""
+    out = tmp_path_factory.mktemp("campaign") / "done"
+    assert _campaign(CONFIGS / "paper.toml", out, "--episodes", "2") == 0
+    return out
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _variant(tmp_path, old, new):
+    text = (CONFIGS / "paper.toml").read_text()
+    assert old in text
+    path = tmp_path / "paper.toml"  # same name: only the content differs
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+def test_the_manifest_records_what_the_episodes_depend_on(finished, paper):
+    m = json.loads((finished / MANIFEST).read_text())
+    assert m["scenario_sha256"] == scenario_hash(paper) and len(m["scenario_sha256"]) == 64
+    assert {k: m[k] for k in ("mode", "family", "seed", "estimator", "flow_offset", "t_max")} == {
+        "mode": "mpc", "family": "slots", "seed": 0, "estimator": True, "flow_offset": 0.0, "t_max": 1.0}
+    assert m["version"]
+    assert scenario_hash(paper.replace(name="other")) != scenario_hash(paper)
+
+
+@pytest.mark.parametrize("change", ["seed", "mode", "scenario content", "estimator", "flow offset", "t_max"])
+def test_resume_with_a_different_setting_is_refused_and_changes_nothing(change, finished, tmp_path, capsys):
+    out = tmp_path / "copy"
+    shutil.copytree(finished, out)
+    before = _snapshot(out)
+    scenario, extra = CONFIGS / "paper.toml", []
+    if change == "seed":
+        extra = ["--seed", "1"]
+    elif change == "mode":
+        extra = ["--mode", "mpc-cbf"]
+    elif change == "scenario content":
+        scenario = _variant(tmp_path, "cruise_speed = 0.5", "cruise_speed = 0.45")
+    elif change == "estimator":
+        scenario = _variant(tmp_path, "enabled = true", "enabled = false")
+    elif change == "flow offset":
+        extra = ["--flow-offset", "0.2"]
+    else:
+        extra = ["--t-max", "2.0"]
+    key = {"scenario content": "scenario_sha256", "flow offset": "flow_offset"}.get(change, change)
+    assert _campaign(scenario, out, "--episodes", "3", *extra, "--resume") == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert f"resume refused: {out} was started with {key} = " in err and "nothing was changed" in err
+    assert _snapshot(out) == before  # episodes.jsonl byte-identical, nothing added or removed
+
+
+def test_resume_without_a_manifest_is_refused(finished, tmp_path, capsys):
+    out = tmp_path / "old"
+    shutil.copytree(finished, out)
+    (out / MANIFEST).unlink()
+    before = _snapshot(out)
+    assert _campaign(CONFIGS / "paper.toml", out, "--episodes", "3", "--resume") == 2
+    assert "holds episodes but no manifest.json" in capsys.readouterr().err
+    assert _snapshot(out) == before
+
+
+def test_a_matching_resume_only_appends(finished, tmp_path):
+    out = tmp_path / "more"
+    shutil.copytree(finished, out)
+    old = (out / EPISODES).read_bytes()
+    assert _campaign(CONFIGS / "paper.toml", out, "--episodes", "3", "--resume") == 0
+    new = (out / EPISODES).read_bytes()
+    assert new.startswith(old) and len(new) > len(old)
+    assert sorted(r["episode"] for r in read_episodes(out / EPISODES)) == [0, 1, 2]
+    # resuming a finished campaign adds nothing
+    assert _campaign(CONFIGS / "paper.toml", out, "--episodes", "3", "--resume") == 0
+    assert (out / EPISODES).read_bytes() == new
+
+
+_KILLER = textwrap.dedent("""
+    import os, signal, sys
+    import asv_safety.campaign as campaign
+    from asv_safety.cli import main
+
+    real, count = campaign.append_line, [0]
+
+    def append_then_die(fd, text):
+        count[0] += 1
+        if count[0] == 2:  # half of the second line reaches the disk, then SIGKILL
+            data = (text + "\\n").encode()
+            os.write(fd, data[: len(data) // 2])
+            os.kill(os.getpid(), signal.SIGKILL)
+        real(fd, text)
+
+    campaign.append_line = append_then_die
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_sigkill_during_a_write_loses_no_finished_episode(finished, tmp_path):
+    out = tmp_path / "killed"
+    argv = ["campaign", str(CONFIGS / "paper.toml"), *ARGS, "--backend", "threading", "--episodes", "3",
+            "--out", str(out)]
+    proc = subprocess.run([sys.executable, "-c", _KILLER, *argv], capture_output=True, text=True, timeout=300,
+                          cwd=ROOT)
+    assert proc.returncode == -9, proc.stderr
+    cut = (out / EPISODES).read_bytes()
+    first, rest = cut.split(b"\n", 1)
+    assert rest and not rest.endswith(b"\n")  # one whole line, then half a line
+    assert [r["episode"] for r in read_episodes(out / EPISODES)] == [0]
+    assert main([*argv, "--resume"]) == 0
+    after = (out / EPISODES).read_bytes()
+    assert after.startswith(cut + b"\n")  # nothing rewritten: the cut line is ended and left alone
+    records = read_episodes(out / EPISODES)
+    assert sorted(r["episode"] for r in records) == [0, 1, 2]
+    # the episodes equal those of an uninterrupted campaign (timing aside)
+    reference = {r["episode"]: r for r in read_episodes(finished / EPISODES)}
+    for r in records:
+        if r["episode"] in reference:
+            assert {k: v for k, v in r.items() if k not in VARIABLE} == \
+                {k: v for k, v in reference[r["episode"]].items() if k not in VARIABLE}
+
+
+def test_read_episodes_skips_what_is_not_an_episode_record(tmp_path):
+    path = tmp_path / EPISODES
+    path.write_bytes(b'{"episode": 0, "safe": true}\n[1, 2]\n{"episode": "x"}\n\xff\xfe\n'
+                     b'{"episode": 0, "safe": false}\n{"episode": 1, "sa')
+    assert read_episodes(path) == [{"episode": 0, "safe": True}]
