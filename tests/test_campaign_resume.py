@@ -150,3 +150,20 @@ def test_read_episodes_skips_what_is_not_an_episode_record(tmp_path):
     path.write_bytes(b'{"episode": 0, "safe": true}\n[1, 2]\n{"episode": "x"}\n\xff\xfe\n'
                      b'{"episode": 0, "safe": false}\n{"episode": 1, "sa')
     assert read_episodes(path) == [{"episode": 0, "safe": True}]
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--episodes", "1000000000"], "--episodes must lie in [1, 100000]"),
+    (["--jobs", "100000"], "--jobs in [1, 1024]"),
+    (["--flow-offset", "nan"], "flow_offset must be finite"),
+    (["--t-max", "1e9"], "t_max / controller.dt"),
+    (["--backend", "dask", "--scheduler", "nowhere:port"], "--scheduler 'nowhere:port': cannot connect"),
+])
+def test_bad_campaign_arguments_are_one_line(extra, needle, tmp_path, capsys):
+    if "dask" in extra:
+        pytest.importorskip("dask.distributed")
+    code = main(["campaign", str(CONFIGS / "paper.toml"), "--mode", "mpc", "--no-progress", *extra,
+                 "--out", str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert not (tmp_path / "c" / EPISODES).exists() or not (tmp_path / "c" / EPISODES).read_bytes()

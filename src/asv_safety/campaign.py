@@ -151,8 +151,8 @@ def run_episode(base: Scenario, mode: str, index: int, seed: int, flow_offset: f
 
 def _check_arguments(base: Scenario, episodes: int, jobs: int, seed: int, flow_offset: float,
                      t_max: float | None) -> None:
-    check.integer("episodes", episodes, 1)
-    check.integer("jobs", jobs, 1)
+    check.integer("episodes", episodes, 1, limits.MAX_EPISODES)
+    check.integer("jobs", jobs, 1, limits.MAX_JOBS)
     check.integer("seed", seed, 0)
     check.nonnegative("flow_offset", flow_offset)
     if t_max is not None:
@@ -184,7 +184,10 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     if backend == "dask":
         from dask.distributed import Client
 
-        client = Client(scheduler) if scheduler else Client(processes=False)
+        try:
+            client = Client(scheduler) if scheduler else Client(processes=False)
+        except (OSError, ValueError, TypeError) as exc:  # an address that is not a reachable scheduler
+            raise ConfigError(f"--scheduler {scheduler!r}: cannot connect ({exc})", field="scheduler") from None
     fd = open_for_append(out / EPISODES)
     try:
         with parallel_config(backend=backend, n_jobs=jobs):

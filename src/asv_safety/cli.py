@@ -11,6 +11,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from . import limits
 from ._files import check_output_dir, safe_file_name
 from .errors import AsvSafetyError
 from .scenario import MODES
@@ -83,8 +84,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import aggregate_markdown, run_campaign
     from .scenario import load_scenario
 
-    if args.episodes < 1 or args.jobs < 1:
-        raise _UsageError("--episodes and --jobs must be >= 1")
+    if not (1 <= args.episodes <= limits.MAX_EPISODES and 1 <= args.jobs <= limits.MAX_JOBS):
+        raise _UsageError(f"--episodes must lie in [1, {limits.MAX_EPISODES}] and --jobs in [1, {limits.MAX_JOBS}]")
     if args.seed < 0:
         raise _UsageError(f"--seed must be >= 0, got {args.seed}")
     if args.flow_offset < 0:

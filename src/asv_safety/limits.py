@@ -31,6 +31,8 @@ __all__ = [
     "FLOW_THRUST_RATIO",
     "MAX_BORDERS",
     "MAX_CONTROL_STEPS",
+    "MAX_EPISODES",
+    "MAX_JOBS",
     "MAX_COORDINATE",
     "MAX_FILE_BYTES",
     "MAX_FILTER_GRID_ROWS",
@@ -95,6 +97,10 @@ MAX_CONTROL_STEPS = 50_000
 """Most control steps of one run, ``t_max / dt``."""
 MAX_PLANT_SUBSTEPS = 1_000_000
 """Most plant RK4 sub-steps of one run, ``substeps x t_max / dt``."""
+MAX_EPISODES = 100_000
+"""Most episodes of one campaign."""
+MAX_JOBS = 1024
+"""Most parallel workers of one campaign."""
 ROBUST_MODES = ("rmpc-hard", "rmpc-cbf", "filter")
 """The modes that reason about the disturbance box ``[-bound, bound]^2``."""
 ROBUST_MARGIN = 0.8
