@@ -40,15 +40,16 @@ CASES = {
                                                                                       'minmax = "grid"')],
                                "flow.levels = 40 gives levels^2 x controller.horizon = 16000 grid rows, over the "
                                "limit of 10000"),
-    "grid filter too large": ([("levels = 20", "levels = 60"), ("[estimator]", '[filter]\nrobust = "grid"\n\n'
+    "grid filter too large": ([("levels = 20", "levels = 300"), ("[estimator]", '[filter]\nrobust = "grid"\n\n'
                                                                               '[estimator]')],
-                              "filter.robust = 'grid'"),
+                              "flow.levels = 300 gives levels^2 x (filter horizon + 1) x barriers = 5940000 terms "
+                              "per step, over the limit of 5000000"),
     "radius 1e308": ([("radius = 0.4", "radius = 1e308")], "obstacle[0].radius must not exceed 100000"),
     "heading 1e300": ([("pose = [0.0, 2.0, 0.0]", "pose = [0.0, 2.0, 1e300]")], "start.pose[2] must not exceed 1e+09"),
     "heading 1000": ([("pose = [0.0, 2.0, 0.0]", "pose = [0.0, 2.0, 1000.0]")],
                      "start.pose[2] (heading) must not exceed 100 rad"),
     "horizon 500": ([("horizon = 10", "horizon = 500")], "controller.horizon must be <= 100, got 500"),
-    "10000 obstacles": ([("[flow]", OBSTACLES + "\n[flow]")], "obstacle count 10004 exceeds the limit of 200"),
+    "10000 obstacles": ([("[flow]", OBSTACLES + "\n[flow]")], "obstacle count 10004 exceeds the limit of 100"),
     "dt 1e-7": ([("dt = 0.2", "dt = 1e-7")], "controller.dt must lie in [0.001, 2] s"),
     "substeps 1e8": ([("seed = 0", "seed = 0\nsubsteps = 100000000")], "simulation.substeps must be <= 1000"),
     "plant work": ([("dt = 0.2", "dt = 0.01"), ("seed = 0", "seed = 0\nsubsteps = 1000")],
@@ -237,9 +238,10 @@ def test_robust_authority_against_the_printed_thrust_matrix(paper):
 
 def test_scenarios_built_in_python_obey_the_limits():
     base = {"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [25.0, 3.0, 0.0]}}
-    with pytest.raises(ConfigError, match=r"obstacle count 201 exceeds the limit of 200"):
-        scenario_from_dict({**base, "obstacle": [{"center": [100.0 + i, 50.0], "radius": 0.1} for i in range(201)]})
-    with pytest.raises(ConfigError, match=r"route.corner_points x obstacles = 1664 route corners"):
+    with pytest.raises(ConfigError, match=r"obstacle count 101 exceeds the limit of 100"):
+        scenario_from_dict({**base, "obstacle": [{"center": [100.0 + i, 50.0], "radius": 0.1} for i in range(101)]})
+    with pytest.raises(ConfigError, match=r"route.corner_points x obstacles = 1664 route corners exceeds the limit "
+                                          r"of 800"):
         scenario_from_dict({**base, "route": {"corner_points": 64},
                             "obstacle": [{"center": [100.0 + i, 50.0], "radius": 0.1} for i in range(26)]})
     with pytest.raises(ConfigError, match=r"t_max / controller.dt"):

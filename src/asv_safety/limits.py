@@ -35,7 +35,7 @@ __all__ = [
     "MAX_JOBS",
     "MAX_COORDINATE",
     "MAX_FILE_BYTES",
-    "MAX_FILTER_GRID_ROWS",
+    "MAX_FILTER_GRID_TERMS",
     "MAX_GRID_ROWS",
     "MAX_HEADING",
     "MAX_HORIZON",
@@ -77,18 +77,19 @@ MAX_THRUST = 1.0e6
 """Largest thrust bound (N)."""
 MAX_HORIZON = 100
 """Largest prediction horizon of the MPC and of the filter (steps)."""
-MAX_OBSTACLES = 200
+MAX_OBSTACLES = 100
 """Most obstacles in a scenario."""
 MAX_BORDERS = 100
 """Most borders in a scenario."""
-MAX_ROUTE_CORNERS = 1600
+MAX_ROUTE_CORNERS = 800
 """Most polygon corners in the route planner's visibility graph (obstacles x corners per obstacle)."""
 MAX_LEVELS = 1000
 """Most quantization levels of the disturbance box per component."""
 MAX_GRID_ROWS = 10_000
 """``minmax = "grid"``: most epigraph rows, ``levels^2 x horizon`` (the paper's 20^2 x 10 = 4000)."""
-MAX_FILTER_GRID_ROWS = 100_000
-"""``filter.robust = "grid"``: most constraint rows, ``levels^2 x horizon x barriers``."""
+MAX_FILTER_GRID_TERMS = 5_000_000
+"""``filter.robust = "grid"``: most disturbance-point terms the filter evaluates per step,
+``levels^2 x (horizon + 1) x barriers`` (every row against every grid point)."""
 DT_MIN, DT_MAX = 1.0e-3, 2.0
 """Bounds of the control period (s)."""
 MAX_SUBSTEPS = 1000
@@ -145,10 +146,11 @@ def _check_controller(sc: Scenario) -> None:
     if c.minmax == "grid" and points * c.horizon > MAX_GRID_ROWS:
         raise _refuse("flow.levels", f"= {sc.flow.levels} gives levels^2 x controller.horizon = {points * c.horizon} "
                                      f"grid rows, over the limit of {MAX_GRID_ROWS} for controller.minmax = 'grid'")
-    rows = points * (f.horizon or c.horizon) * (len(sc.obstacles) + len(sc.borders))
-    if f.robust == "grid" and rows > MAX_FILTER_GRID_ROWS:
-        raise _refuse("flow.levels", f"= {sc.flow.levels} gives levels^2 x filter horizon x barriers = {rows} rows, "
-                                     f"over the limit of {MAX_FILTER_GRID_ROWS} for filter.robust = 'grid'")
+    terms = points * ((f.horizon or c.horizon) + 1) * (len(sc.obstacles) + len(sc.borders))
+    if f.robust == "grid" and terms > MAX_FILTER_GRID_TERMS:
+        raise _refuse("flow.levels", f"= {sc.flow.levels} gives levels^2 x (filter horizon + 1) x barriers = {terms} "
+                                     f"terms per step, over the limit of {MAX_FILTER_GRID_TERMS} for "
+                                     f"filter.robust = 'grid'")
 
 
 def _check_geometry(sc: Scenario) -> None:
