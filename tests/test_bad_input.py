@@ -141,12 +141,11 @@ def test_a_file_that_is_not_utf8_toml_is_one_line(kind, tmp_path, capsys):
 
 
 def test_a_fifo_never_hangs_and_there_is_no_traceback(tmp_path):
-    files = _files(tmp_path)
-    for kind in ("FIFO", "binary", "UTF-16"):
-        proc = subprocess.run([sys.executable, "-m", "asv_safety", "run", str(files[kind][0]), "--no-plot"],
-                              capture_output=True, text=True, timeout=60)  # nobody writes to the FIFO
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1 and files[kind][1] in proc.stderr
+    fifo, needle = _files(tmp_path)["FIFO"]
+    proc = subprocess.run([sys.executable, "-m", "asv_safety", "run", str(fifo), "--no-plot"],
+                          capture_output=True, text=True, timeout=60)  # nobody ever writes to the FIFO
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and needle in proc.stderr
 
 
 def test_utf8_with_a_byte_order_mark_is_read(tmp_path):
