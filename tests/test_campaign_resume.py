@@ -10,7 +10,8 @@ import textwrap
 
 import pytest
 
-from asv_safety.campaign import EPISODES, MANIFEST, read_episodes, scenario_hash
+from asv_safety import ConfigError
+from asv_safety.campaign import EPISODES, MANIFEST, check_manifest, read_episodes, scenario_hash
 from asv_safety.cli import main
 
 from .conftest import CONFIGS, ROOT
@@ -167,3 +168,14 @@ def test_bad_campaign_arguments_are_one_line(extra, needle, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
     assert not (tmp_path / "c" / EPISODES).exists() or not (tmp_path / "c" / EPISODES).read_bytes()
+
+
+@pytest.mark.parametrize("key, value", [("family", "clusters"), ("version", "0.0.1"), ("mode", "filter")])
+def test_check_manifest_refuses_a_family_version_or_mode_change(key, value, finished):
+    held = json.loads((finished / MANIFEST).read_text())
+    check_manifest(held, dict(held), "here")  # the same settings pass
+    with pytest.raises(ConfigError, match=f"resume refused: here was started with {key} = "):
+        check_manifest({**held, key: value}, held, "here")
+    # a manifest written before families existed means the one family there was
+    legacy = {k: v for k, v in held.items() if k != "family"}
+    check_manifest(legacy, held, "here")
