@@ -121,8 +121,8 @@ def _refused_cleanly(exc: Exception) -> None:
 
 
 @settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=scenario_dicts())
-def test_any_scenario_dict_is_refused_naming_a_field_or_runs_within_its_bounds(data):
+@given(data=scenario_dicts(), build=st.integers(0, 4))
+def test_any_scenario_dict_is_refused_naming_a_field_or_runs_within_its_bounds(data, build):
     try:
         sc = scenario_from_dict(data)
     except (ConfigError, DimensionError) as exc:
@@ -142,6 +142,13 @@ def test_any_scenario_dict_is_refused_naming_a_field_or_runs_within_its_bounds(d
     assert res.steps <= math.floor(t_max / sc.controller.dt + 1e-9)
     assert res.t[-1] <= t_max + 1e-9
     assert np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.h))
+    if build == 0:  # one in five valid scenarios also builds the cheapest controller and takes a step
+        event("controller built")
+        ctrl = make_controller(sc, "mpc")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", AsvSafetyWarning)
+            F, _ = ctrl.step(sc.x0, np.zeros(2))
+        assert np.all(np.isfinite(F)) and np.all(F >= ctrl.u_min) and np.all(F <= ctrl.u_max)
 
 
 @pytest.fixture(scope="module", params=["mpc", "filter"])
