@@ -19,7 +19,7 @@ def short_run(paper):
 def test_csv_rows_reintegrate_to_the_next_row(short_run, tmp_path, paper):
     write_run(short_run, tmp_path)
     cols = read_trajectory_csv(tmp_path / "trajectory.csv")
-    assert list(cols) == CSV_COLUMNS
+    assert list(cols)[:23] == CSV_COLUMNS  # the fixed columns first; more follow them
     X = np.column_stack([cols[c] for c in ("x", "y", "psi", "u", "v", "r")])
     F = np.column_stack([cols[c] for c in ("f1", "f2", "f3")])
     G = np.column_stack([cols["gx"], cols["gy"]])

@@ -12,6 +12,7 @@ The public API::
 
 import logging as _logging
 
+from ._version import __version__ as __version__
 from .barriers import BarrierSet, Border, CircleObstacle
 from .control import MODES, Controller, Fallback, FallbackCause, Shield, SolveStatus, StepInfo, make_controller
 from .control import make_shield as shield
@@ -27,10 +28,9 @@ from .errors import (
 )
 from .model import CyberShipII, VesselParams
 from .planning import Route, plan_route
+from .result import Result
 from .scenario import Scenario, load_scenario, scenario_from_dict
-from .simulation import Plant, Result, simulate
-
-__version__ = "0.1.0"
+from .simulation import Plant, simulate
 
 # The library's one logger; applications decide where its records go.
 _logging.getLogger(__name__).addHandler(_logging.NullHandler())

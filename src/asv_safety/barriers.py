@@ -118,6 +118,29 @@ class Barrier:
         n = np.array([self.shape.a, self.shape.b]) / math.hypot(self.shape.a, self.shape.b)
         return np.broadcast_to(n, p.shape).copy()
 
+    def clearance(self, position: Any, heading: Any = None) -> np.ndarray:
+        r"""Distance (m) from the hull to the shape: negative when they overlap.
+
+        The hull is the circle of radius :attr:`inflation` around ``position``, so
+        :math:`\lVert p - o\rVert - r - r_a` for an obstacle and the signed distance to the
+        line minus :math:`r_a` for a border. ``heading`` (rad, shape (...)) is accepted for
+        hull models that are not rotation-invariant; the circle ignores it.
+
+        Parameters
+        ----------
+        position : array_like, shape (..., 2)
+        heading : array_like, shape (...), optional
+
+        Returns
+        -------
+        ndarray, shape (...)
+        """
+        p = np.asarray(position, dtype=float)
+        if isinstance(self.shape, CircleObstacle):
+            return np.linalg.norm(p - np.array(self.shape.center), axis=-1) - self.shape.radius - self.inflation
+        s = self.shape
+        return (s.a * p[..., 0] + s.b * p[..., 1] + s.c) / math.hypot(s.a, s.b) - self.inflation
+
 
 def dcbf_residual(h_next: Any, h_now: Any, gamma: float) -> Any:
     """DCBF residual ``h(x_{k+1}) - (1 - gamma) h(x_k)``; safe when ``>= 0``."""
@@ -189,6 +212,26 @@ class BarrierSet:
         if not self.barriers:
             return np.zeros(p.shape[:-1] + (0,))
         return np.stack(self.expr(p, NUMPY), axis=-1)
+
+    def clearances(self, positions: Any, headings: Any = None) -> np.ndarray:
+        """Hull-to-barrier distances in metres (negative: overlap), barrier by barrier.
+
+        Parameters
+        ----------
+        positions : array_like, shape (..., 2)
+            Hull centres.
+        headings : array_like, shape (...), optional
+            Hull headings (rad), for hull models that depend on them.
+
+        Returns
+        -------
+        ndarray, shape (..., n)
+            Obstacle ``i``: hull to the obstacle's edge; border ``j``: hull to the bank.
+        """
+        p = np.asarray(positions, dtype=float)
+        if not self.barriers:
+            return np.zeros(p.shape[:-1] + (0,))
+        return np.stack([b.clearance(p, headings) for b in self.barriers], axis=-1)
 
     def gradients(self, position: Any) -> np.ndarray:
         """NumPy gradients, ``position`` shape (2,) -> shape (n, 2)."""

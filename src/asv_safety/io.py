@@ -1,4 +1,15 @@
-"""Result files: ``trajectory.csv`` and ``summary.json``, written atomically."""
+"""Result files, written atomically: ``trajectory.csv``, ``summary.json``, ``result.npz``.
+
+- ``trajectory.csv``: one row per control instant. Its first 23 columns
+  (:data:`CSV_COLUMNS`) never change; the step columns (:data:`STEP_COLUMNS`) and one barrier
+  value per barrier (``h_obstacle[0]``, ..., ``h_border[1]``) follow them.
+- ``summary.json``: :meth:`Result.summary` plus the package version and the resolved
+  scenario as data (``scenario_data``), from which ``asv-safety run --from DIR`` repeats the run.
+- ``result.npz``: every array and step record exactly, for :meth:`Result.load`.
+
+This module reads a :class:`~asv_safety.result.Result` and returns the fields to build one;
+it never imports the class, so the result's own ``save``/``load`` can delegate here.
+"""
 
 from __future__ import annotations
 
@@ -6,51 +17,105 @@ import csv
 import io
 import json
 import math
+import os
+import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._files import atomic_write_text
-from .simulation import Result
+from ._files import atomic_write_text, publish
+from ._version import __version__
+from .control import Fallback, FallbackCause, SolveStatus, StepInfo
+from .errors import ConfigError
+from .planning import Route
+from .scenario import MODES, scenario_from_dict, scenario_to_dict
 
-__all__ = ["CSV_COLUMNS", "atomic_write_text", "write_trajectory_csv", "read_trajectory_csv", "write_summary",
-           "write_run"]
+if TYPE_CHECKING:
+    from .result import Result
+
+__all__ = ["CSV_COLUMNS", "STEP_COLUMNS", "TEXT_COLUMNS", "atomic_write_text", "read_run", "read_summary",
+           "read_trajectory_csv", "resolved_scenario_data", "trajectory_table", "write_run", "write_summary",
+           "write_trajectory_csv"]
 
 CSV_COLUMNS = (
     "t,x,y,psi,u,v,r,x_hat,y_hat,psi_hat,u_hat,v_hat,r_hat,wx_hat,wy_hat,wx,wy,gx,gy,f1,f2,f3,solve_ms"
 ).split(",")
-"""Header of ``trajectory.csv``: truth, estimate, flow, gust, thrust, step time (ms)."""
+"""The first 23 columns of ``trajectory.csv``: truth, estimate, flow, gust, thrust, step time (ms)."""
+
+STEP_COLUMNS = ["clearance_obstacle", "clearance_border", "status", "slack_max", "fallback", "fallback_cause",
+                "modified", "deadline_miss"]
+"""Columns after :data:`CSV_COLUMNS`: least hull clearance (m) to an obstacle edge and to a bank, the
+step's solver status, largest slack, fallback rung and cause (empty when none), the filter's change of
+the input (N, empty for modes without a nominal) and the deadline miss (0/1). The barrier values follow."""
+
+TEXT_COLUMNS = frozenset({"status", "fallback", "fallback_cause"})
+"""Columns holding words; every other column is a number (empty cells read as ``nan``)."""
 
 
-def _cell(v: float) -> str:
-    return repr(float(v))
+def trajectory_table(result: Result) -> dict[str, np.ndarray]:
+    """The columns of ``trajectory.csv``, in order, one row per instant (step values empty on the last)."""
+    n, K = len(result.t), result.steps
+    clearance = np.asarray(result.clearance)
+
+    def per_step(values: Any, fill: Any = math.nan) -> np.ndarray:
+        arr = np.asarray(values)
+        pad = np.full((n - K,) + arr.shape[1:], fill, dtype=arr.dtype if fill == "" else float)
+        return np.concatenate([arr.astype(pad.dtype), pad]) if K else pad
+
+    def least(mask: np.ndarray) -> np.ndarray:
+        return clearance[:, mask].min(axis=1) if mask.any() else np.full(n, math.nan)
+
+    infos = result.infos
+    cols: dict[str, np.ndarray] = {"t": result.t}
+    for block, names in ((result.x, CSV_COLUMNS[1:7]), (result.x_hat, CSV_COLUMNS[7:13]),
+                         (result.w_hat, ["wx_hat", "wy_hat"]), (result.w, ["wx", "wy"]), (result.gust, ["gx", "gy"])):
+        cols.update({name: block[:, j] for j, name in enumerate(names)})
+    cols.update({f"f{j + 1}": per_step(result.F[:, j]) for j in range(3)})
+    cols["solve_ms"] = per_step(result.solve_ms)
+    cols["clearance_obstacle"] = least(result.is_obstacle)
+    cols["clearance_border"] = least(~result.is_obstacle)
+    cols["status"] = per_step(np.array([i.status.value for i in infos], dtype=str), "")
+    cols["slack_max"] = per_step([i.slack_max for i in infos])
+    cols["fallback"] = per_step(np.array([i.fallback.rung if i.fallback else "" for i in infos], dtype=str), "")
+    cols["fallback_cause"] = per_step(
+        np.array([i.fallback.cause.value if i.fallback else "" for i in infos], dtype=str), "")
+    cols["modified"] = per_step(result.modified)
+    cols["deadline_miss"] = per_step([float(i.deadline_miss) for i in infos])
+    cols.update({f"h_{name}": result.h[:, j] for j, name in enumerate(result.barrier_names)})
+    return cols
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, str):
+        return v
+    f = float(v)
+    return "" if math.isnan(f) else repr(f)
 
 
 def write_trajectory_csv(result: Result, path: str | Path) -> None:
-    """One row per control instant; thrust and solve time empty on the last row."""
+    """One row per control instant (see :func:`trajectory_table`); empty cells where a value does not apply."""
+    table = trajectory_table(result)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS)
-    n = len(result.t)
-    for k in range(n):
-        row = [result.t[k], *result.x[k], *result.x_hat[k], *result.w_hat[k], *result.w[k], *result.gust[k]]
-        cells = [_cell(v) for v in row]
-        if k < result.steps:
-            cells += [_cell(v) for v in result.F[k]] + [_cell(result.solve_ms[k])]
-        else:
-            cells += ["", "", "", ""]
-        writer.writerow(cells)
+    writer.writerow(list(table))
+    columns = list(table.values())
+    for k in range(len(result.t)):
+        writer.writerow([_cell(c[k]) for c in columns])
     atomic_write_text(path, buf.getvalue())
 
 
 def read_trajectory_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a ``trajectory.csv`` as float arrays (empty cells become NaN)."""
+    """Columns of a ``trajectory.csv``: float arrays (empty cells become NaN), words as string arrays."""
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
     header, body = rows[0], rows[1:]
-    data = np.array([[float(c) if c != "" else math.nan for c in r] for r in body]).reshape(len(body), len(header))
-    return {name: data[:, i] for i, name in enumerate(header)}
+    out: dict[str, np.ndarray] = {}
+    for i, name in enumerate(header):
+        cells = [r[i] for r in body]
+        out[name] = (np.array(cells, dtype=str) if name in TEXT_COLUMNS
+                     else np.array([float(c) if c != "" else math.nan for c in cells]))
+    return out
 
 
 def _jsonable(obj: Any) -> Any:
@@ -72,15 +137,147 @@ def write_summary(summary: dict[str, Any], path: str | Path) -> None:
     atomic_write_text(path, json.dumps(_jsonable(summary), indent=2, sort_keys=False) + "\n")
 
 
+def read_summary(directory: str | Path) -> dict[str, Any]:
+    """The ``summary.json`` of a run folder.
+
+    Raises
+    ------
+    ConfigError
+        If it cannot be read or is not a run's summary.
+    """
+    path = Path(directory) / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read the run summary {str(path)!r}: {exc}") from exc
+    if not isinstance(summary, dict) or "scenario_data" not in summary:
+        raise ConfigError(f"{path} holds no scenario_data (written by an older version?)")
+    return summary
+
+
+def resolved_scenario_data(result: Result) -> dict[str, Any]:
+    """The run's scenario as data, with the mode, seed and time limit it actually ran with."""
+    data = scenario_to_dict(result.scenario)
+    data["simulation"].update(seed=int(result.seed), t_max=float(result.t_max or data["simulation"]["t_max"]))
+    if result.mode in MODES:
+        data["controller"]["mode"] = result.mode
+    return data
+
+
+_ARRAYS = ("t", "x", "x_hat", "w_hat", "w", "gust", "F", "solve_ms")
+
+
+def _padded(arrays: list[np.ndarray | None], width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Plans of varying length (or none) as one NaN-padded array and the lengths."""
+    lengths = np.array([-1 if a is None else len(a) for a in arrays], dtype=int)
+    rows = max([len(a) for a in arrays if a is not None], default=0)
+    out = np.full((len(arrays), rows, width), math.nan)
+    for k, a in enumerate(arrays):
+        if a is not None:
+            out[k, : len(a)] = a
+    return out, lengths
+
+
+def _step_arrays(result: Result) -> dict[str, np.ndarray]:
+    infos = result.infos
+    plan_u, plan_u_len = _padded([i.plan_u for i in infos], 3)
+    plan_x, plan_x_len = _padded([i.plan_x for i in infos], 6)
+    nominal = np.array([np.asarray(i.extras.get("nominal_u", [math.nan] * 3), dtype=float) for i in infos])
+    return {
+        "status": np.array([i.status.value for i in infos], dtype=str),
+        "step_time": np.array([i.step_time for i in infos]),
+        "binding": np.array(["" if i.binding is None else i.binding for i in infos], dtype=str),
+        "binding_value": np.array([i.binding_value for i in infos]),
+        "slack_max": np.array([i.slack_max for i in infos]),
+        "deadline_miss": np.array([i.deadline_miss for i in infos], dtype=bool),
+        "fallback_rung": np.array([i.fallback.rung if i.fallback else "" for i in infos], dtype=str),
+        "fallback_cause": np.array([i.fallback.cause.value if i.fallback else "" for i in infos], dtype=str),
+        "fallback_detail": np.array([i.fallback.detail if i.fallback else "" for i in infos], dtype=str),
+        "plan_u": plan_u, "plan_u_len": plan_u_len, "plan_x": plan_x, "plan_x_len": plan_x_len,
+        "nominal_u": nominal.reshape(len(infos), 3),
+    }
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        publish(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
 def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[str, Any]:
-    """Write ``summary.json``, ``trajectory.csv`` and ``trajectory.png`` into ``out_dir``."""
+    """Write ``summary.json``, ``trajectory.csv``, ``result.npz`` and ``trajectory.png`` into ``out_dir``.
+
+    Returns
+    -------
+    dict
+        The summary as written (with ``version`` and ``scenario_data``).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    summary = result.summary()
+    summary = {**result.summary(), "version": __version__, "scenario_data": resolved_scenario_data(result)}
     write_trajectory_csv(result, out / "trajectory.csv")
+    arrays = {name: np.asarray(getattr(result, name)) for name in _ARRAYS}
+    if result.P is not None:
+        arrays["P"] = result.P
+    if result.route is not None:
+        arrays["route"] = result.route.waypoints
+    _write_npz(out / "result.npz", {**arrays, **_step_arrays(result)})
     if plot:
         from .plotting import plot_trajectory
 
         plot_trajectory(result, out / "trajectory.png")
     write_summary(summary, out / "summary.json")
     return summary
+
+
+def _infos(z: Any) -> list[StepInfo]:
+    out = []
+    for k in range(len(z["status"])):
+        rung = str(z["fallback_rung"][k])
+        fallback = (Fallback(rung, FallbackCause(str(z["fallback_cause"][k])), str(z["fallback_detail"][k]))
+                    if rung else None)
+        nu, nx = int(z["plan_u_len"][k]), int(z["plan_x_len"][k])
+        nominal = z["nominal_u"][k]
+        out.append(StepInfo(
+            status=SolveStatus(str(z["status"][k])), step_time=float(z["step_time"][k]),
+            binding=str(z["binding"][k]) or None, binding_value=float(z["binding_value"][k]),
+            slack_max=float(z["slack_max"][k]), fallback=fallback, deadline_miss=bool(z["deadline_miss"][k]),
+            plan_u=None if nu < 0 else z["plan_u"][k, :nu].copy(),
+            plan_x=None if nx < 0 else z["plan_x"][k, :nx].copy(),
+            extras={} if np.all(np.isnan(nominal)) else {"nominal_u": nominal.copy()}))
+    return out
+
+
+def read_run(directory: str | Path) -> dict[str, Any]:
+    """The fields of the :class:`~asv_safety.result.Result` saved in ``directory`` (``summary.json`` and
+    ``result.npz``). Step records keep status, timing, binding, slack, fallback, plans and the nominal
+    input; other per-mode diagnostics are not saved.
+
+    Raises
+    ------
+    ConfigError
+        If a file is missing or unreadable.
+    """
+    d = Path(directory)
+    summary = read_summary(d)
+    scenario = scenario_from_dict(summary["scenario_data"], source=str(d / "summary.json"))
+    try:
+        with np.load(d / "result.npz", allow_pickle=False) as z:
+            arrays = {name: z[name] for name in _ARRAYS}
+            P = z["P"] if "P" in z.files else None
+            route = Route(z["route"]) if "route" in z.files else None
+            infos = _infos(z)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(f"cannot read {str(d / 'result.npz')!r}: {exc}") from exc
+    barriers = scenario.barrier_set()
+    x = arrays["x"]
+    return {**arrays, "scenario": scenario, "mode": summary["mode"], "seed": int(summary["seed"]),
+            "dt": scenario.controller.dt, "infos": infos, "route": route, "h": barriers.values(x[:, :2]),
+            "barrier_names": barriers.names, "is_obstacle": barriers.is_obstacle,
+            "reached_goal": bool(summary["reached_goal"]), "time_to_goal": summary["time_to_goal"],
+            "build_s": float(summary["build_s"]), "P": P, "clearance": barriers.clearances(x[:, :2], x[:, 2]),
+            "t_max": summary.get("t_max"), "label": "" if summary.get("label") == summary["mode"] else summary["label"]}

@@ -13,9 +13,12 @@ checked exactly as files are. This module holds the scenario's own tables
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import json
+import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,8 +41,11 @@ __all__ = [
     "GoalConfig",
     "SimulationConfig",
     "Scenario",
+    "apply_overrides",
     "load_scenario",
+    "read_scenario_data",
     "scenario_from_dict",
+    "scenario_to_dict",
 ]
 
 
@@ -236,13 +242,13 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
     return Scenario(**kwargs)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a TOML scenario file.
+def read_scenario_data(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML mapping of a scenario file (``name`` defaults to the file's stem), unvalidated.
 
     Raises
     ------
     ConfigError
-        If the file cannot be read or parsed, or any value is invalid.
+        If the file cannot be read or parsed.
     """
     path = Path(path)
     try:
@@ -254,4 +260,78 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
     data.setdefault("name", path.stem)
+    return data
+
+
+def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
+    """Read and validate a TOML scenario file.
+
+    Parameters
+    ----------
+    path : str or Path
+    overrides : sequence of str
+        ``"TABLE.KEY=VALUE"`` settings applied on top of the file (see :func:`apply_overrides`).
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read or parsed, or any value is invalid.
+    """
+    data = apply_overrides(read_scenario_data(path), overrides)
     return scenario_from_dict(data, source=str(path))
+
+
+def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
+    """A scenario as plain data in the TOML file's structure: ``scenario_from_dict`` rebuilds it exactly."""
+    d = dataclasses.asdict(sc)
+    d["border"] = d.pop("borders")
+    d["obstacle"] = d.pop("obstacles")
+    return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
+
+
+_OVERRIDE = re.compile(r"^(?P<table>[A-Za-z_][\w-]*)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[A-Za-z_][\w-]*))?$")
+
+
+def _toml_value(text: str) -> Any:
+    """``text`` as a TOML value (``20``, ``0.5``, ``true``, ``[1, 2]``, ``"goal"``); a bare word stays a string."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """A copy of a scenario mapping with ``"TABLE.KEY=VALUE"`` settings applied.
+
+    ``VALUE`` is parsed as a TOML value (a bare word is a string); ``obstacle[1].radius=0.5``
+    sets one element of an array of tables and ``name=...`` the scenario's name. The result
+    is validated later exactly like a file (unknown keys get a suggestion).
+
+    Raises
+    ------
+    ConfigError
+        On a malformed setting, an unknown table or an element that does not exist.
+    """
+    out = copy.deepcopy(dict(data))
+    for item in overrides:
+        target, sep, text = item.partition("=")
+        m = _OVERRIDE.match(target.strip())
+        if not sep or m is None or (m["key"] is None and (m["index"] is not None or m["table"] not in _TOP_KEYS)):
+            raise ConfigError(f"setting {item!r} must read TABLE.KEY=VALUE (e.g. controller.horizon=20)")
+        table, index, key = m["table"], m["index"], m["key"]
+        allowed = list(_TABLES) + list(_ARRAYS) + sorted(_TOP_KEYS)
+        check.unknown_keys(f"setting {item!r}:", [table], allowed, noun="table")
+        value = _toml_value(text.strip())
+        if key is None:
+            out[table] = value
+        elif table in _ARRAYS:
+            items = out.get(table, [])
+            if index is None or not isinstance(items, list) or int(index) >= len(items):
+                raise ConfigError(f"setting {item!r}: name an existing element, {table}[0] to "
+                                  f"{table}[{len(items) - 1 if isinstance(items, list) else -1}]", field=table)
+            items[int(index)][key] = value
+        elif index is not None:
+            raise ConfigError(f"setting {item!r}: [{table}] is a table, not an array of tables", field=table)
+        else:
+            out.setdefault(table, {})[key] = value
+    return out

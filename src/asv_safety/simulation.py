@@ -1,4 +1,4 @@
-"""The closed loop: plant, sensors/estimator, controller, and the run's metrics.
+"""The closed loop: plant, sensors/estimator, controller; it returns a :class:`~asv_safety.result.Result`.
 
 Data flow one way: the controller only sees the estimate; the plant (its own
 :class:`~asv_safety.model.CyberShipII` instance) integrates the continuous
@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -22,19 +20,12 @@ from .disturbance import FlowField
 from .estimation import Estimator, make_estimator, make_sensors
 from .model import CyberShipII, rk4, vessel_rhs, wrap_angle
 from .planning import Route, plan_route
+from .result import Result
 
 if TYPE_CHECKING:
     from .scenario import Scenario
 
 __all__ = ["Plant", "Recorder", "Result", "simulate", "goal_error"]
-
-FALLBACK_RECORDS_KEPT = 50
-"""At most this many individual fallback records go into ``summary.json`` (all are counted)."""
-
-STALL_WINDOW = 20.0
-"""A run that has not reached its goal is *stalled* when, over its last ``STALL_WINDOW`` seconds, ..."""
-STALL_PROGRESS = 0.25
-"""... the vessel progressed less than this (m) along its route (towards the goal without a route)."""
 
 
 class Plant:
@@ -80,116 +71,6 @@ def goal_error(x: np.ndarray, goal: np.ndarray) -> float:
     return float(np.linalg.norm(e))
 
 
-@dataclass
-class Result:
-    """A closed-loop run.
-
-    Arrays have one row per control instant ``k = 0..K`` (``K`` steps taken);
-    ``F``, ``solve_ms`` and ``infos`` have ``K`` rows.
-    """
-
-    scenario: Scenario
-    mode: str
-    seed: int
-    dt: float
-    t: np.ndarray
-    x: np.ndarray
-    x_hat: np.ndarray
-    w_hat: np.ndarray
-    w: np.ndarray
-    gust: np.ndarray
-    F: np.ndarray
-    solve_ms: np.ndarray
-    """Wall time of each whole control step (ms)."""
-    infos: list[StepInfo]
-    route: Route | None
-    h: np.ndarray
-    """Barrier values along the true trajectory, shape (K+1, n_b)."""
-    barrier_names: list[str]
-    is_obstacle: np.ndarray
-    """Which columns of ``h`` are obstacles (the rest are borders)."""
-    reached_goal: bool
-    time_to_goal: float | None
-    build_s: float = 0.0
-    P: np.ndarray | None = None
-    """Estimate covariances of ``[x, w]`` at each instant, shape (K+1, 8, 8); ``None`` without estimator."""
-
-    def __repr__(self) -> str:
-        return (f"Result(scenario={self.scenario.name!r}, mode={self.mode!r}, seed={self.seed}, steps={self.steps}, "
-                f"safe={self.safe}, reached_goal={self.reached_goal}, time_to_goal={self.time_to_goal})")
-
-    @property
-    def steps(self) -> int:
-        """Control steps taken."""
-        return len(self.F)
-
-    @property
-    def safe(self) -> bool:
-        """Every barrier ``h >= 0`` at every sample of the true trajectory."""
-        return bool(self.h.size == 0 or np.min(self.h) >= 0.0)
-
-    def progress(self, k0: int, k1: int) -> float:
-        """Progress (m) from instant ``k0`` to ``k1``: along the route, or towards the goal without one."""
-        a, b = self.x[k0, :2], self.x[k1, :2]
-        if self.route is not None:
-            return float(self.route.project(b) - self.route.project(a))
-        goal = self.scenario.x_goal[:2]
-        return float(np.linalg.norm(a - goal) - np.linalg.norm(b - goal))
-
-    @property
-    def stalled(self) -> bool:
-        """The goal was not reached and the last :data:`STALL_WINDOW` s brought less than
-        :data:`STALL_PROGRESS` m of progress (never true for a run shorter than the window).
-        """
-        if self.reached_goal or self.t[-1] - self.t[0] < STALL_WINDOW - 1e-9:
-            return False
-        k0 = int(np.searchsorted(self.t, self.t[-1] - STALL_WINDOW - 1e-9))
-        return self.progress(k0, len(self.t) - 1) < STALL_PROGRESS
-
-    def summary(self) -> dict[str, Any]:
-        """The metrics of ``summary.json``."""
-        obst, bord = self.h[:, self.is_obstacle], self.h[:, ~self.is_obstacle]
-        solve = self.solve_ms
-        slack = np.array([i.slack_max for i in self.infos]) if self.infos else np.zeros(0)
-        records = [(k, i.fallback) for k, i in enumerate(self.infos) if i.fallback is not None]
-        path = float(np.sum(np.linalg.norm(np.diff(self.x[:, :2], axis=0), axis=1)))
-
-        def _min(a: np.ndarray) -> float | None:
-            return float(np.min(a)) if a.size else None
-
-        return {
-            "scenario": self.scenario.name,
-            "mode": self.mode,
-            "seed": self.seed,
-            "reached_goal": self.reached_goal,
-            "time_to_goal": self.time_to_goal,
-            "safe": self.safe,
-            "stalled": self.stalled,
-            "min_h_obstacle": _min(obst),
-            "min_h_border": _min(bord),
-            "steps": self.steps,
-            "t_final": float(self.t[-1]),
-            "solve_ms_median": float(np.median(solve)) if solve.size else None,
-            "solve_ms_p95": float(np.percentile(solve, 95)) if solve.size else None,
-            "solve_ms_max": float(np.max(solve)) if solve.size else None,
-            "slack_max": float(np.max(slack, initial=0.0)),
-            "slack_steps": int(np.sum(slack > 1e-6)),
-            "fallbacks": len(records),
-            "fallback_kinds": dict(Counter(f.rung for _, f in records)),
-            "fallback_causes": dict(Counter(f.cause.value for _, f in records)),
-            "fallback_records": [{"step": k, "t": float(self.t[k]), **f.as_dict()}
-                                 for k, f in records[:FALLBACK_RECORDS_KEPT]],
-            "deadline": self.scenario.controller.deadline,
-            "deadline_misses": int(sum(i.deadline_miss for i in self.infos)),
-            "statuses": dict(Counter(i.status.value for i in self.infos)),
-            "path_length": path,
-            "route_length": self.route.length if self.route is not None else None,
-            "control_effort": float(np.sum(self.F**2) * self.dt),
-            "input_roughness": float(np.sum(np.diff(self.F, axis=0) ** 2)) if len(self.F) > 1 else 0.0,
-            "build_s": self.build_s,
-        }
-
-
 class Recorder:
     """Collects a run instant by instant and turns it into a :class:`Result`."""
 
@@ -227,8 +108,8 @@ class Recorder:
         self.gust.append(np.zeros(2))
 
     def result(self, scenario: Scenario, mode: str, seed: int, route: Route | None, build_s: float,
-               reached: bool, t_goal: float | None) -> Result:
-        """The finished run, with the barrier values of the true trajectory."""
+               reached: bool, t_goal: float | None, t_max: float | None = None) -> Result:
+        """The finished run, with the barrier values and clearances of the true trajectory."""
         X = np.array(self.x)
         barriers = scenario.barrier_set()
         return Result(
@@ -238,6 +119,7 @@ class Recorder:
             h=barriers.values(X[:, :2]), barrier_names=barriers.names, is_obstacle=barriers.is_obstacle,
             reached_goal=reached, time_to_goal=t_goal, build_s=build_s,
             P=None if any(p is None for p in self.P) else np.array(self.P),
+            clearance=barriers.clearances(X[:, :2], X[:, 2]), t_max=t_max,
         )
 
 
@@ -280,9 +162,9 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     estimator = make_estimator(scenario, rng_prior) if estimator is None else estimator
     sensors = make_sensors(scenario, rng_sensors) if sensors is None else sensors
     controller.reset()
-    rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, rng_gusts,
-                                 scenario.simulation.t_max if t_max is None else float(t_max))
-    return rec.result(scenario, mode, seed, route, build_s, reached, t_goal)
+    horizon_t = scenario.simulation.t_max if t_max is None else float(t_max)
+    rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, rng_gusts, horizon_t)
+    return rec.result(scenario, mode, seed, route, build_s, reached, t_goal, horizon_t)
 
 
 def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sensors: Any, plant: Plant,

@@ -1,0 +1,169 @@
+"""What a run reports: clearances in metres, the outcome word, the files, and the round trip."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+from shapely.geometry import LineString, Point
+
+import asv_safety
+from asv_safety import BarrierSet, Border, CircleObstacle, FallbackWarning, Result, make_controller, simulate
+from asv_safety.compare import write_comparison
+from asv_safety.io import CSV_COLUMNS, STEP_COLUMNS, read_trajectory_csv, resolved_scenario_data
+from asv_safety.result import summary_line, summary_title
+from asv_safety.scenario import scenario_from_dict, scenario_to_dict
+
+from .conftest import CONFIGS
+
+
+@pytest.fixture(scope="module")
+def filter_run(paper):
+    return simulate(paper, mode="filter", t_max=3.0)
+
+
+@pytest.fixture(scope="module")
+def fallback_run(paper):
+    """An mpc-cbf run whose NLP answers NaN on a few calls: a run with fallbacks."""
+    ctrl = make_controller(paper, "mpc-cbf")
+    real, calls = ctrl.problem.solver, {"n": 0}
+
+    def solver(**kwargs):
+        calls["n"] += 1
+        sol = real(**kwargs)
+        return {**sol, "x": ca.DM.nan(sol["x"].shape[0], 1)} if 6 <= calls["n"] <= 9 else sol
+
+    solver.stats = real.stats
+    ctrl.problem.solver = solver
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        return simulate(paper, controller=ctrl, t_max=2.0)
+
+
+@pytest.fixture(scope="module")
+def parked():
+    """A vessel that cannot move (thrust bounds of 1 mN, no flow): safe, never leaves its start."""
+    from asv_safety import load_scenario
+
+    return load_scenario(CONFIGS / "paper.toml", ["controller.u_min=[-0.001, -0.001, -0.001]",
+                                                  "controller.u_max=[0.001, 0.001, 0.001]", "flow.field='none'",
+                                                  "estimator.enabled=false"])
+
+
+def test_clearances_are_metres_from_the_hull_to_each_shape():
+    r_a = 0.5
+    bs = BarrierSet([CircleObstacle((3.0, 1.0), 0.4)], [Border(0.0, 1.0, 0.0), Border(1.0, -1.0, 4.0)], r_a)
+    rng = np.random.default_rng(0)
+    pts, psi = rng.uniform(-2, 6, (20, 2)), rng.uniform(-3, 3, 20)
+    got = bs.clearances(pts, psi)
+    assert got.shape == (20, 3)
+    circle = Point(3.0, 1.0).buffer(0.4, 512)
+    for p, row in zip(pts, got, strict=True):
+        # independent references: shapely's distance to the disc and to the lines, signed by the safe side
+        d_obs = Point(p).distance(circle) if Point(p).distance(circle) > 0 else np.hypot(*(p - [3, 1])) - 0.4
+        assert row[0] == pytest.approx(d_obs - r_a, abs=1e-4)
+        assert row[1] == pytest.approx(np.sign(p[1]) * LineString([(-100, 0), (100, 0)]).distance(Point(p)) - r_a)
+        side = np.sign(p[0] - p[1] + 4.0)
+        line = LineString([(-100, -96), (100, 104)])
+        assert row[2] == pytest.approx(side * line.distance(Point(p)) - r_a, abs=1e-9)
+    assert bs.clearances(np.zeros((4, 2))).shape == (4, 3)
+
+
+def test_summary_and_csv_carry_clearances_beside_the_barrier_values(filter_run, tmp_path, paper):
+    s = filter_run.save(tmp_path, plot=False)
+    cols = read_trajectory_csv(tmp_path / "trajectory.csv")
+    header = list(cols)
+    assert header[:23] == CSV_COLUMNS  # the first 23 columns unchanged, in place
+    assert header[23:23 + len(STEP_COLUMNS)] == STEP_COLUMNS
+    assert header[23 + len(STEP_COLUMNS):] == [f"h_{n}" for n in paper.barrier_set().names]
+    P = np.column_stack([cols["x"], cols["y"]])
+    c = paper.barrier_set().clearances(P)
+    np.testing.assert_allclose(cols["clearance_obstacle"], c[:, :4].min(axis=1), atol=1e-12)
+    np.testing.assert_allclose(cols["clearance_border"], c[:, 4:].min(axis=1), atol=1e-12)
+    np.testing.assert_allclose(cols["h_obstacle[2]"], paper.barrier_set().values(P)[:, 2], atol=1e-12)
+    assert s["min_clearance_obstacle"] == pytest.approx(c[:, :4].min())
+    assert s["min_clearance_border"] == pytest.approx(c[:, 4:].min())
+    assert set(cols["status"][:-1]) <= {"optimal", "optimal_inaccurate"} and cols["status"][-1] == ""
+    assert np.isfinite(cols["modified"][:-1]).all()  # the filter has a nominal to compare with
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["version"] == asv_safety.__version__
+    assert written["min_clearance_border"] == pytest.approx(s["min_clearance_border"])
+
+
+def test_fallback_columns_and_counts(fallback_run, tmp_path):
+    s = fallback_run.summary()
+    assert s["fallbacks"] > 0 and s["outcome"] == "timeout"
+    fallback_run.save(tmp_path, plot=False)
+    cols = read_trajectory_csv(tmp_path / "trajectory.csv")
+    rungs = cols["fallback"][:-1]
+    assert int(np.sum(rungs != "")) == s["fallbacks"]
+    assert set(cols["fallback_cause"][:-1][rungs != ""]) == {"solver_error"}
+    assert np.isnan(cols["modified"]).all()  # mpc-cbf has no nominal input
+    assert f"fallbacks={s['fallbacks']} " in summary_line(s)
+
+
+def test_a_run_that_never_leaves_the_start_is_not_a_success(parked, tmp_path):
+    r = simulate(parked, mode="mpc", t_max=22.0)
+    s = r.summary()
+    assert s["safe"] and not s["reached_goal"] and s["stalled"]
+    assert s["outcome"] == "stalled"
+    assert summary_line(s).startswith("STALLED ")
+    assert "STALLED" in summary_title(s) and "safe=True" not in summary_title(s)
+    write_comparison([r], tmp_path, plot=False)
+    row = (tmp_path / "comparison.md").read_text().splitlines()[-1]
+    assert "| mpc | stalled | yes | **no** | **yes** |" in row
+    short = simulate(parked, mode="mpc", t_max=2.0)
+    assert short.outcome == "timeout" and short.headline().startswith("TIMEOUT ")
+
+
+def test_success_reads_success():
+    s = {"outcome": "success", "safe": True, "reached_goal": True, "stalled": False, "fallbacks": 0,
+         "slack_steps": 0, "min_clearance_obstacle": 0.2, "min_clearance_border": None, "time_to_goal": 61.0,
+         "min_h_obstacle": 0.5, "min_h_border": None, "solve_ms_median": 4.0}
+    line = summary_line(s)
+    assert line.startswith("success ") and "clearance_obstacle=0.200m" in line and "clearance_border=- " in line
+
+
+@pytest.mark.parametrize("which", ["filter_run", "fallback_run"])
+def test_save_load_round_trip(which, request, tmp_path):
+    r = request.getfixturevalue(which)
+    r.save(tmp_path, plot=False)
+    back = Result.load(tmp_path)
+    for name in ("t", "x", "x_hat", "w_hat", "w", "gust", "F", "solve_ms", "h", "clearance", "is_obstacle"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(r, name), err_msg=name)
+    if r.P is not None:
+        np.testing.assert_array_equal(back.P, r.P)
+    np.testing.assert_array_equal(back.route.waypoints, r.route.waypoints)
+    assert back.summary() == r.summary()
+    assert scenario_to_dict(back.scenario) == resolved_scenario_data(r)  # the scenario as it ran
+    assert back.mode == r.mode and back.seed == r.seed and back.t_max == r.t_max
+    k = next(i for i, info in enumerate(r.infos) if info.plan_x is not None)
+    np.testing.assert_array_equal(back.infos[k].plan_x, r.infos[k].plan_x)
+    np.testing.assert_array_equal(back.infos[k].plan_u, r.infos[k].plan_u)
+
+
+def test_summary_json_holds_the_resolved_scenario(filter_run, tmp_path, paper):
+    filter_run.save(tmp_path, plot=False)
+    data = json.loads((tmp_path / "summary.json").read_text())["scenario_data"]
+    sc = scenario_from_dict(data)
+    assert sc.simulation.t_max == 3.0 and sc.controller.mode == "filter" and sc.simulation.seed == 0
+    assert sc.replace(simulation=paper.simulation) == paper
+
+
+def test_dataframe_is_the_csv_table(filter_run, tmp_path):
+    df = filter_run.to_dataframe()
+    filter_run.save(tmp_path, plot=False)
+    cols = read_trajectory_csv(tmp_path / "trajectory.csv")
+    assert list(df.columns) == list(cols)
+    assert len(df) == len(filter_run.t)
+    np.testing.assert_array_equal(df["x_hat"].to_numpy(), cols["x_hat"])
+    np.testing.assert_array_equal(df["status"].to_numpy().astype(str), cols["status"])
+
+
+def test_reprs_are_short(filter_run, paper):
+    assert len(repr(filter_run)) < 250 and "outcome='timeout'" in repr(filter_run)
+    assert len(repr(filter_run.infos[0])) < 200
+    assert repr(make_controller(paper, "mpc")).startswith("MpcController(mode='mpc'")
