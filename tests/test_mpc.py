@@ -82,3 +82,33 @@ def test_braking_action_slows_the_vessel(paper):
     for _ in range(50):
         x = model.step(x, braking_action(model, x, np.zeros(2), lo, hi), np.zeros(2), 0.2)
     assert np.linalg.norm(x[3:]) < 0.05
+
+
+def _with_flow_model(scenario, value):
+    import dataclasses
+
+    return scenario.replace(controller=dataclasses.replace(scenario.controller, flow_model=value))
+
+
+def test_flow_model_none_predicts_without_the_flow(paper):
+    x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])
+    w = np.array([1.2, -0.9])
+    blind = make_controller(_with_flow_model(paper, "none"), "mpc-cbf")
+    seeing = make_controller(paper, "mpc-cbf")
+    _, with_w = blind.step(x, w)
+    blind.reset()
+    _, without = blind.step(x, np.zeros(2))
+    np.testing.assert_array_equal(with_w.plan_u, without.plan_u)  # the estimate is ignored
+    # the prediction is the model's under zero flow
+    for k in range(3):
+        np.testing.assert_allclose(with_w.plan_x[k + 1],
+                                   blind.model.step(with_w.plan_x[k], with_w.plan_u[k], np.zeros(2), 0.2), atol=1e-6)
+    _, informed = seeing.step(x, w)
+    assert np.max(np.abs(informed.plan_u - with_w.plan_u)) > 0.1  # "estimate" does use it
+    assert make_controller(_with_flow_model(paper, "none"), "filter").nominal.flow_model == "none"
+    assert make_controller(_with_flow_model(paper, "none"), "rmpc-cbf").flow_model == "none"
+
+
+def test_flow_model_is_checked(paper):
+    with pytest.raises(ConfigError, match=r"controller.flow_model must be one of 'estimate', 'none'.*'none'\?"):
+        _with_flow_model(paper, "nine")

@@ -61,6 +61,7 @@ class MpcController(PredictiveController):
         self.reference = reference
         self.problem = problem
         self.N = config.horizon
+        self.flow_model = config.flow_model
         self.reset()
 
     def reset(self) -> None:
@@ -72,7 +73,11 @@ class MpcController(PredictiveController):
             self.reference.reset()
 
     def optimize(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None) -> MpcResult:
-        """Reference, warm start and solve for the current estimate (no fallback)."""
+        """Reference, warm start and solve for the current estimate (no fallback).
+
+        With ``flow_model = "none"`` the problem predicts with zero flow whatever the estimate.
+        """
+        w = w if self.flow_model == "estimate" else np.zeros_like(w)
         ref = self.reference(x)
         # at start-up the thrusters are taken to hold the previous "net" input u~ = 0 against the flow
         F_prev, psi_prev = self._prev if self._prev is not None else (self.model.thrust_equivalent(x[2], w), x[2])

@@ -102,6 +102,10 @@ class ControllerConfig:
     time_budget: float | None = None
     """Wall-time deadline of one control step (s); ``None`` means the control period. A step that takes
     longer is counted as a deadline miss; only with ``realtime`` is its answer discarded."""
+    flow_model: str = "estimate"
+    """The flow the predictions of the MPC modes (and the filter's nominal) use: ``"estimate"`` (the
+    flow estimate, held over the horizon) or ``"none"`` (zero flow: the paper's conventional MPC that
+    does not know the flow). The filter's certificate and the rmpc disturbance set are unaffected."""
     realtime: bool = False
     """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
     is replaced by the fallback ladder. Off by default, so that a simulated run depends only on the
@@ -135,6 +139,8 @@ class ControllerConfig:
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
+        check.set_field(self, "flow_model",
+                        check.choice("controller.flow_model", self.flow_model, ("estimate", "none")))
 
     @property
     def deadline(self) -> float:
