@@ -131,3 +131,47 @@ def test_former_campaign_violations_stay_safe(paper, index, estimator, old):
     # not vacuous: with the earlier setting the same episode comes at least 2 cm closer (it crossed)
     before = simulate(sc.replace(filter=dataclasses.replace(sc.filter, **old)), mode="filter", t_max=50.0)
     assert np.min(before.h) < np.min(res.h) - 0.02
+
+
+def test_progress_bar_counts_and_never_prints_none(capsys):
+    from asv_safety.campaign import _progress
+
+    update = _progress(0, 3, True)
+    update({"safe": True, "fallbacks": 0, "episode": 0})
+    update({"safe": False, "fallbacks": 2, "episode": 1})
+    update({"safe": True, "fallbacks": 1, "episode": 2})
+    err = capsys.readouterr().err
+    assert "None" not in err
+    assert "unsafe=1, fallbacks=3" in err and "3/3" in err
+
+
+def test_worker_warnings_come_back_as_one_line_messages(recwarn, capsys):
+    import logging
+    import warnings
+
+    from asv_safety import FallbackWarning
+    from asv_safety._parallel import call_in_worker
+
+    def noisy(x):
+        logging.getLogger("asv_safety.control.base").warning("mpc: fell back to brake (infeasible: x)")
+        warnings.warn("mpc: fell back to brake (infeasible: x)", FallbackWarning, stacklevel=1)
+        warnings.warn("a solver said\nsomething", UserWarning, stacklevel=1)
+        return 2 * x
+
+    # as in a worker process (another pid): nothing printed, everything handed back once
+    value, messages = call_in_worker(-1, noisy, 21)
+    assert value == 42
+    assert messages == ["mpc: fell back to brake (infeasible: x)", "UserWarning: a solver said\nsomething"]
+    assert not capsys.readouterr().err and not [w for w in recwarn if w.category is FallbackWarning]
+    # in the parent's own process the call is plain: warnings flow as usual
+    with pytest.warns(UserWarning, match="a solver said"):
+        value, messages = call_in_worker(os.getpid(), noisy, 1)
+    assert value == 2 and messages == []
+
+
+def test_campaign_set_overrides_the_base(tmp_path, capsys):
+    out = tmp_path / "camp"
+    assert main(["campaign", str(CONFIGS / "paper.toml"), "--mode", "mpc", "--episodes", "1", "--t-max", "0.4",
+                 "--set", "controller.horizon=5", "--out", str(out), "--no-progress"]) == 0
+    rec = read_episodes(out / "episodes.jsonl")[0]
+    assert rec["scenario_data"]["controller"]["horizon"] == 5

@@ -93,3 +93,112 @@ def test_run_line_without_obstacles(tmp_path, capsys):
     # a metric that does not apply reads "-", and floats are rounded for reading
     assert "min_h_obstacle=- " in line and "time_to_goal=- " in line
     assert re.search(r"min_h_border=\d+\.\d{4} ", line), line
+
+
+def test_version(capsys):
+    import asv_safety
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"asv-safety {asv_safety.__version__}"
+
+
+def test_run_t_max_set_and_line(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc", "--t-max", "1.0", "--set",
+                 "controller.horizon=6", "--set", "obstacle[0].radius=0.5", "--out", str(out), "--no-plot"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("paper / mpc: TIMEOUT safe=True reached_goal=False stalled=False fallbacks=0 slack_steps=0")
+    assert "clearance_obstacle=" in line and "m clearance_border=" in line
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 5 and s["t_max"] == 1.0
+    assert s["scenario_data"]["controller"]["horizon"] == 6 and s["scenario_data"]["obstacle"][0]["radius"] == 0.5
+
+
+@pytest.mark.parametrize(("setting", "needle"), [
+    ("controller.horizn=20", "unknown key 'horizn' (did you mean 'horizon'?)"),
+    ("controler.horizon=20", "unknown table 'controler' (did you mean 'controller'?)"),
+    ("controller.horizon=2.5", "controller.horizon must be an integer"),
+    ("obstacle[2].radius=nan", "obstacle[2].radius must be finite"),
+    ("obstacle[7].radius=1", "obstacle[0] to obstacle[3]"),
+    ("controller.horizon", "must read TABLE.KEY=VALUE"),
+])
+def test_bad_settings_exit_2_with_one_line(setting, needle, tmp_path, capsys):
+    assert main(["run", str(CONFIGS / "paper.toml"), "--set", setting, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_nan_radius_in_a_file_names_the_obstacle(tmp_path, capsys):
+    text = GOOD.replace("center = [11.0, 3.8]\nradius = 0.4", "center = [11.0, 3.8]\nradius = nan")
+    p = tmp_path / "nan.toml"
+    p.write_text(text)
+    assert main(["run", str(p), "--no-plot", "--out", str(tmp_path / "o")]) == 2
+    assert "obstacle[1].radius must be finite, got nan" in capsys.readouterr().err
+
+
+def test_run_from_a_saved_run_repeats_it_exactly(tmp_path, capsys):
+    first = tmp_path / "first"
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "filter", "--seed", "3", "--t-max", "1.6",
+                 "--out", str(first), "--no-plot"]) == 0
+    assert main(["run", "--from", str(first), "--no-plot"]) == 0
+    again = tmp_path / "first-rerun"
+    a, b = read_trajectory_csv(first / "trajectory.csv"), read_trajectory_csv(again / "trajectory.csv")
+    for col in ("x", "y", "psi", "u", "v", "r", "x_hat", "wy_hat", "f1", "f2", "f3", "gx"):
+        np.testing.assert_array_equal(a[col], b[col])
+    s = json.loads((again / "summary.json").read_text())
+    assert s["seed"] == 3 and s["mode"] == "filter" and s["t_max"] == 1.6
+    capsys.readouterr()
+    assert main(["run"]) == 2 and "--from DIR" in capsys.readouterr().err
+    assert main(["run", "--from", str(tmp_path / "none")]) == 2
+    assert "cannot read the run summary" in capsys.readouterr().err
+
+
+def test_run_animate_writes_a_movie(tmp_path, capsys):
+    from asv_safety.animation import default_animation_name
+
+    out = tmp_path / "anim"
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc", "--t-max", "0.8", "--out", str(out),
+                 "--animate", "--no-plot"]) == 0
+    name = default_animation_name()
+    assert (out / name).stat().st_size > 1000
+    assert capsys.readouterr().out.strip().endswith(name)
+
+
+def test_compare_jobs_progress_and_variants(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    modes = "mpc-cbf,mpc-cbf:controller.flow_model=none"
+    assert main(["compare", str(CONFIGS / "paper.toml"), "--modes", modes, "--t-max", "0.6", "--jobs", "2",
+                 "--out", str(out), "--no-plot"]) == 0
+    captured = capsys.readouterr()
+    lines = captured.out.strip().splitlines()
+    assert lines[0].lstrip().startswith("mpc-cbf: TIMEOUT")
+    assert "mpc-cbf:controller.flow_model=none: TIMEOUT" in lines[1]
+    assert "2/2" in captured.err  # the progress bar
+    md = (out / "comparison.md").read_text()
+    assert "| mpc-cbf:controller.flow_model=none | timeout |" in md and "min_clearance_obstacle" in md
+    assert (out / "mpc-cbf_controller.flow_model_none" / "summary.json").exists()
+
+
+def test_warnings_are_one_line_each_without_source(tmp_path, capsys, monkeypatch):
+    import logging
+    import warnings
+
+    import asv_safety.simulation as sim
+
+    real = sim.simulate
+
+    def noisy(*args, **kwargs):
+        warnings.warn("first line\nsecond line", UserWarning, stacklevel=1)
+        logging.getLogger("asv_safety.control.base").warning("filter: fell back to brake (infeasible: test)")
+        warnings.warn("filter: fell back to brake (infeasible: test)", __import__("asv_safety").FallbackWarning,
+                      stacklevel=1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim, "simulate", noisy)
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc", "--t-max", "0.4", "--out",
+                 str(tmp_path / "o"), "--no-plot"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["asv-safety: warning: UserWarning: first line second line",
+                   "asv-safety: warning: filter: fell back to brake (infeasible: test)"]
+    assert not logging.getLogger("asv_safety").handlers[1:]  # the command's handler is gone afterwards

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
@@ -90,3 +91,26 @@ def test_python_built_scenario_equals_file(paper):
     again = scenario_from_dict({**BASE, "name": "x", "controller": {"mode": paper.controller.mode}})
     assert again.controller == paper.controller
     assert paper.with_mode("mpc").controller.mode == "mpc"
+
+
+def test_overrides_are_toml_values_checked_like_the_file(paper):
+    from asv_safety.scenario import apply_overrides, read_scenario_data, scenario_from_dict, scenario_to_dict
+
+    data = read_scenario_data(CONFIGS / "paper.toml")
+    new = apply_overrides(data, ["controller.horizon=12", "controller.mode=mpc", 'controller.reference="goal"',
+                                 "obstacle[3].center=[20.0, 3.0]", "name=variant", "flow.value=[0.1, -0.2]"])
+    assert data["controller"]["horizon"] == 10 and data["obstacle"][3]["center"] == [21.0, 3.5]  # a copy
+    sc = scenario_from_dict(new)
+    assert (sc.controller.horizon, sc.controller.mode, sc.controller.reference, sc.name) == (12, "mpc", "goal",
+                                                                                            "variant")
+    assert sc.obstacles[3].center == (20.0, 3.0) and sc.flow.value == (0.1, -0.2)
+    # a table the file does not have is created
+    assert apply_overrides({"start": {}}, ["route.clearance=0.2"])["route"] == {"clearance": 0.2}
+    for bad, needle in [("controller[0].horizon=3", "not an array of tables"), ("obstacle.radius=1", "obstacle[0]"),
+                        ("=3", "TABLE.KEY=VALUE"), ("vessel=3", "TABLE.KEY=VALUE")]:
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            apply_overrides(data, [bad])
+    # the resolved scenario as data rebuilds every shipped scenario exactly
+    for name in ("paper", "narrows", "slalom"):
+        sc = load_scenario(CONFIGS / f"{name}.toml")
+        assert scenario_from_dict(scenario_to_dict(sc)) == sc

@@ -30,10 +30,11 @@ from typing import Any
 import numpy as np
 
 from ._files import atomic_write_text
+from ._parallel import call_in_worker, replay
 from .barriers import CircleObstacle
 from .errors import ConfigError
 from .planning import plan_route
-from .scenario import Scenario
+from .scenario import Scenario, scenario_to_dict
 
 __all__ = ["generate_episode", "run_episode", "run_campaign", "aggregate", "aggregate_markdown", "read_episodes",
            "scenario_to_dict"]
@@ -111,14 +112,6 @@ def generate_episode(base: Scenario, index: int, seed: int = 0, flow_offset: flo
     raise ConfigError(f"no feasible episode layout found for episode {index} in {max_tries} draws")
 
 
-def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
-    """A scenario as plain data, in the TOML file's structure (for the episode records)."""
-    d = dataclasses.asdict(sc)
-    d["border"] = d.pop("borders")
-    d["obstacle"] = d.pop("obstacles")
-    return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
-
-
 def run_episode(base: Scenario, mode: str, index: int, seed: int, flow_offset: float = 0.0,
                 t_max: float | None = None) -> dict[str, Any]:
     """Generate and simulate one episode; its summary record (JSON-able)."""
@@ -172,18 +165,19 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     if resume and path.exists():
         # rewrite without a possibly truncated last line before appending
         atomic_write_text(path, "".join(json.dumps(e) + "\n" for e in done))
-    client = None
+    client, parent = None, os.getpid()
     if backend == "dask":
         from dask.distributed import Client
 
         client = Client(scheduler) if scheduler else Client(processes=False)
     try:
         with parallel_config(backend=backend, n_jobs=jobs):
-            results: Iterable[dict[str, Any]] = Parallel(return_as="generator_unordered")(
-                delayed(run_episode)(base, mode, i, seed, flow_offset, t_max) for i in todo)
-            bar = _progress(len(todo), len(finished), episodes, progress)
+            results: Iterable[tuple[dict[str, Any], list[str]]] = Parallel(return_as="generator_unordered")(
+                delayed(call_in_worker)(parent, run_episode, base, mode, i, seed, flow_offset, t_max) for i in todo)
+            bar = _progress(len(finished), episodes, progress, sum(not e["safe"] for e in done))
             with path.open("a", encoding="utf-8") as fh:
-                for rec in results:
+                for rec, messages in results:
+                    replay(messages, prefix=f"episode {rec['episode']}: ")
                     fh.write(json.dumps(rec) + "\n")
                     fh.flush()
                     os.fsync(fh.fileno())
@@ -198,18 +192,22 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     return agg
 
 
-def _progress(n_todo: int, n_done: int, total: int, enabled: bool):
+def _progress(n_done: int, total: int, enabled: bool, unsafe: int = 0):
+    """A tqdm bar over the episodes, its postfix the running counts of unsafe episodes and fallbacks."""
     if not enabled:
         return lambda rec: None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency; stay quiet without it
         return lambda rec: None
-    bar = tqdm(total=total, initial=n_done, unit="episode", leave=True)
+    bar = tqdm(total=total, initial=n_done, unit="episode", leave=True, dynamic_ncols=True)
+    counts = {"unsafe": unsafe, "fallbacks": 0}
 
     def update(rec: dict[str, Any]) -> None:
+        counts["unsafe"] += 0 if rec["safe"] else 1
+        counts["fallbacks"] += int(rec["fallbacks"])
+        bar.set_postfix(counts, refresh=False)
         bar.update(1)
-        bar.set_postfix(unsafe=None if rec["safe"] else rec["episode"], refresh=False)
         if bar.n >= total:
             bar.close()
 

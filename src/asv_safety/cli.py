@@ -1,17 +1,24 @@
-"""Command line: ``asv-safety run SCENARIO [--mode M] [--out DIR] [--seed N]``.
+"""Command line: ``asv-safety run | compare | bench | campaign``.
 
 Bad input (unreadable file, unknown key, unsafe start, invalid value, unknown
-mode) exits with status 2 and one line on stderr, without a traceback.
+mode) exits with status 2 and one line on stderr, without a traceback. Warnings
+and the library's log records (``asv_safety`` logger) are shown as one line each,
+``asv-safety: warning: ...``, without source code, and without breaking a progress bar.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
-from .errors import AsvSafetyError
+from ._version import __version__
+from .errors import AsvSafetyError, FallbackWarning
 from .scenario import MODES
 
 __all__ = ["main"]
@@ -28,25 +35,43 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(message)
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="asv-safety", description="Safe robust motion planning for surface vessels.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    run = sub.add_parser("run", help="simulate one scenario and write summary.json, trajectory.csv, trajectory.png")
-    run.add_argument("scenario", type=Path, help="scenario TOML file")
-    run.add_argument("--mode", choices=MODES, help="controller mode (default: the scenario's)")
-    run.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario name>)")
-    run.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
-    run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+def _add_set(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                   help="override one scenario setting, e.g. --set controller.horizon=20 (a TOML value; "
+                        "checked like the file; repeatable)")
 
+
+def _add_run(sub: Any) -> None:
+    run = sub.add_parser("run", help="simulate one scenario and write summary.json, trajectory.csv, trajectory.png")
+    run.add_argument("scenario", type=Path, nargs="?", help="scenario TOML file (or --from DIR)")
+    run.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
+                     help="repeat the run saved in DIR (its summary.json holds the resolved scenario)")
+    run.add_argument("--mode", choices=MODES, help="controller mode (default: the scenario's)")
+    run.add_argument("--out", type=Path, default=None,
+                     help="output folder (default: results/<scenario name>, or DIR-rerun with --from)")
+    run.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    run.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
+    _add_set(run)
+    run.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+    run.add_argument("--animate", action="store_true",
+                     help="also write animation.mp4 (with ffmpeg) or animation.gif (pillow)")
+
+
+def _add_compare(sub: Any) -> None:
     cmp_ = sub.add_parser("compare", help="run several modes on the same scenario and seed, side by side")
     cmp_.add_argument("scenario", type=Path, help="scenario TOML file")
     cmp_.add_argument("--modes", type=_modes, default=list(MODES),
-                      help=f"comma-separated modes (default: {','.join(MODES)})")
+                      help=f"comma-separated modes, each optionally MODE:TABLE.KEY=VALUE (default: {','.join(MODES)})")
     cmp_.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario>-compare)")
     cmp_.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     cmp_.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
+    cmp_.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    _add_set(cmp_)
     cmp_.add_argument("--no-plot", action="store_true", help="skip the figures")
+    cmp_.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+
+def _add_bench(sub: Any) -> None:
     bench = sub.add_parser("bench", help="time every mode and QP backend on the same recorded states")
     bench.add_argument("scenario", type=Path, help="scenario TOML file")
     bench.add_argument("--every", type=int, default=2, help="replay every n-th recorded state")
@@ -56,6 +81,8 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", type=Path, default=Path("results") / "bench", help="output folder")
     bench.add_argument("--docs", type=Path, default=None, help="also write this performance.md")
 
+
+def _add_campaign(sub: Any) -> None:
     camp = sub.add_parser("campaign", help="randomized Monte Carlo episodes in parallel, resumable")
     camp.add_argument("scenario", type=Path, help="base scenario TOML file")
     camp.add_argument("--mode", choices=MODES, default=None, help="controller mode (default: the scenario's)")
@@ -65,27 +92,44 @@ def _build_parser() -> argparse.ArgumentParser:
     camp.add_argument("--flow-offset", type=float, default=0.0,
                       help="amplitude of a random uniform flow offset per episode (N), kept within the bound")
     camp.add_argument("--t-max", type=float, default=None, help="override simulation.t_max (s)")
+    _add_set(camp)
     camp.add_argument("--out", type=Path, default=None, help="output folder (default: results/<scenario>-campaign)")
     camp.add_argument("--resume", action="store_true", help="keep the finished episodes in --out, run the rest")
     camp.add_argument("--backend", choices=("loky", "threading", "dask"), default="loky", help="joblib backend")
     camp.add_argument("--scheduler", default=None, help="Dask scheduler address (with --backend dask)")
     camp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="asv-safety", description="Safe robust motion planning for surface vessels.")
+    parser.add_argument("--version", action="version", version=f"asv-safety {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_run, _add_compare, _add_bench, _add_campaign):
+        add(sub)
     return parser
+
+
+def _check_common(args: argparse.Namespace) -> None:
+    seed, t_max = getattr(args, "seed", None), getattr(args, "t_max", None)
+    if seed is not None and seed < 0:
+        raise _UsageError(f"--seed must be >= 0, got {seed}")
+    if t_max is not None and not t_max > 0:
+        raise _UsageError(f"--t-max must be positive, got {t_max}")
+    if getattr(args, "jobs", 1) < 1:
+        raise _UsageError(f"--jobs must be >= 1, got {args.jobs}")
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import aggregate_markdown, run_campaign
     from .scenario import load_scenario
 
-    if args.episodes < 1 or args.jobs < 1:
-        raise _UsageError("--episodes and --jobs must be >= 1")
-    if args.seed < 0:
-        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.episodes < 1:
+        raise _UsageError(f"--episodes must be >= 1, got {args.episodes}")
     if args.flow_offset < 0:
         raise _UsageError(f"--flow-offset must be >= 0, got {args.flow_offset}")
     if args.scheduler and args.backend != "dask":
         raise _UsageError("--scheduler needs --backend dask")
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, args.settings)
     mode = args.mode or scenario.controller.mode
     out = args.out if args.out is not None else Path("results") / f"{scenario.name}-campaign-{mode}"
     agg = run_campaign(scenario, mode, args.episodes, out, jobs=args.jobs, seed=args.seed, resume=args.resume,
@@ -112,7 +156,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in modes if m not in MODES]
+    bad = [m for m in modes if m.split(":")[0].strip() not in MODES]
     if not modes or bad:
         raise argparse.ArgumentTypeError(f"unknown mode {bad[0] if bad else text!r} (choose from {', '.join(MODES)})")
     return modes
@@ -120,47 +164,83 @@ def _modes(text: str) -> list[str]:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from .compare import compare
+    from .result import summary_line
     from .scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    if args.seed is not None and args.seed < 0:
-        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
-    if args.t_max is not None and not args.t_max > 0:
-        raise _UsageError(f"--t-max must be positive, got {args.t_max}")
+    scenario = load_scenario(args.scenario, args.settings)
     out = args.out if args.out is not None else Path("results") / f"{scenario.name}-compare"
-    results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot)
+    results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot,
+                      jobs=args.jobs, progress=not args.no_progress)
+    width = max(len(r.name) for r in results)
     for r in results:
-        s = r.summary()
-        print(f"{r.mode:>10}: {_summary_line(s)}")
+        print(f"{r.name:>{width}}: {summary_line(r.summary())}")
     print(f"-> {out}")
     return 0
 
 
-def _summary_line(s: dict) -> str:
-    """The headline metrics of a run's summary, one line (``-`` where a metric does not apply)."""
-    def f(key: str, spec: str) -> str:
-        v = s[key]
-        return "-" if v is None else (str(v) if isinstance(v, bool) else format(v, spec))
+def _run_scenario(args: argparse.Namespace) -> Any:
+    """The scenario of ``run``: the file's, or the resolved one saved in ``--from DIR``, with ``--set``."""
+    from .io import read_summary
+    from .scenario import apply_overrides, load_scenario, scenario_from_dict
 
-    return (f"safe={s['safe']} reached_goal={s['reached_goal']} time_to_goal={f('time_to_goal', '.1f')} "
-            f"min_h_obstacle={f('min_h_obstacle', '.4f')} min_h_border={f('min_h_border', '.4f')} "
-            f"solve_ms_median={f('solve_ms_median', '.2f')}")
+    if (args.scenario is None) == (args.from_dir is None):
+        raise _UsageError("give a scenario file or --from DIR (one of them)")
+    if args.scenario is not None:
+        return load_scenario(args.scenario, args.settings)
+    data = read_summary(args.from_dir)["scenario_data"]
+    return scenario_from_dict(apply_overrides(data, args.settings), source=str(args.from_dir / "summary.json"))
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .io import write_run
-    from .scenario import load_scenario
+    from .animation import default_animation_name
+    from .result import summary_line
     from .simulation import simulate
 
-    scenario = load_scenario(args.scenario)
+    scenario = _run_scenario(args)
     mode = args.mode or scenario.controller.mode
-    if args.seed is not None and args.seed < 0:
-        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
-    out = args.out if args.out is not None else Path("results") / scenario.name
-    result = simulate(scenario, mode=mode, seed=args.seed)
-    summary = write_run(result, out, plot=not args.no_plot)
-    print(f"{scenario.name} / {mode}: {_summary_line(summary)} -> {out}")
+    if args.out is not None:
+        out = args.out
+    elif args.from_dir is not None:
+        out = args.from_dir.with_name(args.from_dir.name + "-rerun")
+    else:
+        out = Path("results") / scenario.name
+    result = simulate(scenario, mode=mode, seed=args.seed, t_max=args.t_max)
+    summary = result.save(out, plot=not args.no_plot)
+    extra = ""
+    if args.animate:
+        extra = f", {result.animate(out / default_animation_name()).name}"
+    print(f"{scenario.name} / {mode}: {summary_line(summary)} -> {out}{extra}")
     return 0
+
+
+class _OneLine(logging.Handler):
+    """``asv-safety: warning: message`` on stderr, written around any progress bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from tqdm import tqdm
+
+        message = " ".join(record.getMessage().split())
+        tqdm.write(f"asv-safety: {record.levelname.lower()}: {message}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Route warnings through the ``asv_safety`` logger and show its records one line each."""
+    logger = logging.getLogger("asv_safety")
+    handler = _OneLine(logging.WARNING)
+    logger.addHandler(handler)
+
+    def show(message: Any, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
+        logger.warning("%s: %s", category.__name__, message)
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FallbackWarning)  # every fallback is already a log record
+            warnings.showwarning = show
+            yield
+    finally:
+        logger.removeHandler(handler)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -168,8 +248,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     try:
         args = parser.parse_args(argv)
+        _check_common(args)
         commands = {"run": _cmd_run, "compare": _cmd_compare, "bench": _cmd_bench, "campaign": _cmd_campaign}
-        return commands[args.command](args)
+        with _one_line_warnings():
+            return commands[args.command](args)
+    except SystemExit as exc:  # --version and --help
+        return int(exc.code or 0)
     except _UsageError as exc:
         print(f"asv-safety: error: {exc}", file=sys.stderr)
         return 2
