@@ -175,3 +175,14 @@ def test_campaign_set_overrides_the_base(tmp_path, capsys):
                  "--set", "controller.horizon=5", "--out", str(out), "--no-progress"]) == 0
     rec = read_episodes(out / "episodes.jsonl")[0]
     assert rec["scenario_data"]["controller"]["horizon"] == 5
+
+
+def test_aggregate_carries_the_least_clearances():
+    recs = [{"episode": i, "mode": "filter", "safe": True, "reached_goal": True, "time_to_goal": 60.0,
+             "min_h_obstacle": 0.3, "min_h_border": 0.2, "min_clearance_obstacle": 0.1 + 0.1 * i,
+             "min_clearance_border": 0.4 - 0.1 * i, "slack_steps": 0, "fallbacks": 0, "steps": 5, "solve_ms": [1.0]}
+            for i in range(3)]
+    agg = aggregate(recs)
+    assert agg["min_clearance_obstacle"] == pytest.approx(0.1) and agg["min_clearance_border"] == pytest.approx(0.2)
+    old = [{k: v for k, v in r.items() if not k.startswith("min_clearance")} for r in recs]
+    assert aggregate(old)["min_clearance_obstacle"] is None  # records of an older version still aggregate

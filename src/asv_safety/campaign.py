@@ -233,6 +233,8 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
         "time_to_goal_median": float(np.median([r["time_to_goal"] for r in reached])) if reached else None,
         "min_h_obstacle": min((r["min_h_obstacle"] for r in recs if r["min_h_obstacle"] is not None), default=None),
         "min_h_border": min((r["min_h_border"] for r in recs if r["min_h_border"] is not None), default=None),
+        "min_clearance_obstacle": _least(recs, "min_clearance_obstacle"),
+        "min_clearance_border": _least(recs, "min_clearance_border"),
         "slack_rate": float(np.mean([r["slack_steps"] > 0 for r in recs])),
         "fallback_rate": float(np.mean([r["fallbacks"] > 0 for r in recs])),
         "fallback_steps": int(sum(r["fallbacks"] for r in recs)),
@@ -243,14 +245,20 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
     }
 
 
+def _least(records: list[dict[str, Any]], key: str) -> float | None:
+    """The smallest value of ``key`` over the records that have it (older records may not)."""
+    return min((r[key] for r in records if r.get(key) is not None), default=None)
+
+
 TIMING_KEYS = ("solve_ms_p50", "solve_ms_p95", "solve_ms_p99")
 """Aggregate fields that depend on the machine's speed (not reproducible across runs)."""
 
 
 def aggregate_markdown(agg: dict[str, Any]) -> str:
     """The aggregate as a one-row markdown table."""
-    keys = ["mode", "episodes", "violation_rate", "success_rate", "time_to_goal_median", "min_h_obstacle",
-            "min_h_border", "slack_rate", "fallback_rate", "solve_ms_p50", "solve_ms_p95", "solve_ms_p99"]
+    keys = ["mode", "episodes", "violation_rate", "success_rate", "time_to_goal_median", "min_clearance_obstacle",
+            "min_clearance_border", "min_h_obstacle", "min_h_border", "slack_rate", "fallback_rate", "solve_ms_p50",
+            "solve_ms_p95", "solve_ms_p99"]
 
     def f(v: Any) -> str:
         return "—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
