@@ -6,6 +6,8 @@
 2. ``--seeds N`` runs of each ``--modes`` mode with the estimator on: safe (``h >= 0``
    on the true trajectory) and goal reached? Exits with status 1 if any run fails.
 
+A progress bar on stderr counts the closed-loop runs (each takes tens of seconds).
+
 Run: ``python examples/estimation_study.py [--seeds 5] [--modes filter,rmpc-cbf] [--t-max 90]``
 """
 
@@ -16,6 +18,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from asv_safety import load_scenario, simulate
 from asv_safety.compare import format_cell
@@ -67,20 +70,32 @@ def main(argv: list[str] | None = None) -> int:
     if not sc.estimator.enabled:
         print("the scenario has the estimator switched off", file=sys.stderr)
         return 2
+    runs = [(mode, seed) for mode in args.modes.split(",") for seed in range(args.seeds)]
+    # one bar over every closed-loop run (each takes tens of seconds), on stderr beside the table on stdout
+    bar = tqdm(total=len(runs) + (0 if ("filter", 0) in runs else 1), unit="run", file=sys.stderr)
+    bar.set_description("filter seed 0 (EKF errors)")
     first = simulate(sc, mode="filter", seed=0, t_max=args.t_max)
+    bar.update(1)
     stats = error_plot(first, Path(args.out) / "errors.png")
     for k, v in stats.items():
         print(f"{k:>24}: {v:.4f}")
     ok = True
-    print("\n| mode | seed | safe | min h obstacle | min h border | reached goal | time to goal | fallbacks |")
-    print("|---|---|---|---|---|---|---|---|")
-    for mode in args.modes.split(","):
-        for seed in range(args.seeds):
-            r = first if (mode == "filter" and seed == 0) else simulate(sc, mode=mode, seed=seed, t_max=args.t_max)
-            s = r.summary()
-            ok &= bool(s["safe"] and s["reached_goal"])
-            print(f"| {mode} | {seed} | {s['safe']} | {s['min_h_obstacle']:.3f} | {s['min_h_border']:.3f} | "
-                  f"{s['reached_goal']} | {format_cell(s['time_to_goal'], '.1f')} | {s['fallbacks']} |", flush=True)
+    print("\n| mode | seed | outcome | least clearance obstacle (m) | least clearance bank (m) | time to goal | "
+          "fallbacks |")
+    print("|---|---|---|---|---|---|---|", flush=True)
+    for mode, seed in runs:
+        if (mode, seed) == ("filter", 0):
+            r = first
+        else:
+            bar.set_description(f"{mode} seed {seed}")
+            r = simulate(sc, mode=mode, seed=seed, t_max=args.t_max)
+            bar.update(1)
+        s = r.summary()
+        ok &= s["outcome"] == "success"
+        tqdm.write(f"| {mode} | {seed} | {s['outcome']} | {format_cell(s['min_clearance_obstacle'], '.3f')} | "
+                   f"{format_cell(s['min_clearance_border'], '.3f')} | {format_cell(s['time_to_goal'], '.1f')} | "
+                   f"{s['fallbacks']} |", file=sys.stdout)
+    bar.close()
     return 0 if ok else 1
 
 

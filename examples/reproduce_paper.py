@@ -1,10 +1,13 @@
-"""Reproduce the paper's comparison and regenerate ``docs/results.md``.
+"""Reproduce the paper's comparison and write its page (``results.md``).
 
-Runs ``compare`` on ``configs/paper.toml`` (every mode, the same seed), writes
-the runs and figures to ``results/paper-compare/`` and rewrites
-``docs/results.md`` with the table and a reading derived from the numbers.
+Runs ``compare`` on ``configs/paper.toml``: every mode, plus the paper's conventional
+non-robust baseline that does not know the flow (``mpc-cbf`` with
+``controller.flow_model = "none"``), all on the same seed. Writes the runs and figures to
+``results/paper-compare/`` and the page, with the table and a reading derived from the
+numbers, to ``results/paper-compare/results.md``. Only ``--update-docs`` rewrites the
+tracked ``docs/results.md``.
 
-Run: ``python examples/reproduce_paper.py [--seed 0] [--out results/paper-compare] [--no-docs]``
+Run: ``python examples/reproduce_paper.py [--seed 0] [--jobs 2] [--out results/paper-compare] [--update-docs]``
 """
 
 from __future__ import annotations
@@ -13,113 +16,138 @@ import argparse
 from pathlib import Path
 
 from asv_safety import MODES, load_scenario
-from asv_safety.compare import COMPARISON_COLUMNS, compare, comparison_row, format_cell
+from asv_safety.compare import COMPARISON_COLUMNS, Variant, compare, comparison_row, format_cell, parse_variant
 from asv_safety.io import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs" / "results.md"
 
-LABELS = {"mpc": "nominal MPC, no barriers", "mpc-cbf": "non-robust MPC-DCBF (paper Fig. 3)",
+NO_FLOW = Variant("mpc-cbf", ("controller.flow_model=none",), label="mpc-cbf-noflow")
+"""The paper's Fig. 3 baseline: a conventional MPC-DCBF whose predictions ignore the flow."""
+
+LABELS = {"mpc": "nominal MPC, no barriers",
+          "mpc-cbf": "non-robust MPC-DCBF predicting with the flow estimate",
+          NO_FLOW.label: "non-robust MPC-DCBF that does not know the flow (paper Fig. 3)",
           "rmpc-hard": "RMPC, hard state constraints (paper Fig. 5)", "rmpc-cbf": "RMPC-CBF (paper Fig. 4)",
           "filter": "tracking MPC + robust CBF safety filter (this library)"}
 
+COLUMNS = [c for c in COMPARISON_COLUMNS[1:] if c not in ("slack_max",)]
 
-def _f(v, nd=3):
-    return format_cell(v, f".{nd}f")
+
+def _f(v, nd=3, key=""):
+    return format_cell(v, f".{nd}f", bad=key == "stalled")
 
 
 def _outcome(r: dict) -> str:
     return f"reaches the goal in {_f(r['time_to_goal'], 1)} s" if r["reached_goal"] else "does not reach the goal"
 
 
+def _safety(r: dict) -> str:
+    clear = (f"least clearance {_f(r['min_clearance_obstacle'])} m to an obstacle, "
+             f"{_f(r['min_clearance_border'])} m to a bank")
+    return f"stays safe ({clear})" if r["safe"] else f"**violates** a barrier ({clear})"
+
+
 def reading(rows: dict[str, dict]) -> list[str]:
     """Statements derived from the measured rows, one per question of the paper."""
     out = []
-
-    def safety(m):
-        r = rows[m]
-        worst = min(r["min_h_obstacle"], r["min_h_border"])
-        return (f"stays safe (smallest barrier value {worst:.3f})" if r["safe"]
-                else f"**violates** a barrier (smallest value {worst:.3f}: "
-                     f"obstacle {r['min_h_obstacle']:.3f}, border {r['min_h_border']:.3f})")
-
-    if "mpc-cbf" in rows:
-        out.append(f"- Does the non-robust MPC violate, as the paper's Fig. 3 shows? On this run `mpc-cbf` "
-                   f"{safety('mpc-cbf')}. The paper's non-robust MPC collides. Ours tracks a planned route with the "
-                   "flow estimate at the vessel as a known disturbance, which is already a strong nominal; the plain "
-                   f"`mpc` without barriers {safety('mpc')}." if "mpc" in rows else "")
-    if "rmpc-hard" in rows:
-        r = rows["rmpc-hard"]
-        out.append(f"- Does RMPC with hard constraints touch the borders (Fig. 5)? `rmpc-hard` {safety('rmpc-hard')}; "
-                   f"its closest approach to a border is {r['min_h_border']:.3f} m beyond the hull margin "
-                   f"(RMPC-CBF: {rows['rmpc-cbf']['min_h_border']:.3f} m)." if "rmpc-cbf" in rows else "")
+    if NO_FLOW.label in rows:
+        r = rows[NO_FLOW.label]
+        known = f"; with the flow estimate in its predictions, `mpc-cbf` {_safety(rows['mpc-cbf'])}" \
+            if "mpc-cbf" in rows else ""
+        out.append(f"- Does the non-robust MPC that ignores the flow violate, as the paper's Fig. 3 shows? "
+                   f"`{NO_FLOW.label}` {_safety(r)} and {_outcome(r)}{known}.")
+    if "mpc" in rows:
+        out.append(f"- The plain `mpc` without barriers {_safety(rows['mpc'])}.")
+    if "rmpc-hard" in rows and "rmpc-cbf" in rows:
+        out.append("- Does RMPC with hard constraints touch the banks (Fig. 5)? "
+                   f"`rmpc-hard` {_safety(rows['rmpc-hard'])}; RMPC-CBF keeps "
+                   f"{_f(rows['rmpc-cbf']['min_clearance_border'])} m from a bank.")
     if "rmpc-cbf" in rows:
         r = rows["rmpc-cbf"]
-        out.append(f"- Is RMPC-CBF safe, as the paper claims (Fig. 4)? `rmpc-cbf` {safety('rmpc-cbf')} and "
+        out.append(f"- Is RMPC-CBF safe, as the paper claims (Fig. 4)? `rmpc-cbf` {_safety(r)} and "
                    f"{_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms per step.")
     if "filter" in rows:
         r = rows["filter"]
-        out.append(f"- The safety filter {safety('filter')}, {_outcome(r)}, "
-                   f"at a median {r['solve_ms_median']:.1f} ms per step"
-                   + (f" ({rows['rmpc-cbf']['solve_ms_median'] / r['solve_ms_median']:.1f}x faster than RMPC-CBF)"
-                      if "rmpc-cbf" in rows else "") + ".")
-    return [s for s in out if s]
+        faster = (f" ({rows['rmpc-cbf']['solve_ms_median'] / r['solve_ms_median']:.1f}x faster than RMPC-CBF)"
+                  if "rmpc-cbf" in rows else "")
+        out.append(f"- The safety filter {_safety(r)}, {_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms "
+                   f"per step{faster}.")
+    return out
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default=str(ROOT / "configs" / "paper.toml"))
-    parser.add_argument("--modes", default=",".join(MODES))
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--t-max", type=float, default=None)
-    parser.add_argument("--out", default=str(ROOT / "results" / "paper-compare"))
-    parser.add_argument("--docs", default=str(ROOT / "docs" / "results.md"))
-    parser.add_argument("--no-docs", action="store_true")
-    args = parser.parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    results = compare(scenario, args.modes.split(","), seed=args.seed, out_dir=args.out, t_max=args.t_max)
-    rows = {r.mode: comparison_row(r) for r in results}
-    out_rel = Path(args.out).resolve()
-    try:
-        out_rel = out_rel.relative_to(ROOT)
-    except ValueError:
-        pass
+def page(rows: dict[str, dict], scenario_name: str, estimator: bool, seed: int, out_rel: Path) -> str:
+    """The markdown of ``results.md``."""
     lines = [
         "# Reproducing the paper's comparison",
         "",
-        f"Generated by `examples/reproduce_paper.py` from `asv-safety compare {Path(args.scenario).name}` "
-        f"(seed {args.seed}, estimator {'on' if scenario.estimator.enabled else 'off'}). Regenerate with "
-        "`.venv/bin/python examples/reproduce_paper.py`; the figures are written to "
+        f"Generated by `examples/reproduce_paper.py` from `{scenario_name}.toml` (seed {seed}, estimator "
+        f"{'on' if estimator else 'off'}). Regenerate with `.venv/bin/python examples/reproduce_paper.py "
+        "--update-docs`; the figures are written to "
         f"`{out_rel}/` (generated output, not committed):",
         "",
-        f"- `{out_rel}/trajectories.png`: the true trajectories on the channel, flow arrows, a zoomed inset on the "
-        "tightest passage (the paper's Figs. 3–5);",
+        f"- `{out_rel}/trajectories.png`: the true trajectories on the channel with the flow, a zoom on the "
+        "tightest passage and each run's least clearance over time (the paper's Figs. 3–5);",
         f"- `{out_rel}/speed_thrust.png`: speed and the three thrusts over time (the paper's Fig. 6);",
-        f"- `{out_rel}/<mode>/`: each mode's run as `asv-safety run` writes it.",
+        f"- `{out_rel}/<run>/`: each run as `asv-safety run` writes it.",
         "",
-        "| mode | what | " + " | ".join(COMPARISON_COLUMNS[1:]) + " |",
-        "|---|---|" + "---|" * (len(COMPARISON_COLUMNS) - 1),
+        "| run | what | " + " | ".join(COLUMNS) + " |",
+        "|---|---|" + "---|" * len(COLUMNS),
     ]
     for m, r in rows.items():
-        lines.append(f"| `{m}` | {LABELS.get(m, '')} | " + " | ".join(_f(r[k]) for k in COMPARISON_COLUMNS[1:]) + " |")
+        lines.append(f"| `{m}` | {LABELS.get(m, '')} | " + " | ".join(_f(r[k], key=k) for k in COLUMNS) + " |")
     lines += [
         "",
-        "Safe means every barrier satisfies `h >= 0` at every sample of the true (plant) trajectory. Control effort "
-        "is `sum |F|^2 dt` (N^2 s), input roughness `sum |F_k+1 - F_k|^2` (N^2). Solve times are the wall time of "
-        "the whole control step (ms).",
+        "Safe means every barrier satisfies `h >= 0` at every sample of the true (plant) trajectory; a run is a "
+        "`success` only when it is safe and reaches the goal. Clearances are in metres: from the hull (a circle "
+        "of radius half its diagonal) to an obstacle's edge and to a bank. `min_h_obstacle` is the obstacle "
+        "barrier `|p - c|^2 / (r + r_a)^2 - 1` (dimensionless), `min_h_border` the border barrier (m). Control "
+        "effort is `sum |F|^2 dt` (N^2 s), input roughness `sum |F_k+1 - F_k|^2` (N^2). Solve times are the "
+        "wall time of the whole control step (ms).",
         "",
         "## Reading",
         "",
         *reading(rows),
         "",
-        "The library's modes are not tuned to make a baseline fail: every mode uses the scenario's costs, horizon, "
-        "DCBF rates and reference. The figures above are reproduced as measured. Where our baselines do better "
-        "than the paper's, the likely reason is the planned-route reference (the paper regulates to the goal) and "
-        "the flow estimate used as a known disturbance by every mode.",
+        "The library's modes are not tuned to make a baseline fail: every run uses the scenario's costs, horizon, "
+        "DCBF rates and reference; the two `mpc-cbf` rows differ only in the flow their predictions use. Where "
+        "our baselines do better than the paper's, the likely reason is the planned-route reference (the paper "
+        "regulates to the goal).",
         "",
     ]
-    if not args.no_docs:
-        atomic_write_text(args.docs, "\n".join(lines))
-    print("\n".join(lines))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default=str(ROOT / "configs" / "paper.toml"))
+    default_runs = [m for mode in MODES for m in ([mode, f"{NO_FLOW.mode}:{NO_FLOW.settings[0]}"]
+                                                  if mode == NO_FLOW.mode else [mode])]
+    parser.add_argument("--modes", default=",".join(default_runs),
+                        help="runs, each MODE or MODE:TABLE.KEY=VALUE (the no-flow baseline by default too)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--t-max", type=float, default=None)
+    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    parser.add_argument("--out", default=str(ROOT / "results" / "paper-compare"))
+    parser.add_argument("--docs", default=None, help="where to write the page (default: <out>/results.md)")
+    parser.add_argument("--update-docs", action="store_true", help=f"write the page to {DOCS.relative_to(ROOT)}")
+    args = parser.parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    runs = [NO_FLOW if (v.mode, v.settings) == (NO_FLOW.mode, NO_FLOW.settings) else v
+            for v in (parse_variant(m) for m in args.modes.split(","))]
+    results = compare(scenario, runs, seed=args.seed, out_dir=args.out, t_max=args.t_max, jobs=args.jobs,
+                      progress=True)
+    rows = {r.name: comparison_row(r) for r in results}
+    out_rel = Path(args.out).resolve()
+    try:
+        out_rel = out_rel.relative_to(ROOT)
+    except ValueError:
+        pass
+    text = page(rows, scenario.name, scenario.estimator.enabled, args.seed, out_rel)
+    target = DOCS if args.update_docs else Path(args.docs) if args.docs else Path(args.out) / "results.md"
+    atomic_write_text(target, text)
+    print(text)
+    print(f"-> {target}")
     return rows
 
 

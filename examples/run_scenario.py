@@ -26,8 +26,9 @@ def main(argv: list[str] | None = None) -> dict:
     scenario = load_scenario(args.scenario)
     result = simulate(scenario, mode=args.mode, seed=args.seed, t_max=args.t_max)
     summary = write_run(result, args.out)
-    for key in ("mode", "safe", "reached_goal", "time_to_goal", "min_h_obstacle", "min_h_border",
-                "solve_ms_median", "solve_ms_p95", "fallbacks"):
+    print(result.headline())
+    for key in ("mode", "outcome", "safe", "reached_goal", "stalled", "time_to_goal", "min_clearance_obstacle",
+                "min_clearance_border", "solve_ms_median", "solve_ms_p95", "fallbacks", "slack_steps"):
         print(f"{key:>16}: {summary[key]}")
     return summary
 

@@ -30,20 +30,31 @@ def test_run_scenario_writes_files(tmp_path):
     assert (tmp_path / "trajectory.png").exists() and (tmp_path / "summary.json").exists()
 
 
-def test_estimation_study_runs_and_reports(tmp_path, capsys):
-    code = _load("estimation_study").main(["--seeds", "1", "--modes", "filter", "--t-max", "6",
+def test_estimation_study_runs_reports_and_shows_progress(tmp_path, capsys):
+    code = _load("estimation_study").main(["--seeds", "1", "--modes", "filter,mpc", "--t-max", "6",
                                            "--out", str(tmp_path)])
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
     assert (tmp_path / "errors.png").exists()
-    assert "rms w_x (N)" in out and "| filter | 0 |" in out
+    assert "rms w_x (N)" in captured.out and "| filter | 0 | timeout |" in captured.out
+    assert "| mpc | 0 |" in captured.out
+    assert "2/2" in captured.err and "run" in captured.err  # a progress bar over the runs, on stderr
     assert code == 1  # 6 s is too short to reach the goal: the study says so with its exit status
 
 
-def test_reproduce_paper_writes_its_table(tmp_path):
-    docs = tmp_path / "results.md"
-    rows = _load("reproduce_paper").main(["--modes", "mpc,filter", "--t-max", "4", "--out", str(tmp_path / "cmp"),
-                                          "--docs", str(docs)])
-    text = docs.read_text()
-    assert set(rows) == {"mpc", "filter"}
-    assert "| `filter` |" in text and "## Reading" in text
-    assert (tmp_path / "cmp" / "trajectories.png").exists()
+def test_reproduce_paper_writes_its_table_but_not_the_tracked_docs(tmp_path):
+    tracked = ROOT / "docs" / "results.md"
+    before = tracked.read_bytes(), tracked.stat().st_mtime_ns
+    rows = _load("reproduce_paper").main(["--modes", "mpc,mpc-cbf:controller.flow_model=none", "--t-max", "4",
+                                          "--out", str(tmp_path / "cmp")])
+    assert (tracked.read_bytes(), tracked.stat().st_mtime_ns) == before  # only --update-docs touches it
+    text = (tmp_path / "cmp" / "results.md").read_text()
+    assert set(rows) == {"mpc", "mpc-cbf-noflow"}
+    assert "| `mpc-cbf-noflow` | non-robust MPC-DCBF that does not know the flow" in text and "## Reading" in text
+    assert (tmp_path / "cmp" / "trajectories.png").exists() and (tmp_path / "cmp" / "mpc-cbf-noflow").is_dir()
+
+
+def test_shielded_random_policy_counts_collisions(capsys):
+    out = _load("shielded_random_policy").main(["--episodes", "2", "--t-max", "6"])
+    assert out["shielded"]["collisions"] == 0 and out["shielded"]["episodes"] == 2
+    assert out["shielded"]["least_clearance"] > 0.0
+    assert "| random, shielded | 2 | 0 |" in capsys.readouterr().out

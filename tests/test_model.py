@@ -83,7 +83,7 @@ def test_damping_dissipates_in_pure_surge_and_is_not_pd_at_low_speed():
     for u in (0.05, 0.5, 1.5):
         nu = np.array([u, 0.0, 0.0])
         assert nu @ np.array(damping_force(nu, MODEL.params, NUMPY)) > 0.0
-    # SPEC: the symmetric part of D is not PD at low sway/yaw speed (Yr dominates).
+    # with the published parameters the symmetric part of D is not PD at low sway/yaw speed (Yr dominates).
     nu = np.array([0.0, 0.01, -0.002])
     assert nu @ np.array(damping_force(nu, MODEL.params, NUMPY)) < 0.0
 

@@ -22,7 +22,7 @@ def test_route_is_collision_free_and_weaves(paper):
     pts = _densify(route)
     h = paper.barrier_set().values(pts)
     assert h.min() > 0.0
-    # above the first and third obstacle, below the second and fourth (SPEC section 6)
+    # above the first and third obstacle, below the second and fourth (the paper's layout)
     for (ox, oy), above in zip([o.center for o in paper.obstacles], [True, False, True, False], strict=True):
         y_at = np.interp(ox, pts[:, 0], pts[:, 1])
         assert (y_at > oy) == above
