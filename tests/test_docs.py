@@ -48,7 +48,8 @@ def test_tutorial_runs_as_written(workdir, capsys):
         exec(compile(code, f"docs/tutorial.md[{i}]", "exec"), namespace)
     out = capsys.readouterr().out
     assert "did you mean 'horizon'" in out and "stalled True" in out
-    assert namespace["drive"]() < 0.0 < namespace["drive"](namespace["guard"])  # the shield's point
+    shown = re.search(r"without the shield: (-?[\d.]+) m, with it: (-?[\d.]+) m", out)
+    assert float(shown.group(1)) < 0.0 < float(shown.group(2))  # the shield's point
     assert namespace["violations"] == 0
     assert (workdir / "results" / "tutorial" / "run.gif").exists()
     assert (workdir / "results" / "tutorial-compare" / "comparison.md").exists()
