@@ -155,7 +155,7 @@ def test_read_episodes_skips_what_is_not_an_episode_record(tmp_path):
 
 @pytest.mark.parametrize("extra, needle", [
     (["--episodes", "1000000000"], "--episodes must lie in [1, 100000]"),
-    (["--jobs", "100000"], "--jobs in [1, 1024]"),
+    (["--jobs", "100000"], "--jobs must lie in [1, 1024]"),
     (["--flow-offset", "nan"], "flow_offset must be finite"),
     (["--t-max", "1e9"], "t_max / controller.dt"),
     (["--backend", "dask", "--scheduler", "nowhere:port"], "--scheduler 'nowhere:port': cannot connect"),

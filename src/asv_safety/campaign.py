@@ -40,6 +40,7 @@ import numpy as np
 from . import _checks as check
 from . import limits
 from ._files import atomic_write_text, check_output_dir
+from ._parallel import call_in_worker, replay
 from .barriers import CircleObstacle
 from .campaign_store import (
     EPISODES,
@@ -52,11 +53,10 @@ from .campaign_store import (
     prepare,
     read_episodes,
     scenario_hash,
-    scenario_to_dict,
 )
 from .errors import ConfigError
 from .planning import plan_route
-from .scenario import Scenario
+from .scenario import Scenario, scenario_to_dict
 
 __all__ = ["EPISODES", "FAMILY", "MANIFEST", "generate_episode", "run_episode", "run_campaign", "aggregate",
            "aggregate_markdown", "campaign_manifest", "check_manifest", "read_episodes", "scenario_hash",
@@ -180,7 +180,7 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     done = prepare(out, campaign_manifest(base, mode, seed, flow_offset, t_max), resume)
     finished = {e["episode"] for e in done}
     todo = [i for i in range(episodes) if i not in finished]
-    client = None
+    client, parent = None, os.getpid()
     if backend == "dask":
         from dask.distributed import Client
 
@@ -191,10 +191,11 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     fd = open_for_append(out / EPISODES)
     try:
         with parallel_config(backend=backend, n_jobs=jobs):
-            results: Iterable[dict[str, Any]] = Parallel(return_as="generator_unordered")(
-                delayed(run_episode)(base, mode, i, seed, flow_offset, t_max) for i in todo)
-            bar = _progress(len(todo), len(finished), episodes, progress)
-            for rec in results:
+            results: Iterable[tuple[dict[str, Any], list[str]]] = Parallel(return_as="generator_unordered")(
+                delayed(call_in_worker)(parent, run_episode, base, mode, i, seed, flow_offset, t_max) for i in todo)
+            bar = _progress(len(finished), episodes, progress, sum(not e["safe"] for e in done))
+            for rec, messages in results:
+                replay(messages, prefix=f"episode {rec['episode']}: ")
                 append_line(fd, json.dumps(rec))
                 done.append(rec)
                 bar(rec)
@@ -208,18 +209,22 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     return agg
 
 
-def _progress(n_todo: int, n_done: int, total: int, enabled: bool):
+def _progress(n_done: int, total: int, enabled: bool, unsafe: int = 0):
+    """A tqdm bar over the episodes, its postfix the running counts of unsafe episodes and fallbacks."""
     if not enabled:
         return lambda rec: None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency; stay quiet without it
         return lambda rec: None
-    bar = tqdm(total=total, initial=n_done, unit="episode", leave=True)
+    bar = tqdm(total=total, initial=n_done, unit="episode", leave=True, dynamic_ncols=True)
+    counts = {"unsafe": unsafe, "fallbacks": 0}
 
     def update(rec: dict[str, Any]) -> None:
+        counts["unsafe"] += 0 if rec["safe"] else 1
+        counts["fallbacks"] += int(rec["fallbacks"])
+        bar.set_postfix(counts, refresh=False)
         bar.update(1)
-        bar.set_postfix(unsafe=None if rec["safe"] else rec["episode"], refresh=False)
         if bar.n >= total:
             bar.close()
 
@@ -245,6 +250,8 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
         "time_to_goal_median": float(np.median([r["time_to_goal"] for r in reached])) if reached else None,
         "min_h_obstacle": min((r["min_h_obstacle"] for r in recs if r["min_h_obstacle"] is not None), default=None),
         "min_h_border": min((r["min_h_border"] for r in recs if r["min_h_border"] is not None), default=None),
+        "min_clearance_obstacle": _least(recs, "min_clearance_obstacle"),
+        "min_clearance_border": _least(recs, "min_clearance_border"),
         "slack_rate": float(np.mean([r["slack_steps"] > 0 for r in recs])),
         "fallback_rate": float(np.mean([r["fallbacks"] > 0 for r in recs])),
         "fallback_steps": int(sum(r["fallbacks"] for r in recs)),
@@ -255,14 +262,20 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
     }
 
 
+def _least(records: list[dict[str, Any]], key: str) -> float | None:
+    """The smallest value of ``key`` over the records that have it (older records may not)."""
+    return min((r[key] for r in records if r.get(key) is not None), default=None)
+
+
 TIMING_KEYS = ("solve_ms_p50", "solve_ms_p95", "solve_ms_p99")
 """Aggregate fields that depend on the machine's speed (not reproducible across runs)."""
 
 
 def aggregate_markdown(agg: dict[str, Any]) -> str:
     """The aggregate as a one-row markdown table."""
-    keys = ["mode", "episodes", "violation_rate", "success_rate", "time_to_goal_median", "min_h_obstacle",
-            "min_h_border", "slack_rate", "fallback_rate", "solve_ms_p50", "solve_ms_p95", "solve_ms_p99"]
+    keys = ["mode", "episodes", "violation_rate", "success_rate", "time_to_goal_median", "min_clearance_obstacle",
+            "min_clearance_border", "min_h_obstacle", "min_h_border", "slack_rate", "fallback_rate", "solve_ms_p50",
+            "solve_ms_p95", "solve_ms_p99"]
 
     def f(v: Any) -> str:
         return "—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)

@@ -9,7 +9,6 @@ finished line is never rewritten or lost.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -18,7 +17,7 @@ from typing import Any
 
 from ._files import atomic_write_text, read_text_file
 from .errors import ConfigError
-from .scenario import Scenario
+from .scenario import Scenario, scenario_to_dict
 
 __all__ = ["EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
            "open_for_append", "prepare", "read_episodes", "scenario_hash", "scenario_to_dict"]
@@ -31,14 +30,6 @@ _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed
                     ("flow_offset", "--flow-offset"), ("t_max", "--t-max or simulation.t_max"),
                     ("estimator", "[estimator] enabled"), ("scenario_sha256", "the scenario's content"),
                     ("version", "the asv_safety version"))
-
-
-def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
-    """A scenario as plain data, in the TOML file's structure (for the episode records)."""
-    d = dataclasses.asdict(sc)
-    d["border"] = d.pop("borders")
-    d["obstacle"] = d.pop("obstacles")
-    return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
 
 
 def read_episodes(path: str | Path) -> list[dict[str, Any]]:
