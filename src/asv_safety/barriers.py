@@ -14,9 +14,21 @@ with the hull half-diagonal :math:`d_a = \sqrt{w^2 + l^2}/2`:
 
     h^b_j(p) = \frac{a x + b y + c}{\sqrt{a^2 + b^2}} - d_a .
 
+The waterway (a polygon with holes, :class:`~asv_safety.waterway.Waterway`), with the
+hull radius:
+
+.. math::
+
+    h^w(p) = \mathrm{sd}(p) - r_a ,
+
+the signed distance to the water's boundary (positive inside) less the hull radius, in
+metres like a border. It is evaluated with NumPy only; its gradient is the unit normal of
+the nearest boundary segment (the direction from the nearest vertex where a vertex is the
+nearest boundary point).
+
 The discrete-time CBF condition along a prediction is
 :math:`h(x_{k+1}) - (1 - \gamma) h(x_k) \ge 0`, :math:`0 < \gamma \le 1`.
-Barrier expressions are written once and evaluated with NumPy or CasADi.
+Obstacle and border expressions are written once and evaluated with NumPy or CasADi.
 """
 
 from __future__ import annotations
@@ -32,7 +44,8 @@ import numpy as np
 
 from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
-from .errors import ConfigError
+from .errors import AsvSafetyError, ConfigError
+from .waterway import Waterway
 
 __all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
            "distance_margins"]
@@ -80,24 +93,39 @@ class Barrier:
     Attributes
     ----------
     name : str
-        ``"obstacle[i]"`` or ``"border[j]"``.
+        ``"obstacle[i]"``, ``"border[j]"`` or ``"waterway"``.
     kind : str
-        ``"obstacle"`` or ``"border"``.
+        ``"obstacle"``, ``"border"`` or ``"waterway"``.
     gamma : float
         DCBF decay rate in ``(0, 1]``.
-    shape : CircleObstacle or Border
+    shape : CircleObstacle, Border or Waterway
     inflation : float
-        The hull size added to the shape: ``r_a`` for obstacles, the half-diagonal for borders.
+        The hull size added to the shape: ``r_a``.
     """
 
     name: str
     kind: str
     gamma: float
-    shape: CircleObstacle | Border
+    shape: CircleObstacle | Border | Waterway
     inflation: float
 
+    @property
+    def symbolic(self) -> bool:
+        """Whether :meth:`expr` has a CasADi form (obstacles and borders; not the waterway)."""
+        return not isinstance(self.shape, Waterway)
+
     def expr(self, position: Any, ops: Ops) -> Any:
-        """``h`` at ``position`` (shape (..., 2)) in namespace ``ops``."""
+        """``h`` at ``position`` (shape (..., 2)) in namespace ``ops``.
+
+        Raises
+        ------
+        AsvSafetyError
+            For the waterway in any namespace but NumPy.
+        """
+        if isinstance(self.shape, Waterway):
+            if ops is not NUMPY:
+                raise AsvSafetyError("the waterway barrier has no CasADi expression (see BarrierSet.symbolic)")
+            return self.shape.signed_distance(position) - self.inflation
         px, py = ops.get(position, 0), ops.get(position, 1)
         if isinstance(self.shape, CircleObstacle):
             (ox, oy), rr = self.shape.center, self.shape.radius + self.inflation
@@ -112,6 +140,8 @@ class Barrier:
     def gradient(self, position: Any) -> np.ndarray:
         """NumPy gradient ``dh/dp``, shape (..., 2)."""
         p = np.asarray(position, dtype=float)
+        if isinstance(self.shape, Waterway):
+            return self.shape.gradient(p)
         if isinstance(self.shape, CircleObstacle):
             rr = self.shape.radius + self.inflation
             return 2.0 * (p - np.array(self.shape.center)) / rr**2
@@ -125,9 +155,20 @@ def dcbf_residual(h_next: Any, h_now: Any, gamma: float) -> Any:
 
 
 class BarrierSet:
-    """All obstacle and border barriers of a scenario, in a fixed order.
+    """All barriers of a scenario, in a fixed order.
 
-    Obstacles come first (``obstacle[0..]``), then borders (``border[0..]``).
+    Obstacles come first (``obstacle[0..]``), then borders (``border[0..]``), then the
+    waterway (``"waterway"``) when there is one. Every barrier is in :attr:`names`,
+    :attr:`gammas`, :attr:`is_obstacle` (the waterway is not an obstacle), :meth:`values` and
+    :meth:`gradients`, so a run's ``h``, its safety and its metrics include the waterway.
+
+    **The symbolic contract.** Only obstacles and borders have a CasADi expression.
+    :attr:`symbolic` marks them; :attr:`casadi` is ``h(p[2]) -> h[n_symbolic]`` over exactly
+    those barriers, in their order, and since the waterway comes last they are the first
+    ``n_symbolic`` barriers: ``casadi`` row ``i`` is barrier ``i``. A controller that builds
+    constraints from :attr:`casadi` must take the non-symbolic barriers from NumPy (the
+    waterway's half-planes, :meth:`~asv_safety.waterway.Waterway.nearest_half_planes`,
+    through :attr:`waterway`), and must size its own per-barrier parameters accordingly.
 
     Parameters
     ----------
@@ -136,7 +177,10 @@ class BarrierSet:
     hull_radius : float
         ``r_a``, the ASV radius used for obstacles and the border margin (>= 0).
     gamma_obstacle, gamma_border : float
-        DCBF rates in ``(0, 1]`` (a scenario's are checked by its controller settings).
+        DCBF rates in ``(0, 1]`` (a scenario's are checked by its controller settings); the
+        waterway, a bank, has the borders' rate.
+    waterway : Waterway, optional
+        The water area.
     """
 
     def __init__(
@@ -146,13 +190,16 @@ class BarrierSet:
         hull_radius: float,
         gamma_obstacle: float = 0.15,
         gamma_border: float = 0.9,
+        waterway: Waterway | None = None,
     ) -> None:
         self.obstacles = tuple(obstacles)
         self.borders = tuple(borders)
+        self.waterway = waterway
         self.hull_radius = float(hull_radius)
         self.barriers: tuple[Barrier, ...] = tuple(
             [Barrier(f"obstacle[{i}]", "obstacle", gamma_obstacle, o, hull_radius) for i, o in enumerate(obstacles)]
             + [Barrier(f"border[{j}]", "border", gamma_border, b, hull_radius) for j, b in enumerate(borders)]
+            + ([Barrier("waterway", "waterway", gamma_border, waterway, hull_radius)] if waterway is not None else [])
         )
 
     def __len__(self) -> int:
@@ -162,11 +209,13 @@ class BarrierSet:
         return iter(self.barriers)
 
     def __repr__(self) -> str:
-        return f"BarrierSet({len(self.obstacles)} obstacles, {len(self.borders)} borders, r_a={self.hull_radius:.3f})"
+        water = ", a waterway" if self.waterway is not None else ""
+        return (f"BarrierSet({len(self.obstacles)} obstacles, {len(self.borders)} borders{water}, "
+                f"r_a={self.hull_radius:.3f})")
 
     @property
     def names(self) -> list[str]:
-        """Barrier names, in order (``obstacle[i]`` then ``border[j]``)."""
+        """Barrier names, in order (``obstacle[i]``, ``border[j]``, ``waterway``)."""
         return [b.name for b in self.barriers]
 
     @property
@@ -179,16 +228,21 @@ class BarrierSet:
         """Boolean mask, shape (n,)."""
         return np.array([b.kind == "obstacle" for b in self.barriers], dtype=bool)
 
+    @property
+    def symbolic(self) -> np.ndarray:
+        """Boolean mask, shape (n,): the barriers :attr:`casadi` covers (a prefix of the order)."""
+        return np.array([b.symbolic for b in self.barriers], dtype=bool)
+
     def expr(self, position: Any, ops: Ops) -> list[Any]:
-        """All ``h`` values as a list of scalars/arrays in namespace ``ops``."""
-        return [b.expr(position, ops) for b in self.barriers]
+        """``h`` of every barrier (NumPy), or of the symbolic ones (any other namespace), as a list."""
+        return [b.expr(position, ops) for b in self.barriers if ops is NUMPY or b.symbolic]
 
     def values(self, position: Any) -> np.ndarray:
         """NumPy values; ``position`` shape (..., 2) -> shape (..., n)."""
         p = np.asarray(position, dtype=float)
         if not self.barriers:
             return np.zeros(p.shape[:-1] + (0,))
-        return np.stack(self.expr(p, NUMPY), axis=-1)
+        return np.stack(np.broadcast_arrays(*self.expr(p, NUMPY)), axis=-1)
 
     def gradients(self, position: Any) -> np.ndarray:
         """NumPy gradients, ``position`` shape (2,) -> shape (n, 2)."""
@@ -196,9 +250,10 @@ class BarrierSet:
 
     @cached_property
     def casadi(self) -> ca.Function:
-        """CasADi Function ``h(p[2]) -> h[n]``."""
+        """CasADi Function ``h(p[2]) -> h[n_symbolic]`` of the symbolic barriers (:attr:`symbolic`)."""
         p = ca.SX.sym("p", 2)
-        out = ca.vertcat(*self.expr(p, CASADI)) if self.barriers else ca.SX(0, 1)
+        rows = self.expr(p, CASADI)
+        out = ca.vertcat(*rows) if rows else ca.SX(0, 1)
         return ca.Function("h", [p], [out], ["p"], ["h"])
 
 

@@ -12,13 +12,28 @@ i.e. magnitude :math:`\sqrt{\sin^2(x+y) + \sin^2(x-y)}` and angle
 once against an :class:`~asv_safety._ops.Ops` namespace, so the plant (NumPy)
 and any symbolic consumer (CasADi) evaluate the same expression.
 
+The river field (:class:`RiverFlow`) follows the centre line of a waterway, strongest
+mid-channel:
+
+.. math::
+
+    w(p) = f_{max}\, \phi\!\left(\frac{d(p)}{b(p)}\right) t(p), \qquad \phi(s) = \max(0, 1 - s^2),
+
+with :math:`t` the unit tangent of the centre line at its point nearest :math:`p`,
+:math:`d` the distance from it and :math:`b` the channel's half-width there. It is
+evaluated with NumPy only (the plant); it has no CasADi form.
+
 The robust controllers reason about the box
-:math:`\mathcal W = [w_{min}, w_{max}]^2`, quantized into ``levels`` values per
-axis (``linspace``, endpoints included), as in the paper.
+:math:`\mathcal W = [w_{min}, w_{max}]` (one interval per component), quantized into
+``levels`` values per axis (``linspace``, endpoints included), as in the paper. The box
+lives in the earth frame, or in the channel frame (along and across the centre line's
+tangent): :meth:`DisturbanceSet.rotation` turns box coordinates into earth coordinates at a
+position.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -28,13 +43,15 @@ import numpy as np
 
 from . import _checks as check
 from ._ops import NUMPY, Ops
-from .errors import ConfigError
+from .centerline import Centerline
+from .errors import AsvSafetyError, ConfigError
 
 __all__ = [
     "FLOW_FIELDS",
     "FlowConfig",
     "FlowField",
     "PaperFlow",
+    "RiverFlow",
     "UniformFlow",
     "NoFlow",
     "DisturbanceSet",
@@ -95,8 +112,50 @@ class NoFlow(UniformFlow):
     value: tuple[float, float] = field(default=(0.0, 0.0), init=False)
 
 
-FLOW_FIELDS = ("paper", "uniform", "none")
+@dataclass(frozen=True)
+class RiverFlow:
+    """A current along a centre line, strongest mid-channel (NumPy only: no CasADi form).
+
+    Parameters
+    ----------
+    centerline : Centerline
+        With the channel's half-widths (a waterway's centre line).
+    max_force : float
+        Force mid-channel (N), along the centre line from its first point to its last;
+        negative flows the other way.
+    profile : str
+        ``"parabolic"``: ``1 - s^2`` of the relative distance ``s = d / half_width``, clipped at 0.
+    """
+
+    centerline: Centerline
+    max_force: float = 1.0
+    profile: str = "parabolic"
+
+    def expr(self, position: Any, ops: Ops) -> Any:
+        """``[w_x, w_y]`` at ``position``; NumPy only.
+
+        Raises
+        ------
+        AsvSafetyError
+            For any namespace but NumPy: the nearest-point projection has no symbolic form.
+        """
+        if ops is not NUMPY:
+            raise AsvSafetyError("the river flow field has no CasADi expression (evaluate it with NumPy)")
+        tangent, d, width = self.centerline.frame(np.asarray(position, dtype=float))
+        s = d / np.maximum(width, 1e-9)
+        return self.max_force * np.maximum(0.0, 1.0 - s**2)[..., None] * tangent
+
+    def __call__(self, position: Any) -> np.ndarray:
+        """NumPy evaluation: shape (..., 2) -> (..., 2)."""
+        return self.expr(position, NUMPY)
+
+
+FLOW_FIELDS = ("paper", "uniform", "river", "none")
 """Names of the flow fields of ``[flow] field``."""
+PROFILES = ("parabolic",)
+"""Cross-channel profiles of the river field."""
+BOUND_FRAMES = ("earth", "channel")
+"""Frames of the disturbance box."""
 
 
 @dataclass(frozen=True)
@@ -104,42 +163,81 @@ class FlowConfig:
     """``[flow]``: the true flow field and the controllers' uncertainty set."""
 
     field: str = "paper"
-    """``"paper"``, ``"uniform"`` or ``"none"``."""
-    bound: float = math.sqrt(2.0)
-    """Half-width of the disturbance box per component (N)."""
+    """``"paper"``, ``"uniform"``, ``"river"`` (needs a ``[waterway]``) or ``"none"``."""
+    bound: Any = math.sqrt(2.0)
+    """Half-width of the disturbance box per component (N): one number for both, or a pair
+    (``[x, y]`` in the earth frame, ``[along, across]`` in the channel frame)."""
+    bound_frame: str = "earth"
+    """``"earth"`` or ``"channel"`` (the box turns with the centre line's tangent)."""
     levels: int = 20
     """Quantization levels per component (``N_w``)."""
     value: tuple[float, float] = (0.0, 0.0)
     """The constant force of a ``uniform`` field, or the constant offset added to the ``paper`` field (N)."""
     scale: float = 1.0
     """Multiplier on the ``paper`` field."""
+    max_force: float = 1.0
+    """The ``river`` field's force mid-channel (N), along the centre line (negative: the other way)."""
+    profile: str = "parabolic"
+    """The ``river`` field's cross-channel profile: ``"parabolic"`` (``1 - s^2``, clipped at 0)."""
+    centerline: Any = None
+    """``[[x, y], ...]`` (m): the centre line of the river and of the channel frame, from one end of
+    the reach to the other; computed from the ``[waterway]`` polygon when not given."""
     gust_sigma: float = 0.0
     """Plant only: a random earth-frame force, constant over each control period, of this standard
     deviation (N), drawn from the run's generator and recorded (``gx, gy``); 0 for none."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "field", check.choice("flow.field", self.field, FLOW_FIELDS))
-        check.set_field(self, "bound", check.nonnegative("flow.bound", self.bound))
+        if isinstance(self.bound, (list, tuple, np.ndarray)):
+            bound = check.vector("flow.bound", self.bound, 2)
+            if min(bound) < 0.0:
+                raise ConfigError(f"flow.bound must be >= 0, got {list(bound)}", field="flow.bound")
+            check.set_field(self, "bound", bound)
+        else:
+            check.set_field(self, "bound", check.nonnegative("flow.bound", self.bound))
+        check.set_field(self, "bound_frame", check.choice("flow.bound_frame", self.bound_frame, BOUND_FRAMES))
         check.set_field(self, "levels", check.integer("flow.levels", self.levels, 2))
         check.set_field(self, "value", check.vector("flow.value", self.value, 2))
         check.set_field(self, "scale", check.number("flow.scale", self.scale))
+        check.set_field(self, "max_force", check.number("flow.max_force", self.max_force))
+        check.set_field(self, "profile", check.choice("flow.profile", self.profile, PROFILES))
+        if self.centerline is not None:
+            check.set_field(self, "centerline", check.points("flow.centerline", self.centerline, minimum=2,
+                                                             limit=100_000))
         check.set_field(self, "gust_sigma", check.nonnegative("flow.gust_sigma", self.gust_sigma))
 
-    def flow_field(self) -> FlowField:
-        """The true flow field of the plant."""
-        return make_flow_field(self)
+    @property
+    def half_widths(self) -> tuple[float, float]:
+        """``bound`` as a pair (N)."""
+        b = self.bound
+        return (b, b) if isinstance(b, float) else b
 
-    def disturbance_set(self) -> DisturbanceSet:
-        """The controllers' quantized uncertainty box ``[-bound, bound]^2``."""
-        return DisturbanceSet.symmetric(self.bound, self.levels)
+    def flow_field(self, channel: Centerline | None = None) -> FlowField:
+        """The true flow field of the plant (``channel``: the waterway's centre line, for ``river``)."""
+        return make_flow_field(self, channel)
+
+    def disturbance_set(self, channel: Centerline | None = None) -> DisturbanceSet:
+        """The controllers' quantized uncertainty box ``[-bound, bound]`` (``channel``: for the channel frame)."""
+        return DisturbanceSet.symmetric(self.half_widths, self.levels, frame=self.bound_frame, channel=channel)
 
 
-def make_flow_field(config: FlowConfig) -> FlowField:
-    """The flow field a :class:`FlowConfig` describes."""
+def make_flow_field(config: FlowConfig, channel: Centerline | None = None) -> FlowField:
+    """The flow field a :class:`FlowConfig` describes.
+
+    Raises
+    ------
+    ConfigError
+        For ``river`` without a centre line that knows the channel's half-widths.
+    """
     if config.field == "paper":
         return PaperFlow(scale=config.scale, offset=config.value)
     if config.field == "uniform":
         return UniformFlow(value=config.value)
+    if config.field == "river":
+        if channel is None or channel.left is None:
+            raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
+                              field="flow.field")
+        return RiverFlow(channel, config.max_force, config.profile)
     return NoFlow()
 
 
@@ -150,14 +248,22 @@ class DisturbanceSet:
     Parameters
     ----------
     lower, upper : tuple of float, length 2
-        Box bounds per component (N).
+        Box bounds per component (N), in the box's frame.
     levels : int
         Quantization levels per component, ``N_w >= 2`` (endpoints included).
+    frame : str
+        ``"earth"`` (components ``x, y``) or ``"channel"`` (components along and across the
+        centre line's tangent at the vessel: the earth-frame set at ``p`` is
+        ``R(p) [lower, upper]``, :meth:`rotation`).
+    channel : Centerline, optional
+        The centre line giving the channel frame (required for ``"channel"``).
     """
 
     lower: tuple[float, float] = (-math.sqrt(2.0), -math.sqrt(2.0))
     upper: tuple[float, float] = (math.sqrt(2.0), math.sqrt(2.0))
     levels: int = 20
+    frame: str = "earth"
+    channel: Centerline | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         lo = check.vector("disturbance lower bound", self.lower, 2)
@@ -167,15 +273,35 @@ class DisturbanceSet:
         check.set_field(self, "levels", check.integer("disturbance levels", self.levels, 2))
         check.set_field(self, "lower", lo)
         check.set_field(self, "upper", hi)
+        check.set_field(self, "frame", check.choice("flow.bound_frame", self.frame, BOUND_FRAMES))
+        if self.frame == "channel" and self.channel is None:
+            raise ConfigError("flow.bound_frame = 'channel' needs a centre line ([waterway] or flow.centerline)",
+                              field="flow.bound_frame")
 
     @classmethod
-    def symmetric(cls, bound: float, levels: int = 20, center: tuple[float, float] = (0.0, 0.0)) -> DisturbanceSet:
-        """The box ``center +- bound`` in each component (``bound >= 0``)."""
+    def symmetric(cls, bound: float | tuple[float, float], levels: int = 20, center: tuple[float, float] = (0.0, 0.0),
+                  frame: str = "earth", channel: Centerline | None = None) -> DisturbanceSet:
+        """The box ``center +- bound`` (one number, or one per component; ``bound >= 0``)."""
+        bx, by = (bound, bound) if np.ndim(bound) == 0 else bound  # type: ignore[misc]
         return cls(
-            lower=(center[0] - bound, center[1] - bound),
-            upper=(center[0] + bound, center[1] + bound),
+            lower=(center[0] - bx, center[1] - by),
+            upper=(center[0] + bx, center[1] + by),
             levels=levels,
+            frame=frame,
+            channel=channel,
         )
+
+    def rotation(self, position: Any) -> np.ndarray:
+        """The rotation from the box frame to the earth frame at ``position``; ``(..., 2) -> (..., 2, 2)``.
+
+        The identity in the earth frame; in the channel frame, the columns are the centre line's
+        unit tangent and its left normal at the point nearest ``position``.
+        """
+        p = np.asarray(position, dtype=float)
+        if self.frame == "earth" or self.channel is None:
+            return np.broadcast_to(np.eye(2), p.shape[:-1] + (2, 2)).copy()
+        t = self.channel.tangent(p)
+        return np.stack([t, np.stack([-t[..., 1], t[..., 0]], axis=-1)], axis=-1)
 
     @property
     def center(self) -> np.ndarray:

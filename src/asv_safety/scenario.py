@@ -5,7 +5,8 @@ key is a :class:`~asv_safety.errors.ConfigError` naming it. Each settings class
 lives beside the class it configures (``VesselParams`` in :mod:`~asv_safety.model`,
 ``FlowConfig`` in :mod:`~asv_safety.disturbance`, ``ControllerConfig`` and
 ``FilterConfig`` in :mod:`~asv_safety.control`, ``EstimatorConfig`` in
-:mod:`~asv_safety.estimation`, ``RouteConfig`` in :mod:`~asv_safety.planning`)
+:mod:`~asv_safety.estimation`, ``RouteConfig`` in :mod:`~asv_safety.planning`,
+``WaterwayConfig`` in :mod:`~asv_safety.waterway`)
 and validates itself in ``__post_init__``, so scenarios built in Python are
 checked exactly as files are. This module holds the scenario's own tables
 (start, goal, simulation) and the loader. See ``docs/scenarios.md`` for every key.
@@ -17,6 +18,7 @@ import dataclasses
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ import numpy as np
 
 from . import _checks as check
 from .barriers import BarrierSet, Border, CircleObstacle
+from .centerline import Centerline
 from .control.certify import FilterConfig
 from .control.ocp import MODES, ControllerConfig
 from .disturbance import DisturbanceSet, FlowConfig, FlowField
@@ -31,6 +34,7 @@ from .errors import ConfigError
 from .estimation import EstimatorConfig
 from .model import VesselParams
 from .planning import RouteConfig
+from .waterway import Waterway, WaterwayConfig
 
 __all__ = [
     "MODES",
@@ -102,8 +106,10 @@ class SimulationConfig:
 class Scenario:
     """A complete, validated scenario.
 
-    Cross-field checks: start and goal must lie inside the channel and outside
-    every hull-inflated obstacle (all barriers ``h >= 0``).
+    Cross-field checks: start and goal must lie inside the channel (inside the water with
+    ``vessel.hull_radius`` of clearance) and outside every hull-inflated obstacle (all barriers
+    ``h >= 0``); a ``river`` flow needs a ``[waterway]``; a channel-frame flow box needs a
+    centre line.
     """
 
     start: StartConfig
@@ -112,6 +118,7 @@ class Scenario:
     vessel: VesselParams = field(default_factory=VesselParams)
     borders: tuple[Border, ...] = ()
     obstacles: tuple[CircleObstacle, ...] = ()
+    waterway: WaterwayConfig | None = None
     flow: FlowConfig = field(default_factory=FlowConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -123,34 +130,60 @@ class Scenario:
         check.set_field(self, "name", check.label("name", self.name))
         check.set_field(self, "borders", tuple(self.borders))
         check.set_field(self, "obstacles", tuple(self.obstacles))
+        if self.flow.field == "river" and self.waterway is None:
+            raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
+                              field="flow.field")
+        if self.flow.bound_frame == "channel" and self.centerline() is None:
+            raise ConfigError("flow.bound_frame = 'channel' needs a centre line: a [waterway] or flow.centerline",
+                              field="flow.bound_frame")
         barriers = self.barrier_set()
         for label, pose in (("start", self.start.pose), ("goal", self.goal.pose)):
             h = barriers.values(np.array(pose[:2]))
             for b, hv in zip(barriers, h, strict=True):
                 if hv < 0.0:
-                    where = "inside" if b.kind == "obstacle" else "outside the channel at"
+                    where = {"obstacle": "inside", "border": "outside the channel at"}.get(b.kind, "not inside the")
                     raise ConfigError(
                         f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 with the hull radius)",
                         field=f"{label}.pose",
                     )
 
     def __repr__(self) -> str:
+        water = ", waterway" if self.waterway is not None else ""
         return (f"Scenario(name={self.name!r}, mode={self.controller.mode!r}, obstacles={len(self.obstacles)}, "
-                f"borders={len(self.borders)}, flow={self.flow.field!r})")
+                f"borders={len(self.borders)}{water}, flow={self.flow.field!r})")
 
     # -- derived objects -----------------------------------------------------------
+    @cached_property
+    def _water(self) -> Waterway | None:
+        if self.waterway is None:
+            return None
+        return self.waterway.geometry(centerline=self.flow.centerline)
+
+    def water(self) -> Waterway | None:
+        """The waterway's geometry (built once per scenario), ``None`` without a ``[waterway]``.
+
+        Its centre line is ``flow.centerline`` when given, else computed from the banks.
+        """
+        return self._water
+
+    def centerline(self) -> Centerline | None:
+        """The reach's centre line: the waterway's, or ``flow.centerline`` alone, or ``None``."""
+        if self._water is not None:
+            return self._water.centerline()
+        return None if self.flow.centerline is None else Centerline(self.flow.centerline)
+
     def barrier_set(self) -> BarrierSet:
-        """The scenario's barriers with the controller's DCBF rates."""
+        """The scenario's barriers with the controller's DCBF rates (the waterway last)."""
         return BarrierSet(self.obstacles, self.borders, self.vessel.hull_radius, self.controller.gamma_obstacle,
-                          self.controller.gamma_border)
+                          self.controller.gamma_border, waterway=self._water)
 
     def flow_field(self) -> FlowField:
         """The true flow field of the plant."""
-        return self.flow.flow_field()
+        return self.flow.flow_field(self.centerline() if self.flow.field == "river" else None)
 
     def disturbance_set(self) -> DisturbanceSet:
-        """The controllers' quantized uncertainty box ``[-bound, bound]^2``."""
-        return self.flow.disturbance_set()
+        """The controllers' quantized uncertainty box ``[-bound, bound]`` (earth or channel frame)."""
+        return self.flow.disturbance_set(self.centerline() if self.flow.bound_frame == "channel" else None)
 
     @property
     def x0(self) -> np.ndarray:
@@ -182,6 +215,7 @@ _TABLES: dict[str, type] = {
     "route": RouteConfig,
     "simulation": SimulationConfig,
     "vessel": VesselParams,
+    "waterway": WaterwayConfig,
 }
 _ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle}
 _TOP_KEYS = {"name"}
@@ -200,8 +234,20 @@ def _table(cls: type, data: Any, where: str) -> Any:
     return cls(**dict(data))
 
 
-def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+def _resolved(table: Any, base_dir: str | Path | None) -> Any:
+    """``[waterway]`` with a relative ``geojson`` path made relative to ``base_dir``."""
+    if base_dir is None or not isinstance(table, Mapping) or not isinstance(table.get("geojson"), str):
+        return table
+    path = Path(table["geojson"])
+    return {**table, "geojson": str(path if path.is_absolute() else Path(base_dir) / path)}
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: str | Path | None = None
+                       ) -> Scenario:
     """Build a :class:`Scenario` from the parsed TOML mapping.
+
+    ``base_dir`` is where a relative ``waterway.geojson`` path starts (the scenario file's
+    folder when loading a file; the working directory by default).
 
     Raises
     ------
@@ -221,7 +267,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         kwargs["name"] = data["name"]
     for key, cls in _TABLES.items():
         if key in data:
-            kwargs[key] = _table(cls, data[key], key)
+            kwargs[key] = _table(cls, _resolved(data[key], base_dir) if key == "waterway" else data[key], key)
     for key, cls in _ARRAYS.items():
         items = data.get(key, [])
         if not isinstance(items, list):
@@ -254,4 +300,4 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
     data.setdefault("name", path.stem)
-    return scenario_from_dict(data, source=str(path))
+    return scenario_from_dict(data, source=str(path), base_dir=path.parent)
