@@ -1,11 +1,14 @@
 """The route through the channel, planned once, and the reference along it.
 
-The navigable water is the box spanned by the scenario, cut by every border's
-half-plane shrunk by the hull half-diagonal plus a clearance, minus every
-obstacle inflated by ``r_i + r_a + clearance``. Obstacles are approximated by
-*circumscribed* polygons, so the polygonal free space lies inside the true
-one. The route is the shortest path of the visibility graph (start, goal and
-the polygon corners; an edge wherever the segment stays in free space),
+The navigable water is the box spanned by the scenario (or, with a
+``[waterway]``, the water polygon with its holes, shrunk by the hull radius plus
+a clearance), cut by every border's half-plane shrunk by the hull half-diagonal
+plus a clearance, minus every obstacle inflated by ``r_i + r_a + clearance``.
+Obstacles are approximated by *circumscribed* polygons, and the shrunk water by
+a buffer whose rounded corners are circumscribed too, so the polygonal free
+space lies inside the true one. The route is the shortest path of the
+visibility graph (start, goal, the obstacle polygons' corners and the shrunk
+water's concave corners; an edge wherever the segment stays in free space),
 found with networkx. When no route exists with the requested clearance, the
 clearance is halved, then dropped; without any route the scenario is refused.
 
@@ -25,6 +28,7 @@ import networkx as nx
 import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry.polygon import orient
 
 from . import _checks as check
 from .errors import ConfigError
@@ -33,7 +37,7 @@ from .model import wrap_angle
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["RouteConfig", "Route", "plan_route", "PathReference", "GoalReference"]
+__all__ = ["RouteConfig", "Route", "plan_route", "free_space", "shrunk_water", "PathReference", "GoalReference"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +111,37 @@ def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Pol
     return Polygon([p0 - size * d, p0 + size * d, p0 + size * d + size * n, p0 - size * d + size * n])
 
 
+def shrunk_water(scenario: Scenario, clearance: float, corner_points: int = 16) -> Polygon | None:
+    """The scenario's water polygon shrunk by ``r_a + clearance`` (``None`` without a waterway).
+
+    Each arc of the buffer's rounded corners is drawn through points slightly beyond the
+    circle, so that its chords never come closer than ``r_a + clearance`` to the banks.
+    """
+    water = scenario.water()
+    if water is None:
+        return None
+    quad = max(2, corner_points // 4)
+    distance = (scenario.vessel.hull_radius + clearance) / math.cos(math.pi / (4 * quad))
+    shrunk = water.polygon.buffer(-distance, quad_segs=quad)
+    return shrunk if isinstance(shrunk, Polygon) else max(shapely.get_parts(shrunk), key=lambda g: g.area,
+                                                          default=Polygon())
+
+
+def _concave_corners(free: Polygon) -> list[tuple[float, float]]:
+    """Corners of ``free`` where the free space turns around land (the shortest path bends only there)."""
+    out = []
+    rings = [r for part in shapely.get_parts(free) for r in (lambda o: [o.exterior, *o.interiors])(
+        orient(part, sign=1.0))]
+    for ring in rings:
+        c = np.asarray(ring.coords)[:-1]
+        if len(c) < 3:
+            continue
+        before, after = c - np.roll(c, 1, axis=0), np.roll(c, -1, axis=0) - c
+        turn = before[:, 0] * after[:, 1] - before[:, 1] * after[:, 0]
+        out += [tuple(p) for p in c[turn < 0.0]]  # right turns with the free space on the left
+    return out
+
+
 def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) -> tuple[Polygon, list[Polygon]]:
     """The polygonal navigable water and the inflated obstacle polygons."""
     r_a = scenario.vessel.hull_radius
@@ -114,6 +149,10 @@ def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) ->
     arr = np.array(pts)
     pad = 10.0 + max([o.radius for o in scenario.obstacles], default=0.0)
     region: Polygon = box(arr[:, 0].min() - pad, arr[:, 1].min() - pad, arr[:, 0].max() + pad, arr[:, 1].max() + pad)
+    water = shrunk_water(scenario, clearance, corner_points)
+    if water is not None:
+        region = water
+        arr = np.vstack([arr, np.asarray(water.exterior.coords)]) if not water.is_empty else arr
     size = 10.0 * (np.ptp(arr, axis=0).max() + 2 * pad)
     for bd in scenario.borders:
         region = region.intersection(_half_plane(bd.a, bd.b, bd.c, r_a + clearance, size))
@@ -128,7 +167,8 @@ def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) ->
     return free, obstacles
 
 
-def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray, goal: np.ndarray,
+                     corners: list[tuple[float, float]] = ()) -> np.ndarray | None:
     tol_free = free.buffer(1e-7)
     s_pt, g_pt = Point(start), Point(goal)
     if not (tol_free.covers(s_pt) and tol_free.covers(g_pt)):
@@ -138,6 +178,7 @@ def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray,
         for xy in np.asarray(poly.exterior.coords)[:-1]:
             if tol_free.covers(Point(xy)):
                 nodes.append(tuple(xy))
+    nodes += [xy for xy in dict.fromkeys(corners) if tol_free.covers(Point(xy))]
     graph = nx.Graph()
     graph.add_nodes_from(range(len(nodes)))
     shapely.prepare(tol_free)
@@ -166,7 +207,10 @@ def plan_route(scenario: Scenario) -> Route:
     c0 = scenario.route.clearance
     for clearance in dict.fromkeys([c0, 0.5 * c0, 0.0]):
         free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
-        path = _visibility_path(free, obstacles, start, goal)
+        if free.is_empty:
+            continue
+        corners = _concave_corners(free) if scenario.waterway is not None else []
+        path = _visibility_path(free, obstacles, start, goal, corners)
         if path is not None:
             return Route(waypoints=path)
     raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
