@@ -24,9 +24,14 @@ on the augmented state :math:`\xi = [x, y, \psi, u, v, r, w_x, w_y]`:
 The prediction is the vessel model's RK4 step, with the plant's number of
 sub-steps. Its Jacobian :math:`F` and the flow Jacobian :math:`E` come from
 CasADi. Unmodelled forces (gusts, :math:`\Sigma_g = \sigma_g^2 I`) enter
-through :math:`E`, and the flow is a random walk. Measurements are linear
-selections of the state. The heading residual is wrapped to
-:math:`(-\pi, \pi]`, and filterpy's update is the Joseph form.
+through :math:`E`, and the flow is a random walk (``flow_model = "random-walk"``).
+Measurements are linear selections of the state. The heading residual is
+wrapped to :math:`(-\pi, \pi]`, and filterpy's update is the Joseph form.
+
+Other flow models (:mod:`~asv_safety.flow_estimation`) extend the state with
+the parameters of a local linear field (``"linear-field"``), or run a bank of
+random walks of several rates (``"multi-rate"``). Every estimator predicts the
+flow at any position (``flow_prediction``), for the controllers' horizon.
 """
 
 from __future__ import annotations
@@ -41,12 +46,12 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from . import _checks as check
-from ._ops import CASADI
 from .errors import ConfigError
-from .model import NU, NW, NX, CyberShipII, rk4, vessel_rhs, wrap_angle
+from .flow_estimation import FLOW_MODELS, FlowModel, LinearFieldFlow, MultiRateEstimator, RandomWalkFlow
+from .model import NU, NW, NX, CyberShipII, wrap_angle
 
 __all__ = ["EstimatorConfig", "Estimator", "PerfectEstimator", "Sensors", "PerfectSensors", "VesselEKF",
-           "EkfEstimator", "make_estimator", "make_sensors"]
+           "EkfEstimator", "MultiRateEstimator", "make_estimator", "make_sensors"]
 
 NA = NX + NW
 """Size of the augmented EKF state."""
@@ -79,7 +84,19 @@ class EstimatorConfig:
     sigma_force: float = 0.1
     """EKF process noise: unmodelled earth-frame force per control period, standard deviation (N)."""
     sigma_flow_rate: float = 0.5
-    """EKF process noise: random-walk intensity of the flow (N / sqrt(s))."""
+    """EKF process noise: random-walk intensity of the flow (N / sqrt(s)); for ``linear-field``, of
+    the flow at the vessel on top of the field's own change."""
+    flow_model: str = "random-walk"
+    """How the EKF models the flow: ``"random-walk"``, ``"multi-rate"`` or ``"linear-field"``."""
+    flow_rates: tuple[float, ...] = (0.03, 0.2, 0.6)
+    """``multi-rate``: the random-walk intensities of the bank's filters (N / sqrt(s))."""
+    flow_switch: float = 0.02
+    """``multi-rate``: probability per control period of switching between the bank's filters."""
+    sigma_flow_gradient: float = 0.3
+    """``linear-field``: random walk of each entry of the field's gradient, per metre travelled
+    (N/m / sqrt(m))."""
+    p0_flow_gradient: float = 0.3
+    """``linear-field``: prior standard deviation of each entry of the gradient (N/m)."""
     p0_position: float = 0.05
     """Prior standard deviation of the position (m)."""
     p0_heading: float = 0.02
@@ -103,6 +120,20 @@ class EstimatorConfig:
                      "p0_position", "p0_heading", "p0_velocity", "p0_yaw_rate", "p0_flow"):
             check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
         check.set_field(self, "kappa", check.nonnegative("estimator.kappa", self.kappa))
+        check.set_field(self, "flow_model", check.choice("estimator.flow_model", self.flow_model, FLOW_MODELS))
+        rates = self.flow_rates
+        if not isinstance(rates, (list, tuple)) or not 1 <= len(rates) <= 8:
+            raise ConfigError(f"estimator.flow_rates must be a list of 1 to 8 numbers, got {rates!r}",
+                              field="estimator.flow_rates")
+        check.set_field(self, "flow_rates", tuple(check.positive(f"estimator.flow_rates[{i}]", r)
+                                                  for i, r in enumerate(rates)))
+        switch = check.number("estimator.flow_switch", self.flow_switch)
+        if not 0.0 <= switch < 1.0:
+            raise ConfigError(f"estimator.flow_switch must lie in [0, 1), got {switch!r}",
+                              field="estimator.flow_switch")
+        check.set_field(self, "flow_switch", switch)
+        for name in ("sigma_flow_gradient", "p0_flow_gradient"):
+            check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
         if self.gnss_dropout is not None:
             a, b = check.vector("estimator.gnss_dropout", self.gnss_dropout, 2)
             if not 0.0 <= a < b:
@@ -117,7 +148,9 @@ class EstimatorConfig:
 
 
 class Estimator(Protocol):
-    """``reset(t, x0)`` once, then ``step(t, F_prev, z) -> (x_hat, w_hat)`` every period."""
+    """``reset(t, x0)`` once, then ``step(t, F_prev, z) -> (x_hat, w_hat)`` every period;
+    ``flow_prediction(positions)`` the estimated flow anywhere.
+    """
 
     def reset(self, t: float, x0: np.ndarray) -> None:
         """Start an episode at ``t`` from the prior mean ``x0`` (6,); the flow is not known."""
@@ -128,6 +161,9 @@ class Estimator(Protocol):
     @property
     def covariance(self) -> np.ndarray | None:
         """Covariance of ``[x_hat, w_hat]``, shape (8, 8), or ``None`` when exact."""
+
+    def flow_prediction(self, positions: Any) -> np.ndarray:
+        """The estimated flow at ``positions`` (K, 2), shape (K, 2) (``w_hat`` at the vessel's estimate)."""
 
 
 class PerfectSensors:
@@ -145,12 +181,21 @@ class PerfectEstimator:
 
     covariance = None
 
+    def __init__(self) -> None:
+        self._w = np.zeros(NW)
+
     def reset(self, t: float, x0: np.ndarray) -> None:
         """Nothing to initialise."""
+        self._w = np.zeros(NW)
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """The truth the perfect sensors pass on."""
-        return np.array(z["state"], dtype=float), np.array(z["flow"], dtype=float)
+        self._w = np.array(z["flow"], dtype=float)
+        return np.array(z["state"], dtype=float), self._w.copy()
+
+    def flow_prediction(self, positions: Any) -> np.ndarray:
+        """The true flow at the vessel, at every position (the field elsewhere is not sensed)."""
+        return np.tile(self._w, (len(np.atleast_2d(positions)), 1))
 
 
 class Sensors:
@@ -207,29 +252,33 @@ class VesselEKF(ExtendedKalmanFilter):
     sigma_force : float
         Standard deviation of the unmodelled earth-frame force per period (N).
     sigma_flow_rate : float
-        Random-walk intensity of the flow (N / sqrt(s)).
+        Random-walk intensity of the flow (N / sqrt(s)), when ``flow`` is not given.
+    flow : FlowModel, optional
+        The flow part of the state (:class:`~asv_safety.flow_estimation.RandomWalkFlow` by default).
     """
 
     def __init__(self, model: CyberShipII, dt: float, substeps: int, sigma_force: float,
-                 sigma_flow_rate: float) -> None:
-        super().__init__(dim_x=NA, dim_z=1, dim_u=NU)
+                 sigma_flow_rate: float, flow: FlowModel | None = None) -> None:
+        self.flow = RandomWalkFlow(sigma_flow_rate) if flow is None else flow
+        na = NX + self.flow.n
+        super().__init__(dim_x=na, dim_z=1, dim_u=NU)
         self.model, self.dt = model, dt
-        xa, F = ca.SX.sym("xa", NA), ca.SX.sym("F", NU)
-        x, w = xa[:NX], xa[NX:]
-        x_next = rk4(lambda s: vessel_rhs(s, F, w, model.params, CASADI), x, dt, substeps)
-        xa_next = ca.vertcat(x_next, w)
-        self._step = ca.Function("ekf_step", [xa, F], [xa_next, ca.jacobian(xa_next, xa), ca.jacobian(x_next, w)])
+        xa, F = ca.SX.sym("xa", na), ca.SX.sym("F", NU)
+        x_next, theta_next, E = self.flow.transition(xa[:NX], xa[NX:], F, model.params, dt, substeps)
+        xa_next = ca.vertcat(x_next, theta_next)
+        self._step = ca.Function("ekf_step", [xa, F], [xa_next, ca.jacobian(xa_next, xa), E])
         self.sigma_force, self.sigma_flow_rate = sigma_force, sigma_flow_rate
 
     def predict_with(self, F_applied: np.ndarray) -> None:
         """Propagate mean and covariance over one period with the applied thrust."""
-        xa_next, Jx, E = (v.full() for v in self._step(self.x.ravel(), F_applied))
+        xa = self.x.ravel()
+        xa_next, Jx, E = (v.full() for v in self._step(xa, F_applied))
         self.F = Jx
-        Q = np.zeros((NA, NA))
+        Q = np.zeros((self.dim_x, self.dim_x))
         Q[:NX, :NX] = self.sigma_force**2 * (E @ E.T)
-        Q[NX:, NX:] = self.sigma_flow_rate**2 * self.dt * np.eye(NW)
+        Q[NX:, NX:] = self.flow.noise(xa, self.dt)
         self.Q = Q
-        self._next = xa_next.reshape(NA, 1)
+        self._next = xa_next.reshape(self.dim_x, 1)
         self.predict(u=F_applied)
 
     def predict_x(self, u: Any = 0) -> None:
@@ -258,33 +307,45 @@ class EkfEstimator:
     substeps : int
     rng : numpy.random.Generator
         Draws the initial estimate error from the prior (consistency from the start).
+    flow : FlowModel, optional
+        The flow part of the state; by default the one ``config.flow_model`` names
+        (a random walk for ``"multi-rate"``, whose bank :func:`make_estimator` builds).
     """
 
     _ROWS = {"position": [0, 1], "heading": [2], "velocity": [3, 4], "yaw_rate": [5]}
 
     def __init__(self, model: CyberShipII, config: EstimatorConfig, dt: float, substeps: int,
-                 rng: np.random.Generator | None = None) -> None:
+                 rng: np.random.Generator | None = None, flow: FlowModel | None = None) -> None:
         self.config = config
-        self.ekf = VesselEKF(model, dt, substeps, config.sigma_force, config.sigma_flow_rate)
+        if flow is None and config.flow_model == "linear-field":
+            flow = LinearFieldFlow(config.sigma_flow_rate, config.sigma_flow_gradient, config.p0_flow_gradient)
+        self.ekf = VesselEKF(model, dt, substeps, config.sigma_force, config.sigma_flow_rate, flow)
         self.rng = rng
         c = config
         self._sigma = {"position": c.sigma_position, "heading": c.sigma_heading, "velocity": c.sigma_velocity,
                        "yaw_rate": c.sigma_yaw_rate}
         self.P0 = np.diag(np.array([c.p0_position] * 2 + [c.p0_heading] + [c.p0_velocity] * 2 + [c.p0_yaw_rate]
-                                   + [c.p0_flow] * 2) ** 2)
+                                   + [c.p0_flow] * 2 + self.ekf.flow.prior_std()) ** 2)
+        self.log_likelihood = 0.0
+        """Log-likelihood of the last update's innovation (0 when nothing was measured)."""
 
     @property
     def covariance(self) -> np.ndarray:
         """Covariance of ``[x_hat, w_hat]``, shape (8, 8)."""
-        return self.ekf.P.copy()
+        return self.ekf.P[:NA, :NA].copy()
+
+    def flow_prediction(self, positions: Any) -> np.ndarray:
+        """The flow model's prediction at ``positions``; ``(K, 2) -> (K, 2)``."""
+        return self.ekf.flow.at(self.ekf.x.ravel(), np.atleast_2d(np.asarray(positions, dtype=float)))
 
     def reset(self, t: float, x0: np.ndarray) -> None:
         """Prior: the known start plus an error drawn from ``P0``; the flow guess is a draw from
         ``N(0, p0_flow^2)`` (nobody measures the flow).
         """
-        mean = np.concatenate([np.asarray(x0, dtype=float), np.zeros(NW)])
-        err = np.zeros(NA) if self.rng is None else self.rng.multivariate_normal(np.zeros(NA), self.P0)
-        self.ekf.x = (mean + err).reshape(NA, 1)
+        n = self.ekf.dim_x
+        mean = np.concatenate([np.asarray(x0, dtype=float), np.zeros(n - NX)])
+        err = np.zeros(n) if self.rng is None else self.rng.multivariate_normal(np.zeros(n), self.P0)
+        self.ekf.x = (mean + err).reshape(n, 1)
         self.ekf.P = self.P0.copy()
 
     def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -297,16 +358,19 @@ class EkfEstimator:
                 rows += idx
                 values += list(np.atleast_1d(z[name]))
                 sig += [self._sigma[name]] * len(idx)
+        self.log_likelihood = 0.0
         if rows:
-            H = np.zeros((len(rows), NA))
+            H = np.zeros((len(rows), self.ekf.dim_x))
             H[np.arange(len(rows)), rows] = 1.0
             zvec = np.array(values).reshape(-1, 1)
             R = np.diag(np.array(sig) ** 2)
             heading_at = rows.index(2) if 2 in rows else None
             self.ekf.update(zvec, lambda _x, H=H: H, lambda x, H=H: H @ x, R=R,
                             residual=_heading_residual(heading_at))
+            y, S = self.ekf.y.ravel(), self.ekf.S
+            self.log_likelihood = float(-0.5 * (y @ np.linalg.solve(S, y) + np.linalg.slogdet(2.0 * np.pi * S)[1]))
         xa = self.ekf.x.ravel()
-        return xa[:NX].copy(), xa[NX:].copy()
+        return xa[:NX].copy(), xa[NX:NA].copy()
 
 
 def make_sensors(scenario: Any, rng: np.random.Generator) -> Sensors | PerfectSensors:
@@ -315,8 +379,15 @@ def make_sensors(scenario: Any, rng: np.random.Generator) -> Sensors | PerfectSe
 
 
 def make_estimator(scenario: Any, rng: np.random.Generator) -> Estimator:
-    """The estimator of a scenario (the EKF, or perfect information when disabled)."""
-    if not scenario.estimator.enabled:
+    """The estimator of a scenario: the EKF of its ``flow_model``, the multi-rate bank, or perfect
+    information when disabled.
+    """
+    c = scenario.estimator
+    if not c.enabled:
         return PerfectEstimator()
-    return EkfEstimator(CyberShipII(scenario.vessel), scenario.estimator, scenario.controller.dt,
-                        scenario.simulation.substeps, rng)
+    args = (c, scenario.controller.dt, scenario.simulation.substeps)
+    if c.flow_model == "multi-rate":
+        members = [EkfEstimator(CyberShipII(scenario.vessel), *args, rng=rng if i == 0 else None,
+                                flow=RandomWalkFlow(rate)) for i, rate in enumerate(c.flow_rates)]
+        return MultiRateEstimator(members, c.flow_switch)
+    return EkfEstimator(CyberShipII(scenario.vessel), *args, rng)

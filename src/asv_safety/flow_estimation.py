@@ -1,0 +1,207 @@
+r"""How the EKF models the flow, and the multi-rate estimator.
+
+The EKF's state is the vessel's :math:`x` followed by the flow model's parameters
+:math:`\theta`, whose first two entries are the flow :math:`w` at the vessel. A flow model
+says how :math:`\theta` moves over one control period, what process noise it gets, and what
+flow it predicts at other positions (:meth:`FlowModel.at`, the controllers' horizon).
+
+- :class:`RandomWalkFlow` (``flow_model = "random-walk"``): :math:`\theta = w`, a random walk
+  in time of intensity :math:`\sigma_{\dot w}`; the prediction is :math:`w` everywhere.
+- :class:`LinearFieldFlow` (``"linear-field"``): a local linear field
+  :math:`w(q) = w + G (q - p)` around the vessel's position :math:`p`,
+  :math:`\theta = [w, G_{11}, G_{12}, G_{21}, G_{22}]`. Over a period the plant model feels
+  :math:`w + G (p(t) - p_k)` along its path, :math:`w` is carried to the new position
+  (:math:`w_{k+1} = w_k + G (p_{k+1} - p_k)`), and :math:`G` is a random walk in space: its
+  variance grows by :math:`\sigma_G^2` per metre travelled.
+- :class:`MultiRateEstimator` (``"multi-rate"``): an interacting multiple-model (IMM) bank
+  of random-walk EKFs with different intensities. Each period the filters' estimates are
+  mixed with the switching probabilities, each filter predicts and updates, and its
+  probability is reweighted by the likelihood of its innovation. The output is the
+  probability-weighted mixture. A steady flow is tracked by the slow members and a field
+  that changes along the path by the fast ones, without choosing the rate by hand.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from ._ops import CASADI
+from .model import NX, VesselParams, rk4, vessel_rhs, wrap_angle
+
+__all__ = ["FlowModel", "RandomWalkFlow", "LinearFieldFlow", "MultiRateEstimator", "FLOW_MODELS"]
+
+FLOW_MODELS = ("random-walk", "multi-rate", "linear-field")
+"""Names of ``[estimator] flow_model``."""
+
+
+class FlowModel(Protocol):
+    """The flow part of the EKF state: ``n`` parameters, the first two the flow at the vessel."""
+
+    n: int
+
+    def transition(self, x: Any, theta: Any, F: Any, params: VesselParams, dt: float, substeps: int
+                   ) -> tuple[Any, Any, Any]:
+        """CasADi: the vessel state and the parameters after one period, and ``dx_next / d(force)``."""
+
+    def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
+        """Process noise of the parameters over one period, shape (n, n)."""
+
+    def prior_std(self) -> list[float]:
+        """Prior standard deviations of the parameters after ``w`` (``n - 2`` values)."""
+
+    def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Predicted flow at ``positions`` (K, 2) from the EKF state ``xa``, shape (K, 2)."""
+
+
+class RandomWalkFlow:
+    """The flow at the vessel as a random walk in time.
+
+    Parameters
+    ----------
+    sigma_rate : float
+        Intensity (N / sqrt(s)).
+    """
+
+    n = 2
+
+    def __init__(self, sigma_rate: float) -> None:
+        self.sigma_rate = sigma_rate
+
+    def transition(self, x: Any, theta: Any, F: Any, params: VesselParams, dt: float, substeps: int
+                   ) -> tuple[Any, Any, Any]:
+        """The flow is held over the period and carried unchanged."""
+        x_next = rk4(lambda s: vessel_rhs(s, F, theta, params, CASADI), x, dt, substeps)
+        return x_next, theta, ca.jacobian(x_next, theta)
+
+    def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
+        """``sigma_rate^2 dt I``."""
+        return self.sigma_rate**2 * dt * np.eye(2)
+
+    def prior_std(self) -> list[float]:
+        """No parameter beyond ``w``."""
+        return []
+
+    def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The flow at the vessel, everywhere."""
+        return np.tile(xa[NX:NX + 2], (len(positions), 1))
+
+
+class LinearFieldFlow:
+    """A local linear field ``w + G (q - p)`` around the vessel, carried along its path.
+
+    Parameters
+    ----------
+    sigma_rate : float
+        Random walk in time of ``w`` (N / sqrt(s)).
+    sigma_gradient : float
+        Random walk in space of each entry of ``G`` (N/m per sqrt(m) travelled).
+    p0_gradient : float
+        Prior standard deviation of each entry of ``G`` (N/m); its prior mean is zero.
+    """
+
+    n = 6
+
+    def __init__(self, sigma_rate: float, sigma_gradient: float, p0_gradient: float) -> None:
+        self.sigma_rate, self.sigma_gradient, self.p0_gradient = sigma_rate, sigma_gradient, p0_gradient
+
+    def transition(self, x: Any, theta: Any, F: Any, params: VesselParams, dt: float, substeps: int
+                   ) -> tuple[Any, Any, Any]:
+        """The model feels the linear field along its predicted path; ``w`` moves with the vessel."""
+        w, G = theta[0:2], ca.reshape(theta[2:6], 2, 2).T  # theta[2:6] = G row by row
+        extra = ca.SX.sym("extra_force", 2)
+        p0 = x[0:2]
+        x_next = rk4(lambda s: vessel_rhs(s, F, w + ca.mtimes(G, s[0:2] - p0) + extra, params, CASADI),
+                     x, dt, substeps)
+        E = ca.substitute(ca.jacobian(x_next, extra), extra, ca.DM.zeros(2))
+        x_next = ca.substitute(x_next, extra, ca.DM.zeros(2))
+        w_next = w + ca.mtimes(G, x_next[0:2] - p0)
+        return x_next, ca.vertcat(w_next, theta[2:6]), E
+
+    def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
+        """``w``: ``sigma_rate^2 dt``; ``G``: ``sigma_gradient^2`` times the distance of the period."""
+        travelled = float(np.hypot(xa[3], xa[4])) * dt
+        return np.diag([self.sigma_rate**2 * dt] * 2 + [self.sigma_gradient**2 * travelled] * 4)
+
+    def prior_std(self) -> list[float]:
+        """``p0_gradient`` for each entry of ``G``."""
+        return [self.p0_gradient] * 4
+
+    def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """``w + G (q - p)`` at each position ``q``."""
+        w, G = xa[NX:NX + 2], xa[NX + 2:NX + 6].reshape(2, 2)
+        return w + (np.asarray(positions, dtype=float) - xa[0:2]) @ G.T
+
+
+class MultiRateEstimator:
+    """An IMM bank of EKF estimators that differ in their flow random walk.
+
+    Parameters
+    ----------
+    members : sequence of EkfEstimator
+        The filters, each with its own flow model (all with the same state layout).
+    switch : float
+        Probability per period of switching from one member to another (shared equally).
+    """
+
+    def __init__(self, members: Sequence[Any], switch: float) -> None:
+        self.members = list(members)
+        m = len(self.members)
+        self.transition = np.full((m, m), switch / max(1, m - 1))
+        np.fill_diagonal(self.transition, 1.0 - switch if m > 1 else 1.0)
+        self.probabilities = np.full(m, 1.0 / m)
+        self._x = np.zeros(self.members[0].ekf.dim_x)
+        self._P = np.eye(self.members[0].ekf.dim_x)
+
+    def reset(self, t: float, x0: np.ndarray) -> None:
+        """One prior draw (the first member's), shared by every member; equal probabilities."""
+        lead = self.members[0]
+        lead.reset(t, x0)
+        for f in self.members[1:]:
+            f.ekf.x, f.ekf.P = lead.ekf.x.copy(), lead.ekf.P.copy()
+        self.probabilities = np.full(len(self.members), 1.0 / len(self.members))
+        self._x, self._P = lead.ekf.x.ravel().copy(), lead.ekf.P.copy()
+
+    def _mix(self) -> None:
+        X = np.array([f.ekf.x.ravel() for f in self.members])
+        P = np.array([f.ekf.P for f in self.members])
+        c = self.transition.T @ self.probabilities
+        weights = self.transition * self.probabilities[:, None] / c[None, :]  # [i, j] = P(i was | j is)
+        for j, f in enumerate(self.members):
+            mean, cov = _moments(weights[:, j], X, P)
+            f.ekf.x, f.ekf.P = mean.reshape(-1, 1), cov
+        self._predicted = c
+
+    def step(self, t: float, F_prev: np.ndarray | None, z: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Mix, run every member, reweight by the innovations' likelihoods, combine."""
+        self._mix()
+        for f in self.members:
+            f.step(t, F_prev, z)
+        logl = np.array([f.log_likelihood for f in self.members])
+        weights = self._predicted * np.exp(logl - logl.max())
+        self.probabilities = weights / weights.sum()
+        self._x, self._P = _moments(self.probabilities, np.array([f.ekf.x.ravel() for f in self.members]),
+                                    np.array([f.ekf.P for f in self.members]))
+        return self._x[:NX].copy(), self._x[NX:NX + 2].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Covariance of the mixture's ``[x_hat, w_hat]``, shape (8, 8)."""
+        return self._P[:NX + 2, :NX + 2].copy()
+
+    def flow_prediction(self, positions: Any) -> np.ndarray:
+        """The mixture's flow at the vessel, at every position; ``(K, 2) -> (K, 2)``."""
+        return np.tile(self._x[NX:NX + 2], (len(np.atleast_2d(positions)), 1))
+
+
+def _moments(weights: np.ndarray, X: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of a Gaussian mixture (the heading averaged across the cut at pi)."""
+    d = X - X[0]
+    d[:, 2] = wrap_angle(d[:, 2])
+    mean = X[0] + weights @ d
+    spread = d - (mean - X[0])
+    cov = np.einsum("i,ijk->jk", weights, P + np.einsum("ij,ik->ijk", spread, spread))
+    return mean, cov
