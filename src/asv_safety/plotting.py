@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, PathPatch
+from matplotlib.path import Path as MplPath
 
 from ._files import publish
 from .simulation import Result
@@ -19,13 +20,15 @@ from .simulation import Result
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["draw_channel", "plot_trajectory", "save_figure"]
+__all__ = ["draw_channel", "draw_waterway", "plot_trajectory", "save_figure"]
 
 
 def _extent(scenario: Scenario, results: Sequence[Result] = ()) -> tuple[float, float, float, float]:
     pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
     for r in results:
         pts += list(r.x[:, :2])
+    if scenario.waterway is not None:
+        pts += list(scenario.waterway.exterior)
     arr = np.array(pts)
     (x0, y0), (x1, y1) = arr.min(axis=0) - 1.0, arr.max(axis=0) + 1.0
     # Horizontal borders bound the view in y.
@@ -38,9 +41,10 @@ def _extent(scenario: Scenario, results: Sequence[Result] = ()) -> tuple[float, 
 
 def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float, float] | None = None,
                  arrows: bool = True) -> tuple[float, float, float, float]:
-    """Borders, obstacles with their hull-inflated safety circles, flow arrows."""
+    """Borders, the waterway, obstacles with their hull-inflated safety circles, flow arrows."""
     x0, x1, y0, y1 = extent if extent is not None else _extent(scenario)
     r_a = scenario.vessel.hull_radius
+    draw_waterway(ax, scenario)
     xs = np.linspace(x0, x1, 200)
     for j, b in enumerate(scenario.borders):
         n = np.hypot(b.a, b.b)
@@ -58,6 +62,8 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
         gx, gy = np.meshgrid(np.linspace(x0, x1, 40), np.linspace(y0, y1, 9))
         field = scenario.flow_field()
         w = field(np.stack([gx, gy], axis=-1))
+        if scenario.water() is not None:
+            w[~scenario.water().contains(np.stack([gx, gy], axis=-1))] = np.nan
         ax.quiver(gx, gy, w[..., 0], w[..., 1], color="tab:blue", alpha=0.35, width=0.0015, zorder=1)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
@@ -65,6 +71,31 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
     ax.set_xlabel("x (north, m)")
     ax.set_ylabel("y (east, m)")
     return x0, x1, y0, y1
+
+
+def draw_waterway(ax: Axes, scenario: Scenario) -> None:
+    """The water polygon (banks and holes filled as land), its hull margin and the centre line.
+
+    Nothing is drawn without a ``[waterway]``. The flow arrows of :func:`draw_channel` show
+    the current.
+    """
+    water = scenario.water()
+    if water is None:
+        return
+    rings = [water.polygon.exterior, *water.polygon.interiors]
+    verts = np.concatenate([np.asarray(r.coords) for r in rings])
+    codes = np.concatenate([[MplPath.MOVETO] + [MplPath.LINETO] * (len(r.coords) - 2) + [MplPath.CLOSEPOLY]
+                            for r in rings])
+    ax.add_patch(PathPatch(MplPath(verts, codes), facecolor="#e8f2fb", edgecolor="saddlebrown", lw=2.0, zorder=0,
+                           label="water (banks, piers)"))
+    margin = water.polygon.buffer(-scenario.vessel.hull_radius)
+    margin_rings = [r for part in getattr(margin, "geoms", [margin]) for r in [part.exterior, *part.interiors]]
+    for k, ring in enumerate(margin_rings):
+        xy = np.asarray(ring.coords)
+        ax.plot(xy[:, 0], xy[:, 1], color="saddlebrown", lw=0.8, ls="--",
+                label="bank - hull margin" if k == 0 else None)
+    line = water.centerline().vertices
+    ax.plot(line[:, 0], line[:, 1], color="tab:blue", lw=0.8, ls="-.", alpha=0.6, label="centre line")
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> None:
