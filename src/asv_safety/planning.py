@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import networkx as nx
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import Point, Polygon, box
 from shapely.geometry.polygon import orient
 
 from . import _checks as check
@@ -37,7 +37,8 @@ from .model import wrap_angle
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["RouteConfig", "Route", "plan_route", "free_space", "shrunk_water", "PathReference", "GoalReference"]
+__all__ = ["RouteConfig", "Route", "plan_route", "route_with_clearance", "free_space", "shrunk_water", "PathReference",
+           "GoalReference"]
 
 
 @dataclass(frozen=True)
@@ -182,11 +183,13 @@ def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray,
     graph = nx.Graph()
     graph.add_nodes_from(range(len(nodes)))
     shapely.prepare(tol_free)
-    for i in range(len(nodes)):
-        for j in range(i + 1, len(nodes)):
-            seg = LineString([nodes[i], nodes[j]])
-            if tol_free.covers(seg):
-                graph.add_edge(i, j, weight=seg.length)
+    pts = np.array(nodes, dtype=float)
+    ii, jj = np.triu_indices(len(nodes), k=1)  # row by row: the edges in the order of a double loop
+    segments = shapely.linestrings(np.stack([pts[ii], pts[jj]], axis=1))
+    visible = shapely.covers(tol_free, segments)
+    lengths = shapely.length(segments)
+    graph.add_weighted_edges_from((int(i), int(j), float(w)) for i, j, w in
+                                  zip(ii[visible], jj[visible], lengths[visible], strict=True))
     try:
         idx = nx.shortest_path(graph, 0, 1, weight="weight")
     except nx.NetworkXNoPath:
@@ -194,25 +197,32 @@ def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray,
     return np.array([nodes[i] for i in idx])
 
 
+def route_with_clearance(scenario: Scenario, clearance: float) -> Route | None:
+    """The visibility-graph route keeping ``clearance`` (m) beyond the hull margins, or ``None``."""
+    free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
+    if free.is_empty:
+        return None
+    corners = _concave_corners(free) if scenario.waterway is not None else []
+    path = _visibility_path(free, obstacles, np.array(scenario.start.pose[:2]), np.array(scenario.goal.pose[:2]),
+                            corners)
+    return None if path is None else Route(waypoints=path)
+
+
 def plan_route(scenario: Scenario) -> Route:
     """Plan the collision-free route of a scenario (visibility graph).
+
+    The clearance is ``route.clearance``, then half of it, then none.
 
     Raises
     ------
     ConfigError
         When no route exists even without clearance.
     """
-    start = np.array(scenario.start.pose[:2])
-    goal = np.array(scenario.goal.pose[:2])
     c0 = scenario.route.clearance
     for clearance in dict.fromkeys([c0, 0.5 * c0, 0.0]):
-        free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
-        if free.is_empty:
-            continue
-        corners = _concave_corners(free) if scenario.waterway is not None else []
-        path = _visibility_path(free, obstacles, start, goal, corners)
-        if path is not None:
-            return Route(waypoints=path)
+        route = route_with_clearance(scenario, clearance)
+        if route is not None:
+            return route
     raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
 
 

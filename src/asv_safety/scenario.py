@@ -133,7 +133,7 @@ class Scenario:
         if self.flow.field == "river" and self.waterway is None:
             raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
                               field="flow.field")
-        if self.flow.bound_frame == "channel" and self.centerline() is None:
+        if self.flow.bound_frame == "channel" and self.waterway is None and self.flow.centerline is None:
             raise ConfigError("flow.bound_frame = 'channel' needs a centre line: a [waterway] or flow.centerline",
                               field="flow.bound_frame")
         barriers = self.barrier_set()
