@@ -39,7 +39,7 @@ def test_state_nees_is_consistent_over_20_seeds(paper):
 
 
 def test_uniform_flow_is_identified_within_10_s(paper):
-    sc = _uniform(paper, sigma_flow_rate=0.05)
+    sc = _uniform(paper, flow_model="random-walk", sigma_flow_rate=0.05)
     for seed in range(3):
         r = simulate(sc, mode="mpc", t_max=15.0, seed=seed)
         err = np.linalg.norm(r.w_hat - r.w, axis=1)

@@ -47,3 +47,12 @@ def test_reproduce_paper_writes_its_table(tmp_path):
     assert set(rows) == {"mpc", "filter"}
     assert "| `filter` |" in text and "## Reading" in text
     assert (tmp_path / "cmp" / "trajectories.png").exists()
+
+
+def test_flow_estimation_study_compares_the_models(capsys):
+    table = _load("flow_estimation_study").main(["--seeds", "1", "--t-max", "14", "--fields", "uniform",
+                                                 "--options", "random-walk,multi-rate"])
+    assert set(table) == {("random-walk", "uniform"), ("multi-rate", "uniform")}
+    assert "| multi-rate | uniform |" in capsys.readouterr().out
+    # the bank identifies the steady cross-flow better than the fast random walk
+    assert table["multi-rate", "uniform"]["rmse"] < 0.5 * table["random-walk", "uniform"]["rmse"]

@@ -43,7 +43,7 @@ def test_paper_scenario_is_the_spec(paper):
 def test_every_shipped_config_loads(path):
     sc = load_scenario(path)
     assert sc.name == path.stem
-    assert len(sc.borders) >= 2
+    assert len(sc.borders) >= 2 or sc.waterway is not None
 
 
 @pytest.mark.parametrize("data, match", [

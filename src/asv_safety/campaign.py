@@ -92,12 +92,12 @@ def generate_episode(base: Scenario, index: int, seed: int = 0, flow_offset: flo
                 continue
         flow = base.flow
         if flow_offset > 0.0:
-            room = max(0.0, base.flow.bound - (abs(base.flow.scale) if base.flow.field == "paper" else 0.0))
+            bound = min(base.flow.half_widths)
+            room = max(0.0, bound - (abs(base.flow.scale) if base.flow.field == "paper" else 0.0))
             amp = min(flow_offset, room)
             off = rng.uniform(-amp, amp, 2)
             value = tuple(float(v) for v in (off if base.flow.field != "uniform" else
-                                             np.clip(np.array(base.flow.value) + off, -base.flow.bound,
-                                                     base.flow.bound)))
+                                             np.clip(np.array(base.flow.value) + off, -bound, bound)))
             field = base.flow.field if base.flow.field != "none" else "uniform"
             flow = dataclasses.replace(base.flow, field=field, value=value)
         sim = dataclasses.replace(base.simulation, seed=int(rng.integers(0, 2**31 - 1)))

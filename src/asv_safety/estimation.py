@@ -24,14 +24,16 @@ on the augmented state :math:`\xi = [x, y, \psi, u, v, r, w_x, w_y]`:
 The prediction is the vessel model's RK4 step, with the plant's number of
 sub-steps. Its Jacobian :math:`F` and the flow Jacobian :math:`E` come from
 CasADi. Unmodelled forces (gusts, :math:`\Sigma_g = \sigma_g^2 I`) enter
-through :math:`E`, and the flow is a random walk (``flow_model = "random-walk"``).
+through :math:`E`, and the flow is a random walk (``flow_model = "random-walk"``,
+or a bank of them, ``"multi-rate"``, the default).
 Measurements are linear selections of the state. The heading residual is
 wrapped to :math:`(-\pi, \pi]`, and filterpy's update is the Joseph form.
 
-Other flow models (:mod:`~asv_safety.flow_estimation`) extend the state with
-the parameters of a local linear field (``"linear-field"``), or run a bank of
-random walks of several rates (``"multi-rate"``). Every estimator predicts the
-flow at any position (``flow_prediction``), for the controllers' horizon.
+The flow models are in :mod:`~asv_safety.flow_estimation`: the default runs a
+bank of random walks of several rates as an IMM (``"multi-rate"``), and
+``"linear-field"`` extends the state with the gradient of a local linear
+field. Every estimator predicts the flow at any position
+(``flow_prediction``), for the controllers' horizon.
 """
 
 from __future__ import annotations
@@ -84,13 +86,14 @@ class EstimatorConfig:
     sigma_force: float = 0.1
     """EKF process noise: unmodelled earth-frame force per control period, standard deviation (N)."""
     sigma_flow_rate: float = 0.5
-    """EKF process noise: random-walk intensity of the flow (N / sqrt(s)); for ``linear-field``, of
-    the flow at the vessel on top of the field's own change."""
-    flow_model: str = "random-walk"
-    """How the EKF models the flow: ``"random-walk"``, ``"multi-rate"`` or ``"linear-field"``."""
-    flow_rates: tuple[float, ...] = (0.03, 0.2, 0.6)
+    """EKF process noise: random-walk intensity of the flow (N / sqrt(s)), for ``random-walk``; for
+    ``linear-field``, of the flow at the vessel on top of the field's own change."""
+    flow_model: str = "multi-rate"
+    """How the EKF models the flow: ``"multi-rate"`` (a bank of random walks, ``flow_rates``),
+    ``"random-walk"`` (one, ``sigma_flow_rate``) or ``"linear-field"``."""
+    flow_rates: tuple[float, ...] = (0.03, 0.15, 0.5)
     """``multi-rate``: the random-walk intensities of the bank's filters (N / sqrt(s))."""
-    flow_switch: float = 0.02
+    flow_switch: float = 0.01
     """``multi-rate``: probability per control period of switching between the bank's filters."""
     sigma_flow_gradient: float = 0.3
     """``linear-field``: random walk of each entry of the field's gradient, per metre travelled

@@ -169,7 +169,9 @@ class MultiRateEstimator:
         X = np.array([f.ekf.x.ravel() for f in self.members])
         P = np.array([f.ekf.P for f in self.members])
         c = self.transition.T @ self.probabilities
-        weights = self.transition * self.probabilities[:, None] / c[None, :]  # [i, j] = P(i was | j is)
+        # [i, j] = P(i was | j is); a member that cannot be reached (no switching) keeps its own estimate
+        weights = np.where(c[None, :] > 1e-300, self.transition * self.probabilities[:, None]
+                           / np.maximum(c, 1e-300)[None, :], np.eye(len(c)))
         for j, f in enumerate(self.members):
             mean, cov = _moments(weights[:, j], X, P)
             f.ekf.x, f.ekf.P = mean.reshape(-1, 1), cov

@@ -63,8 +63,8 @@ def build_do_mpc(scenario: Scenario):
     mpc.set_rterm(F=np.array(c.R))
     mpc.bounds["lower", "_u", "F"] = np.array(c.u_min)
     mpc.bounds["upper", "_u", "F"] = np.array(c.u_max)
-    b = scenario.flow.bound
-    mpc.set_uncertainty_values(wx=np.array([-b, b]), wy=np.array([-b, b]))
+    bx, by = scenario.flow.half_widths  # earth frame
+    mpc.set_uncertainty_values(wx=np.array([-bx, bx]), wy=np.array([-by, by]))
     mpc.set_nl_cons("dcbf", -model.aux["dcbf"], ub=np.zeros((len(bs), 1)))
     tvp = mpc.get_tvp_template()
     current = {"ref": np.tile(scenario.x_goal, (c.horizon + 1, 1))}

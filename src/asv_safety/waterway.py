@@ -51,7 +51,9 @@ def _fail(where: str, message: str, key: str = "") -> ConfigError:
 
 
 def _ring(where: str, value: Any, key: str = "") -> Ring:
-    """A closed ring of ``[x, y]`` points: numbers, at least 3 corners, last point = first."""
+    """A closed ring of ``[x, y]`` points: numbers, at least 3 corners, last point = first, simple
+    (a ring folded onto a line is not simple, so a simple ring encloses an area).
+    """
     if isinstance(value, (list, tuple, np.ndarray)) and len(value) < 4:
         raise _fail(where, f"needs at least 3 corners and the first point repeated at the end (4 points), "
                            f"got {len(value)}", key)
@@ -62,8 +64,6 @@ def _ring(where: str, value: Any, key: str = "") -> Ring:
     ring = LinearRing(pts)
     if not ring.is_simple:
         raise _fail(where, f"is not a simple ring: it crosses or touches itself{_near(Polygon(pts))}", key)
-    if Polygon(pts).area <= 0.0:
-        raise _fail(where, "encloses no area", key)
     return pts
 
 
@@ -170,7 +170,7 @@ class WaterwayConfig:
     """``[waterway]``: the water area as a polygon with holes, or a GeoJSON file.
 
     Exactly one of ``polygon`` and ``geojson``. Rings are closed (the last point repeats the
-    first), simple, and enclose an area; holes lie inside the polygon, apart from each other.
+    first) and simple; holes lie inside the polygon, apart from each other.
     The rings actually used are ``exterior`` and ``interiors`` (read from the file for
     ``geojson``).
     """

@@ -1,0 +1,121 @@
+"""Flow models of the estimator: the linear field's EKF, the multi-rate bank, flow predictions."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, CyberShipII, load_scenario, scenario_from_dict, simulate
+from asv_safety.estimation import EkfEstimator, EstimatorConfig, PerfectEstimator, make_estimator
+from asv_safety.flow_estimation import LinearFieldFlow, MultiRateEstimator, RandomWalkFlow
+
+from .conftest import CONFIGS
+
+
+def _uniform(paper, value=(0.6, -0.4), **est):
+    return paper.replace(flow=dataclasses.replace(paper.flow, field="uniform", value=value),
+                         estimator=dataclasses.replace(paper.estimator, enabled=True, **est))
+
+
+def _rmse(r, t0=10.0):
+    e = np.linalg.norm(r.w_hat - r.w, axis=1)[r.t >= t0]
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def test_linear_field_jacobian_matches_finite_differences(paper):
+    cfg = dataclasses.replace(paper.estimator, flow_model="linear-field")
+    est = EkfEstimator(CyberShipII(paper.vessel), cfg, 0.2, 4)
+    assert est.ekf.dim_x == 12 and est.covariance.shape == (8, 8)
+    xa = np.array([1.0, 2.0, 0.3, 0.5, 0.1, 0.05, 0.4, -0.2, 0.3, -0.1, 0.2, 0.5])
+    F = np.array([1.0, 2.0, 3.0])
+    f = lambda v: est.ekf._step(v, F)[0].full().ravel()
+    J = est.ekf._step(xa, F)[1].full()
+    eps = 1e-6
+    fd = np.array([(f(xa + eps * e) - f(xa - eps * e)) / (2 * eps) for e in np.eye(12)]).T
+    np.testing.assert_allclose(J, fd, atol=1e-6)
+
+
+def test_linear_field_carries_the_flow_with_the_vessel(paper):
+    lf = EkfEstimator(CyberShipII(paper.vessel), dataclasses.replace(paper.estimator, flow_model="linear-field"),
+                      0.2, 4)
+    rw = EkfEstimator(CyberShipII(paper.vessel), paper.estimator, 0.2, 4)
+    x = np.array([1.0, 2.0, 0.3, 0.5, 0.1, 0.05])
+    w, G = np.array([0.4, -0.2]), np.array([[0.3, -0.1], [0.2, 0.5]])
+    F = np.array([1.0, 2.0, 3.0])
+    nxt = lf.ekf._step(np.concatenate([x, w, G.ravel()]), F)[0].full().ravel()
+    # w moves with the vessel along the field: w + G (p_next - p)
+    np.testing.assert_allclose(nxt[6:8], w + G @ (nxt[:2] - x[:2]), atol=1e-12)
+    np.testing.assert_allclose(nxt[8:], G.ravel())
+    # without a gradient it is the random walk's prediction
+    flat = lf.ekf._step(np.concatenate([x, w, np.zeros(4)]), F)[0].full().ravel()
+    np.testing.assert_allclose(flat[:8], rw.ekf._step(np.concatenate([x, w]), F)[0].full().ravel(), atol=1e-12)
+    lf.ekf.x = np.concatenate([x, w, G.ravel()]).reshape(-1, 1)
+    q = np.array([[1.0, 2.0], [3.0, 1.0], [0.0, 0.0]])
+    np.testing.assert_allclose(lf.flow_prediction(q), w + (q - x[:2]) @ G.T)
+
+
+def test_every_estimator_predicts_the_flow_anywhere(paper):
+    q = np.array([[1.0, 2.0], [5.0, 3.0]])
+    for model in ("random-walk", "multi-rate", "linear-field"):
+        sc = paper.replace(estimator=dataclasses.replace(paper.estimator, flow_model=model))
+        est = make_estimator(sc, np.random.default_rng(0))
+        assert isinstance(est, MultiRateEstimator) == (model == "multi-rate")
+        est.reset(0.0, sc.x0)
+        _, w = est.step(0.0, None, {"position": sc.x0[:2]})
+        pred = est.flow_prediction(q)
+        assert pred.shape == (2, 2)
+        if model != "linear-field":
+            np.testing.assert_allclose(pred, np.tile(w, (2, 1)))
+        assert est.covariance.shape == (8, 8)
+    perfect = PerfectEstimator()
+    perfect.step(0.0, None, {"state": paper.x0, "flow": np.array([0.3, 0.1])})
+    np.testing.assert_allclose(perfect.flow_prediction(q), [[0.3, 0.1], [0.3, 0.1]])
+
+
+def test_multi_rate_identifies_a_uniform_flow_to_a_tenth_of_a_newton(paper):
+    # the default random walk (0.5 N/sqrt(s)) stays at 0.3 N here; the bank needs no tuning
+    sc = _uniform(paper, flow_model="multi-rate")
+    for seed in range(2):
+        est = make_estimator(sc, np.random.default_rng(seed).spawn(3)[2])
+        r = simulate(sc, mode="mpc", t_max=25.0, seed=seed, estimator=est)
+        assert _rmse(r) < 0.1, _rmse(r)
+        assert est.probabilities[0] > 0.5  # the slowest member carries the steady flow
+        np.testing.assert_allclose(est.probabilities.sum(), 1.0)
+        assert np.all(np.linalg.eigvalsh(r.P[-1]) > 0.0)
+        err = r.x_hat[:, :2] - r.x[:, :2]
+        sig = np.sqrt(np.stack([r.P[:, 0, 0], r.P[:, 1, 1]], axis=1))
+        assert np.mean(np.abs(err) <= 3 * sig) > 0.97
+
+
+def test_multi_rate_follows_the_river(paper):
+    bend = load_scenario(CONFIGS / "bend.toml")
+    sc = bend.replace(estimator=dataclasses.replace(bend.estimator, flow_model="multi-rate"),
+                      controller=dataclasses.replace(bend.controller, realtime=False))
+    r = simulate(sc, mode="mpc", t_max=40.0, seed=0)
+    assert _rmse(r) < 0.2, _rmse(r)
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("flow_model", "kalman", "estimator.flow_model must be one of"),
+    ("flow_rates", [], "estimator.flow_rates must be a list of 1 to 8 numbers"),
+    ("flow_rates", [0.1, -0.2], r"estimator.flow_rates\[1\] must be positive"),
+    ("flow_switch", 1.0, r"estimator.flow_switch must lie in \[0, 1\)"),
+    ("sigma_flow_gradient", 0.0, "estimator.sigma_flow_gradient must be positive"),
+])
+def test_flow_model_settings_are_checked(key, value, match):
+    with pytest.raises(ConfigError, match=match):
+        scenario_from_dict({"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [10.0, 2.0, 0.0]},
+                            "estimator": {key: value}})
+
+
+def test_flow_models_noise_and_priors():
+    rw = RandomWalkFlow(0.5)
+    np.testing.assert_allclose(rw.noise(np.zeros(8), 0.2), 0.05 * np.eye(2))
+    lf = LinearFieldFlow(0.1, 0.3, 0.2)
+    xa = np.zeros(12)
+    xa[3:5] = [0.3, 0.4]  # 0.5 m/s: 0.1 m per period
+    np.testing.assert_allclose(np.diag(lf.noise(xa, 0.2)), [0.002, 0.002] + [0.3**2 * 0.1] * 4)
+    assert lf.prior_std() == [0.2] * 4
+    assert EstimatorConfig().flow_model == "multi-rate"
