@@ -111,7 +111,8 @@ def test_aggregate_is_order_independent():
 
 # Campaign episodes where an earlier filter crossed a barrier: 22 with the EKF (a 4 s surge
 # look-ahead braked it into a pocket between an obstacle and the bank), 89 with perfect
-# information (no least clearance: it aimed at h = 0 and grazed the bank by 1.8 cm).
+# information (no least clearance: it aimed at h = 0 and grazed the bank by 1.8 cm). The EKF is the
+# one of the time (a single random walk for the flow): the crossing depended on its errors.
 @pytest.mark.slow
 @pytest.mark.parametrize("index, estimator, old", [
     (22, True, {"lookahead": 4.0}),
@@ -125,7 +126,8 @@ def test_former_campaign_violations_stay_safe(paper, index, estimator, old):
     from .conftest import no_budget
 
     sc = generate_episode(paper, index, seed=0)
-    sc = no_budget(sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=estimator)))
+    sc = no_budget(sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=estimator,
+                                                            flow_model="random-walk")))
     res = simulate(sc, mode="filter", t_max=50.0)
     assert res.safe, float(res.h.min())
     # not vacuous: with the earlier setting the same episode comes at least 2 cm closer (it crossed)
