@@ -58,3 +58,12 @@ def test_shielded_random_policy_counts_collisions(capsys):
     assert out["shielded"]["collisions"] == 0 and out["shielded"]["episodes"] == 2
     assert out["shielded"]["least_clearance"] > 0.0
     assert "| random, shielded | 2 | 0 |" in capsys.readouterr().out
+
+
+def test_flow_estimation_study_compares_the_models(capsys):
+    table = _load("flow_estimation_study").main(["--seeds", "1", "--t-max", "14", "--fields", "uniform",
+                                                 "--options", "random-walk,multi-rate"])
+    assert set(table) == {("random-walk", "uniform"), ("multi-rate", "uniform")}
+    assert "| multi-rate | uniform |" in capsys.readouterr().out
+    # the bank identifies the steady cross-flow better than the fast random walk
+    assert table["multi-rate", "uniform"]["rmse"] < 0.5 * table["random-walk", "uniform"]["rmse"]

@@ -49,7 +49,8 @@ def parked():
     from asv_safety import load_scenario
 
     return load_scenario(CONFIGS / "paper.toml", ["controller.u_min=[-0.001, -0.001, -0.001]",
-                                                  "controller.u_max=[0.001, 0.001, 0.001]", "flow.field='none'", "flow.bound=0",
+                                                  "controller.u_max=[0.001, 0.001, 0.001]", "flow.field='none'",
+                                                  "flow.bound=0",
                                                   "estimator.enabled=false"])
 
 

@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Polygon
+from matplotlib.patches import Circle, PathPatch, Polygon
+from matplotlib.path import Path as MplPath
 
 from ._files import publish
 
@@ -26,7 +27,7 @@ if TYPE_CHECKING:
     from .scenario import Scenario
 
 __all__ = ["MODE_COLORS", "STEP_MARKERS", "bow_polygon", "channel_extent", "color_of", "draw_channel", "draw_hull",
-           "hull_polygon", "plot_comparison", "plot_speed_thrust", "plot_trajectory", "save_figure"]
+           "draw_waterway", "hull_polygon", "plot_comparison", "plot_speed_thrust", "plot_trajectory", "save_figure"]
 
 MODE_COLORS = {"mpc": "tab:gray", "mpc-cbf": "tab:red", "rmpc-hard": "tab:purple", "rmpc-cbf": "tab:green",
                "filter": "tab:blue"}
@@ -54,10 +55,14 @@ def color_of(result: Result, index: int = 0) -> str:
 
 
 def channel_extent(scenario: Scenario, results: Sequence[Result] = ()) -> tuple[float, float, float, float]:
-    """The view ``(x0, x1, y0, y1)``: start, goal, obstacles, every path, and the horizontal banks."""
+    """The view ``(x0, x1, y0, y1)``: start, goal, obstacles, every path, the waterway's banks and the
+    horizontal borders.
+    """
     pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
     for r in results:
         pts += list(r.x[:, :2])
+    if scenario.waterway is not None:
+        pts += list(scenario.waterway.exterior)
     arr = np.array(pts)
     (x0, y0), (x1, y1) = arr.min(axis=0) - 1.0, arr.max(axis=0) + 1.0
     # Horizontal borders bound the view in y.
@@ -70,7 +75,8 @@ def channel_extent(scenario: Scenario, results: Sequence[Result] = ()) -> tuple[
 
 def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float, float] | None = None,
                  arrows: bool = True) -> Any:
-    """Borders, obstacles with their hull-inflated safety circles, flow arrows with a key in newtons.
+    """Borders, the waterway, obstacles with their hull-inflated safety circles, flow arrows with a key
+    in newtons (none on land).
 
     Returns
     -------
@@ -79,6 +85,7 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
     """
     x0, x1, y0, y1 = extent if extent is not None else channel_extent(scenario)
     r_a = scenario.vessel.hull_radius
+    draw_waterway(ax, scenario)
     xs = np.linspace(x0, x1, 200)
     for j, b in enumerate(scenario.borders):
         n = np.hypot(b.a, b.b)
@@ -96,7 +103,10 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
     if arrows and scenario.flow.field != "none":
         nx = int(np.clip((x1 - x0) / 0.8, 8, 40))
         gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, max(3, int((y1 - y0) / 0.8))))
-        w = scenario.flow_field()(np.stack([gx, gy], axis=-1))
+        grid = np.stack([gx, gy], axis=-1)
+        w = scenario.flow_field()(grid)
+        if scenario.water() is not None:  # no arrows on land
+            w[~scenario.water().contains(grid)] = np.nan
         quiver = ax.quiver(gx, gy, w[..., 0], w[..., 1], color="tab:blue", alpha=0.35, width=0.0015, zorder=1,
                            angles="xy", scale_units="xy", scale=1.0 / FLOW_ARROW_M_PER_N)
         ax.quiverkey(quiver, 0.92, 1.02, 1.0, "flow 1 N", labelpos="W", coordinates="axes", fontproperties={"size": 8})
@@ -132,6 +142,31 @@ def draw_hull(ax: Axes, pose: Sequence[float], length: float, beam: float, color
     ax.add_patch(body)
     ax.add_patch(tip)
     return body, tip
+
+
+def draw_waterway(ax: Axes, scenario: Scenario) -> None:
+    """The water polygon (banks and holes filled as land), its hull margin and the centre line.
+
+    Nothing is drawn without a ``[waterway]``. The flow arrows of :func:`draw_channel` show
+    the current.
+    """
+    water = scenario.water()
+    if water is None:
+        return
+    rings = [water.polygon.exterior, *water.polygon.interiors]
+    verts = np.concatenate([np.asarray(r.coords) for r in rings])
+    codes = np.concatenate([[MplPath.MOVETO] + [MplPath.LINETO] * (len(r.coords) - 2) + [MplPath.CLOSEPOLY]
+                            for r in rings])
+    ax.add_patch(PathPatch(MplPath(verts, codes), facecolor="#e8f2fb", edgecolor="saddlebrown", lw=2.0, zorder=0,
+                           label="water (banks, piers)"))
+    margin = water.polygon.buffer(-scenario.vessel.hull_radius)
+    margin_rings = [r for part in getattr(margin, "geoms", [margin]) for r in [part.exterior, *part.interiors]]
+    for k, ring in enumerate(margin_rings):
+        xy = np.asarray(ring.coords)
+        ax.plot(xy[:, 0], xy[:, 1], color="saddlebrown", lw=0.8, ls="--",
+                label="bank - hull margin" if k == 0 else None)
+    line = water.centerline().vertices
+    ax.plot(line[:, 0], line[:, 1], color="tab:blue", lw=0.8, ls="-.", alpha=0.6, label="centre line")
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> None:
