@@ -69,7 +69,7 @@ def test_module_entry_point_has_no_traceback(tmp_path):
 def test_run_paper_mpc_cbf_reaches_goal_and_writes_files(tmp_path):
     out = tmp_path / "paper"
     assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc-cbf", "--out", str(out)]) == 0
-    for name in ("summary.json", "trajectory.csv", "trajectory.png"):
+    for name in ("summary.json", "trajectory.csv", "steps.csv", "trajectory.png"):
         assert (out / name).stat().st_size > 0
     s = json.loads((out / "summary.json").read_text())
     assert s["reached_goal"] and s["mode"] == "mpc-cbf"

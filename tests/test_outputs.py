@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import warnings
 
 import casadi as ca
@@ -13,7 +15,14 @@ from shapely.geometry import LineString, Point
 import asv_safety
 from asv_safety import BarrierSet, Border, CircleObstacle, FallbackWarning, Result, make_controller, simulate
 from asv_safety.compare import write_comparison
-from asv_safety.io import CSV_COLUMNS, STEP_COLUMNS, read_trajectory_csv, resolved_scenario_data
+from asv_safety.io import (
+    CSV_COLUMNS,
+    STEP_COLUMNS,
+    STEPS_CSV_COLUMNS,
+    read_steps_csv,
+    read_trajectory_csv,
+    resolved_scenario_data,
+)
 from asv_safety.result import summary_line, summary_title
 from asv_safety.scenario import scenario_from_dict, scenario_to_dict
 
@@ -87,8 +96,12 @@ def test_summary_and_csv_carry_clearances_beside_the_barrier_values(filter_run, 
     np.testing.assert_allclose(cols["h_obstacle[2]"], paper.barrier_set().values(P)[:, 2], atol=1e-12)
     assert s["min_clearance_obstacle"] == pytest.approx(c[:, :4].min())
     assert s["min_clearance_border"] == pytest.approx(c[:, 4:].min())
-    assert set(cols["status"][:-1]) <= {"optimal", "optimal_inaccurate"} and cols["status"][-1] == ""
-    assert np.isfinite(cols["modified"][:-1]).all()  # the filter has a nominal to compare with
+    assert np.isfinite(cols["modified"][:-1]).all() and np.isnan(cols["modified"][-1])  # the filter has a nominal
+    steps = read_steps_csv(tmp_path / "steps.csv")
+    assert list(steps) == STEPS_CSV_COLUMNS
+    np.testing.assert_array_equal(steps["t"], cols["t"][:-1])  # one row per step, the last instant has none
+    assert set(steps["status"]) <= {"optimal", "optimal_inaccurate"}
+    assert (steps["fallback"] == "").all() and (steps["fallback_cause"] == "").all()
     written = json.loads((tmp_path / "summary.json").read_text())
     assert written["version"] == asv_safety.__version__
     assert written["min_clearance_border"] == pytest.approx(s["min_clearance_border"])
@@ -99,11 +112,29 @@ def test_fallback_columns_and_counts(fallback_run, tmp_path):
     assert s["fallbacks"] > 0 and s["outcome"] == "timeout"
     fallback_run.save(tmp_path, plot=False)
     cols = read_trajectory_csv(tmp_path / "trajectory.csv")
-    rungs = cols["fallback"][:-1]
+    steps = read_steps_csv(tmp_path / "steps.csv")
+    assert len(steps["t"]) == s["steps"] == len(cols["t"]) - 1
+    rungs = steps["fallback"]
     assert int(np.sum(rungs != "")) == s["fallbacks"]
-    assert set(cols["fallback_cause"][:-1][rungs != ""]) == {"solver_error"}
+    assert dict(zip(*np.unique(rungs[rungs != ""], return_counts=True), strict=True)) == s["fallback_kinds"]
+    assert set(steps["fallback_cause"][rungs != ""]) == {"solver_error"}
+    assert (steps["fallback_detail"][rungs != ""] != "").all() and (steps["fallback_detail"][rungs == ""] == "").all()
+    assert dict(zip(*np.unique(steps["status"], return_counts=True), strict=True)) == s["statuses"]
     assert np.isnan(cols["modified"]).all()  # mpc-cbf has no nominal input
     assert f"fallbacks={s['fallbacks']} " in summary_line(s)
+
+
+def test_every_trajectory_cell_is_a_number_for_an_outside_reader(fallback_run, tmp_path):
+    """A reader that knows nothing of the project: ``csv.DictReader`` and ``float()`` on every non-empty cell."""
+    assert fallback_run.summary()["fallbacks"] > 0  # the run has fallback steps to write
+    fallback_run.save(tmp_path, plot=False)
+    with open(tmp_path / "trajectory.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(fallback_run.t) and list(rows[0])[:23] == CSV_COLUMNS
+    values = [float(v) for row in rows for v in row.values() if v != ""]  # raises on any word
+    assert len(values) > 23 * len(rows) and all(math.isfinite(v) for v in values)
+    assert all(row["f1"] == "" and row["solve_ms"] == "" for row in rows[-1:])  # per-step cells empty last
+    assert float(rows[0]["x"]) == fallback_run.x[0, 0] and float(rows[3]["f2"]) == fallback_run.F[3, 1]  # repr
 
 
 def test_a_run_that_never_leaves_the_start_is_not_a_success(parked, tmp_path):
@@ -141,6 +172,8 @@ def test_save_load_round_trip(which, request, tmp_path):
     assert back.summary() == r.summary()
     assert scenario_to_dict(back.scenario) == resolved_scenario_data(r)  # the scenario as it ran
     assert back.mode == r.mode and back.seed == r.seed and back.t_max == r.t_max
+    assert [i.status for i in back.infos] == [i.status for i in r.infos]
+    assert [i.fallback for i in back.infos] == [i.fallback for i in r.infos]  # rung, cause and detail
     k = next(i for i, info in enumerate(r.infos) if info.plan_x is not None)
     np.testing.assert_array_equal(back.infos[k].plan_x, r.infos[k].plan_x)
     np.testing.assert_array_equal(back.infos[k].plan_u, r.infos[k].plan_u)
@@ -158,10 +191,11 @@ def test_dataframe_is_the_csv_table(filter_run, tmp_path):
     df = filter_run.to_dataframe()
     filter_run.save(tmp_path, plot=False)
     cols = read_trajectory_csv(tmp_path / "trajectory.csv")
-    assert list(df.columns) == list(cols)
+    steps = read_steps_csv(tmp_path / "steps.csv")
+    assert list(df.columns) == list(cols) + STEPS_CSV_COLUMNS[1:]  # the numbers, then the step words
     assert len(df) == len(filter_run.t)
     np.testing.assert_array_equal(df["x_hat"].to_numpy(), cols["x_hat"])
-    np.testing.assert_array_equal(df["status"].to_numpy().astype(str), cols["status"])
+    np.testing.assert_array_equal(df["status"].to_numpy().astype(str), np.append(steps["status"], ""))
 
 
 def test_reprs_are_short(filter_run, paper):

@@ -44,7 +44,8 @@ def _add_set(p: argparse.ArgumentParser) -> None:
 
 
 def _add_run(sub: Any) -> None:
-    run = sub.add_parser("run", help="simulate one scenario and write summary.json, trajectory.csv, trajectory.png")
+    run = sub.add_parser("run", help="simulate one scenario and write summary.json, trajectory.csv, steps.csv, "
+                         "trajectory.png")
     run.add_argument("scenario", type=Path, nargs="?", help="scenario TOML file (or --from DIR)")
     run.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
                      help="repeat the run saved in DIR (its summary.json holds the resolved scenario)")

@@ -1,8 +1,11 @@
-"""Result files, written atomically: ``trajectory.csv``, ``summary.json``, ``result.npz``.
+"""Result files, written atomically: ``trajectory.csv``, ``steps.csv``, ``summary.json``, ``result.npz``.
 
-- ``trajectory.csv``: one row per control instant. Its first 23 columns
-  (:data:`CSV_COLUMNS`) never change; the step columns (:data:`STEP_COLUMNS`) and one barrier
-  value per barrier (``h_obstacle[0]``, ..., ``h_border[1]``) follow them.
+- ``trajectory.csv``: one row per control instant, numbers only (empty cells where a value does not
+  apply), so a reader that parses every cell as a float reads all of it. Its first 23 columns
+  (:data:`CSV_COLUMNS`) never change; the step columns (:data:`STEP_COLUMNS`) and one barrier value
+  per barrier (``h_obstacle[0]``, ..., ``h_border[1]``) follow them.
+- ``steps.csv``: one row per control step, the step's words (:data:`STEPS_CSV_COLUMNS`): solver
+  status, fallback rung, cause and detail, binding barrier.
 - ``summary.json``: :meth:`Result.summary` plus the package version and the resolved
   scenario as data (``scenario_data``), from which ``asv-safety run --from DIR`` repeats the run.
 - ``result.npz``: every array and step record exactly, for :meth:`Result.load`.
@@ -19,6 +22,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,34 +38,35 @@ from .scenario import MODES, scenario_from_dict, scenario_to_dict
 if TYPE_CHECKING:
     from .result import Result
 
-__all__ = ["CSV_COLUMNS", "STEP_COLUMNS", "TEXT_COLUMNS", "atomic_write_text", "read_run", "read_summary",
-           "read_trajectory_csv", "resolved_scenario_data", "trajectory_table", "write_run", "write_summary",
-           "write_trajectory_csv"]
+__all__ = ["CSV_COLUMNS", "STEPS_CSV_COLUMNS", "STEP_COLUMNS", "atomic_write_text", "read_run", "read_steps_csv",
+           "read_summary", "read_trajectory_csv", "resolved_scenario_data", "run_table", "steps_table",
+           "trajectory_table", "write_run", "write_steps_csv", "write_summary", "write_trajectory_csv"]
 
 CSV_COLUMNS = (
     "t,x,y,psi,u,v,r,x_hat,y_hat,psi_hat,u_hat,v_hat,r_hat,wx_hat,wy_hat,wx,wy,gx,gy,f1,f2,f3,solve_ms"
 ).split(",")
 """The first 23 columns of ``trajectory.csv``: truth, estimate, flow, gust, thrust, step time (ms)."""
 
-STEP_COLUMNS = ["clearance_obstacle", "clearance_border", "status", "slack_max", "fallback", "fallback_cause",
-                "modified", "deadline_miss"]
+STEP_COLUMNS = ["clearance_obstacle", "clearance_border", "slack_max", "modified", "deadline_miss"]
 """Columns after :data:`CSV_COLUMNS`: least hull clearance (m) to an obstacle edge and to a bank, the
-step's solver status, largest slack, fallback rung and cause (empty when none), the filter's change of
-the input (N, empty for modes without a nominal) and the deadline miss (0/1). The barrier values follow."""
+step's largest slack, the filter's change of the input (N, empty for modes without a nominal) and the
+deadline miss (0/1). The barrier values follow."""
 
-TEXT_COLUMNS = frozenset({"status", "fallback", "fallback_cause"})
-"""Columns holding words; every other column is a number (empty cells read as ``nan``)."""
+STEPS_CSV_COLUMNS = ["t", "status", "fallback", "fallback_cause", "fallback_detail", "binding"]
+"""The columns of ``steps.csv``, one row per control step: its time (s), the optimizer's status, the
+fallback rung, cause and detail (empty when none) and the binding barrier (empty when none)."""
 
 
 def trajectory_table(result: Result) -> dict[str, np.ndarray]:
-    """The columns of ``trajectory.csv``, in order, one row per instant (step values empty on the last)."""
+    """The columns of ``trajectory.csv``, in order, one row per instant (step values NaN on the last).
+
+    Every column is a float array of length ``len(result.t)``.
+    """
     n, K = len(result.t), result.steps
     clearance = np.asarray(result.clearance)
 
-    def per_step(values: Any, fill: Any = math.nan) -> np.ndarray:
-        arr = np.asarray(values)
-        pad = np.full((n - K,) + arr.shape[1:], fill, dtype=arr.dtype if fill == "" else float)
-        return np.concatenate([arr.astype(pad.dtype), pad]) if K else pad
+    def per_step(values: Any) -> np.ndarray:
+        return np.concatenate([np.asarray(values, dtype=float).reshape(K), np.full(n - K, math.nan)])
 
     def least(mask: np.ndarray) -> np.ndarray:
         return clearance[:, mask].min(axis=1) if mask.any() else np.full(n, math.nan)
@@ -75,14 +80,40 @@ def trajectory_table(result: Result) -> dict[str, np.ndarray]:
     cols["solve_ms"] = per_step(result.solve_ms)
     cols["clearance_obstacle"] = least(result.is_obstacle)
     cols["clearance_border"] = least(~result.is_obstacle)
-    cols["status"] = per_step(np.array([i.status.value for i in infos], dtype=str), "")
     cols["slack_max"] = per_step([i.slack_max for i in infos])
-    cols["fallback"] = per_step(np.array([i.fallback.rung if i.fallback else "" for i in infos], dtype=str), "")
-    cols["fallback_cause"] = per_step(
-        np.array([i.fallback.cause.value if i.fallback else "" for i in infos], dtype=str), "")
     cols["modified"] = per_step(result.modified)
     cols["deadline_miss"] = per_step([float(i.deadline_miss) for i in infos])
     cols.update({f"h_{name}": result.h[:, j] for j, name in enumerate(result.barrier_names)})
+    return cols
+
+
+def _step_words(infos: Sequence[StepInfo]) -> dict[str, np.ndarray]:
+    """The word-valued step records under their ``steps.csv`` names (``""`` where there is none)."""
+    def words(values: Iterable[str]) -> np.ndarray:
+        return np.array(list(values), dtype=str)
+
+    return {"status": words(i.status.value for i in infos),
+            "fallback": words(i.fallback.rung if i.fallback else "" for i in infos),
+            "fallback_cause": words(i.fallback.cause.value if i.fallback else "" for i in infos),
+            "fallback_detail": words(i.fallback.detail if i.fallback else "" for i in infos),
+            "binding": words("" if i.binding is None else i.binding for i in infos)}
+
+
+def steps_table(result: Result) -> dict[str, np.ndarray]:
+    """The columns of ``steps.csv`` (:data:`STEPS_CSV_COLUMNS`), one row per control step ``k = 0..K-1``:
+    ``t`` as floats, the rest as string arrays.
+    """
+    return {"t": np.asarray(result.t[: result.steps], dtype=float), **_step_words(result.infos)}
+
+
+def run_table(result: Result) -> dict[str, np.ndarray]:
+    """:func:`trajectory_table` with the words of :func:`steps_table` beside it, one row per instant
+    (the words empty on the last row); what :meth:`Result.to_dataframe` shows.
+    """
+    cols = trajectory_table(result)
+    pad = len(result.t) - result.steps
+    for name, words in _step_words(result.infos).items():
+        cols[name] = np.concatenate([words, np.full(pad, "", dtype=words.dtype)])
     return cols
 
 
@@ -93,29 +124,66 @@ def _cell(v: Any) -> str:
     return "" if math.isnan(f) else repr(f)
 
 
-def write_trajectory_csv(result: Result, path: str | Path) -> None:
-    """One row per control instant (see :func:`trajectory_table`); empty cells where a value does not apply."""
-    table = trajectory_table(result)
+def _write_csv(table: dict[str, np.ndarray], rows: int, path: str | Path) -> None:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(list(table))
     columns = list(table.values())
-    for k in range(len(result.t)):
+    for k in range(rows):
         writer.writerow([_cell(c[k]) for c in columns])
     atomic_write_text(path, buf.getvalue())
 
 
-def read_trajectory_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a ``trajectory.csv``: float arrays (empty cells become NaN), words as string arrays."""
+def write_trajectory_csv(result: Result, path: str | Path) -> None:
+    """One row per control instant (see :func:`trajectory_table`), numbers at full precision (``repr``),
+    empty cells where a value does not apply.
+    """
+    _write_csv(trajectory_table(result), len(result.t), path)
+
+
+def write_steps_csv(result: Result, path: str | Path) -> None:
+    """One row per control step (see :func:`steps_table`), ``t`` at full precision, empty words for none."""
+    _write_csv(steps_table(result), result.steps, path)
+
+
+def _read_csv(path: str | Path) -> tuple[list[str], list[list[str]]]:
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
-    header, body = rows[0], rows[1:]
-    out: dict[str, np.ndarray] = {}
-    for i, name in enumerate(header):
-        cells = [r[i] for r in body]
-        out[name] = (np.array(cells, dtype=str) if name in TEXT_COLUMNS
-                     else np.array([float(c) if c != "" else math.nan for c in cells]))
-    return out
+    if not rows:
+        raise ConfigError(f"{str(path)!r} is empty (no header)")
+    return rows[0], rows[1:]
+
+
+def _floats(path: str | Path, name: str, cells: list[str]) -> np.ndarray:
+    try:
+        return np.array([float(c) if c != "" else math.nan for c in cells], dtype=float)
+    except ValueError as exc:
+        raise ConfigError(f"{str(path)!r}: column {name!r} is not numeric: {exc}") from exc
+
+
+def read_trajectory_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a ``trajectory.csv`` as float arrays (empty cells become NaN).
+
+    Raises
+    ------
+    ConfigError
+        If the file is empty or a cell is not a number.
+    """
+    header, body = _read_csv(path)
+    return {name: _floats(path, name, [r[i] for r in body]) for i, name in enumerate(header)}
+
+
+def read_steps_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a ``steps.csv``: ``t`` as floats, the words as string arrays (``""`` for none).
+
+    Raises
+    ------
+    ConfigError
+        If the file is empty or a time is not a number.
+    """
+    header, body = _read_csv(path)
+    return {name: (_floats(path, name, [r[i] for r in body]) if name == "t"
+                   else np.array([r[i] for r in body], dtype=str)) for i, name in enumerate(header)}
 
 
 def _jsonable(obj: Any) -> Any:
@@ -183,16 +251,17 @@ def _step_arrays(result: Result) -> dict[str, np.ndarray]:
     plan_u, plan_u_len = _padded([i.plan_u for i in infos], 3)
     plan_x, plan_x_len = _padded([i.plan_x for i in infos], 6)
     nominal = np.array([np.asarray(i.extras.get("nominal_u", [math.nan] * 3), dtype=float) for i in infos])
+    words = _step_words(infos)
     return {
-        "status": np.array([i.status.value for i in infos], dtype=str),
+        "status": words["status"],
         "step_time": np.array([i.step_time for i in infos]),
-        "binding": np.array(["" if i.binding is None else i.binding for i in infos], dtype=str),
+        "binding": words["binding"],
         "binding_value": np.array([i.binding_value for i in infos]),
         "slack_max": np.array([i.slack_max for i in infos]),
         "deadline_miss": np.array([i.deadline_miss for i in infos], dtype=bool),
-        "fallback_rung": np.array([i.fallback.rung if i.fallback else "" for i in infos], dtype=str),
-        "fallback_cause": np.array([i.fallback.cause.value if i.fallback else "" for i in infos], dtype=str),
-        "fallback_detail": np.array([i.fallback.detail if i.fallback else "" for i in infos], dtype=str),
+        "fallback_rung": words["fallback"],
+        "fallback_cause": words["fallback_cause"],
+        "fallback_detail": words["fallback_detail"],
         "plan_u": plan_u, "plan_u_len": plan_u_len, "plan_x": plan_x, "plan_x_len": plan_x_len,
         "nominal_u": nominal.reshape(len(infos), 3),
     }
@@ -209,7 +278,8 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[str, Any]:
-    """Write ``summary.json``, ``trajectory.csv``, ``result.npz`` and ``trajectory.png`` into ``out_dir``.
+    """Write ``summary.json``, ``trajectory.csv``, ``steps.csv``, ``result.npz`` and ``trajectory.png``
+    into ``out_dir``.
 
     Returns
     -------
@@ -220,6 +290,7 @@ def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[st
     out.mkdir(parents=True, exist_ok=True)
     summary = {**result.summary(), "version": __version__, "scenario_data": resolved_scenario_data(result)}
     write_trajectory_csv(result, out / "trajectory.csv")
+    write_steps_csv(result, out / "steps.csv")
     arrays = {name: np.asarray(getattr(result, name)) for name in _ARRAYS}
     if result.P is not None:
         arrays["P"] = result.P

@@ -224,12 +224,14 @@ class Result:
 
     # -- conveniences, each delegated to the module that owns it ----------------------------
     def to_dataframe(self) -> Any:
-        """One row per control instant, the columns of ``trajectory.csv`` (a ``pandas.DataFrame``)."""
+        """One row per control instant (a ``pandas.DataFrame``): the columns of ``trajectory.csv``, then the
+        step words of ``steps.csv`` (``status``, ``fallback``, ...; empty on the last row).
+        """
         import pandas as pd
 
-        from .io import trajectory_table
+        from .io import run_table
 
-        return pd.DataFrame(trajectory_table(self))
+        return pd.DataFrame(run_table(self))
 
     def save(self, directory: str | Path, plot: bool = True) -> dict[str, Any]:
         """Write the run into ``directory`` (see :func:`asv_safety.io.write_run`); its ``summary.json``."""
