@@ -19,7 +19,7 @@ def bend():
 
 
 def test_bend_episodes_are_feasible_and_deterministic(bend):
-    assert FAMILIES["bend"] is bend_episode
+    assert FAMILIES["bend"].generate is bend_episode
     episodes = [bend_episode(bend, i, seed=3) for i in range(6)]
     again = bend_episode(bend, 4, seed=3)
     assert again == episodes[4] and again.simulation.seed == episodes[4].simulation.seed

@@ -1,9 +1,6 @@
-"""Families of randomized campaign episodes on polygon waterways.
+"""The ``bend`` family: new piers and obstacles in a polygon waterway.
 
-An episode generator takes a base scenario, an episode index and a campaign seed and
-returns a new, validated scenario, deterministically in ``(seed, index)``.
-
-``bend`` (:func:`bend_episode`): the base's banks and flow, with new piers (rectangular holes
+:func:`bend_episode` keeps the base's banks and flow, with new piers (rectangular holes
 aligned with the current) and new circular obstacles placed along the reach, each within 1.5 m
 across the channel of the base scenario's route (so that they stand in the way), start and goal
 moved across the channel, and a new noise seed. The layout is feasible by construction: one
@@ -19,13 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import CircleObstacle
-from .errors import ConfigError
-from .planning import plan_route, route_with_clearance
-from .scenario import Scenario
-from .waterway import WaterwayConfig
+from ..barriers import CircleObstacle
+from ..errors import ConfigError
+from ..planning import plan_route, route_with_clearance
+from ..scenario import Scenario
+from ..waterway import WaterwayConfig
+from .episode import MAX_TRIES, episode_name
 
-__all__ = ["bend_episode", "FAMILIES"]
+__all__ = ["BANK_GAP", "END_ROOM", "bend_episode"]
 
 END_ROOM = 6.0
 """Arc length (m) kept free of piers and obstacles after the start and before the goal."""
@@ -99,7 +97,7 @@ def _layout(rng: np.random.Generator, base: Scenario, n_piers: int, n_obstacles:
 
 
 def bend_episode(base: Scenario, index: int, seed: int = 0, *, piers: int | None = None,
-                 obstacles: int | None = None, max_tries: int = 200) -> Scenario:
+                 obstacles: int | None = None, max_tries: int = MAX_TRIES) -> Scenario:
     """The ``index``-th randomized episode of the ``bend`` family (deterministic in ``(seed, index)``).
 
     Parameters
@@ -137,7 +135,7 @@ def bend_episode(base: Scenario, index: int, seed: int = 0, *, piers: int | None
             ends.append(_moved(pose, np.array([-t[1], t[0]]), rng.uniform(-0.3, 0.3), rng.uniform(-0.1, 0.1)))
         try:
             sc = base.replace(
-                name=f"{base.name}-ep{index}",
+                name=episode_name(base, index),
                 start=dataclasses.replace(base.start, pose=ends[0]),
                 goal=dataclasses.replace(base.goal, pose=(ends[1][0], ends[1][1], base.goal.pose[2])),
                 waterway=WaterwayConfig(polygon=[list(p) for p in base.waterway.exterior], holes=layout[0]),
@@ -147,8 +145,5 @@ def bend_episode(base: Scenario, index: int, seed: int = 0, *, piers: int | None
             continue
         if route_with_clearance(sc, sc.route.clearance) is not None:
             return sc
-    raise ConfigError(f"no feasible bend layout found for episode {index} in {max_tries} draws")
-
-
-FAMILIES = {"bend": bend_episode}
-"""Episode generators by family name."""
+    raise ConfigError(f"no feasible bend layout found for episode {index} in {max_tries} draws "
+                      f"(--family bend on {base.name!r})", field="--family")
