@@ -48,7 +48,7 @@ def test_the_manifest_records_what_the_episodes_depend_on(finished, paper):
     m = json.loads((finished / MANIFEST).read_text())
     assert m["scenario_sha256"] == scenario_hash(paper) and len(m["scenario_sha256"]) == 64
     assert {k: m[k] for k in ("mode", "family", "seed", "estimator", "flow_offset", "t_max")} == {
-        "mode": "mpc", "family": "slots", "seed": 0, "estimator": True, "flow_offset": 0.0, "t_max": 1.0}
+        "mode": "mpc", "family": "paper", "seed": 0, "estimator": True, "flow_offset": 0.0, "t_max": 1.0}
     assert m["version"]
     assert scenario_hash(paper.replace(name="other")) != scenario_hash(paper)
 
@@ -176,6 +176,9 @@ def test_check_manifest_refuses_a_family_version_or_mode_change(key, value, fini
     check_manifest(held, dict(held), "here")  # the same settings pass
     with pytest.raises(ConfigError, match=f"resume refused: here was started with {key} = "):
         check_manifest({**held, key: value}, held, "here")
-    # a manifest written before families existed means the one family there was
+    # a manifest written before families existed means the one family there was, as does its former name
     legacy = {k: v for k, v in held.items() if k != "family"}
     check_manifest(legacy, held, "here")
+    check_manifest({**held, "family": "slots"}, held, "here")
+    with pytest.raises(ConfigError, match="family = 'paper', not 'crossflow' \\(--family differs\\)"):
+        check_manifest(legacy, {**held, "family": "crossflow"}, "here")

@@ -1,25 +1,23 @@
 """Monte Carlo campaigns: randomized episodes in parallel, resumable, aggregated.
 
-An episode is the base scenario with:
+An episode is the base scenario redrawn by a *family* (:mod:`asv_safety.families`,
+``docs/campaigns.md``): ``paper`` (the default: the base's obstacles moved to new slots along
+the channel, start and goal perturbed), ``crossflow``, ``narrows``, ``clutter``,
+``start-state`` or ``bend``; each episode gets its own noise seed and, where the family keeps
+the base's flow, optionally a uniform flow offset within the robust set's bound. Every
+episode is feasible: the route planner finds a route with the full clearance.
 
-- a new obstacle layout, feasible by construction: the same number of obstacles,
-  one per slot along the channel, each leaving a passage of at least two hull
-  widths on one side, and checked by the route planner;
-- start and goal perturbed across the channel (and the start heading);
-- its own noise seed;
-- optionally, a uniform flow offset within the robust set's bound (the field plus
-  offset never leaves the box).
-
-Episodes are independent and deterministic given ``(seed, index)``. They run
+Episodes are independent and deterministic given ``(family, seed, index)``. They run
 through joblib (processes, or a Dask cluster) and are appended, as they finish,
-to ``episodes.jsonl``: one JSON line per episode, written by one ``write`` on a
-file opened for appending, then fsync'ed. The file is never rewritten: an
-interrupted campaign keeps every finished episode, a line cut by a kill is
+to ``episodes.jsonl``: one JSON line per episode (its family, and the resolved scenario it
+ran, from which :func:`episode_scenario` or ``asv-safety run --from DIR --episode N`` repeats
+it), written by one ``write`` on a file opened for appending, then fsync'ed. The file is never
+rewritten: an interrupted campaign keeps every finished episode, a line cut by a kill is
 ended with a newline before the next append and ignored when read, and
 ``resume`` runs only the missing episodes.
 
 When a campaign starts, ``manifest.json`` records what its episodes depend on
-(the resolved scenario's SHA-256, the mode, the randomization family, the seed,
+(the resolved scenario's SHA-256, the mode, the family, the seed,
 the estimator, the flow offset, ``t_max`` and the package version). ``resume``
 refuses any difference with a :class:`~asv_safety.errors.ConfigError` and leaves
 the directory untouched.
@@ -27,9 +25,7 @@ the directory untouched.
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -41,7 +37,6 @@ from . import _checks as check
 from . import limits
 from ._files import atomic_write_text, check_output_dir
 from ._parallel import call_in_worker, replay
-from .barriers import CircleObstacle
 from .campaign_store import (
     EPISODES,
     FAMILY,
@@ -55,98 +50,63 @@ from .campaign_store import (
     scenario_hash,
 )
 from .errors import ConfigError
-from .planning import plan_route
-from .scenario import Scenario, scenario_to_dict
+from .families import ALIASES, DEFAULT_FAMILY, check_family, generate
+from .families.episode import MAX_TRIES
+from .scenario import Scenario, scenario_from_dict, scenario_to_dict
 
-__all__ = ["EPISODES", "FAMILY", "MANIFEST", "generate_episode", "run_episode", "run_campaign", "aggregate",
-           "aggregate_markdown", "campaign_manifest", "check_manifest", "read_episodes", "scenario_hash",
+__all__ = ["EPISODES", "FAMILY", "MANIFEST", "generate_episode", "episode_scenario", "run_episode", "run_campaign",
+           "aggregate", "aggregate_markdown", "campaign_manifest", "check_manifest", "read_episodes", "scenario_hash",
            "scenario_to_dict"]
 
 
-def _channel_y_range(sc: Scenario, x: float) -> tuple[float, float]:
-    """Lowest and highest y inside every border at abscissa ``x`` (hull margin included)."""
-    lo, hi = -math.inf, math.inf
-    for b in sc.borders:
-        if abs(b.b) < 1e-12:
-            continue
-        # b y >= -a x - c + r_a |n|
-        bound = (-b.a * x - b.c + sc.vessel.hull_radius * math.hypot(b.a, b.b)) / b.b
-        if b.b > 0:
-            lo = max(lo, bound)
-        else:
-            hi = min(hi, bound)
-    return lo, hi
-
-
 def generate_episode(base: Scenario, index: int, seed: int = 0, flow_offset: float = 0.0,
-                     max_tries: int = 200) -> Scenario:
-    """The ``index``-th randomized scenario of a campaign (deterministic).
+                     max_tries: int = MAX_TRIES, family: str = DEFAULT_FAMILY) -> Scenario:
+    """The ``index``-th randomized scenario of a campaign of ``family`` (deterministic).
+
+    See :func:`asv_safety.families.generate` and ``docs/campaigns.md``.
 
     Raises
     ------
     ConfigError
-        When no feasible layout is found in ``max_tries`` draws.
+        When the family is unknown or does not fit ``base`` (``field = "--family"``), or when no
+        feasible episode is found in ``max_tries`` draws.
     """
-    rng = np.random.default_rng([seed, index])
-    r_a = base.vessel.hull_radius
-    n_obs = len(base.obstacles)
-    radii = [o.radius for o in base.obstacles] or [0.4]
-    x0, x1 = base.start.pose[0], base.goal.pose[0]
-    for _ in range(max_tries):
-        sy = rng.uniform(-0.3, 0.3)
-        gy = rng.uniform(-0.3, 0.3)
-        start = dataclasses.replace(base.start, pose=(x0, base.start.pose[1] + sy,
-                                                      base.start.pose[2] + rng.uniform(-0.1, 0.1)))
-        goal = dataclasses.replace(base.goal, pose=(x1, base.goal.pose[1] + gy, base.goal.pose[2]))
-        obstacles = []
-        if n_obs:
-            edges = np.linspace(min(x0, x1) + 3.0, max(x0, x1) - 3.0, n_obs + 1)
-            for i in range(n_obs):
-                r = float(rng.choice(radii))
-                width = edges[i + 1] - edges[i]
-                cx = rng.uniform(edges[i] + 0.25 * width, edges[i + 1] - 0.25 * width)
-                lo, hi = _channel_y_range(base, cx)
-                cy = rng.uniform(lo, hi)
-                # a passage of two hull beams above or below the hull-inflated circle
-                above, below = hi - (cy + r + r_a), (cy - r - r_a) - lo
-                if max(above, below) < 2.0 * base.vessel.beam:
-                    break
-                obstacles.append(CircleObstacle((float(cx), float(cy)), r))
-            if len(obstacles) != n_obs:
-                continue
-        flow = base.flow
-        if flow_offset > 0.0:
-            bound = min(base.flow.half_widths)
-            room = max(0.0, bound - (abs(base.flow.scale) if base.flow.field == "paper" else 0.0))
-            amp = min(flow_offset, room)
-            off = rng.uniform(-amp, amp, 2)
-            value = tuple(float(v) for v in (off if base.flow.field != "uniform" else
-                                             np.clip(np.array(base.flow.value) + off, -bound, bound)))
-            field = base.flow.field if base.flow.field != "none" else "uniform"
-            flow = dataclasses.replace(base.flow, field=field, value=value)
-        sim = dataclasses.replace(base.simulation, seed=int(rng.integers(0, 2**31 - 1)))
-        try:
-            suffix = f"-ep{index}"
-            sc = base.replace(name=base.name[:200 - len(suffix)] + suffix, start=start, goal=goal,
-                              obstacles=tuple(obstacles), flow=flow, simulation=sim)
-            plan_route(sc)
-        except ConfigError:
-            continue
-        return sc
-    raise ConfigError(f"no feasible episode layout found for episode {index} in {max_tries} draws")
+    return generate(base, index, seed, family=family, flow_offset=flow_offset, max_tries=max_tries)
 
 
 def run_episode(base: Scenario, mode: str, index: int, seed: int, flow_offset: float = 0.0,
-                t_max: float | None = None) -> dict[str, Any]:
-    """Generate and simulate one episode; its summary record (JSON-able)."""
+                t_max: float | None = None, family: str = DEFAULT_FAMILY) -> dict[str, Any]:
+    """Generate and simulate one episode; its summary record (JSON-able).
+
+    The record's ``scenario_data`` is the scenario as it ran (the mode, noise seed and ``t_max``
+    included), so that the episode can be repeated alone (:func:`episode_scenario`).
+    """
+    from .io import resolved_scenario_data
     from .simulation import simulate
 
-    sc = generate_episode(base, index, seed, flow_offset)
+    family = check_family(base, family, flow_offset)
+    sc = generate_episode(base, index, seed, flow_offset, family=family)
     res = simulate(sc, mode=mode, t_max=t_max)
     rec = res.summary()
-    rec.update({"episode": index, "campaign_seed": seed, "episode_seed": sc.simulation.seed,
-                "solve_ms": [round(float(v), 4) for v in res.solve_ms], "scenario_data": scenario_to_dict(sc)})
+    rec.update({"episode": index, "family": family, "campaign_seed": seed,
+                "episode_seed": sc.simulation.seed, "solve_ms": [round(float(v), 4) for v in res.solve_ms],
+                "scenario_data": resolved_scenario_data(res)})
     return json.loads(json.dumps(rec, default=float))
+
+
+def episode_scenario(out_dir: str | Path, index: int) -> Scenario:
+    """The scenario episode ``index`` of the campaign in ``out_dir`` ran (its mode, seed and ``t_max``).
+
+    Raises
+    ------
+    ConfigError
+        When the campaign holds no such episode.
+    """
+    path = Path(out_dir) / EPISODES
+    for rec in read_episodes(path):
+        if rec["episode"] == index and isinstance(rec.get("scenario_data"), dict):
+            return scenario_from_dict(rec["scenario_data"], source=f"{path} episode {index}")
+    raise ConfigError(f"{path} holds no finished episode {index}", field="episode")
 
 
 def _check_arguments(base: Scenario, episodes: int, jobs: int, seed: int, flow_offset: float,
@@ -162,22 +122,25 @@ def _check_arguments(base: Scenario, episodes: int, jobs: int, seed: int, flow_o
 
 def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, *, jobs: int = 1, seed: int = 0,
                  resume: bool = False, flow_offset: float = 0.0, t_max: float | None = None,
-                 backend: str = "loky", scheduler: str | None = None, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) a campaign; writes ``manifest.json``, ``episodes.jsonl``, ``aggregate.json`` and
-    ``aggregate.md``.
+                 backend: str = "loky", scheduler: str | None = None, progress: bool = True,
+                 family: str = DEFAULT_FAMILY) -> dict[str, Any]:
+    """Run (or resume) a campaign of ``family`` (``docs/campaigns.md``); writes ``manifest.json``,
+    ``episodes.jsonl``, ``aggregate.json`` and ``aggregate.md``.
 
     Raises
     ------
     ConfigError
-        On bad arguments; when ``out_dir`` already holds episodes and ``resume`` is false; when
-        ``resume`` finds a campaign started with other settings (:func:`check_manifest`), which it
-        leaves untouched.
+        On bad arguments; for an unknown family or one that does not fit ``base`` (``field =
+        "--family"``), before anything is written; when ``out_dir`` already holds episodes and
+        ``resume`` is false; when ``resume`` finds a campaign started with other settings
+        (:func:`check_manifest`), which it leaves untouched.
     """
     from joblib import Parallel, delayed, parallel_config
 
     _check_arguments(base, episodes, jobs, seed, flow_offset, t_max)
+    family = check_family(base, family, flow_offset)
     out = check_output_dir(out_dir, "out")
-    done = prepare(out, campaign_manifest(base, mode, seed, flow_offset, t_max), resume)
+    done = prepare(out, campaign_manifest(base, mode, seed, flow_offset, t_max, family), resume)
     finished = {e["episode"] for e in done}
     todo = [i for i in range(episodes) if i not in finished]
     client, parent = None, os.getpid()
@@ -192,7 +155,8 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
     try:
         with parallel_config(backend=backend, n_jobs=jobs):
             results: Iterable[tuple[dict[str, Any], list[str]]] = Parallel(return_as="generator_unordered")(
-                delayed(call_in_worker)(parent, run_episode, base, mode, i, seed, flow_offset, t_max) for i in todo)
+                delayed(call_in_worker)(parent, run_episode, base, mode, i, seed, flow_offset, t_max, family)
+                for i in todo)
             bar = _progress(len(finished), episodes, progress, sum(not e["safe"] for e in done))
             for rec, messages in results:
                 replay(messages, prefix=f"episode {rec['episode']}: ")
@@ -242,6 +206,7 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
     ms = np.concatenate([np.asarray(r["solve_ms"], dtype=float) for r in recs]) if n else np.zeros(0)
     return {
         "mode": recs[0]["mode"],
+        "family": _family(recs),
         "episodes": n,
         "planned": planned if planned is not None else n,
         "violation_rate": len(unsafe) / n,
@@ -262,6 +227,12 @@ def aggregate(records: list[dict[str, Any]], planned: int | None = None) -> dict
     }
 
 
+def _family(records: list[dict[str, Any]]) -> str:
+    """The records' family (older records name none: the paper family; several are joined by commas)."""
+    names = {str(ALIASES.get(f, f)) for f in (r.get("family", DEFAULT_FAMILY) for r in records)}
+    return ",".join(sorted(names))
+
+
 def _least(records: list[dict[str, Any]], key: str) -> float | None:
     """The smallest value of ``key`` over the records that have it (older records may not)."""
     return min((r[key] for r in records if r.get(key) is not None), default=None)
@@ -273,9 +244,9 @@ TIMING_KEYS = ("solve_ms_p50", "solve_ms_p95", "solve_ms_p99")
 
 def aggregate_markdown(agg: dict[str, Any]) -> str:
     """The aggregate as a one-row markdown table."""
-    keys = ["mode", "episodes", "violation_rate", "success_rate", "time_to_goal_median", "min_clearance_obstacle",
-            "min_clearance_border", "min_h_obstacle", "min_h_border", "slack_rate", "fallback_rate", "solve_ms_p50",
-            "solve_ms_p95", "solve_ms_p99"]
+    keys = ["mode", "family", "episodes", "violation_rate", "success_rate", "time_to_goal_median",
+            "min_clearance_obstacle", "min_clearance_border", "min_h_obstacle", "min_h_border", "slack_rate",
+            "fallback_rate", "solve_ms_p50", "solve_ms_p95", "solve_ms_p99"]
 
     def f(v: Any) -> str:
         return "—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)

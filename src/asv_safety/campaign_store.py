@@ -17,6 +17,7 @@ from typing import Any
 
 from ._files import atomic_write_text, read_text_file
 from .errors import ConfigError
+from .families import ALIASES, DEFAULT_FAMILY
 from .scenario import Scenario, scenario_to_dict
 
 __all__ = ["EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
@@ -24,8 +25,8 @@ __all__ = ["EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest",
 
 EPISODES, MANIFEST = "episodes.jsonl", "manifest.json"
 """The files of a campaign directory (beside ``aggregate.json`` and ``aggregate.md``)."""
-FAMILY = "slots"
-"""The randomization family of the episodes: one obstacle per slot along the channel."""
+FAMILY = DEFAULT_FAMILY
+"""The family of a campaign that names none (``paper``: one obstacle per slot along the channel)."""
 _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed"),
                     ("flow_offset", "--flow-offset"), ("t_max", "--t-max or simulation.t_max"),
                     ("estimator", "[estimator] enabled"), ("scenario_sha256", "the scenario's content"),
@@ -71,8 +72,9 @@ def campaign_manifest(base: Scenario, mode: str, seed: int, flow_offset: float, 
                       family: str = FAMILY) -> dict[str, Any]:
     """What a campaign's episodes depend on: the content of ``manifest.json``."""
     return {"format": 1, "scenario": base.name, "scenario_sha256": scenario_hash(base), "mode": mode,
-            "family": family, "seed": seed, "estimator": base.estimator.enabled, "flow_offset": flow_offset,
-            "t_max": base.simulation.t_max if t_max is None else t_max, "version": _version()}
+            "family": ALIASES.get(family, family), "seed": seed, "estimator": base.estimator.enabled,
+            "flow_offset": flow_offset, "t_max": base.simulation.t_max if t_max is None else t_max,
+            "version": _version()}
 
 
 def check_manifest(held: dict[str, Any], wanted: dict[str, Any], where: str) -> None:
@@ -84,7 +86,9 @@ def check_manifest(held: dict[str, Any], wanted: dict[str, Any], where: str) -> 
         Naming the first setting that differs, the campaign's value and the requested one.
     """
     for key, what in _MANIFEST_CHECKS:
-        was = held.get(key, FAMILY if key == "family" else None)
+        was = held.get(key)
+        if key == "family":  # a manifest from before families existed, or with a family's former name
+            was = ALIASES.get(was, was) if was is not None else FAMILY
         if was != wanted[key]:
             shown = (was, wanted[key]) if key != "scenario_sha256" else (str(was)[:12], wanted[key][:12])
             raise ConfigError(f"resume refused: {where} was started with {key} = {shown[0]!r}, not {shown[1]!r} "
@@ -118,9 +122,12 @@ def prepare(out: Path, wanted: dict[str, Any], resume: bool) -> list[dict[str, A
         atomic_write_text(manifest, json.dumps(wanted, indent=2) + "\n")
     done = read_episodes(path)
     for rec in done:
-        if rec.get("mode") != wanted["mode"] or rec.get("campaign_seed") != wanted["seed"]:
-            raise ConfigError(f"{path}: episode {rec['episode']} was run with mode {rec.get('mode')!r} and seed "
-                              f"{rec.get('campaign_seed')!r}, not those of {MANIFEST}", field="episodes")
+        family = rec.get("family", FAMILY)
+        if (rec.get("mode") != wanted["mode"] or rec.get("campaign_seed") != wanted["seed"]
+                or ALIASES.get(family, family) != wanted["family"]):
+            raise ConfigError(f"{path}: episode {rec['episode']} was run with mode {rec.get('mode')!r}, seed "
+                              f"{rec.get('campaign_seed')!r} and family {family!r}, not those of {MANIFEST}",
+                              field="episodes")
     return done
 
 
