@@ -48,7 +48,10 @@ def _add_run(sub: Any) -> None:
                          "trajectory.png")
     run.add_argument("scenario", type=Path, nargs="?", help="scenario TOML file (or --from DIR)")
     run.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
-                     help="repeat the run saved in DIR (its summary.json holds the resolved scenario)")
+                     help="repeat the run saved in DIR (its summary.json holds the resolved scenario), or with "
+                          "--episode an episode of the campaign in DIR")
+    run.add_argument("--episode", type=int, default=None, metavar="N",
+                     help="with --from a campaign folder: repeat its episode N alone")
     run.add_argument("--mode", choices=MODES, help="controller mode (default: the scenario's)")
     run.add_argument("--out", type=Path, default=None,
                      help="output folder (default: results/<scenario name>, or DIR-rerun with --from)")
@@ -85,10 +88,28 @@ def _add_bench(sub: Any) -> None:
     bench.add_argument("--docs", type=Path, default=None, help="also write this performance.md")
 
 
+def _family(text: str) -> str:
+    from .families import ALIASES, FAMILIES
+
+    name = ALIASES.get(text, text)
+    if name not in FAMILIES:
+        raise argparse.ArgumentTypeError(f"unknown family {text!r} (choose from {', '.join(FAMILIES)}; "
+                                         f"see --list-families)")
+    return name
+
+
 def _add_campaign(sub: Any) -> None:
-    camp = sub.add_parser("campaign", help="randomized Monte Carlo episodes in parallel, resumable")
-    camp.add_argument("scenario", type=Path, help="base scenario TOML file")
+    from .families import DEFAULT_FAMILY, family_lines
+
+    camp = sub.add_parser("campaign", help="randomized Monte Carlo episodes in parallel, resumable",
+                          formatter_class=argparse.RawDescriptionHelpFormatter,
+                          epilog="families (--family; docs/campaigns.md):\n" + "\n".join(
+                              "  " + line for line in family_lines()))
+    camp.add_argument("scenario", type=Path, nargs="?", help="base scenario TOML file")
     camp.add_argument("--mode", choices=MODES, default=None, help="controller mode (default: the scenario's)")
+    camp.add_argument("--family", type=_family, default=DEFAULT_FAMILY,
+                      help=f"how the episodes are randomized (default: {DEFAULT_FAMILY}; listed below)")
+    camp.add_argument("--list-families", action="store_true", help="print the families, one line each, and exit")
     camp.add_argument("--episodes", type=int, default=20, help="number of episodes")
     camp.add_argument("--jobs", type=int, default=1, help="parallel workers")
     camp.add_argument("--seed", type=int, default=0, help="campaign seed (episodes derive theirs from it)")
@@ -129,8 +150,16 @@ def _check_common(args: argparse.Namespace) -> None:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import aggregate_markdown, run_campaign
+    from .families import DEFAULT_FAMILY
     from .scenario import load_scenario
 
+    if args.list_families:
+        from .families import family_lines
+
+        print("\n".join(family_lines()))
+        return 0
+    if args.scenario is None:
+        raise _UsageError("campaign needs a base scenario file (or --list-families)")
     if not 1 <= args.episodes <= limits.MAX_EPISODES:
         raise _UsageError(f"--episodes must lie in [1, {limits.MAX_EPISODES}], got {args.episodes}")
     if args.flow_offset < 0:
@@ -139,10 +168,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         raise _UsageError("--scheduler needs --backend dask")
     scenario = load_scenario(args.scenario, args.settings)
     mode = args.mode or scenario.controller.mode
-    out = check_output_dir(_out(args, scenario.name, f"-campaign-{mode}"))
+    family = "" if args.family == DEFAULT_FAMILY else f"-{args.family}"
+    out = check_output_dir(_out(args, scenario.name, f"-campaign-{mode}{family}"))
     agg = run_campaign(scenario, mode, args.episodes, out, jobs=args.jobs, seed=args.seed, resume=args.resume,
                        flow_offset=args.flow_offset, t_max=args.t_max, backend=args.backend,
-                       scheduler=args.scheduler, progress=not args.no_progress)
+                       scheduler=args.scheduler, progress=not args.no_progress, family=args.family)
     print(aggregate_markdown(agg), end="")
     print(f"-> {out}")
     return 0
@@ -190,12 +220,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _run_scenario(args: argparse.Namespace) -> Any:
     """The scenario of ``run``: the file's, or the resolved one saved in ``--from DIR``, with ``--set``."""
     from .io import read_summary
-    from .scenario import apply_overrides, load_scenario, scenario_from_dict
+    from .scenario import apply_overrides, load_scenario, scenario_from_dict, scenario_to_dict
 
     if (args.scenario is None) == (args.from_dir is None):
         raise _UsageError("give a scenario file or --from DIR (one of them)")
+    if args.episode is not None and args.from_dir is None:
+        raise _UsageError("--episode needs --from a campaign folder")
     if args.scenario is not None:
         return load_scenario(args.scenario, args.settings)
+    if args.episode is not None:
+        from .campaign import episode_scenario
+
+        sc = episode_scenario(args.from_dir, args.episode)
+        return scenario_from_dict(apply_overrides(scenario_to_dict(sc), args.settings),
+                                  source=f"{args.from_dir} episode {args.episode}")
     data = read_summary(args.from_dir)["scenario_data"]
     return scenario_from_dict(apply_overrides(data, args.settings), source=str(args.from_dir / "summary.json"))
 
@@ -210,7 +248,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.out is not None:
         out = args.out
     elif args.from_dir is not None:
-        out = args.from_dir.with_name(args.from_dir.name + "-rerun")
+        tail = "-rerun" if args.episode is None else f"-episode{args.episode}"
+        out = args.from_dir.with_name(args.from_dir.name + tail)
     else:
         out = _out(args, scenario.name)
     out = check_output_dir(out)

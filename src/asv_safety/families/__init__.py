@@ -55,17 +55,17 @@ class Family:
 
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (
-    Family("paper", "the base's obstacles moved to one slot each along the channel; start and goal moved "
-           "across it (the paper's campaign)", paper_episode, straight_misfit),
-    Family("crossflow", "paper slots under a steady uniform flow of random direction, 0.3-1 x the largest "
-           "force in the flow box; 30 % of goals 0.6 m from the bank it pushes to", crossflow_episode,
-           _crossflow_misfit, flow_offset=False),
-    Family("narrows", "one obstacle to a bank, or a gate of two, spanning the channel with one clear gap "
-           "of 1.5-3 m that every route must take", narrows_episode, straight_misfit),
-    Family("clutter", "1-2 clusters of 3-6 obstacles (radii 0.2-0.5 m), each with a passage of at "
-           "least 1.5 m clear beside it", clutter_episode, straight_misfit),
-    Family("start-state", "paper slots; the vessel starts under way: heading within 45 degrees of the "
-           "channel, surge up to 0.5 m/s, small sway and yaw rate", start_state_episode, straight_misfit),
+    Family("paper", "the base's obstacles, one per slot along the channel; start and goal moved across it",
+           paper_episode, straight_misfit),
+    Family("crossflow", "paper slots in a steady uniform flow of random direction and strength inside the flow "
+           "box; 30 % of goals 0.6 m off the bank it pushes to", crossflow_episode, _crossflow_misfit,
+           flow_offset=False),
+    Family("narrows", "a clear gap of 1.5-3 m (an obstacle off a bank, or a gate of two) in the way of the "
+           "straight route", narrows_episode, straight_misfit),
+    Family("clutter", "1-2 clusters of 3-6 obstacles (radii 0.2-0.5 m), each with a passage of at least 1.5 m "
+           "beside it", clutter_episode, straight_misfit),
+    Family("start-state", "paper slots; under way at the start: heading within 45 degrees of the channel, surge "
+           "up to 0.5 m/s, small sway and yaw rate", start_state_episode, straight_misfit),
     Family("bend", "polygon waterways: new piers and obstacles along the reach, in the way of its route",
            bend_episode, _bend_misfit, flow_offset=False),
 )}
@@ -103,7 +103,8 @@ def check_family(base: Scenario, name: str, flow_offset: float = 0.0) -> str:
     if why is not None:
         raise ConfigError(f"--family {name} does not fit this scenario: {why}", field="--family")
     if flow_offset > 0.0 and not family.flow_offset:
-        raise ConfigError(f"--flow-offset does not apply to --family {name} (it keeps or draws its own flow)",
+        takes = ", ".join(n for n, f in FAMILIES.items() if f.flow_offset)
+        raise ConfigError(f"--flow-offset applies to the families {takes}, not to --family {name}",
                           field="--flow-offset")
     return name
 
