@@ -1,11 +1,11 @@
 """Monte Carlo campaigns: randomized episodes in parallel, resumable, aggregated.
 
-An episode is the base scenario redrawn by a *family* (:mod:`asv_safety.families`,
-``docs/campaigns.md``): ``paper`` (the default: the base's obstacles moved to new slots along
-the channel, start and goal perturbed), ``crossflow``, ``narrows``, ``clutter``,
-``start-state`` or ``bend``; each episode gets its own noise seed and, where the family keeps
+An episode is the base scenario redrawn by a *family* (:mod:`asv_safety.families`, the
+Campaigns section of ``docs/reliability.md``): ``paper`` (the default: the base's obstacles
+moved to new slots along the channel, start and goal perturbed), ``crossflow``, ``narrows``,
+``clutter``, ``start-state`` or ``bend``; each episode gets its own noise seed and, where the family keeps
 the base's flow, optionally a uniform flow offset within the robust set's bound. Every
-episode is feasible: the route planner finds a route with the full clearance.
+episode is valid: start and goal clear, and the route planner finds a route for the hull.
 
 Episodes are independent and deterministic given ``(family, seed, index)``. They run
 through joblib (processes, or a Dask cluster) and are appended, as they finish,
@@ -63,7 +63,7 @@ def generate_episode(base: Scenario, index: int, seed: int = 0, flow_offset: flo
                      max_tries: int = MAX_TRIES, family: str = DEFAULT_FAMILY) -> Scenario:
     """The ``index``-th randomized scenario of a campaign of ``family`` (deterministic).
 
-    See :func:`asv_safety.families.generate` and ``docs/campaigns.md``.
+    See :func:`asv_safety.families.generate` and ``docs/reliability.md`` (Campaigns).
 
     Raises
     ------
@@ -124,8 +124,8 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
                  resume: bool = False, flow_offset: float = 0.0, t_max: float | None = None,
                  backend: str = "loky", scheduler: str | None = None, progress: bool = True,
                  family: str = DEFAULT_FAMILY) -> dict[str, Any]:
-    """Run (or resume) a campaign of ``family`` (``docs/campaigns.md``); writes ``manifest.json``,
-    ``episodes.jsonl``, ``aggregate.json`` and ``aggregate.md``.
+    """Run (or resume) a campaign of ``family``; writes ``manifest.json``, ``episodes.jsonl``,
+    ``aggregate.json`` and ``aggregate.md``.
 
     Raises
     ------

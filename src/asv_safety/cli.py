@@ -103,7 +103,7 @@ def _add_campaign(sub: Any) -> None:
 
     camp = sub.add_parser("campaign", help="randomized Monte Carlo episodes in parallel, resumable",
                           formatter_class=argparse.RawDescriptionHelpFormatter,
-                          epilog="families (--family; docs/campaigns.md):\n" + "\n".join(
+                          epilog="families (--family; docs/reliability.md, Campaigns):\n" + "\n".join(
                               "  " + line for line in family_lines()))
     camp.add_argument("scenario", type=Path, nargs="?", help="base scenario TOML file")
     camp.add_argument("--mode", choices=MODES, default=None, help="controller mode (default: the scenario's)")

@@ -2,11 +2,12 @@
 
 A family turns a base scenario, a campaign seed and an episode index into a new, validated
 scenario, deterministically: the same ``(base, seed, index)`` always gives the same episode.
-Every episode is feasible: start and goal keep the hull clear of everything, and the route
-planner finds a route with the full ``route.clearance`` (a draw that is not is replaced by
-the next one of the episode's generator, at most ``max_tries`` times, then a
-:class:`~asv_safety.errors.ConfigError`; :mod:`.episode`). ``docs/campaigns.md`` describes each
-family. :data:`FAMILIES` lists them; :func:`generate` draws an episode of any of them.
+Every episode is valid: start and goal keep the hull clear of everything, and the route
+planner finds a route for the hull (:func:`~asv_safety.planning.plan_route`; ``bend`` asks for
+the full ``route.clearance``). A draw that is not is replaced by the next one of the episode's
+generator, at most ``max_tries`` times, then a :class:`~asv_safety.errors.ConfigError`
+(:mod:`.episode`). The Campaigns section of ``docs/reliability.md`` describes each family.
+:data:`FAMILIES` lists them; :func:`generate` draws an episode of any of them.
 """
 
 from __future__ import annotations
@@ -22,13 +23,13 @@ from .clutter import clutter_episode
 from .crossflow import crossflow_episode, crossflow_misfit
 from .episode import MAX_TRIES
 from .narrows import narrows_episode
-from .paper import paper_episode
+from .paper import paper_episode, paper_misfit
 from .start_state import start_state_episode
 from .straight import misfit as straight_misfit
 
 __all__ = ["ALIASES", "DEFAULT_FAMILY", "FAMILIES", "Family", "bend_episode", "canonical_family", "check_family",
            "clutter_episode", "crossflow_episode", "family_lines", "generate", "narrows_episode", "paper_episode",
-           "start_state_episode"]
+           "paper_misfit", "start_state_episode"]
 
 
 def _bend_misfit(base: Scenario) -> str | None:
@@ -56,7 +57,7 @@ class Family:
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("paper", "the base's obstacles, one per slot along the channel; start and goal moved across it",
-           paper_episode, straight_misfit),
+           paper_episode, paper_misfit),
     Family("crossflow", "paper slots in a steady uniform flow of random direction and strength inside the flow "
            "box; 30 % of goals 0.6 m off the bank it pushes to", crossflow_episode, _crossflow_misfit,
            flow_offset=False),

@@ -11,8 +11,7 @@ channel) and apart (no two overlap). The cluster keeps a passage of at least
 :data:`MIN_PASSAGE` of clear gap (:mod:`~.straight`) to the bank on one side, drawn at random:
 its centre across the channel is drawn uniformly among the positions where every obstacle keeps
 that gap to the passage bank and has its centre in the water. The route planner must then find
-a route with the full ``route.clearance`` (around or through each cluster), which needs roughly
-:math:`2 (r_a + clearance)` (1.9 m) of gap somewhere across. The base's obstacles are dropped;
+a route for the hull, around or through each cluster (:func:`~.episode.feasible`). The base's obstacles are dropped;
 the flow is the base's, plus the optional uniform offset.
 """
 

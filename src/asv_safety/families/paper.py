@@ -8,6 +8,13 @@ it where its centre keeps the hull margin from the banks, and it must leave a pa
 beams beyond the hull margins above or below it. The flow is the base's, plus an optional
 uniform offset (:func:`~asv_safety.families.episode.offset_flow`), and the noise seed is new.
 
+These are the draws campaigns made before there were families, in the same order from the same
+generator, kept by the same test (:func:`~.episode.feasible`): a campaign of the ``paper`` family
+repeats, episode by episode, any campaign run before. For the same reason the family takes any
+base the campaign took, a polygon waterway too (without obstacles only the start and the goal
+move); it refuses only obstacles without a bank on each side, across which no slot is bounded
+(:func:`paper_misfit`).
+
 :func:`draw_slots` is shared by the families built on these slots (``crossflow``,
 ``start-state``).
 """
@@ -20,14 +27,21 @@ from ..barriers import CircleObstacle
 from ..scenario import Scenario
 from ..scenario_tables import GoalConfig, StartConfig
 from .episode import MAX_TRIES, build, moved_ends, new_simulation, offset_flow, search
-from .straight import band
+from .straight import LOWER, UPPER, band, side_borders
 
-__all__ = ["SLOT_END_ROOM", "draw_slots", "paper_episode"]
+__all__ = ["SLOT_END_ROOM", "draw_slots", "paper_episode", "paper_misfit"]
 
 SLOT_END_ROOM = 3.0
 """Distance (m) along the channel kept free of slot obstacles after the start and before the goal."""
 
 Slots = tuple[StartConfig, GoalConfig, list[CircleObstacle]]
+
+
+def paper_misfit(base: Scenario) -> str | None:
+    """Why the slots cannot be drawn on ``base`` (``None`` when they can)."""
+    if base.obstacles and not (side_borders(base, LOWER) and side_borders(base, UPPER)):
+        return f"{base.name!r} has obstacles but lacks a [[border]] bank below and one above to draw their slots across"
+    return None
 
 
 def draw_slots(rng: np.random.Generator, base: Scenario) -> Slots | None:

@@ -5,7 +5,7 @@ then draws the start state: the heading within :data:`MAX_HEADING_OFFSET` of the
 direction (towards the goal along ``x``), the surge speed :math:`u \sim U[0, 0.5]` m/s, the
 sway speed :math:`v \sim U[-0.05, 0.05]` m/s and the yaw rate :math:`r \sim U[-0.1, 0.1]` rad/s.
 The start must stay clear: besides the checks of every family (the hull clear of everything,
-a route with the full clearance), the point the start velocity reaches in
+a route for the hull), the point the start velocity reaches in
 :data:`LOOKAHEAD` seconds,
 
 .. math::
