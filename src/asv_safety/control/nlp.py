@@ -2,13 +2,15 @@
 
 :class:`NlpProblem` wraps one CasADi ``nlpsol`` built by
 :class:`~asv_safety.control.ocp.OcpBuilder`. It keeps the last solution and
-multipliers, shifts them by one step for the next warm start, and returns an
+multipliers, shifts them by one step for the next warm start, chooses the waterway's
+half-planes at the positions of that warm start (:mod:`~asv_safety.control.banks`), and returns an
 :class:`MpcResult` whose status is mapped from the solver's native code
 (unknown codes become ``SOLVER_ERROR``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from ..model import NU, NX, CyberShipII
+from .banks import BankPlanes
 from .base import SOLUTION_PRESENT, SolveStatus
 
 __all__ = ["IPOPT_STATUS_MAP", "SQPMETHOD_STATUS_MAP", "MpcResult", "NlpLayout", "NlpProblem", "nlp_options",
@@ -116,7 +119,12 @@ class MpcResult:
         Wall time of the solver call (s).
     constraint_values : ndarray, shape (n_predictions * N, n_barriers)
         Barrier constraint residuals along the prediction(s), nominal first
-        (empty when no barrier is enforced).
+        (empty when no barrier is enforced); the waterway's is the least over its half-planes.
+    half_planes : ndarray, shape (n_predictions, N, K, 3), or None
+        The waterway's half-planes ``(n_x, n_y, c)`` the solve used, step ``k`` constraining
+        position ``k+1`` (``None`` when the problem has none).
+    plane_values : ndarray, shape (n_predictions * N, K)
+        The residuals of their rows (empty without half-planes).
     """
 
     u: np.ndarray
@@ -127,6 +135,8 @@ class MpcResult:
     iterations: int
     solve_time: float
     constraint_values: np.ndarray
+    half_planes: np.ndarray | None = None
+    plane_values: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def found(self) -> bool:
@@ -139,7 +149,9 @@ class NlpLayout:
     """Where each block sits in the NLP's variables ``z`` and constraints ``g``.
 
     ``z = [vec(X), vec(U), t (n_t), vec(X_v) per extra prediction]``;
-    ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``.
+    ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``; the barrier
+    rows are, per prediction and step, the symbolic barriers' then ``n_planes`` half-plane rows
+    of the waterway (the last of the ``n_barriers``).
     """
 
     N: int
@@ -150,6 +162,7 @@ class NlpLayout:
     n_cbf: int
     n_t: int
     n_predictions: int
+    n_planes: int = 0
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``z`` -> X (N+1, 6), U (N, 3), t (n_t,), extra predictions (n_v, N+1, 6)."""
@@ -161,6 +174,19 @@ class NlpLayout:
         Xv = z[nX + nU + self.n_t:].reshape(-1, N + 1, NX)
         return X, U, t, Xv
 
+    def barrier_values(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Barrier rows ``g[n_eq + n_epigraph:]`` -> per barrier (n_predictions * N, n_barriers), and the
+        half-plane rows (n_predictions * N, n_planes); the waterway's column is the least of its planes.
+        """
+        if not self.n_cbf:
+            return np.zeros((self.N, 0)), np.zeros((0, 0))
+        n_sym = self.n_barriers - (1 if self.n_planes else 0)
+        g = rows.reshape(self.n_predictions * self.N, n_sym + self.n_planes)
+        planes = g[:, n_sym:]
+        if not self.n_planes:
+            return g, planes
+        return np.column_stack([g[:, :n_sym], planes.min(axis=1)]), planes
+
 
 class NlpProblem:
     """A built NLP with its bounds and warm-start memory.
@@ -168,7 +194,7 @@ class NlpProblem:
     Parameters
     ----------
     solver : casadi.Function
-        The ``nlpsol`` (parameters ``[x0, w, vec(ref), F_prev, psi_prev, margin]``).
+        The ``nlpsol`` (parameters ``[x0, w, vec(ref), F_prev, psi_prev, margin, planes]``).
     layout : NlpLayout
     solver_name : str
     model : CyberShipII
@@ -177,11 +203,15 @@ class NlpProblem:
     u_min, u_max : sequence of float
     prediction_flows : sequence of ndarray
         The constant flow of each extra prediction.
+    banks : BankPlanes, optional
+        The waterway's half-plane parameters (the last parameters), chosen at every solve at the
+        positions of the initial guess of each prediction.
     """
 
     def __init__(self, solver: ca.Function, layout: NlpLayout, solver_name: str, model: CyberShipII, dt: float,
-                 u_min: Sequence[float], u_max: Sequence[float], prediction_flows: Sequence[np.ndarray]) -> None:
-        self.solver, self.layout, self.solver_name = solver, layout, solver_name
+                 u_min: Sequence[float], u_max: Sequence[float], prediction_flows: Sequence[np.ndarray],
+                 banks: BankPlanes | None = None) -> None:
+        self.solver, self.layout, self.solver_name, self.banks = solver, layout, solver_name, banks
         self.model, self.dt = model, dt
         self.prediction_flows = list(prediction_flows)
         L, N = layout, layout.N
@@ -255,8 +285,10 @@ class NlpProblem:
         """
         L = self.layout
         margin = np.zeros(L.n_barriers) if margin is None else np.asarray(margin, dtype=float)
-        p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin])
         z0 = self.initial_guess(x0, w, warm)
+        planes = self.planes_at(z0)
+        p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin,
+                            planes.ravel() if planes is not None else []])
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self.lbz, ubx=self.ubz, lbg=self.lbg, ubg=self.ubg)
         if warm and self._lam_g is not None:
             args["lam_g0"] = self._lam_g
@@ -275,8 +307,15 @@ class NlpProblem:
         # instead: a first solve stopped by its limits then continues next step, never restarts.
         if status in SOLUTION_PRESENT or (self._z0 is None and np.all(np.isfinite(z))):
             self._z0, self._lam_g, self._lam_x = z, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
-        start = L.n_eq + L.n_epigraph
-        cbf = gval[start:].reshape(L.n_predictions * L.N, L.n_barriers) if L.n_cbf else np.zeros((L.N, 0))
+        cbf, plane_rows = L.barrier_values(gval[L.n_eq + L.n_epigraph:])
         return MpcResult(u=U, x=X, cost=float(sol["f"]), status=status,
                          native_status=str(stats.get("return_status", "")),
-                         iterations=int(stats.get("iter_count", -1)), solve_time=elapsed, constraint_values=cbf)
+                         iterations=int(stats.get("iter_count", -1)), solve_time=elapsed, constraint_values=cbf,
+                         half_planes=planes, plane_values=plane_rows)
+
+    def planes_at(self, z: np.ndarray) -> np.ndarray | None:
+        """The waterway's half-planes (n_predictions, N, K, 3) at the positions of the variables ``z``."""
+        if self.banks is None:
+            return None
+        X, _, _, Xv = self.layout.split(z)
+        return self.banks.from_predictions([X, *Xv])

@@ -19,11 +19,13 @@ applied at the previous step. The barrier kind adds, along every prediction,
 - ``hard``: :math:`h_i(x_{k+1}) \ge 0`,
 
 for :math:`k = 0..N-1` and every barrier :math:`i`, each barrier tightened by a
-margin parameter. :class:`OcpBuilder` holds the symbols and the constraint
+margin parameter. The waterway, which has no CasADi form, enters as the same rows on
+per-step half-planes re-chosen at every solve (parameters,
+:mod:`asv_safety.control.banks`). :class:`OcpBuilder` holds the symbols and the constraint
 groups; extensions (the min-max epigraph and the robust predictions of
 :mod:`asv_safety.control.rmpc`) add variables and constraints before
 :meth:`OcpBuilder.build` makes the solver, once, with every step-dependent
-quantity (state, flow, reference, previous input, margins) a parameter.
+quantity (state, flow, reference, previous input, margins, bank half-planes) a parameter.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from .. import _checks as check
 from ..barriers import BarrierSet, dcbf_residual
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
+from .banks import BankPlanes
 from .nlp import NlpLayout, NlpProblem, nlp_options
 
 __all__ = ["MODES", "BarrierKind", "ControllerConfig", "OcpBuilder"]
@@ -240,18 +243,39 @@ class OcpBuilder:
         self.prediction_flows.append(np.asarray(w, dtype=float))
         return Xv
 
-    def barrier_rows(self) -> list[Any]:
-        """The barrier constraints (``>= 0``) on every prediction, nominal first."""
+    def bank_planes(self) -> BankPlanes | None:
+        """The waterway's half-plane parameters over every prediction, or ``None`` (no waterway or no barrier)."""
+        water = self.barriers.waterway
+        if water is None or self.barrier is BarrierKind.NONE:
+            return None
+        return BankPlanes(water, self.barriers.hull_radius, self.N, len(self.predictions))
+
+    def barrier_rows(self, banks: BankPlanes | None = None) -> list[Any]:
+        """The barrier constraints (``>= 0``) on every prediction, nominal first.
+
+        One column per prediction and step: the symbolic barriers' rows, then the ``K`` rows of
+        ``banks`` (the waterway's half-planes, with the waterway's margin and rate).
+        """
         if self.barrier is BarrierKind.NONE or not len(self.barriers):
             return []
+        hard = self.barrier is BarrierKind.HARD
+        sym = self.barriers.symbolic
+        n_sym = int(np.sum(sym))
         hfun = self.barriers.casadi
-        gamma = ca.DM(self.barriers.gammas)
+        gamma = ca.DM(self.barriers.gammas[sym])
+        margin = self.margin[0:n_sym]
+        i_w = self.barriers.names.index("waterway") if banks is not None else -1
         rows = []
-        for Xp in self.predictions:
+        for index, Xp in enumerate(self.predictions):
             for k in range(self.N):
-                h0 = hfun(Xp[0:2, k]) - self.margin
-                h1 = hfun(Xp[0:2, k + 1]) - self.margin
-                rows.append(h1 if self.barrier is BarrierKind.HARD else dcbf_residual(h1, h0, gamma))
+                col = []
+                if n_sym:
+                    h0 = hfun(Xp[0:2, k]) - margin
+                    h1 = hfun(Xp[0:2, k + 1]) - margin
+                    col.append(h1 if hard else dcbf_residual(h1, h0, gamma))
+                if banks is not None:
+                    col.append(banks.rows(index, k, Xp, self.margin[i_w], float(self.barriers.gammas[i_w]), hard))
+                rows.append(ca.vertcat(*col))
         return rows
 
     # -- the solver ----------------------------------------------------------------------------
@@ -269,15 +293,18 @@ class OcpBuilder:
             IPOPT's wall-time limit (s).
         """
         N, nb = self.N, len(self.barriers)
-        cbf = self.barrier_rows()
+        banks = self.bank_planes()
+        cbf = self.barrier_rows(banks)
         n_eq = sum(int(g.shape[0]) for g in self.equalities)
         n_cbf = sum(int(c.shape[0]) for c in cbf)
         g_all = ca.vertcat(*self.equalities, *self.inequalities, *cbf)
         z = ca.vertcat(*self.blocks)
-        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin)
+        planes = banks.symbol if banks is not None else ca.SX(0, 1)
+        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes)
         nlp = ca.nlpsol(name, solver, {"x": z, "p": p, "f": cost, "g": g_all},
                         nlp_options(solver, max_wall_time=max_wall_time))
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
-                           n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions))
+                           n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
+                           n_planes=banks.per_step if banks is not None else 0)
         return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
-                          self.prediction_flows)
+                          self.prediction_flows, banks)
