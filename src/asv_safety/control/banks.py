@@ -18,8 +18,15 @@ with the waterway's margin :math:`\mu`, and the rows of step :math:`k` are
 :math:`h_{kj}(p_{k+1}) - (1-\gamma)\,h_{kj}(p_k) \ge 0` (``dcbf``, with the waterway's rate)
 or :math:`h_{kj}(p_{k+1}) \ge 0` (``hard``). A plane equal to an earlier one of its step (the
 two segments of a vertex that is the nearest point give the same tangent) is replaced by
-:data:`DISABLED_PLANE`, whose rows hold whatever the positions. ``docs/waterways.md`` says
-what the rows guarantee and where they can be optimistic.
+:data:`DISABLED_PLANE`, whose rows hold whatever the positions.
+
+Each plane is at most the distance to its own segment, everywhere, and every other segment is
+at least :math:`d_{K+1}(\bar p)` (the next-nearest distance) from :math:`\bar p`. For a
+:math:`\bar p` in the water, a position within :math:`d_{K+1}(\bar p) - r` of it that keeps
+the planes at :math:`r \ge 0` is therefore in the water and at least :math:`r` from the
+boundary: the rows are an inner bound of the free water near the warm start, and say nothing
+farther away. ``docs/formulation.md`` (*Polygon banks in the OCP modes*) states this
+assumption and its limits, ``docs/waterways.md`` the corner cases.
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ __all__ = ["DISABLED_PLANE", "PLANES_PER_STEP", "BankPlanes"]
 PLANES_PER_STEP = 2
 """Half-planes per prediction step: the separating planes of the two nearest segments."""
 
-DISABLED_PLANE = np.array([0.0, 0.0, 1.0e3])
+DISABLED_PLANE = (0.0, 0.0, 1.0e3)
 """``(n_x, n_y, c)`` of a plane that is always satisfied: a constant clearance of 1 km."""
 
 
@@ -76,7 +83,27 @@ class BankPlanes:
         return self.n_predictions, self.N, self.per_step, 3
 
     def rows(self, index: int, k: int, X: Any, margin: Any, gamma: float, hard: bool) -> Any:
-        """The ``K`` rows (``>= 0``) of prediction ``index`` at step ``k``, on its states ``X`` (6, N+1)."""
+        r"""The ``K`` rows (``>= 0``) of prediction ``index`` at step ``k``.
+
+        Parameters
+        ----------
+        index : int
+            The prediction (0: nominal).
+        k : int
+            The step, ``0 <= k < N``: the rows constrain position ``k+1``.
+        X : casadi.SX, shape (6, N+1)
+            The prediction's states.
+        margin : casadi.SX scalar
+            The waterway's margin :math:`\mu` (m).
+        gamma : float
+            The waterway's DCBF rate.
+        hard : bool
+            :math:`h_{kj}(p_{k+1})` instead of the DCBF residual.
+
+        Returns
+        -------
+        casadi.SX, shape (K, 1)
+        """
         K = self.per_step
         base = (index * self.N + k) * K * 3
         P = ca.reshape(self.symbol[base:base + 3 * K], 3, K).T  # (K, 3): row j is (n_x, n_y, c)
@@ -101,5 +128,5 @@ class BankPlanes:
         return planes.reshape(self.shape)
 
     def from_predictions(self, predictions: Sequence[np.ndarray]) -> np.ndarray:
-        """:meth:`values` at positions ``1..N`` of each prediction, each of shape (N+1, 6)."""
+        """:meth:`values` at positions ``1..N`` of each prediction, each of shape (N+1, 6), in order."""
         return self.values(np.stack([np.asarray(X)[1:, 0:2] for X in predictions]))
