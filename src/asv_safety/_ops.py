@@ -23,7 +23,7 @@ class Ops:
 
     Attributes
     ----------
-    sin, cos, abs, sqrt, atan2 : callable
+    sin, cos, abs, sqrt, atan2, floor, fmin, fmax : callable
         Elementwise functions.
     stack : callable
         ``stack(list_of_scalars) -> vector``; for NumPy the components are
@@ -37,6 +37,9 @@ class Ops:
     abs: Callable[[Any], Any]
     sqrt: Callable[[Any], Any]
     atan2: Callable[[Any, Any], Any]
+    floor: Callable[[Any], Any]
+    fmin: Callable[[Any, Any], Any]
+    fmax: Callable[[Any, Any], Any]
     stack: Callable[[list[Any]], Any]
     get: Callable[[Any, int], Any]
 
@@ -51,6 +54,9 @@ NUMPY = Ops(
     abs=np.abs,
     sqrt=np.sqrt,
     atan2=np.arctan2,
+    floor=np.floor,
+    fmin=np.minimum,
+    fmax=np.maximum,
     stack=_np_stack,
     get=lambda v, i: v[..., i],
 )
@@ -61,6 +67,9 @@ CASADI = Ops(
     abs=ca.fabs,
     sqrt=ca.sqrt,
     atan2=ca.atan2,
+    floor=ca.floor,
+    fmin=ca.fmin,
+    fmax=ca.fmax,
     stack=lambda items: ca.vertcat(*items),
     get=lambda v, i: v[i],
 )

@@ -195,6 +195,44 @@ class BarrierSet:
         return np.array([b.gradient(position) for b in self.barriers]).reshape(len(self), 2)
 
     @cached_property
+    def _geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Obstacle centres (n_o, 2) and inflated radii (n_o,), border unit normals (n_j, 2) and offsets (n_j,)."""
+        r_a = self.hull_radius
+        centres = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
+        radii = np.array([o.radius + r_a for o in self.obstacles], dtype=float)
+        ab = np.array([(b.a, b.b) for b in self.borders], dtype=float).reshape(-1, 2)
+        norm = np.hypot(ab[:, 0], ab[:, 1])
+        offsets = np.array([b.c for b in self.borders], dtype=float) / np.where(norm > 0, norm, 1.0) - r_a
+        return centres, radii, ab / np.where(norm > 0, norm, 1.0)[:, None], offsets
+
+    def distances(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
+        r"""Clearances of the hull circle (m) and their gradients, every barrier at every point.
+
+        Obstacle :math:`i`: :math:`d = \lVert p - o_i\rVert - (r_i + r_a)`; border :math:`j`: the
+        signed distance to its line minus :math:`r_a` (its :math:`h`). Both are positive when
+        safe, and convex in the position (the border's is affine).
+
+        Parameters
+        ----------
+        points : array_like, shape (K, 2)
+
+        Returns
+        -------
+        d : ndarray, shape (K, n_b)
+        grad : ndarray, shape (K, n_b, 2)
+            Unit vectors (the gradient of a distance).
+        """
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        centres, radii, normals, offsets = self._geometry
+        rel = p[:, None, :] - centres[None, :, :]
+        dist = np.sqrt(np.maximum(np.einsum("kij,kij->ki", rel, rel), 1e-24))
+        d_obs = dist - radii[None, :]
+        g_obs = rel / dist[..., None]
+        d_bor = p @ normals.T + offsets[None, :]
+        g_bor = np.broadcast_to(normals[None, :, :], (len(p), len(self.borders), 2))
+        return np.concatenate([d_obs, d_bor], axis=1), np.concatenate([g_obs, g_bor], axis=1)
+
+    @cached_property
     def casadi(self) -> ca.Function:
         """CasADi Function ``h(p[2]) -> h[n]``."""
         p = ca.SX.sym("p", 2)

@@ -308,7 +308,7 @@ def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sens
         if reached or k == k_max:
             rec.last_instant()
             break
-        F, info = controller.step(x_hat, w_hat, position_cov=None if cov is None else cov[:2, :2])
+        F, info = controller.step(x_hat, w_hat, state_cov=None if cov is None else cov[:6, :6])
         gust = rng_gusts.normal(0.0, gust_sigma, 2) if gust_sigma > 0.0 else np.zeros(2)
         rec.step(F, gust, info)
         x = plant.step(x, F, gust)

@@ -192,20 +192,24 @@ class Controller(Protocol):
     mode: str
     dt: float
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
+             ) -> tuple[np.ndarray, StepInfo]:
         """Thrust to apply over the next control period, shape (3,), and a report.
 
-        ``position_cov`` (2, 2), optional: covariance of the position estimate, used by
-        the controllers that tighten their barriers.
+        ``position_cov`` (2, 2) or ``state_cov`` (6, 6), optional: covariance of the estimate,
+        used by the controllers that tighten their barriers.
         """
 
     def reset(self) -> None:
         """Forget warm starts and memories (start of a new episode)."""
 
 
-def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
+def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,) and (2, 2).
+    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,), (2, 2) and (6, 6).
+
+    Returns ``x``, ``w`` and the state covariance (6, 6): ``state_cov``, or ``position_cov`` in
+    its position block, or ``None``.
 
     Raises
     ------
@@ -216,7 +220,12 @@ def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
     """
     x = real_array("x_hat", x_hat, (NX,))
     w = real_array("w_hat", w_hat, (NW,))
-    cov = None if position_cov is None else real_array("position_cov", position_cov, (2, 2))
+    cov = None
+    if state_cov is not None:
+        cov = real_array("state_cov", state_cov, (NX, NX))
+    elif position_cov is not None:
+        cov = np.zeros((NX, NX))
+        cov[:2, :2] = real_array("position_cov", position_cov, (2, 2))
     return x, w, cov
 
 
@@ -235,11 +244,11 @@ def real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def tightening(barriers: BarrierSet, x: np.ndarray, position_cov: np.ndarray | None, kappa: float) -> np.ndarray:
-    """Barrier margins from the position covariance (zero without one or with ``kappa = 0``)."""
-    if position_cov is None or kappa == 0.0:
+def tightening(barriers: BarrierSet, x: np.ndarray, cov: np.ndarray | None, kappa: float) -> np.ndarray:
+    """Barrier margins from the position block of the state covariance (zero without one or with ``kappa = 0``)."""
+    if cov is None or kappa == 0.0:
         return np.zeros(len(barriers))
-    return position_margins(barriers, x[:2], position_cov, kappa)
+    return position_margins(barriers, x[:2], cov[:2, :2], kappa)
 
 
 class PredictiveController(abc.ABC):
@@ -281,22 +290,27 @@ class PredictiveController(abc.ABC):
                 f"kappa={self.kappa}, deadline={self.deadline}, realtime={self.realtime})")
 
     @abc.abstractmethod
-    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray) -> Plan:
-        """The mode's optimizer: a :class:`Plan` for the checked estimate and the margins."""
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> Plan:
+        """The mode's optimizer: a :class:`Plan` for the checked estimate, the margins and the state covariance."""
 
     @abc.abstractmethod
     def commit(self, x: np.ndarray, F: np.ndarray) -> None:
         """Remember the input applied at state ``x`` (warm starts, input increments)."""
 
-    def margins(self, x: np.ndarray, position_cov: np.ndarray | None) -> np.ndarray:
+    def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
         """Barrier margins for this step (the covariance tightening by default)."""
-        return tightening(self.barriers, x, position_cov, self.kappa)
+        return tightening(self.barriers, x, cov, self.kappa)
+
+    def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
+        """The input when the plan cannot be applied, and the rung (the ladder by default)."""
+        return self.ladder.fallback(x, w)
 
     def reset(self) -> None:
         """Forget the fallback ladder's plan (modes extend this)."""
         self.ladder.reset()
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None) -> tuple[np.ndarray, StepInfo]:
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
+             ) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period, shape (3,), and a :class:`StepInfo`.
 
         Parameters
@@ -308,6 +322,9 @@ class PredictiveController(abc.ABC):
         position_cov : array_like, shape (2, 2), optional
             Covariance of the position estimate; with ``kappa > 0`` every barrier is
             tightened by ``kappa`` standard deviations along its gradient.
+        state_cov : array_like, shape (6, 6), optional
+            Covariance of the whole state estimate (used instead of ``position_cov``; the
+            filter propagates it along its prediction).
 
         Raises
         ------
@@ -315,9 +332,9 @@ class PredictiveController(abc.ABC):
             On a wrong shape or a non-finite entry.
         """
         t0 = time.perf_counter()
-        x, w, cov = check_step_inputs(x_hat, w_hat, position_cov)
+        x, w, cov = check_step_inputs(x_hat, w_hat, position_cov, state_cov)
         margin = self.margins(x, cov)
-        plan = self.plan(x, w, margin)
+        plan = self.plan(x, w, margin, cov)
         elapsed = time.perf_counter() - t0
         late = self.deadline is not None and elapsed > self.deadline
         fallback = None
@@ -332,7 +349,7 @@ class PredictiveController(abc.ABC):
             record = None
         else:
             cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
-            F, rung = self.ladder.fallback(x, w)
+            F, rung = self.fallback(x, w)
             record = Fallback(rung, cause, detail)
             message = f"{self.mode}: fell back to {rung} ({record.cause.value}: {record.detail})"
             logger.warning(message)

@@ -1,118 +1,111 @@
-r"""The robust multi-step CBF certificate of the ``filter`` mode: the QP and its rungs.
+r"""The robust certificate of the ``filter`` mode: a plan that stays safe now and stops safely later.
 
-The nominal tracking MPC proposes an input sequence :math:`\bar U` (N x 3)
-computed with the flow estimate :math:`\hat w`. :class:`RobustCbfFilter` returns
-the nearest sequence that keeps every barrier's DCBF condition at every step of
-the horizon for every disturbance the robust set admits, on the linearized
-prediction.
+The nominal tracking MPC proposes inputs :math:`\bar U` (N x 3).
+:class:`RobustCbfFilter` returns the nearest inputs :math:`V` such that the
+prediction of ``N`` free steps with :math:`V`, followed by ``M`` steps of the hold
+policy of :mod:`~asv_safety.control.hold` towards a hold point :math:`p^\star`,
 
-**Linearization.** Let :math:`c(U, W) \in \mathbb R^{N n_b}` stack the DCBF
-conditions :math:`(h_i(p_{k+1}) - \mu_i) - (1-\gamma_i)(h_i(p_k) - \mu_i)` along the RK4
-prediction from the current estimate, with one disturbance :math:`w_k` per step
-(:math:`\mu_i` a margin). One CasADi Function, built
-once, returns :math:`\bar c = c(\bar U, \bar W)`, :math:`J_U` and :math:`J_W` at
-:math:`\bar W = (\hat w, .., \hat w)`. Obstacle barriers are convex in the
-position, so this linearization bounds them from below; border barriers are
-affine, so for them it is exact.
+- keeps every barrier's clearance above its margin at every step, for every flow
+  sequence of the robust set (``tube``) or every constant flow of its points
+  (``vertices``, ``grid``), and for the estimation error of the initial state;
+- ends in the terminal set around :math:`p^\star` (nearly at rest, near
+  :math:`p^\star`), from which the hold policy keeps the vessel within
+  :math:`\rho_{hold}` of :math:`p^\star` for ever, under every constant flow of the box;
+- keeps that disk clear of every barrier.
 
-**Robustness.** A disturbance only moves the right-hand side, because
-:math:`J_U` does not depend on it:
-
-- ``vertices`` (and ``grid``): a constant disturbance :math:`w` over the horizon,
-  for each corner (each of the ``levels^2`` quantized points) of the box
-  :math:`\mathcal W`: :math:`J_U U \ge J_U\bar U - \bar c - \min_w S (w - \hat w)` with
-  :math:`S = \sum_j J_{W,j}`. Duplicate parallel rows are merged into the tightest one.
-- ``tube``: every time-varying sequence :math:`w_j \in \mathcal W`, the worst case of an
-  affine function over a box taken step by step:
-  :math:`\sum_j J_{W,j}(c_{\mathcal W} - \hat w) - |J_{W,j}|\,r_{\mathcal W}`.
-
-**QP.** The decision variables are :math:`z = (U, s)` with one slack
-:math:`s_k \ge 0` per step, shared by that step's rows, and one for the terminal
-look-ahead rows (see ``docs/filter.md``):
+So a certified plan always has a safe continuation, and the shifted plan (its free
+inputs moved by one step, the first hold input appended, the same hold point) is a
+candidate for the next step: the certificate is built to stay feasible
+(``docs/filter.md`` gives the argument and its assumptions). The rows are those of
+:mod:`~asv_safety.control.rows`; the QP is
 
 .. math::
 
-    \min_{U,s} \sum_k \omega_k \lVert U_k - \bar U_k\rVert^2 + \rho \sum_k (s_k + s_k^2)
-    \quad\text{s.t.}\quad J_U U + s_{k(r)} \ge b_r,\quad u_{min} \le U_k \le u_{max},
+    \min_{V, p^\star, s}\; \sum_k \omega_k \lVert V_k - \bar U_k\rVert^2
+        + \epsilon \lVert p^\star - \bar p^\star\rVert^2 + \rho (s + s^2)
+    \quad\text{s.t.}\quad A (V, p^\star) + s \ge b,\quad u_{min} \le V_k \le u_{max},\quad
+    |p^\star - \bar p^\star|_\infty \le \rho_{tr},
 
-with :math:`\omega_0` = ``first_step_weight`` and :math:`\omega_{k>0} = 1`.
-Rung ``"hard"`` fixes :math:`s_0 = 0`: the first step's conditions are hard.
-Rung ``"relaxed"`` frees :math:`s_0` as a last resort. When the solver itself
-fails the rung is ``"failed"`` and the controller falls back.
+with :math:`s = 0` on the ``"hard"`` rung and :math:`s \ge 0` (metres of clearance
+given up, reported) on the ``"relaxed"`` rung. It is linearized at the shifted
+previous plan and re-linearized once at its answer when that moved far.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from .. import _checks as check
-from ..barriers import BarrierSet, dcbf_residual
+from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
-from ..model import NU, NW, NX, CyberShipII
+from ..model import NU, CyberShipII
 from .base import SolveStatus
+from .hold import HoldLaw, TerminalSet, cached_hold_radius
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
+from .rollout import Linearization, Prediction
+from .rows import RowSet, certificate_rows
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 
-
-def _lookahead(value: Any) -> tuple[float, float]:
-    """``filter.lookahead``: one number (both axes) or two, each finite and >= 0."""
-    if isinstance(value, (list, tuple, np.ndarray)):
-        tu, tv = check.vector("filter.lookahead", value, 2)
-    else:
-        tu = tv = check.number("filter.lookahead", value)
-    return check.nonnegative("filter.lookahead", tu), check.nonnegative("filter.lookahead", tv)
+_VERIFY_TOL = 1e-6
+"""A certified answer's rows, linearized at it, may be violated by at most this (m): float noise."""
 
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """``[filter]``: the robust multi-step CBF safety filter."""
+    """``[filter]``: the robust certificate of the ``filter`` mode."""
 
-    robust: str = "vertices"
-    """``"vertices"``, ``"grid"`` (same constraints, literal form) or ``"tube"``."""
-    backend: str = "qpsolvers:daqp"
-    """``"cvxpy"`` (DPP + OSQP), ``"cvxpy:<SOLVER>"``, ``"osqp"`` or ``"qpsolvers:<solver>"``."""
+    robust: str = "tube"
+    """``"tube"`` (every flow sequence in the box), ``"vertices"`` or ``"grid"`` (every constant flow of
+    the box's corners or of its quantized points: the same rows)."""
+    backend: str = "daqp"
+    """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
     horizon: int | None = None
-    """Steps checked by the filter; ``None`` uses the MPC horizon."""
+    """Free steps of the certified plan; ``None`` uses the MPC horizon."""
+    backup_steps: int = 30
+    """Steps of the hold policy after the free steps (the certified stop)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
-    """Linear and quadratic penalty on constraint slacks (large enough to be exact)."""
+    """Linear and quadratic penalty on the relaxed rung's slack (m)."""
     iterations: int = 2
     """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
     relinearize_tol: float = 0.05
     """Skip the next round when the answer moved less than this (N) from the linearization point."""
-    lookahead: tuple[float, float] = (1.0, 4.0)
-    """``[tau_u, tau_v]`` (s): terminal rows ``h(p_N + R(psi_N) [tau_u u_N, tau_v v_N]) >= 0``, the
-    final surge and sway velocities extrapolated over their own stopping times. One number sets
-    both; ``0`` drops the rows (the plain DCBF chain)."""
     min_margin: float = 0.03
-    """Least barrier margin, as a clearance (m): the filter aims at least this far from every
-    barrier even when the state is known exactly, for the linearization error it does not bound.
-    The estimator's tightening applies where it is larger."""
+    """Least clearance (m) kept from every barrier, also with an exact state."""
+    margin_growth: float = 0.0005
+    """Clearance (m) added per prediction step: room for the linearization error, which makes the
+    shifted plan feasible at the next step."""
+    hold_radius: float | None = None
+    """Radius (m) the hold policy may stray from its hold point; ``None`` measures it on the model."""
+    trust_region: float = 1.0
+    """How far (m) the hold point may move per linearization."""
 
     def __post_init__(self) -> None:
-        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("vertices", "grid", "tube")))
+        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
         b = self.backend
-        if not isinstance(b, str) or not (b in ("cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
-            raise ConfigError(f"filter.backend must be 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or 'qpsolvers:<name>', "
-                              f"got {b!r}", field="filter.backend")
+        if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
+            raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "
+                              f"'qpsolvers:<name>', got {b!r}", field="filter.backend")
         if self.horizon is not None:
-            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1))
+            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
+        check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
         check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
         check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
-        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1))
+        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))
         check.set_field(self, "relinearize_tol", check.nonnegative("filter.relinearize_tol", self.relinearize_tol))
-        check.set_field(self, "lookahead", _lookahead(self.lookahead))
         check.set_field(self, "min_margin", check.nonnegative("filter.min_margin", self.min_margin))
+        check.set_field(self, "margin_growth", check.nonnegative("filter.margin_growth", self.margin_growth))
+        if self.hold_radius is not None:
+            check.set_field(self, "hold_radius", check.nonnegative("filter.hold_radius", self.hold_radius))
+        check.set_field(self, "trust_region", check.positive("filter.trust_region", self.trust_region))
 
 
 @dataclass(frozen=True)
@@ -122,47 +115,53 @@ class FilterResult:
     Attributes
     ----------
     u : ndarray, shape (N, 3)
-        Certified input sequence (the nominal one when ``rung`` is ``"failed"``).
+        Certified free inputs (the nominal ones when ``rung`` is ``"failed"``).
+    u_tail : ndarray, shape (M, 3)
+        The hold policy's inputs along the certified prediction.
+    p_star : ndarray, shape (2,)
+        The certified hold point.
+    x : ndarray, shape (K+1, 6)
+        The certified prediction (nominal flow).
     u_nominal : ndarray, shape (N, 3)
     status : SolveStatus
-        Status of the last QP solved (``SOLVER_ERROR`` when the backend crashed).
     rung : str
-        ``"hard"``, ``"relaxed"`` (a QP answer) or ``"failed"`` (no QP answer).
+        ``"hard"``, ``"relaxed"`` (a QP answer) or ``"failed"`` (none).
     detail : str
-        The backend's words when it failed (its status, or the crash message).
-    slack : ndarray, shape (N,) or (N+1,)
-        Slack per step (0 when unused), then the terminal look-ahead block's own.
-    binding : str or None
-        Barrier of the tightest row.
+        The backend's words when it failed.
+    slack : float
+        Clearance given up on the relaxed rung (m), 0 on the hard one.
+    binding, binding_kind : str or None
+        Barrier and kind (``"barrier"``, ``"terminal"``, ``"hold"``) of the tightest row.
     binding_step : int
-        Its step ``k`` (the condition between ``k`` and ``k+1``; ``N`` is the look-ahead row).
     binding_vertex : int or None
-        Index of the worst disturbance point (``vertices``/``grid``), ``None`` for ``tube``.
+        Worst flow point of that row (``vertices``/``grid``).
     binding_residual : float
-        ``J_U U + s - b`` of that row (0 when active).
-    rows : tuple of ndarray
-        ``(J_U, b)``: the linearized constraints ``J_U U + s_k >= b``.
+        ``a z + s - b`` of that row (0 when active).
+    rows : RowSet
+        The rows of the last linearization.
     u_linearization : ndarray, shape (N, 3)
-        The sequence the last ``rows`` were linearized at.
     iterations : int
-        Linearize-and-solve rounds used.
     qp : QpProblem or None
     solution : QpSolution or None
     data_time, solve_time : float
-        Seconds spent building the QP data and in the solver(s).
+        Seconds in the prediction and rows, and in the solver(s).
     """
 
     u: np.ndarray
+    u_tail: np.ndarray
+    p_star: np.ndarray
+    x: np.ndarray
     u_nominal: np.ndarray
     status: SolveStatus
     rung: str
     detail: str
-    slack: np.ndarray
+    slack: float
     binding: str | None
+    binding_kind: str | None
     binding_step: int
     binding_vertex: int | None
     binding_residual: float
-    rows: tuple[np.ndarray, np.ndarray]
+    rows: RowSet
     u_linearization: np.ndarray
     iterations: int
     qp: QpProblem | None
@@ -177,8 +176,8 @@ class FilterResult:
 
     @property
     def slack_max(self) -> float:
-        """Largest slack used."""
-        return float(np.max(self.slack, initial=0.0))
+        """Clearance given up (m)."""
+        return self.slack
 
     @property
     def modified(self) -> float:
@@ -187,7 +186,7 @@ class FilterResult:
 
 
 class RobustCbfFilter:
-    """The robust multi-step CBF-QP (see the module docstring).
+    """The robust certificate (see the module docstring).
 
     Parameters
     ----------
@@ -197,124 +196,76 @@ class RobustCbfFilter:
     controller : ControllerConfig
         Horizon (unless ``settings.horizon``), control period and thrust bounds.
     settings : FilterConfig
+    kappa : float
+        Standard deviations of the estimation error the rows cover.
     backend : QpBackend, optional
         An already built backend (by default the one ``settings.backend`` names).
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
-                 controller: ControllerConfig, settings: FilterConfig | None = None,
+                 controller: ControllerConfig, settings: FilterConfig | None = None, kappa: float = 0.0,
                  backend: QpBackend | None = None) -> None:
-        settings = FilterConfig() if settings is None else settings
-        self.settings = settings
-        self.model, self.barriers, self.disturbance = model, barriers, disturbance
-        self.N = settings.horizon or controller.horizon
+        t0 = time.perf_counter()
+        self.settings = settings = FilterConfig() if settings is None else settings
+        self.model, self.barriers, self.disturbance, self.kappa = model, barriers, disturbance, float(kappa)
+        self.N, self.M = settings.horizon or controller.horizon, settings.backup_steps
         self.dt, self.robust = controller.dt, settings.robust
         self.u_min, self.u_max = np.asarray(controller.u_min, dtype=float), np.asarray(controller.u_max, dtype=float)
         self.backend = make_backend(settings.backend) if backend is None else backend
-        self.lookahead = settings.lookahead
-        """``(tau_u, tau_v)``: surge and sway look-ahead times (s)."""
-        self.n_row_steps = self.N + (1 if max(self.lookahead) > 0.0 else 0)
-        """Blocks of n_b rows: one per step, plus the terminal look-ahead block."""
+        self.law = HoldLaw(model, self.u_min, self.u_max)
+        rho = settings.hold_radius
+        base = TerminalSet()
+        rho = cached_hold_radius(self.law, disturbance, base, self.dt) if rho is None else rho
+        self.terminal = TerminalSet(base.rho_in, base.nu_in, base.r_in, rho)
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
-        t0 = time.perf_counter()
-        self._data = self._build_data_function()
-        self._build_qp_constants()
+        self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
         self.build_time = time.perf_counter() - t0
 
     def __repr__(self) -> str:
-        return (f"RobustCbfFilter(N={self.N}, robust={self.robust!r}, backend={self.backend.name!r}, "
-                f"barriers={len(self.barriers)})")
+        return (f"RobustCbfFilter(N={self.N}, M={self.M}, robust={self.robust!r}, backend={self.backend.name!r}, "
+                f"barriers={len(self.barriers)}, rho_hold={self.terminal.rho_hold:.3f})")
 
-    # -- built once ---------------------------------------------------------------------
-    def _build_data_function(self) -> ca.Function:
-        N, nb = self.N, len(self.barriers)
-        fd = self.model.discrete(self.dt)
-        x0 = ca.SX.sym("x0", NX)
-        U = ca.SX.sym("U", NU * N)
-        W = ca.SX.sym("W", NW * N)
-        mu = ca.SX.sym("mu", nb)
-        hfun = self.barriers.casadi
-        gamma = ca.DM(self.barriers.gammas)
-        x, rows = x0, []
-        h_prev = hfun(x0[0:2]) - mu
-        for k in range(N):
-            x = fd(x, U[NU * k:NU * (k + 1)], W[NW * k:NW * (k + 1)])
-            h_next = hfun(x[0:2]) - mu
-            rows.append(dcbf_residual(h_next, h_prev, gamma))
-            h_prev = h_next
-        if max(self.lookahead) > 0.0:
-            # terminal rows: still safe where the final body velocities lead within their own
-            # stopping times (surge brakes in about a second, a sideways drift takes seconds)
-            tu, tv = self.lookahead
-            c_, s_ = ca.cos(x[2]), ca.sin(x[2])
-            du, dv = tu * x[3], tv * x[4]
-            p_ahead = x[0:2] + ca.vertcat(c_ * du - s_ * dv, s_ * du + c_ * dv)
-            rows.append(hfun(p_ahead) - mu)
-        c = ca.vertcat(*rows) if nb else ca.SX(0, 1)
-        return ca.Function("cbf_rows", [x0, U, W, mu], [c, ca.jacobian(c, U), ca.jacobian(c, W)],
-                           ["x0", "U", "W", "mu"], ["c", "J_U", "J_W"])
+    @property
+    def iterations(self) -> int:
+        """Linearize-and-solve rounds per step."""
+        return self.settings.iterations
 
-    def _build_qp_constants(self) -> None:
-        N = self.N
-        w = np.ones(N)
-        w[0] = self.settings.first_step_weight
-        self._omega = w
-        rho = self.settings.slack_penalty
-        nb = len(self.barriers)
-        ns = self.n_row_steps  # one slack per step, and its own for the terminal block
-        self._P = np.diag(np.concatenate([2.0 * np.repeat(w, NU), 2.0 * rho * np.ones(ns)]))
-        self._q_slack = rho * np.ones(ns)
-        m = ns * nb
-        self._step_of_row = np.repeat(np.arange(ns), nb)
-        self._S = np.zeros((m, ns))
-        self._S[np.arange(m), self._step_of_row] = 1.0
-        self._lb = np.concatenate([np.tile(self.u_min, N), np.zeros(ns)])
-        self._ub_hard = np.concatenate([np.tile(self.u_max, N), [0.0], np.full(ns - 1, np.inf)])
-        self._ub_relaxed = np.concatenate([np.tile(self.u_max, N), np.full(ns, np.inf)])
-        self._box_center, self._box_radius = self.disturbance.center, self.disturbance.half_width
+    def linearize(self, x: np.ndarray, V: np.ndarray, p_star: np.ndarray, w_hat: np.ndarray) -> Linearization:
+        """The free-then-hold prediction from ``x`` and its sensitivities, under the flow estimate."""
+        return self.prediction(x, V, p_star, np.tile(w_hat, (self.N + self.M, 1)))
 
-    # -- per step ---------------------------------------------------------------------------
-    def data(self, x: np.ndarray, U: np.ndarray, W: np.ndarray, margin: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The stacked conditions and their Jacobians ``(c, J_U, J_W)`` at ``(U, W)`` (flattened)."""
-        c, JU, JW = self._data(x, U, W, margin)
-        return np.asarray(c).ravel(), np.asarray(JU), np.asarray(JW)
+    def rows(self, lin: Linearization, w_hat: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> RowSet:
+        """The certificate's rows at ``lin`` (see :mod:`asv_safety.control.rows`)."""
+        return certificate_rows(lin, self.barriers, self.disturbance, w_hat, margin, self.terminal,
+                                robust=self.robust, points=self.points, growth=self.settings.margin_growth,
+                                cov=cov, kappa=self.kappa, bounds=self._bounds(lin.p_star))
 
-    def rows(self, x: np.ndarray, U_lin: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Linearized robust constraints ``J_U U + s_k >= b``, linearized at the sequence ``U_lin``.
+    def _bounds(self, p_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tr = self.settings.trust_region
+        return (np.concatenate([np.tile(self.u_min, self.N), p_lin - tr]),
+                np.concatenate([np.tile(self.u_max, self.N), p_lin + tr]))
 
-        Returns
-        -------
-        J_U : ndarray, shape (m, 3N)
-            ``m = N n_b``, plus ``n_b`` terminal look-ahead rows when a look-ahead time is positive.
-        b : ndarray, shape (m,)
-        worst_point : ndarray of int, shape (m,) or None
-            Index into :attr:`points` of the disturbance defining each row (``None`` for tube).
-        """
-        N, nb = self.N, len(self.barriers)
-        mu = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
-        Ubar = np.asarray(U_lin, dtype=float).ravel()
-        c, JU, JW = self.data(x, Ubar, np.tile(w_hat, N), mu)
-        base = JU @ Ubar - c
-        m = len(c)
-        JWs = JW.reshape(m, N, NW)
-        if self.robust == "tube":
-            worst = np.sum(JWs @ (self._box_center - w_hat), axis=1) - np.abs(JWs).sum(axis=1) @ self._box_radius
-            return JU, base - worst, None
-        shift = JWs.sum(axis=1) @ (self.points - w_hat).T  # (rows, points)
-        idx = np.argmin(shift, axis=1)
-        return JU, base - shift[np.arange(m), idx], idx
-
-    def problem(self, JU: np.ndarray, b: np.ndarray, U_nom: np.ndarray, relaxed: bool) -> QpProblem:
-        """The QP for given rows (``relaxed`` frees the first step's slack)."""
-        q = np.concatenate([-2.0 * np.repeat(self._omega, NU) * U_nom.ravel(), self._q_slack])
-        G = -np.hstack([JU, self._S])
-        return QpProblem(self._P, q, G, -b, self._lb, self._ub_relaxed if relaxed else self._ub_hard)
+    def problem(self, rows: RowSet, U_nom: np.ndarray, p_lin: np.ndarray, relaxed: bool) -> QpProblem:
+        """The QP for given rows (``relaxed`` adds the slack variable)."""
+        s = self.settings
+        omega = np.ones(self.N)
+        omega[0] = s.first_step_weight
+        eps = 1e-3
+        diag = np.concatenate([2.0 * np.repeat(omega, NU), [2.0 * eps] * 2])
+        q = np.concatenate([-2.0 * np.repeat(omega, NU) * U_nom.ravel(), -2.0 * eps * p_lin])
+        lb, ub = self._bounds(p_lin)
+        G = -rows.A
+        h = -rows.b
+        if relaxed:
+            diag, q = np.append(diag, 2.0 * s.slack_penalty), np.append(q, s.slack_penalty)
+            G = np.hstack([G, -np.ones((len(G), 1))])
+            lb, ub = np.append(lb, 0.0), np.append(ub, np.inf)
+        return QpProblem(np.diag(diag), q, G, h, lb, ub)
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
-                U_lin: np.ndarray | None = None) -> FilterResult:
-        """Filter a nominal sequence.
+                U_lin: np.ndarray | None = None, p_lin: np.ndarray | None = None,
+                cov: np.ndarray | None = None) -> FilterResult:
+        """Certify a nominal sequence.
 
         Parameters
         ----------
@@ -323,77 +274,117 @@ class RobustCbfFilter:
         U_nom : ndarray, shape (N, 3)
             The sequence to stay close to.
         w_hat : ndarray, shape (2,)
-            Flow estimate: the linearization point of the disturbance.
+            Flow estimate: the prediction's flow and the linearization point of the flows.
         margin : ndarray, shape (n_b,), optional
-            Tightening subtracted from every barrier.
-        U_lin : ndarray, shape (N, 3), optional
-            Where to linearize first (default ``U_nom``). A sequence that keeps the
-            vessel out of the obstacles (the shifted previous certified plan) gives
-            tight linearizations; a nominal plan through an obstacle gives loose ones.
+            Base clearance of every barrier (m); ``min_margin`` by default.
+        U_lin, p_lin : ndarray, optional
+            Where to linearize first (the shifted previous plan and its hold point); by default
+            ``U_nom`` and the current position.
+        cov : ndarray, shape (6, 6), optional
+            Covariance of the state estimate.
 
         Returns
         -------
         FilterResult
-            Its ``rows`` are those of the last linearization: ``u`` satisfies them (up to
-            the reported slack). A crashed backend gives the rung ``"failed"``.
+            A crashed backend gives the rung ``"failed"``.
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
-        U_at = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU),
-                                                    self.u_min, self.u_max)
-        init = np.concatenate([U_nom.ravel(), np.zeros(self.n_row_steps)])
-        times = [0.0, 0.0]  # QP data, solver
-        qp: QpProblem | None = None
-        sol: QpSolution | None = None
-        rung, detail, status, it, z = "failed", "", SolveStatus.SOLVER_ERROR, 0, init
-        JU, b, worst = np.zeros((0, NU * self.N)), np.zeros(0), None
+        V = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU), self.u_min,
+                                                 self.u_max)
+        p = np.asarray(x[:2] if p_lin is None else p_lin, dtype=float)
+        margin = np.full(len(self.barriers), self.settings.min_margin) if margin is None else margin
+        times = [0.0, 0.0]
+        z = np.concatenate([V.ravel(), p])
         try:
-            for it in range(self.iterations):
-                t0 = time.perf_counter()
-                JU, b, worst = self.rows(x, U_at, w_hat, margin)
-                times[0] += time.perf_counter() - t0
-                rung, qp, sol = self._solve_rungs(JU, b, U_nom, init, times)
-                status = sol.status
-                if rung == "failed":
-                    z, detail = init, f"{self.backend.name}: {status.value}"
-                    break
-                z = np.clip(sol.x, qp.lb, qp.ub)  # solver tolerance only; the box is always hard
-                U_new = z[: NU * self.N].reshape(self.N, NU)
-                # Re-linearize at the answer while it is far from the last linearization point.
-                if it + 1 == self.iterations or np.max(np.abs(U_new - U_at)) <= self.settings.relinearize_tol:
-                    break
-                U_at = U_new
+            return self._iterate(x, U_nom, w_hat, margin, cov, z, times)
         except SolverError as exc:
-            rung, detail, status, z = "failed", str(exc), SolveStatus.SOLVER_ERROR, init
-        U = z[: NU * self.N].reshape(self.N, NU)
-        s = np.maximum(z[NU * self.N:], 0.0)  # per step, then the terminal block's
-        binding, k, v, resid = self._binding(JU, b, U, s, worst)
-        return FilterResult(u=U, u_nominal=U_nom, status=status, rung=rung, detail=detail, slack=s, binding=binding,
-                            binding_step=k, binding_vertex=v, binding_residual=resid, rows=(JU, b),
-                            u_linearization=U_at, iterations=it + 1, qp=qp, solution=sol, data_time=times[0],
-                            solve_time=times[1])
+            lin = self.linearize(x, V, p, w_hat)
+            return self._result(z, lin, self.rows(lin, w_hat, margin, cov), U_nom, V, SolveStatus.SOLVER_ERROR,
+                                "failed", str(exc), None, None, 0, times)
 
-    def _solve_rungs(self, JU: np.ndarray, b: np.ndarray, U_nom: np.ndarray, init: np.ndarray,
-                     times: list[float]) -> tuple[str, QpProblem, QpSolution]:
+    def _iterate(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray,
+                 cov: np.ndarray | None, z: np.ndarray, times: list[float]) -> FilterResult:
+        """Linearize, solve, verify.
+
+        A QP answer counts as certified only once the rows linearized at it hold at it (no
+        linearization error); else the candidate (the first point) when its rows hold.
+        """
+        n = NU * self.N
+        candidate = None  # (z, lin, rows) of the first point, when its own rows hold there
+        relaxed = None
+        sol: QpSolution | None = None
+        qp: QpProblem | None = None
+        for it in range(self.iterations + 1):
+            t0 = time.perf_counter()
+            lin = self.linearize(x, z[:n].reshape(self.N, NU), z[n:], w_hat)
+            rows = self.rows(lin, w_hat, margin, cov)
+            times[0] += time.perf_counter() - t0
+            holds = not len(rows.b) or float(np.min(rows.A @ z - rows.b)) >= -_VERIFY_TOL
+            if it and holds and sol is not None:  # the last answer is certified at its own linearization
+                return self._result(z, lin, rows, U_nom, z[:n].reshape(self.N, NU), sol.status, "hard", "", sol,
+                                    qp, it, times)
+            if not it and holds:
+                candidate = (z.copy(), lin, rows)
+            if it == self.iterations:
+                break
+            rung, qp, sol = self._solve_rungs(rows, U_nom, z[n:], times)
+            if rung == "failed":
+                return self._fallback_result(candidate, relaxed, x, U_nom, lin, rows, z, sol, qp, it, times)
+            z_new = np.clip(sol.x, qp.lb, qp.ub)[: n + 2]
+            if rung == "relaxed":
+                relaxed = (z_new, lin, rows, sol, qp)
+                break
+            if np.max(np.abs(z_new - z)) <= self.settings.relinearize_tol:  # too close to move the rows
+                return self._result(z_new, lin, rows, U_nom, z[:n].reshape(self.N, NU), sol.status, "hard", "",
+                                    sol, qp, it + 1, times)
+            z = z_new
+        return self._fallback_result(candidate, relaxed, x, U_nom, lin, rows, z, sol, qp, it, times)
+
+    def _fallback_result(self, candidate: tuple | None, relaxed: tuple | None, x: np.ndarray, U_nom: np.ndarray,
+                         lin: Linearization, rows: RowSet, z: np.ndarray, sol: QpSolution | None,
+                         qp: QpProblem | None, it: int, times: list[float]) -> FilterResult:
+        """No verified QP answer: the candidate when it holds, else the relaxed answer, else failed."""
+        n = NU * self.N
+        if candidate is not None:
+            zc, lin_c, rows_c = candidate
+            return self._result(zc, lin_c, rows_c, U_nom, zc[:n].reshape(self.N, NU), SolveStatus.OPTIMAL, "hard",
+                                "the shifted certified plan (no verified QP answer)", sol, qp, it + 1, times)
+        if relaxed is not None:
+            zr, lin_r, rows_r, sol_r, qp_r = relaxed
+            return self._result(zr, lin_r, rows_r, U_nom, lin_r.V, sol_r.status, "relaxed", "", sol_r, qp_r,
+                                it + 1, times)
+        status = SolveStatus.SOLVER_ERROR if sol is None else sol.status
+        return self._result(z, lin, rows, U_nom, lin.V, status, "failed", f"{self.backend.name}: {status.value}",
+                            sol, qp, it + 1, times)
+
+    def _solve_rungs(self, rows: RowSet, U_nom: np.ndarray, p_lin: np.ndarray, times: list[float]
+                     ) -> tuple[str, QpProblem, QpSolution]:
         """The hard rung, then the relaxed one; ``"failed"`` when neither has a solution."""
         for relaxed in (False, True):
-            qp = self.problem(JU, b, U_nom, relaxed)
-            sol = self.backend.solve(qp, initvals=init)
+            qp = self.problem(rows, U_nom, p_lin, relaxed)
+            sol = self.backend.solve(qp)
             times[1] += sol.solve_time
             if sol.found:
                 return ("relaxed" if relaxed else "hard"), qp, sol
         return "failed", qp, sol
 
-    @property
-    def iterations(self) -> int:
-        """Linearize-and-solve rounds per step."""
-        return self.settings.iterations
-
-    def _binding(self, JU: np.ndarray, b: np.ndarray, U: np.ndarray, s: np.ndarray, worst: np.ndarray | None
-                 ) -> tuple[str | None, int, int | None, float]:
-        if b.size == 0:
-            return None, -1, None, float("nan")
-        r = JU @ U.ravel() + s[self._step_of_row] - b
-        j = int(np.argmin(r))
-        nb = len(self.barriers)
-        # binding_step N is the terminal look-ahead row
-        return self.barriers.names[j % nb], j // nb, (None if worst is None else int(worst[j])), float(r[j])
+    def _result(self, z: np.ndarray, lin: Linearization, rows: RowSet, U_nom: np.ndarray, V_lin: np.ndarray,
+                status: SolveStatus, rung: str, detail: str, sol: QpSolution | None, qp: QpProblem | None, it: int,
+                times: list[float]) -> FilterResult:
+        n = NU * self.N
+        V, p = z[:n].reshape(self.N, NU), z[n:n + 2]
+        slack = float(max(sol.x[-1], 0.0)) if rung == "relaxed" and sol is not None else 0.0
+        binding = kind = None
+        step, vertex, resid = -1, None, float("nan")
+        if len(rows.b):
+            r = rows.A @ z + slack - rows.b
+            j = int(np.argmin(r))
+            bi = int(rows.barrier[j])
+            binding, kind = (self.barriers.names[bi] if bi >= 0 else "terminal"), str(rows.kind[j])
+            step, resid = int(rows.step[j]), float(r[j])
+            vertex = None if rows.vertex is None else int(rows.vertex[j])
+        return FilterResult(u=V, u_tail=lin.U[self.N:].copy(), p_star=p.copy(), x=lin.X, u_nominal=U_nom,
+                            status=status, rung=rung, detail=detail, slack=slack, binding=binding,
+                            binding_kind=kind, binding_step=step, binding_vertex=vertex, binding_residual=resid,
+                            rows=rows, u_linearization=V_lin, iterations=it, qp=qp, solution=sol,
+                            data_time=times[0], solve_time=times[1])

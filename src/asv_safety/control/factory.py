@@ -59,9 +59,9 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
     c = scenario.controller
     nominal = _mpc(scenario, "mpc", model, reference, nominal=True)
-    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), c, scenario.filter)
-    return FilterController(nominal, flt, kappa=scenario.estimator.tightening_kappa, deadline=c.deadline,
-                            realtime=c.realtime)
+    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), c, scenario.filter,
+                          kappa=scenario.estimator.tightening_kappa)
+    return FilterController(nominal, flt, deadline=c.deadline, realtime=c.realtime)
 
 
 def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,

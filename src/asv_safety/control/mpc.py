@@ -85,7 +85,7 @@ class MpcController(PredictiveController):
                 res = cold
         return res
 
-    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray) -> Plan:
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None) -> Plan:
         """One NLP solve as a :class:`Plan`, with its tightest barrier constraint."""
         res = self.optimize(x, w, margin)
         binding, value = _binding(self.barriers.names, res.constraint_values)

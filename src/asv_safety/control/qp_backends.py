@@ -23,8 +23,52 @@ from ..errors import BackendNotFound, SolverError
 from .base import SolveStatus
 from .qp import SOLVER_SETTINGS, QpBackend, QpProblem, QpSolution, nan_solution
 
-__all__ = ["QpsolversBackend", "OsqpBackend", "CvxpyBackend", "available_backends", "make_backend",
+__all__ = ["DaqpBackend", "QpsolversBackend", "OsqpBackend", "CvxpyBackend", "available_backends", "make_backend",
            "exact_reference_backend"]
+
+
+DAQP_STATUS_MAP = {1: SolveStatus.OPTIMAL, 2: SolveStatus.OPTIMAL_INACCURATE, -1: SolveStatus.INFEASIBLE,
+                   -2: SolveStatus.MAX_ITER, -3: SolveStatus.INFEASIBLE, -4: SolveStatus.MAX_ITER,
+                   -5: SolveStatus.SOLVER_ERROR, -6: SolveStatus.SOLVER_ERROR}
+"""daqp's ``exitflag`` -> :class:`SolveStatus` (1 optimal, 2 soft optimal, -1 infeasible, -2 cycling,
+-3 unbounded, -4 iteration limit, -5 non-convex, -6 initial working set overdetermined)."""
+
+
+class DaqpBackend:
+    """daqp (a dual active-set solver) called directly: the hot path of the filter.
+
+    The box bounds are daqp's simple bounds; the rows ``G z <= h`` its general constraints.
+    """
+
+    name = "daqp"
+
+    def __init__(self, **settings: Any) -> None:
+        import daqp  # noqa: F401  (import check)
+
+        self.settings = {"primal_tol": 1e-8, **settings}
+
+    def solve(self, problem: QpProblem, initvals: np.ndarray | None = None) -> QpSolution:
+        """One daqp call; infinite bounds are passed as daqp's 1e30."""
+        import daqp
+
+        n, m = problem.n, problem.m
+        big = 1e30
+        upper = np.concatenate([np.minimum(problem.ub, big), problem.h])
+        lower = np.concatenate([np.maximum(problem.lb, -big), np.full(m, -big)])
+        t0 = time.perf_counter()
+        try:
+            x, _, flag, info = daqp.solve(np.ascontiguousarray(problem.P), np.ascontiguousarray(problem.q),
+                                          np.ascontiguousarray(problem.G), upper, lower,
+                                          np.zeros(n + m, dtype=np.int32), **self.settings)
+        except Exception as exc:  # adapter boundary: a crash of the third-party solver becomes ours
+            raise SolverError(f"daqp crashed: {exc}") from exc
+        elapsed = time.perf_counter() - t0
+        status = DAQP_STATUS_MAP.get(int(flag), SolveStatus.SOLVER_ERROR)
+        if status not in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE):
+            return nan_solution(problem, status, f"exitflag {flag}", elapsed, self.name)
+        lam = np.asarray(info.get("lam", np.zeros(n + m)), dtype=float)
+        return QpSolution(np.asarray(x, dtype=float), np.maximum(lam[n:], 0.0) if m else np.zeros(0), lam[:n],
+                          status, f"exitflag {flag}", elapsed, self.name, int(info.get("iterations", -1)))
 
 
 # -- qpsolvers ----------------------------------------------------------------------------
@@ -233,6 +277,8 @@ class CvxpyBackend:
 def available_backends() -> list[str]:
     """Backend strings usable on this installation."""
     out: list[str] = []
+    if importlib.util.find_spec("daqp") is not None:
+        out.append("daqp")
     if importlib.util.find_spec("qpsolvers") is not None:
         import qpsolvers
 
@@ -259,6 +305,8 @@ def make_backend(name: str, **settings: Any) -> QpBackend:
     BackendNotFound
         For an unknown or uninstalled backend (the message lists the installed ones).
     """
+    if name == "daqp":
+        return DaqpBackend(**settings)
     if name == "osqp":
         return OsqpBackend(**settings)
     if name == "cvxpy":
