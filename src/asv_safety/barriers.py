@@ -33,6 +33,7 @@ import numpy as np
 from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError
+from .limits import MAX_COORDINATE
 
 __all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
            "distance_margins"]
@@ -54,8 +55,8 @@ class CircleObstacle:
     radius: float
 
     def __post_init__(self) -> None:
-        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2))
-        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius))
+        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2, maximum=MAX_COORDINATE))
+        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius, maximum=MAX_COORDINATE))
 
 
 @dataclass(frozen=True)
@@ -69,8 +70,15 @@ class Border:
     def __post_init__(self) -> None:
         for name in ("a", "b", "c"):
             check.set_field(self, name, check.number(f"border.{name}", getattr(self, name)))
+        norm = math.hypot(self.a, self.b)
         if self.a == 0.0 and self.b == 0.0:
             raise ConfigError("border needs (a, b) != (0, 0)", field="border.a")
+        if norm < 1e-9:
+            raise ConfigError(f"border.a and b must have a norm of at least 1e-9 (scale the line), got {norm:g}",
+                              field="border.a")
+        if abs(self.c) / norm > MAX_COORDINATE:
+            raise ConfigError(f"border.c puts the line {abs(self.c) / norm:g} m from the origin (|c| / |(a, b)|), "
+                              f"beyond the limit of {MAX_COORDINATE:g} m", field="border.c")
 
 
 @dataclass(frozen=True)
@@ -117,6 +125,29 @@ class Barrier:
             return 2.0 * (p - np.array(self.shape.center)) / rr**2
         n = np.array([self.shape.a, self.shape.b]) / math.hypot(self.shape.a, self.shape.b)
         return np.broadcast_to(n, p.shape).copy()
+
+    def clearance(self, position: Any, heading: Any = None) -> np.ndarray:
+        r"""Distance (m) from the hull to the shape: negative when they overlap.
+
+        The hull is the circle of radius :attr:`inflation` around ``position``, so
+        :math:`\lVert p - o\rVert - r - r_a` for an obstacle and the signed distance to the
+        line minus :math:`r_a` for a border. ``heading`` (rad, shape (...)) is accepted for
+        hull models that are not rotation-invariant; the circle ignores it.
+
+        Parameters
+        ----------
+        position : array_like, shape (..., 2)
+        heading : array_like, shape (...), optional
+
+        Returns
+        -------
+        ndarray, shape (...)
+        """
+        p = np.asarray(position, dtype=float)
+        if isinstance(self.shape, CircleObstacle):
+            return np.linalg.norm(p - np.array(self.shape.center), axis=-1) - self.shape.radius - self.inflation
+        s = self.shape
+        return (s.a * p[..., 0] + s.b * p[..., 1] + s.c) / math.hypot(s.a, s.b) - self.inflation
 
 
 def dcbf_residual(h_next: Any, h_now: Any, gamma: float) -> Any:
@@ -189,6 +220,26 @@ class BarrierSet:
         if not self.barriers:
             return np.zeros(p.shape[:-1] + (0,))
         return np.stack(self.expr(p, NUMPY), axis=-1)
+
+    def clearances(self, positions: Any, headings: Any = None) -> np.ndarray:
+        """Hull-to-barrier distances in metres (negative: overlap), barrier by barrier.
+
+        Parameters
+        ----------
+        positions : array_like, shape (..., 2)
+            Hull centres.
+        headings : array_like, shape (...), optional
+            Hull headings (rad), for hull models that depend on them.
+
+        Returns
+        -------
+        ndarray, shape (..., n)
+            Obstacle ``i``: hull to the obstacle's edge; border ``j``: hull to the bank.
+        """
+        p = np.asarray(positions, dtype=float)
+        if not self.barriers:
+            return np.zeros(p.shape[:-1] + (0,))
+        return np.stack([b.clearance(p, headings) for b in self.barriers], axis=-1)
 
     def gradients(self, position: Any) -> np.ndarray:
         """NumPy gradients, ``position`` shape (2,) -> shape (n, 2)."""
