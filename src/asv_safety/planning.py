@@ -40,8 +40,9 @@ __all__ = ["RouteConfig", "Route", "plan_route", "PathReference", "GoalReference
 class RouteConfig:
     """``[route]``: the collision-free route planned once per scenario."""
 
-    clearance: float = 0.3
-    """Extra distance (m) kept from every inflated obstacle and border when possible."""
+    clearance: float = 0.6
+    """Extra distance (m) kept from every inflated obstacle and border when possible (halved, then
+    dropped, where the water is narrower): room for the filter to stop and hold on the route."""
     corner_points: int = 16
     """Vertices of the polygon approximating each inflated obstacle circle."""
 

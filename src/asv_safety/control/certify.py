@@ -44,17 +44,21 @@ from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
 from ..model import NU, CyberShipII
 from .base import SolveStatus
-from .hold import HoldLaw, TerminalSet, cached_hold_radius
+from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
-from .rollout import Linearization, Prediction
-from .rows import RowSet, certificate_rows
+from .rollout import Linearization, Prediction, Tail
+from .rows import KINDS, TERMINAL, RowSet, certificate_rows
+from .terminal import TerminalSet
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 
 _VERIFY_TOL = 1e-6
-"""A certified answer's rows, linearized at it, may be violated by at most this (m): float noise."""
+"""A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
+_SOFT_TOL = 2e-3
+"""A certified answer's later rows (the rest of the plan and its stop), linearized at it, may be violated by
+at most this (m, or m/s for the terminal rows): the linearization error the margin growth absorbs."""
 
 
 @dataclass(frozen=True)
@@ -66,9 +70,9 @@ class FilterConfig:
     the box's corners or of its quantized points: the same rows)."""
     backend: str = "daqp"
     """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
-    horizon: int | None = None
-    """Free steps of the certified plan; ``None`` uses the MPC horizon."""
-    backup_steps: int = 30
+    horizon: int | None = 3
+    """Free steps of the certified plan (``None``: the MPC horizon); after them the stopping policy."""
+    backup_steps: int = 40
     """Steps of the hold policy after the free steps (the certified stop)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
@@ -83,13 +87,25 @@ class FilterConfig:
     margin_growth: float = 0.0005
     """Clearance (m) added per prediction step: room for the linearization error, which makes the
     shifted plan feasible at the next step."""
-    hold_radius: float | None = None
-    """Radius (m) the hold policy may stray from its hold point; ``None`` measures it on the model."""
-    trust_region: float = 1.0
+    trust_region: float = 0.3
     """How far (m) the hold point may move per linearization."""
+    input_trust: float = 1.0
+    """How far (N) an input may move from its linearization point per QP: the steps the linearization
+    describes well; the plan moves towards the nominal over successive steps."""
+
+    nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
+    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``). With the paper's
+    weights the tracking MPC cuts the route's corners by up to 1.5 m (into the obstacles the route
+    avoids, where the certificate must then slow it down); 25 times the position weight keeps it within
+    0.2 m of the route (measured on the ``paper`` and ``slalom`` layouts)."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
+        if self.nominal_Q is not None:
+            d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
+            if any(v < 0.0 for v in d):
+                raise ConfigError("filter.nominal_Q must be non-negative (diagonal weights)", field="filter.nominal_Q")
+            check.set_field(self, "nominal_Q", d)
         b = self.backend
         if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
             raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "
@@ -103,9 +119,8 @@ class FilterConfig:
         check.set_field(self, "relinearize_tol", check.nonnegative("filter.relinearize_tol", self.relinearize_tol))
         check.set_field(self, "min_margin", check.nonnegative("filter.min_margin", self.min_margin))
         check.set_field(self, "margin_growth", check.nonnegative("filter.margin_growth", self.margin_growth))
-        if self.hold_radius is not None:
-            check.set_field(self, "hold_radius", check.nonnegative("filter.hold_radius", self.hold_radius))
         check.set_field(self, "trust_region", check.positive("filter.trust_region", self.trust_region))
+        check.set_field(self, "input_trust", check.positive("filter.input_trust", self.input_trust))
 
 
 @dataclass(frozen=True)
@@ -120,6 +135,8 @@ class FilterResult:
         The hold policy's inputs along the certified prediction.
     p_star : ndarray, shape (2,)
         The certified hold point.
+    tail : Tail
+        The certified stopping reference (ending at ``p_star``).
     x : ndarray, shape (K+1, 6)
         The certified prediction (nominal flow).
     u_nominal : ndarray, shape (N, 3)
@@ -137,6 +154,9 @@ class FilterResult:
         Worst flow point of that row (``vertices``/``grid``).
     binding_residual : float
         ``a z + s - b`` of that row (0 when active).
+    soft_slack : dict
+        Largest slack (m, or m/s for ``"terminal"``) the answer uses on each kind of soft row:
+        ``"free"`` (the later free steps), ``"stop"`` (the stopping plan), ``"terminal"``.
     rows : RowSet
         The rows of the last linearization.
     u_linearization : ndarray, shape (N, 3)
@@ -150,6 +170,7 @@ class FilterResult:
     u: np.ndarray
     u_tail: np.ndarray
     p_star: np.ndarray
+    tail: Tail
     x: np.ndarray
     u_nominal: np.ndarray
     status: SolveStatus
@@ -161,6 +182,7 @@ class FilterResult:
     binding_step: int
     binding_vertex: int | None
     binding_residual: float
+    soft_slack: dict[str, float]
     rows: RowSet
     u_linearization: np.ndarray
     iterations: int
@@ -212,60 +234,117 @@ class RobustCbfFilter:
         self.dt, self.robust = controller.dt, settings.robust
         self.u_min, self.u_max = np.asarray(controller.u_min, dtype=float), np.asarray(controller.u_max, dtype=float)
         self.backend = make_backend(settings.backend) if backend is None else backend
-        self.law = HoldLaw(model, self.u_min, self.u_max)
-        rho = settings.hold_radius
-        base = TerminalSet()
-        rho = cached_hold_radius(self.law, disturbance, base, self.dt) if rho is None else rho
-        self.terminal = TerminalSet(base.rho_in, base.nu_in, base.r_in, rho)
+        self.law = HoldLaw(model, self.u_min, self.u_max, STOP_GAINS)
+        """The stopping policy of the plan's last steps (it holds the hold point for ever after them)."""
+        self.terminal = TerminalSet(self.law, disturbance, self.dt)
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
         self.build_time = time.perf_counter() - t0
 
     def __repr__(self) -> str:
         return (f"RobustCbfFilter(N={self.N}, M={self.M}, robust={self.robust!r}, backend={self.backend.name!r}, "
-                f"barriers={len(self.barriers)}, rho_hold={self.terminal.rho_hold:.3f})")
+                f"barriers={len(self.barriers)}, terminal={self.terminal!r})")
 
     @property
     def iterations(self) -> int:
         """Linearize-and-solve rounds per step."""
         return self.settings.iterations
 
-    def linearize(self, x: np.ndarray, V: np.ndarray, p_star: np.ndarray, w_hat: np.ndarray) -> Linearization:
-        """The free-then-hold prediction from ``x`` and its sensitivities, under the flow estimate."""
-        return self.prediction(x, V, p_star, np.tile(w_hat, (self.N + self.M, 1)))
+    def linearize(self, x: np.ndarray, V: np.ndarray, p_star: np.ndarray, w_hat: np.ndarray, tail: Tail
+                  ) -> Linearization:
+        """The free-then-stopping prediction from ``x`` and its sensitivities, under the flow estimate."""
+        w_ff = w_hat if tail.w_ff is None else tail.w_ff
+        return self.prediction(x, V, p_star, np.tile(w_hat, (self.N + self.M, 1)), tail, w_ff=w_ff)
+
+    def settle(self, x: np.ndarray, V: np.ndarray, tail: Tail, w_hat: np.ndarray, rounds: int = 2) -> Tail:
+        """``tail`` with its hold point moved to where the predicted vessel comes to rest.
+
+        A stopping reference drawn along the route may ask for a sideways move the thrusters give
+        slowly (sway is the weakest direction, and a beam flow takes most of it); the vessel then has
+        not settled when the plan ends. Moving the hold point to the plan's last position (the
+        reference follows, each point by its ``alpha``) makes the plan end at rest where it can.
+        """
+        for _ in range(rounds):
+            lin = self.prediction(x, V, tail.p_star, np.tile(w_hat, (self.N + self.M, 1)), tail,
+                                  w_ff=w_hat if tail.w_ff is None else tail.w_ff)
+            gap = lin.X[-1, :2] - tail.p_star
+            if float(np.hypot(*gap)) < 0.01:
+                break
+            tail = tail.moved(tail.p_star + gap)
+        return tail
 
     def rows(self, lin: Linearization, w_hat: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> RowSet:
         """The certificate's rows at ``lin`` (see :mod:`asv_safety.control.rows`)."""
         return certificate_rows(lin, self.barriers, self.disturbance, w_hat, margin, self.terminal,
                                 robust=self.robust, points=self.points, growth=self.settings.margin_growth,
-                                cov=cov, kappa=self.kappa, bounds=self._bounds(lin.p_star))
+                                cov=cov, kappa=self.kappa, bounds=self._bounds(lin.V, lin.p_star))
 
-    def _bounds(self, p_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        tr = self.settings.trust_region
-        return (np.concatenate([np.tile(self.u_min, self.N), p_lin - tr]),
-                np.concatenate([np.tile(self.u_max, self.N), p_lin + tr]))
+    def _bounds(self, V_lin: np.ndarray, p_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's box: the thrust bounds within the input trust region, the hold point's trust region."""
+        tr, tu = self.settings.trust_region, self.settings.input_trust
+        V = np.asarray(V_lin, dtype=float).ravel()
+        lo = np.maximum(np.tile(self.u_min, self.N), V - tu)
+        hi = np.minimum(np.tile(self.u_max, self.N), V + tu)
+        return np.concatenate([lo, p_lin - tr]), np.concatenate([hi, p_lin + tr])
 
-    def problem(self, rows: RowSet, U_nom: np.ndarray, p_lin: np.ndarray, relaxed: bool) -> QpProblem:
+    def problem(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, relaxed: bool) -> QpProblem:
         """The QP for given rows (``relaxed`` adds the slack variable)."""
         s = self.settings
         omega = np.ones(self.N)
         omega[0] = s.first_step_weight
         eps = 1e-3
         diag = np.concatenate([2.0 * np.repeat(omega, NU), [2.0 * eps] * 2])
+        n = NU * self.N
+        p_lin = z_lin[n:]
         q = np.concatenate([-2.0 * np.repeat(omega, NU) * U_nom.ravel(), -2.0 * eps * p_lin])
-        lb, ub = self._bounds(p_lin)
-        G = -rows.A
-        h = -rows.b
-        if relaxed:
-            diag, q = np.append(diag, 2.0 * s.slack_penalty), np.append(q, s.slack_penalty)
-            G = np.hstack([G, -np.ones((len(G), 1))])
-            lb, ub = np.append(lb, 0.0), np.append(ub, np.inf)
+        lb, ub = self._bounds(z_lin[:n], p_lin)
+        # one slack per soft row, so only the rows that must give way do: the rows of the first step are
+        # hard (on the hard rung), the later free steps' almost so, the stopping plan's a strong
+        # preference (a plan that cannot stop safely is avoided as long as one that can exists)
+        price = self._prices(rows, relaxed)
+        soft = np.flatnonzero(price > 0.0)
+        E = np.zeros((len(rows.b), len(soft)))
+        E[soft, np.arange(len(soft))] = -1.0
+        G, h = np.hstack([-rows.A, E]), -rows.b
+        diag, q = np.concatenate([diag, 2.0 * price[soft]]), np.concatenate([q, price[soft]])
+        lb, ub = np.concatenate([lb, np.zeros(len(soft))]), np.concatenate([ub, np.full(len(soft), np.inf)])
         return QpProblem(np.diag(diag), q, G, h, lb, ub)
 
+    def _prices(self, rows: RowSet, relaxed: bool) -> np.ndarray:
+        """Slack price of every row: 0 for a hard row (the first step's, unless ``relaxed``)."""
+        p = self.settings.slack_penalty
+        price = np.where(rows.kind == TERMINAL, p,
+                         np.where(rows.step > self.N, p, 10.0 * p))
+        first = (rows.kind != TERMINAL) & (rows.step == 1)
+        price[first] = 100.0 * p if relaxed else 0.0
+        return price
+
+    def _slacks(self, rows: RowSet, x_qp: np.ndarray, relaxed: bool) -> tuple[float, dict[str, float]]:
+        """The slack a QP answer used: on the first step (the relaxed rung's), and per kind of soft row."""
+        price = self._prices(rows, relaxed)
+        soft = np.flatnonzero(price > 0.0)
+        values = np.zeros(len(rows.b))
+        values[soft] = np.maximum(x_qp[NU * self.N + 2: NU * self.N + 2 + len(soft)], 0.0)
+        barrier = rows.kind != TERMINAL
+        groups = {"first": barrier & (rows.step == 1), "free": barrier & (rows.step > 1) & (rows.step <= self.N),
+                  "stop": barrier & (rows.step > self.N), "terminal": ~barrier}
+        out = {k: float(np.max(values[m], initial=0.0)) for k, m in groups.items()}
+        return out["first"], out
+
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
-                U_lin: np.ndarray | None = None, p_lin: np.ndarray | None = None,
-                cov: np.ndarray | None = None) -> FilterResult:
+                cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
+                nominal_tail: Tail | None = None) -> FilterResult:
         """Certify a nominal sequence.
+
+        Tried in turn, each certified only where the rows linearized at it hold at it:
+
+        1. the nominal inputs with the stopping reference ``nominal_tail`` as they are (the
+           filter then leaves them untouched);
+        2. the QP answer linearized there (the nearest inputs);
+        3. the QP answer linearized at ``candidate`` (the shifted previous plan and its
+           reference), then points on the segment from the candidate towards it, then the
+           candidate itself;
+        4. else the relaxed rung (the clearance given up is reported as slack).
 
         Parameters
         ----------
@@ -277,11 +356,11 @@ class RobustCbfFilter:
             Flow estimate: the prediction's flow and the linearization point of the flows.
         margin : ndarray, shape (n_b,), optional
             Base clearance of every barrier (m); ``min_margin`` by default.
-        U_lin, p_lin : ndarray, optional
-            Where to linearize first (the shifted previous plan and its hold point); by default
-            ``U_nom`` and the current position.
         cov : ndarray, shape (6, 6), optional
             Covariance of the state estimate.
+        candidate : (ndarray (N, 3), Tail), optional
+        nominal_tail : Tail, optional
+            At least one of ``candidate`` and ``nominal_tail`` is needed.
 
         Returns
         -------
@@ -289,102 +368,177 @@ class RobustCbfFilter:
             A crashed backend gives the rung ``"failed"``.
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
-        V = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU), self.u_min,
-                                                 self.u_max)
-        p = np.asarray(x[:2] if p_lin is None else p_lin, dtype=float)
         margin = np.full(len(self.barriers), self.settings.min_margin) if margin is None else margin
-        times = [0.0, 0.0]
-        z = np.concatenate([V.ravel(), p])
+        ctx = _Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
+        tries: list[_Try] = []
         try:
-            return self._iterate(x, U_nom, w_hat, margin, cov, z, times)
+            if nominal_tail is not None:
+                nominal_tail = self.settle(x, U_nom, nominal_tail, w_hat)
+                z = np.concatenate([U_nom.ravel(), nominal_tail.p_star])
+                first = self._evaluate(ctx, z, nominal_tail)
+                if first.everything <= _VERIFY_TOL:  # every row, soft ones included
+                    return self._result(ctx, first, "hard", "the nominal, untouched", None, None)
+                found = self._solve_and_verify(ctx, first, None, tries)
+                if found is not None:
+                    return found
+            if candidate is not None:
+                V_c, tail_c = candidate
+                z = np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star])
+                first = self._evaluate(ctx, z, tail_c)
+                base = first if self._certified(first) else None
+                found = self._solve_and_verify(ctx, first, base, tries)
+                if found is not None:
+                    return found
+                if base is not None:
+                    return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
         except SolverError as exc:
-            lin = self.linearize(x, V, p, w_hat)
-            return self._result(z, lin, self.rows(lin, w_hat, margin, cov), U_nom, V, SolveStatus.SOLVER_ERROR,
-                                "failed", str(exc), None, None, 0, times)
+            last = tries[-1] if tries else None
+            if last is None:
+                raise
+            return self._result(ctx, last, "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
+        return self._relaxed(ctx, tries)
 
-    def _iterate(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray,
-                 cov: np.ndarray | None, z: np.ndarray, times: list[float]) -> FilterResult:
-        """Linearize, solve, verify.
+    def _evaluate(self, ctx: _Step, z: np.ndarray, tail: Tail) -> _Try:
+        """Rows linearized at ``z`` and how much ``z`` violates them (m; 0 when it holds exactly)."""
+        n = NU * self.N
+        t0 = time.perf_counter()
+        lin = self.linearize(ctx.x, z[:n].reshape(self.N, NU), z[n:], ctx.w_hat, tail)
+        rows = self.rows(lin, ctx.w_hat, ctx.margin, ctx.cov)
+        ctx.times[0] += time.perf_counter() - t0
+        r = rows.A @ z - rows.b
+        hard = (rows.kind != TERMINAL) & (rows.step == 1)
+        violation = max(0.0, -float(np.min(r[hard]))) if hard.any() else 0.0
+        return _Try(z.copy(), tail, lin, rows, violation, everything=max(0.0, -float(np.min(r, initial=0.0))))
 
-        A QP answer counts as certified only once the rows linearized at it hold at it (no
-        linearization error); else the candidate (the first point) when its rows hold.
+    @staticmethod
+    def _certified(t: _Try) -> bool:
+        """``t`` keeps its first step exactly and the rest of its plan to within the linearization error."""
+        return t.violation <= _VERIFY_TOL and t.everything <= _SOFT_TOL
+
+    def _solve_and_verify(self, ctx: _Step, at: _Try, base: _Try | None, tries: list[_Try]) -> FilterResult | None:
+        """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""
+        rung, qp, sol = self._solve_rungs(at.rows, ctx.U_nom, at.z, ctx.times)
+        at.qp, at.sol, at.rung = qp, sol, rung
+        tries.append(at)
+        if rung != "hard":
+            return None
+        z_qp = np.clip(sol.x, qp.lb, qp.ub)[: NU * self.N + 2]
+        if max(self._slacks(at.rows, sol.x, False)[1].values()) > _SOFT_TOL:
+            # the QP keeps the first step by giving up later clearance at this linearization: the answer
+            # is a plan only if the rows linearized at it hold there
+            trial = self._evaluate(ctx, z_qp, at.tail)
+            if self._certified(trial):
+                return self._result(ctx, trial, "hard", "", qp, sol)
+            trial.qp, trial.sol, trial.rung = qp, sol, "unverified"
+            tries.append(trial)
+            return None
+        if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol:  # the rows barely move
+            moved = _Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
+            return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)
+        steps = (1.0, 0.5, 0.25)[: max(1, self.iterations + 1)] if base is not None else (1.0,)
+        for alpha in steps:
+            z_a = z_qp if base is None else base.z + alpha * (z_qp - base.z)
+            trial = self._evaluate(ctx, z_a, at.tail)
+            if self._certified(trial):
+                return self._result(ctx, trial, "hard", "" if alpha == 1.0 else f"{alpha:g} of the way to the QP "
+                                    "answer", qp, sol, qp_rows=at.rows if alpha == 1.0 else None)
+            if alpha == 1.0:
+                trial.qp, trial.sol, trial.rung = qp, sol, "unverified"
+                tries.append(trial)
+        return None
+
+    def _relaxed(self, ctx: _Step, tries: list[_Try]) -> FilterResult:
+        """No certified point: the relaxed rung.
+
+        Preferred in turn: a point that keeps the first step's rows (the least later violation,
+        reported as slack), the relaxed QP's answer, the least violating point tried.
         """
-        n = NU * self.N
-        candidate = None  # (z, lin, rows) of the first point, when its own rows hold there
-        relaxed = None
-        sol: QpSolution | None = None
-        qp: QpProblem | None = None
-        for it in range(self.iterations + 1):
-            t0 = time.perf_counter()
-            lin = self.linearize(x, z[:n].reshape(self.N, NU), z[n:], w_hat)
-            rows = self.rows(lin, w_hat, margin, cov)
-            times[0] += time.perf_counter() - t0
-            holds = not len(rows.b) or float(np.min(rows.A @ z - rows.b)) >= -_VERIFY_TOL
-            if it and holds and sol is not None:  # the last answer is certified at its own linearization
-                return self._result(z, lin, rows, U_nom, z[:n].reshape(self.N, NU), sol.status, "hard", "", sol,
-                                    qp, it, times)
-            if not it and holds:
-                candidate = (z.copy(), lin, rows)
-            if it == self.iterations:
-                break
-            rung, qp, sol = self._solve_rungs(rows, U_nom, z[n:], times)
-            if rung == "failed":
-                return self._fallback_result(candidate, relaxed, x, U_nom, lin, rows, z, sol, qp, it, times)
-            z_new = np.clip(sol.x, qp.lb, qp.ub)[: n + 2]
-            if rung == "relaxed":
-                relaxed = (z_new, lin, rows, sol, qp)
-                break
-            if np.max(np.abs(z_new - z)) <= self.settings.relinearize_tol:  # too close to move the rows
-                return self._result(z_new, lin, rows, U_nom, z[:n].reshape(self.N, NU), sol.status, "hard", "",
-                                    sol, qp, it + 1, times)
-            z = z_new
-        return self._fallback_result(candidate, relaxed, x, U_nom, lin, rows, z, sol, qp, it, times)
+        scored = [t for t in tries if t.rung in ("hard", "unverified")]
+        keeps = [t for t in scored if t.violation <= _VERIFY_TOL]
+        if keeps:
+            t = min(keeps, key=lambda tr: tr.everything)
+            return self._result(ctx, t, "relaxed", "the first step certified, the plan's later clearance given up",
+                                t.qp, t.sol, slack=t.everything)
+        relaxed = [t for t in tries if t.rung == "relaxed" and t.sol is not None]
+        if relaxed:
+            t = relaxed[0]
+            z = np.clip(t.sol.x, t.qp.lb, t.qp.ub)
+            moved = _Try(z[: NU * self.N + 2], t.tail, t.lin, t.rows, self._slacks(t.rows, z, True)[0], t.qp, t.sol)
+            return self._result(ctx, moved, "relaxed", "", t.qp, t.sol, slack=moved.violation, qp_rows=t.rows)
+        if scored:  # the first step's clearance first, then the rest of the plan's
+            t = min(scored, key=lambda tr: (tr.violation, tr.everything))
+            return self._result(ctx, t, "relaxed", "the least violating point (no certified one)", t.qp, t.sol,
+                                slack=t.violation)
+        last = tries[-1]
+        status = SolveStatus.SOLVER_ERROR if last.sol is None else last.sol.status
+        return self._result(ctx, last, "failed", f"{self.backend.name}: {status.value}", last.qp, last.sol,
+                            status=status)
 
-    def _fallback_result(self, candidate: tuple | None, relaxed: tuple | None, x: np.ndarray, U_nom: np.ndarray,
-                         lin: Linearization, rows: RowSet, z: np.ndarray, sol: QpSolution | None,
-                         qp: QpProblem | None, it: int, times: list[float]) -> FilterResult:
-        """No verified QP answer: the candidate when it holds, else the relaxed answer, else failed."""
-        n = NU * self.N
-        if candidate is not None:
-            zc, lin_c, rows_c = candidate
-            return self._result(zc, lin_c, rows_c, U_nom, zc[:n].reshape(self.N, NU), SolveStatus.OPTIMAL, "hard",
-                                "the shifted certified plan (no verified QP answer)", sol, qp, it + 1, times)
-        if relaxed is not None:
-            zr, lin_r, rows_r, sol_r, qp_r = relaxed
-            return self._result(zr, lin_r, rows_r, U_nom, lin_r.V, sol_r.status, "relaxed", "", sol_r, qp_r,
-                                it + 1, times)
-        status = SolveStatus.SOLVER_ERROR if sol is None else sol.status
-        return self._result(z, lin, rows, U_nom, lin.V, status, "failed", f"{self.backend.name}: {status.value}",
-                            sol, qp, it + 1, times)
-
-    def _solve_rungs(self, rows: RowSet, U_nom: np.ndarray, p_lin: np.ndarray, times: list[float]
+    def _solve_rungs(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, times: list[float]
                      ) -> tuple[str, QpProblem, QpSolution]:
         """The hard rung, then the relaxed one; ``"failed"`` when neither has a solution."""
         for relaxed in (False, True):
-            qp = self.problem(rows, U_nom, p_lin, relaxed)
+            qp = self.problem(rows, U_nom, z_lin, relaxed)
             sol = self.backend.solve(qp)
             times[1] += sol.solve_time
             if sol.found:
                 return ("relaxed" if relaxed else "hard"), qp, sol
         return "failed", qp, sol
 
-    def _result(self, z: np.ndarray, lin: Linearization, rows: RowSet, U_nom: np.ndarray, V_lin: np.ndarray,
-                status: SolveStatus, rung: str, detail: str, sol: QpSolution | None, qp: QpProblem | None, it: int,
-                times: list[float]) -> FilterResult:
+    def _result(self, ctx: _Step, t: _Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
+                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None
+                ) -> FilterResult:
         n = NU * self.N
+        z = t.z
         V, p = z[:n].reshape(self.N, NU), z[n:n + 2]
-        slack = float(max(sol.x[-1], 0.0)) if rung == "relaxed" and sol is not None else 0.0
+        rows = t.rows
+        soft: dict[str, float] = {}
+        if qp_rows is not None and sol is not None and np.all(np.isfinite(sol.x)):
+            relaxed = len(sol.x) - n - 2 == int(np.sum(self._prices(qp_rows, True) > 0.0))
+            first, soft = self._slacks(qp_rows, sol.x, relaxed)
+            slack = max(slack, first)
         binding = kind = None
         step, vertex, resid = -1, None, float("nan")
         if len(rows.b):
             r = rows.A @ z + slack - rows.b
             j = int(np.argmin(r))
             bi = int(rows.barrier[j])
-            binding, kind = (self.barriers.names[bi] if bi >= 0 else "terminal"), str(rows.kind[j])
+            binding, kind = (self.barriers.names[bi] if bi >= 0 else "terminal"), KINDS[int(rows.kind[j])]
             step, resid = int(rows.step[j]), float(r[j])
             vertex = None if rows.vertex is None else int(rows.vertex[j])
-        return FilterResult(u=V, u_tail=lin.U[self.N:].copy(), p_star=p.copy(), x=lin.X, u_nominal=U_nom,
-                            status=status, rung=rung, detail=detail, slack=slack, binding=binding,
-                            binding_kind=kind, binding_step=step, binding_vertex=vertex, binding_residual=resid,
-                            rows=rows, u_linearization=V_lin, iterations=it, qp=qp, solution=sol,
-                            data_time=times[0], solve_time=times[1])
+        if sol is not None and status is SolveStatus.OPTIMAL:
+            status = sol.status
+        return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=t.tail.moved(p).with_feedforward(
+                                t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat), x=t.lin.X,
+                            u_nominal=ctx.U_nom, status=status, rung=rung, detail=detail, slack=slack,
+                            binding=binding, binding_kind=kind, binding_step=step, binding_vertex=vertex,
+                            binding_residual=resid, soft_slack=soft, rows=rows, u_linearization=t.lin.V,
+                            iterations=len(ctx.times), qp=qp, solution=sol, data_time=ctx.times[0],
+                            solve_time=ctx.times[1])
+
+
+@dataclass
+class _Step:
+    """What one certification works with."""
+
+    x: np.ndarray
+    U_nom: np.ndarray
+    w_hat: np.ndarray
+    margin: np.ndarray
+    cov: np.ndarray | None
+    times: list[float]
+
+
+@dataclass
+class _Try:
+    """A point tried: its linearization, its rows, how much it violates them, the QP solved there."""
+
+    z: np.ndarray
+    tail: Tail
+    lin: Linearization
+    rows: RowSet
+    violation: float
+    qp: QpProblem | None = None
+    sol: QpSolution | None = None
+    rung: str = ""
+    everything: float = 0.0

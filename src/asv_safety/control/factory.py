@@ -6,6 +6,7 @@ settings. Nothing in :mod:`asv_safety.control` imports it back.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -14,6 +15,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, plan_route
+from .backup import StopPlanner
 from .base import Controller
 from .certify import RobustCbfFilter
 from .filter_mode import FilterController, Shield
@@ -37,8 +39,12 @@ def make_reference(scenario: Scenario, route: Route | None = None) -> Callable[[
 
 
 def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nominal: bool = False) -> MpcController:
-    """``mpc`` / ``mpc-cbf``; ``nominal``: the filter's nominal (the filter keeps the deadline)."""
+    """``mpc`` / ``mpc-cbf``; ``nominal``: the filter's nominal (the filter keeps the deadline; its own
+    sway and yaw-rate weights, ``filter.nominal_Q``, replace the controller's when given).
+    """
     c = scenario.controller
+    if nominal and scenario.filter.nominal_Q is not None:
+        c = dataclasses.replace(c, Q=scenario.filter.nominal_Q)
     kind = BarrierKind.DCBF if mode == "mpc-cbf" else BarrierKind.NONE
     barriers = scenario.barrier_set()
     problem = build_tracking_problem(model, barriers, c, kind, mode,
@@ -61,7 +67,16 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
     nominal = _mpc(scenario, "mpc", model, reference, nominal=True)
     flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), c, scenario.filter,
                           kappa=scenario.estimator.tightening_kappa)
-    return FilterController(nominal, flt, deadline=c.deadline, realtime=c.realtime)
+    route = getattr(reference, "route", None)
+    if route is None:  # regulation to the goal: the straight line there is where a plan may stop
+        route = Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
+    # a hold point needs its hold disk, the margin it has at the end of a plan and room for the tube
+    # a hold point needs its hold disk (the tube at rest, with room for a plan that has not quite
+    # settled) and the margin it has at the end of a plan
+    need = 1.5 * float(flt.terminal.radius(0.0).max()) + scenario.filter.min_margin + \
+        scenario.filter.margin_growth * (flt.N + flt.M)
+    stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed, hold_heading=flt.terminal.nearest_heading)
+    return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime)
 
 
 def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,

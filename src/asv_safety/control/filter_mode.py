@@ -16,9 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from .backup import StopPlanner
 from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
+from .rollout import Tail
 
 __all__ = ["FilterController", "Shield"]
 
@@ -31,22 +33,26 @@ class FilterController(PredictiveController):
     nominal : MpcController
         The ``mpc`` controller whose plan is filtered (its own fallback ladder is not used).
     safety_filter : RobustCbfFilter
+    stops : StopPlanner
+        Where along the route a plan may stop.
     deadline : float or None
         Wall-time deadline of a step (s).
     realtime : bool
         Enforce it (discard late answers).
     """
 
-    def __init__(self, nominal: MpcController, safety_filter: RobustCbfFilter, deadline: float | None = None,
-                 realtime: bool = False) -> None:
+    def __init__(self, nominal: MpcController, safety_filter: RobustCbfFilter, stops: StopPlanner,
+                 deadline: float | None = None, realtime: bool = False) -> None:
         super().__init__("filter", nominal.model, safety_filter.barriers, nominal.dt, nominal.u_min, nominal.u_max,
                          safety_filter.kappa, deadline, realtime)
         self.nominal = nominal
         self.filter = safety_filter
+        self.stops = stops
         self.last_result: FilterResult | None = None
         """The certificate's full result of the latest step (QP, rows, slack), for diagnostics."""
         self._desired: np.ndarray | None = None  # set only during a shield() step
-        self._certified: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (V, tail, p*) last certified
+        self._certified: tuple[np.ndarray, np.ndarray, Tail] | None = None  # (V, tail inputs, reference) certified
+        self._backup: np.ndarray | None = None  # the certified plan's next input, when this step has no new one
 
     def reset(self) -> None:
         """Forget the nominal's warm start, the certified plan and the last result."""
@@ -54,25 +60,40 @@ class FilterController(PredictiveController):
         self.nominal.reset()
         self.last_result = None
         self._certified = None
+        self._backup = None
 
     def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
         """The least clearance for every barrier (the estimate's error is covered inside the rows)."""
         return np.full(len(self.barriers), self.filter.settings.min_margin)
 
     def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
-        """The certified backup (hold at the last certified hold point), else braking."""
-        if self._certified is not None:
-            return np.asarray(self.filter.law.force(x, self._certified[2], vane=False), dtype=float), "backup"
+        """The last certified plan continued from here (its stopping policy in feedback), else braking."""
+        if self._backup is not None:
+            F, self._backup = self._backup, None
+            return F, "backup"
         return self.ladder.fallback(x, w)
 
-    def _candidate(self, x: np.ndarray, U_nom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Where to linearize: the shifted certified plan and its hold point, else the nominal stopping."""
+    def _candidate(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, Tail]:
+        """The last certified plan from where the vessel is, else stopping from here with the stopping policy.
+
+        Its later free inputs, then its stopping policy in feedback with the plan's own feedforward
+        (so the flow met since is answered the way the certificate assumed): the plan the
+        certificate keeps feasible.
+        """
         if self._certified is not None:
-            V, tail, p_star = self._certified
-            return np.vstack([V[1:], tail[:1]]), p_star
-        c, s = np.cos(x[2]), np.sin(x[2])
-        velocity = np.array([c * x[3] - s * x[4], s * x[3] + c * x[4]])
-        return U_nom, x[:2] + 1.5 * velocity  # about where braking from this speed ends
+            V, _, tail = self._certified
+            xk = x.copy()
+            for v in V[1:]:
+                xk = self.model.step(xk, v, w, self.dt)
+            w_ff = w if tail.w_ff is None else tail.w_ff
+            u_next = self.filter.law.track(xk, tail.ref[0], w_ff=w_ff)
+            return np.vstack([V[1:], np.asarray(u_next, dtype=float)[None, :]]), tail.shifted()
+        hold = self.stops.hold_here(x)
+        V, xk = np.empty((self.filter.N, 3)), x.copy()
+        for k in range(self.filter.N):  # the stopping policy over the free steps too: the first candidate
+            V[k] = self.filter.law.track(xk, hold.ref[0], w_ff=w)
+            xk = self.model.step(xk, V[k], w, self.dt)
+        return V, self.stops.hold_here(xk)
 
     def shield(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None
                ) -> tuple[np.ndarray, StepInfo]:
@@ -111,23 +132,34 @@ class FilterController(PredictiveController):
         if nom.found:
             U = nom.u[:N] if len(nom.u) >= N else np.vstack([nom.u, np.repeat(nom.u[-1:], N - len(nom.u), axis=0)])
             return U, "mpc", nom
-        if self._certified is not None:
-            return self._candidate(x, np.zeros((N, 3)))[0], "shifted-plan", nom
-        return np.zeros((N, 3)), "zero", nom
+        return self._candidate(x, w)[0], "shifted-plan", nom
+
+    def _nominal_tail(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Tail | None:
+        """The stopping reference after the nominal inputs (from their predicted end state)."""
+        xk = x.copy()
+        for k in range(self.filter.N):
+            xk = self.model.step(xk, U[k], w, self.dt)
+        return self.stops.tail(xk)
 
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         U_nom, source, nom = self._nominal(x, w)
-        U_lin, p_lin = self._candidate(x, U_nom)
-        fr = self.filter.certify(x, U_nom, w, margin, U_lin=U_lin, p_lin=p_lin, cov=cov)
+        candidate = self._candidate(x, w)
+        fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate,
+                                 nominal_tail=self._nominal_tail(x, w, U_nom))
         self.last_result = fr
-        if fr.found:
-            self._certified = (fr.u.copy(), fr.u_tail.copy(), fr.p_star.copy())
-        elif self._certified is not None:  # the stored plan ages by one step
-            V, tail, p_star = self._certified
-            self._certified = (np.vstack([V[1:], tail[:1]]), np.vstack([tail[1:], tail[-1:]]), p_star)
-        return Plan(u=np.vstack([fr.u, fr.u_tail]), x=fr.x, status=fr.status, found=fr.found,
-                    cause=None if fr.found else FallbackCause.of(fr.status), detail=fr.detail,
+        # a plan that is not certified is applied only while no certified one exists: else the last
+        # certified plan continues (the fallback), which is what makes the certificate recursive
+        found = fr.rung == "hard" or (fr.found and self._certified is None)
+        if fr.rung == "hard":
+            self._certified = (fr.u.copy(), fr.u_tail.copy(), fr.tail)
+        elif self._certified is not None:  # the stored plan ages by one step; its next input is the fallback
+            self._backup = candidate[0][0].copy()
+            V, u_tail, tail = self._certified
+            self._certified = (candidate[0], np.vstack([u_tail[1:], u_tail[-1:]]), tail.shifted())
+        cause = None if found else (FallbackCause.INFEASIBLE if fr.found else FallbackCause.of(fr.status))
+        return Plan(u=np.vstack([fr.u, fr.u_tail]), x=fr.x, status=fr.status, found=found,
+                    cause=cause, detail=fr.detail or f"no certified plan ({fr.rung} rung)",
                     binding=fr.binding, binding_value=fr.binding_residual, slack_max=fr.slack,
                     extras={"nominal_u": U_nom[0].copy(), "nominal_status": "-" if nom is None else nom.status.value,
                             "nominal_source": source, "rung": fr.rung, "binding_kind": fr.binding_kind,

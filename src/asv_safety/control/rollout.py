@@ -42,7 +42,45 @@ from .codegen import compiled
 from .fastcall import FastFunction
 from .hold import HoldLaw
 
-__all__ = ["Linearization", "Prediction"]
+__all__ = ["Linearization", "Prediction", "Tail"]
+
+
+@dataclass(frozen=True)
+class Tail:
+    """The reference the policy of the hold steps tracks.
+
+    Attributes
+    ----------
+    ref : ndarray, shape (M, 7)
+        ``[r_x, r_y, dr_x, dr_y, psi_r, ddr_x, ddr_y]`` per hold step: along the route, coming to rest.
+    alpha : ndarray, shape (M,)
+        How much a move of the hold point shifts each reference point (0 .. 1, 1 at rest).
+    p_star : ndarray, shape (2,)
+        The hold point this reference ends at (the reference's own, before any shift).
+    w_ff : ndarray, shape (2,) or None
+        The flow the policy's feedforward cancels, fixed with the plan once certified (``None``:
+        the estimate of the step that certifies it).
+    """
+
+    ref: np.ndarray
+    alpha: np.ndarray
+    p_star: np.ndarray
+    w_ff: np.ndarray | None = None
+
+    def shifted(self) -> Tail:
+        """The reference one step later: its first point dropped, the last one repeated."""
+        return Tail(np.vstack([self.ref[1:], self.ref[-1:]]), np.append(self.alpha[1:], self.alpha[-1]),
+                    self.p_star, self.w_ff)
+
+    def moved(self, p_star: np.ndarray) -> Tail:
+        """The reference with its hold point moved (each point by its ``alpha``)."""
+        ref = self.ref.copy()
+        ref[:, 0:2] += self.alpha[:, None] * (np.asarray(p_star) - self.p_star)
+        return Tail(ref, self.alpha, np.asarray(p_star, dtype=float).copy(), self.w_ff)
+
+    def with_feedforward(self, w_ff: np.ndarray) -> Tail:
+        """The same reference with its feedforward flow fixed."""
+        return Tail(self.ref, self.alpha, self.p_star, np.asarray(w_ff, dtype=float).copy())
 
 
 @dataclass(frozen=True)
@@ -62,6 +100,8 @@ class Linearization:
     p_star : ndarray, shape (2,)
     W : ndarray, shape (K, 2)
         The flows it was computed with.
+    tail : Tail or None
+        The reference of the hold steps.
     """
 
     X: np.ndarray
@@ -70,6 +110,7 @@ class Linearization:
     V: np.ndarray
     p_star: np.ndarray
     W: np.ndarray
+    tail: Tail | None = None
 
     @property
     def N(self) -> int:
@@ -156,17 +197,24 @@ class Prediction:
         free = ca.Function("free_step", [X, S, Uin, Win, ev, ew], [xf, Sf])
         if not self.M:
             return free, None
-        # the nominal step applies the policy; disturbances propagate through its smooth part
-        uh = self.law.force(x, ps, CASADI, vane=False)
-        us = self.law.smooth_force(x, ps, CASADI)
+        # the tail tracks a reference that the hold point shifts (by alpha): the nominal step applies
+        # the policy, disturbances propagate through its smooth part
+        ref, alpha, pbar, what = ca.SX.sym("ref", 7), ca.SX.sym("alpha"), ca.SX.sym("pbar", 2), ca.SX.sym("what", 2)
+        target = ca.vertcat(ref[0:2] + alpha * (ps - pbar), ref[2:7])
+        uh = self.law.track(x, target, CASADI, w_ff=what)
+        # disturbances propagate through the unsaturated policy: a thruster at its bound for the nominal
+        # still answers a deviation that asks for less, and the tube is an estimate of the deviations'
+        # size, not of one side of them (the saturated side is the limit docs/filter.md states)
+        us = self.law.track(x, target, CASADI, smooth=True, w_ff=what)
         step = ca.Function("step", [x, u, w], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, w)])
         xh, Ax, Bu, Ew = step(x, uh, w)
         A_cl = Ax + ca.mtimes(Bu, ca.jacobian(us, x))
         B_p = ca.mtimes(Bu, ca.jacobian(us, ps))
-        h_sx = ca.Function("hold_jac", [x, ps, w], [xh, A_cl, B_p, Ew, uh])
-        xh_, Ah, Bh, Eh, uh_ = h_sx(X, Pin, Win)
+        h_sx = ca.Function("hold_jac", [x, ps, w, ref, alpha, pbar, what], [xh, A_cl, B_p, Ew, uh])
+        Ref, Alpha, Pbar, What = ca.MX.sym("ref", 7), ca.MX.sym("alpha"), ca.MX.sym("pbar", 2), ca.MX.sym("what", 2)
+        xh_, Ah, Bh, Eh, uh_ = h_sx(X, Pin, Win, Ref, Alpha, Pbar, What)
         Sh = ca.mtimes(Ah, S) + ca.horzcat(ca.MX.zeros(NX, NU * N), Bh, ca.kron(ew.T, Eh), zeros_x0)
-        hold = ca.Function("hold_step", [X, S, Pin, Win, ev, ew], [xh_, Sh, uh_])
+        hold = ca.Function("hold_step", [X, S, Pin, Win, Ref, Alpha, Pbar, What, ev, ew], [xh_, Sh, uh_])
         return free, hold
 
     def _graph(self) -> ca.Function:
@@ -180,16 +228,21 @@ class Prediction:
         Xf, Sf = free.mapaccum("free_roll", N, [0, 1], [0, 1])(x0, S0, V, Wf, ev_f, eye_k[:, :N])
         outs, ins = [Xf, Sf], [x0, V, Wf]
         if M:
-            Wh = ca.MX.sym("Wh", NW, M)
+            Wh, R, Al = ca.MX.sym("Wh", NW, M), ca.MX.sym("R", 7, M), ca.MX.sym("alpha", 1, M)
+            Pb, Wff = ca.MX.sym("pb", 2), ca.MX.sym("wff", 2)
             xN, SN = Xf[:, N - 1], Sf[:, (N - 1) * self.n_s:]
-            Xh, Sh, Uh = hold.mapaccum("hold_roll", M, [0, 1], [0, 1])(xN, SN, ca.repmat(P, 1, M), Wh,
-                                                                       ca.DM.zeros(N, M), eye_k[:, N:])
+            Xh, Sh, Uh = hold.mapaccum("hold_roll", M, [0, 1], [0, 1])(
+                xN, SN, ca.repmat(P, 1, M), Wh, R, Al, ca.repmat(Pb, 1, M), ca.repmat(Wff, 1, M), ca.DM.zeros(N, M),
+                eye_k[:, N:])
             outs += [Xh, Sh, Uh]
-            ins += [P, Wh]
+            ins += [P, Wh, R, Al, Pb, Wff]
         return ca.Function(f"rollout_{N}_{M}", ins, outs)
 
-    def __call__(self, x0: np.ndarray, V: np.ndarray, p_star: np.ndarray | None, W: np.ndarray) -> Linearization:
-        """States and sensitivities for the inputs ``V`` (N, 3), hold point and flows ``W`` (K, 2)."""
+    def __call__(self, x0: np.ndarray, V: np.ndarray, p_star: np.ndarray | None, W: np.ndarray,
+                 tail: Tail | None = None, w_ff: np.ndarray | None = None) -> Linearization:
+        """States and sensitivities for the inputs ``V`` (N, 3), hold point, flows ``W`` (K, 2) and the tail's
+        reference (required when ``M > 0``).
+        """
         N, M, K, n_s = self.N, self.M, self.K, self.n_s
         V = np.asarray(V, dtype=float).reshape(N, NU)
         W = np.asarray(W, dtype=float).reshape(K, NW)
@@ -201,7 +254,10 @@ class Prediction:
         S[0] = 0.0
         S[0, :, n_s - NX:] = np.eye(NX)
         if M:
-            Xf, Sf, Xh, Sh, Uh = self._fn(x0, V.T, W[:N].T, p_star, W[N:].T)
+            if tail is None:
+                raise ValueError("a prediction with hold steps needs the tail's reference")
+            Xf, Sf, Xh, Sh, Uh = self._fn(x0, V.T, W[:N].T, p_star, W[N:].T, tail.ref.T, tail.alpha[None, :],
+                                          tail.p_star, W[0] if w_ff is None else w_ff)
             X[N + 1:] = Xh.reshape(NX, M).T
             S[N + 1:] = Sh.reshape(NX, M, n_s).transpose(1, 0, 2)
             U[N:] = Uh.reshape(NU, M).T
@@ -209,5 +265,5 @@ class Prediction:
             Xf, Sf = self._fn(x0, V.T, W.T)
         X[1:N + 1] = Xf.reshape(NX, N).T
         S[1:N + 1] = Sf.reshape(NX, N, n_s).transpose(1, 0, 2)
-        return Linearization(X=X, U=U, S=S, V=V, p_star=p_star, W=W)
+        return Linearization(X=X, U=U, S=S, V=V, p_star=p_star, W=W, tail=tail)
 

@@ -1,6 +1,7 @@
 r"""The rows of the certificate's QP, from a :class:`~asv_safety.control.rollout.Linearization`.
 
-Decision variables :math:`z = (V, p^\star)`: the free inputs and the hold point.
+Decision variables :math:`z = (V, p^\star)`: the free inputs and where the stopping
+reference ends.
 Every row is linear, :math:`a^\top z \ge b`, and holds for every admissible flow
 sequence and, to :math:`\kappa` standard deviations, for the estimation error of
 the initial state:
@@ -8,20 +9,19 @@ the initial state:
 - **barrier rows**, every step :math:`k = 1..K` and barrier :math:`i`:
   :math:`d_i(p_k) \ge \mu_i + \delta k`, with :math:`d_i` the hull's clearance (m),
   linearized along the prediction (:math:`d_i` is convex in the position, so its
-  tangent bounds it from below; a border's is exact);
-- **terminal rows**: the plan ends in the terminal set,
-  :math:`|u_K|, |v_K| \le \nu_{in}`, :math:`|r_K| \le r_{in}` and
-  :math:`e_\theta^\top (p_K - p^\star) \le \rho_{in}\cos(\pi/8)` for eight directions
-  :math:`e_\theta` (an octagon inside the disk of radius :math:`\rho_{in}`);
-- **hold rows**: the disk of radius :math:`\rho_{hold}` around :math:`p^\star` is clear,
-  :math:`d_i(p^\star) \ge \mu_i + \rho_{hold}`.
+  tangent bounds it from below; a border's is exact); at the last step the margin
+  also holds the hold disk: :math:`d_i(p_K) \ge \mu_i + \delta K + \rho_{hold}`;
+- **terminal rows**: the plan ends nearly at rest, :math:`|u_K|, |v_K| \le \nu_{in}`,
+  :math:`|r_K| \le r_{in}`.
 
 **Robustness.** A row's linear model in the flows is :math:`a_W^\top (W - \hat W)`
 with :math:`\hat W = (\hat w, .., \hat w)`; its worst case over the flow set is
 subtracted from the right-hand side:
 
-- ``tube``: every sequence of the box, step by step:
-  :math:`\sum_j a_{W,j}^\top (c - \hat w) - |a_{W,j}|^\top r`;
+- ``tube``: every sequence of the box over the free steps, step by step,
+  :math:`\sum_{j<N} a_{W,j}^\top (c - \hat w) - |a_{W,j}|^\top r`, and one constant
+  flow of the box over the stopping steps (the vessel slows down in a field that does
+  not change in time: the flow it meets changes little), its worst corner;
 - ``vertices`` / ``grid``: every constant flow of the listed points,
   :math:`\min_v (\sum_j a_{W,j})^\top (w_v - \hat w)` (the two give the same rows).
 
@@ -35,21 +35,22 @@ Rows that the variable bounds make redundant are dropped: a row is kept only whe
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
+from .terminal import TerminalSet
 from ..model import NU
-from .hold import TerminalSet
 from .rollout import Linearization
 
-__all__ = ["RowSet", "certificate_rows"]
+__all__ = ["BARRIER", "HOLD", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
 
-_DIRECTIONS = np.array([[math.cos(a), math.sin(a)] for a in np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)])
-_COS8 = math.cos(math.pi / 8.0)  # the octagon of apothem rho cos(pi/8) lies inside the disk of radius rho
+BARRIER, TERMINAL, HOLD = 0, 1, 2
+KINDS = ("barrier", "terminal", "hold")
+"""Row kinds (``RowSet.kind`` holds their codes)."""
+
 
 
 @dataclass(frozen=True)
@@ -60,8 +61,8 @@ class RowSet:
     ----------
     A : ndarray, shape (m, 3N + 2)
     b : ndarray, shape (m,)
-    kind : ndarray of str, shape (m,)
-        ``"barrier"``, ``"terminal"`` or ``"hold"``.
+    kind : ndarray of int, shape (m,)
+        :data:`BARRIER` or :data:`TERMINAL` (names in :data:`KINDS`).
     barrier : ndarray of int, shape (m,)
         Barrier index (-1 for terminal rows).
     step : ndarray of int, shape (m,)
@@ -69,7 +70,8 @@ class RowSet:
     vertex : ndarray of int, shape (m,) or None
         Worst flow point of each row (``vertices``/``grid``), ``None`` for ``tube``.
     dropped : int
-        Redundant rows left out.
+        Redundant rows left out after they were assembled (rows far from every reachable
+        position are not even assembled).
     """
 
     A: np.ndarray
@@ -81,12 +83,18 @@ class RowSet:
     dropped: int
 
 
-def _worst_flow(aw: np.ndarray, w_hat: np.ndarray, box: DisturbanceSet, robust: str, points: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Worst ``a_W (W - W_hat)`` of each row over the flow set; ``aw`` has shape (m, K, 2)."""
+def _worst_flow(aw: np.ndarray, w_hat: np.ndarray, box: DisturbanceSet, robust: str, points: np.ndarray,
+                N: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Worst ``a_W (W - W_hat)`` of each row over the flow set; ``aw`` has shape (m, 2K), step by step.
+
+    ``tube``: any sequence over the ``N`` free steps, then one constant flow over the stopping
+    steps (the vessel slows down in a stationary field); ``vertices``/``grid``: one constant flow.
+    """
+    K = aw.shape[1] // 2
     if robust == "tube":
-        return (np.einsum("mkj,j->m", aw, box.center - w_hat) - np.abs(aw).sum(axis=1) @ box.half_width), None
-    shift = aw.sum(axis=1) @ (points - w_hat).T  # (m, points)
+        worst = aw @ np.tile(box.center - w_hat, K) - np.abs(aw) @ np.tile(box.half_width, K)
+        return worst, None
+    shift = aw.reshape(len(aw), K, 2).sum(axis=1) @ (points - w_hat).T  # (m, points)
     idx = np.argmin(shift, axis=1)
     return shift[np.arange(len(aw)), idx], idx
 
@@ -127,51 +135,66 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
     K, N, nb = lin.K, lin.N, len(barriers)
     z_bar = np.concatenate([lin.V.ravel(), lin.p_star])
     cv, cp, cw, c0 = lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
-    blocks = []
-    # barrier rows at every step
-    if nb:
-        d, g = barriers.distances(lin.X[1:, :2])
-        J = g[..., 0, None] * lin.S[1:, None, 0, :] + g[..., 1, None] * lin.S[1:, None, 1, :]  # (K, nb, n_s)
-        J = J.reshape(K * nb, -1)
-        mu = (margin[None, :] + growth * np.arange(1, K + 1)[:, None]).ravel()
-        blocks.append(("barrier", J, mu - d.ravel(), np.tile(np.arange(nb), K), np.repeat(np.arange(1, K + 1), nb)))
-    # terminal rows: velocities and the position relative to the hold point
-    SK, xK = lin.S[K], lin.X[K]
-    bound = np.array([terminal.nu_in, terminal.nu_in, terminal.r_in])
-    for j in range(3):
-        for sign in (1.0, -1.0):  # sign * x_K[3 + j] <= bound  <=>  -sign * x >= -bound
-            row = -sign * SK[3 + j]
-            blocks.append(("terminal", row[None, :], np.array([-bound[j] + sign * xK[3 + j]]), np.array([-1]),
-                           np.array([K])))
-    pos = -(_DIRECTIONS @ SK[0:2])  # -(e . p_K) >= -rho_in - e . p*  (the p* term is added below)
-    pos[:, cp] += _DIRECTIONS
-    rhs = -terminal.rho_in * _COS8 + _DIRECTIONS @ (xK[0:2] - lin.p_star)
-    blocks.append(("terminal", pos, rhs, np.full(8, -1), np.full(8, K)))
-    kinds, As, bs, bars, steps, verts = [], [], [], [], [], []
-    for kind, J, b0, bar, stp in blocks:
-        worst, vert = _worst_flow(J[:, cw].reshape(len(J), K, 2), w_hat, box, robust, points)
-        b = b0 - worst + _estimate(J[:, c0], cov, kappa)
-        a = np.concatenate([J[:, cv], J[:, cp]], axis=1)
-        As.append(a)
-        bs.append(b + a @ z_bar)
-        kinds += [kind] * len(J)
-        bars.append(bar)
-        steps.append(stp)
-        verts.append(vert if vert is not None else np.full(len(J), -1))
-    # hold rows: a disk around p* clear of every barrier (deterministic: p* is a decision variable)
-    if nb:
-        d_p, g_p = barriers.distances(lin.p_star[None, :])
-        a = np.zeros((nb, NU * N + 2))
-        a[:, NU * N:] = g_p[0]
-        As.append(a)
-        bs.append(margin + terminal.rho_hold - d_p[0] + g_p[0] @ lin.p_star)
-        kinds += ["hold"] * nb
-        bars.append(np.arange(nb))
-        steps.append(np.full(nb, K))
-        verts.append(np.full(nb, -1))
-    A, b = np.concatenate(As), np.concatenate(bs)
     lo, hi = bounds
-    keep = np.sum(np.minimum(A * lo, A * hi), axis=1) < b
+    Js, bs0, kind, bar, stp = [], [], [], [], []
+    if nb:  # barrier rows at every step, but only those some decision, flow or estimate could violate
+        d, g = barriers.distances(lin.X[1:, :2])
+        mu = margin[None, :] + growth * np.arange(1, K + 1)[:, None]
+        Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
+        reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
+        flow = Sp[:, :, cw].sum(axis=1) @ np.tile(terminal.spread(w_hat), K)  # |W - W_hat| over the box
+        spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", lin.S[1:, 0:2, c0], cov,
+                                                                   lin.S[1:, 0:2, c0]))
+        k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
+        J = g[k_i, b_i, 0, None] * lin.S[1 + k_i, 0, :] + g[k_i, b_i, 1, None] * lin.S[1 + k_i, 1, :]
+        Js.append(J)
+        bs0.append(mu[k_i, b_i] - d[k_i, b_i])
+        kind.append(np.full(len(k_i), BARRIER))
+        bar.append(b_i)
+        stp.append(k_i + 1)
+    J = np.concatenate(Js) if Js else np.zeros((0, lin.S.shape[2]))
+    worst, vert = _worst_flow(J[:, cw], w_hat, box, robust, points, N)
+    A = np.concatenate([J[:, cv], J[:, cp]], axis=1)
+    b = (np.concatenate(bs0) if bs0 else np.zeros(0)) - worst + _estimate(J[:, c0], cov, kappa) + A @ z_bar
+    verts = [vert if vert is not None else np.full(len(J), -1)]
+    if nb:  # the hold disk: where the plan comes to rest must stay clear for ever after it
+        At, bt = _hold_rows(lin, barriers, margin + growth * K, terminal, w_hat, cov, kappa)
+        A, b = np.vstack([A, At]), np.concatenate([b, bt])
+        kind.append(np.full(nb, TERMINAL))
+        bar.append(np.arange(nb))
+        stp.append(np.full(nb, K))
+        verts.append(np.full(nb, -1))
+    keep = np.where(A > 0.0, A * lo, A * hi).sum(axis=1) < b  # exact: the row can bind somewhere in the box
     vertex = None if robust == "tube" else np.concatenate(verts)[keep]
-    return RowSet(A=A[keep], b=b[keep], kind=np.array(kinds)[keep], barrier=np.concatenate(bars)[keep],
-                  step=np.concatenate(steps)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
+    cat = (lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype))
+    return RowSet(A=A[keep], b=b[keep], kind=cat(kind, int)[keep], barrier=cat(bar, int)[keep],
+                  step=cat(stp, int)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
+
+
+def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
+                kappa: float, directions: np.ndarray | None = None) -> np.ndarray:
+    """The hold disk's reach after the plan ``lin`` along each direction (:meth:`TerminalSet.radius`): from
+    where its last state is, nominally and for every flow and initial error, to rest at its hold point for ever.
+    """
+    K = lin.K
+    psi = float(lin.tail.ref[-1, 4]) if lin.tail is not None else float(lin.X[K, 2])
+    e = lin.X[K] - terminal.rest(lin.p_star, psi)
+    e[2] = np.angle(np.exp(1j * e[2]))
+    w_ff = w_hat if lin.tail is None or lin.tail.w_ff is None else lin.tail.w_ff  # what the hold cancels
+    return terminal.radius(psi, e, lin.S[K][:, lin.cols_w], w_ff, lin.S[K][:, lin.cols_x0], cov, kappa,
+                           directions, w_plan=w_hat)
+
+
+def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, terminal: TerminalSet,
+               w_hat: np.ndarray, cov: np.ndarray | None, kappa: float) -> tuple[np.ndarray, np.ndarray]:
+    """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``).
+
+    ``R_i`` is the hold's reach along the barrier's gradient at the hold point: by the convexity of
+    the clearance, the whole hold then keeps the barrier's margin.
+    """
+    d, g = barriers.distances(lin.p_star[None, :])
+    R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0])
+    n = NU * lin.N
+    A = np.zeros((len(barriers), n + 2))
+    A[:, n:] = g[0]
+    return A, margin + R - d[0] + g[0] @ lin.p_star

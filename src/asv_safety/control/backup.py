@@ -1,0 +1,178 @@
+r"""Where a certified plan may stop: stopping references along the route.
+
+The certificate's plan ends with a policy that tracks a reference along the route
+and comes to rest at a hold point :math:`p^\star`, around which a disk of radius
+:math:`\rho_{hold}` must be clear (:mod:`asv_safety.control.hold`). Passing an
+obstacle, a vessel can rarely stop beside it; it can commit to passing if it can
+stop safely after it. :class:`StopPlanner` therefore looks along the route for the
+first point, beyond the distance needed to brake, where a hold disk fits, and
+builds the reference that cruises there and stops:
+
+.. math::
+
+    s^\star = \min\{ s \ge s_N + v_N^2 / (2 a) : d_i(\gamma(s)) \ge \rho_{hold} + \mu\ \forall i \},
+
+with :math:`\gamma` the route, :math:`s_N` the projection of the plan's last free
+state and :math:`v_N` its speed along the route; the speed profile accelerates (or
+keeps its speed) at most to the cruise speed and brakes at :math:`a` to rest at
+:math:`s^\star`, early enough to settle before the plan ends. A goal too close to a bank
+for a hold disk gets its own hold point, moved away from the bank just enough.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from ..barriers import BarrierSet
+from ..planning import Route
+from .rollout import Tail
+
+__all__ = ["StopPlanner"]
+
+
+
+class StopPlanner:
+    """Stopping references along a route.
+
+    Parameters
+    ----------
+    route : Route
+    barriers : BarrierSet
+    clearance : float
+        Least clearance (m) of a hold point: the hold radius plus the margin.
+    dt : float
+    steps : int
+        Steps of the tail (its reference has one point per step).
+    cruise_speed : float
+        Top speed of the reference (m/s).
+    decel : float
+        Braking (and accelerating) rate of the reference (m/s^2).
+    settle : float
+        Time at rest the reference keeps at its end (s).
+    spacing : float
+        Arc length (m) between the route points where a hold may be.
+    hold_heading : callable, optional
+        The heading (rad) to come to rest at, given the route's heading there.
+    lateral_decel : float
+        Braking rate (m/s^2) of the velocity across the route.
+    """
+
+    def __init__(self, route: Route, barriers: BarrierSet, clearance: float, dt: float, steps: int,
+                 cruise_speed: float, decel: float = 0.2, settle: float = 1.6, spacing: float = 0.05,
+                 hold_heading: Callable[[float], float] | None = None, lateral_decel: float = 0.03) -> None:
+        self.dt, self.steps, self.cruise, self.decel, self.settle = dt, steps, cruise_speed, decel, settle
+        self.lateral_decel = lateral_decel
+        self.hold_heading = (lambda psi: psi) if hold_heading is None else hold_heading
+        goal_hold = self._clear_point(route.waypoints[-1], barriers, clearance)
+        pts = np.vstack([route.waypoints, goal_hold[None, :]])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        self.route = Route(waypoints=pts[keep])
+        L = self.route.length
+        self.s = np.linspace(0.0, L, max(2, int(math.ceil(L / spacing)) + 1))
+        self.points = self.route.point(self.s)
+        ahead = self.route.point(np.minimum(self.s + spacing, L)) - self.route.point(np.maximum(self.s - spacing, 0.0))
+        self.heading = np.arctan2(ahead[:, 1], ahead[:, 0])
+        d, _ = barriers.distances(self.points) if len(barriers) else (np.full((len(self.s), 1), np.inf), None)
+        self.ok = d.min(axis=1) >= clearance
+        self.ok[-1] = True  # the goal's own hold point is clear by construction (or as clear as it gets)
+
+    @staticmethod
+    def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20) -> np.ndarray:
+        """``p`` moved away from the barriers until its clearance reaches ``clearance`` (or as far as it gets)."""
+        q = np.asarray(p, dtype=float).copy()
+        if not len(barriers):
+            return q
+        for _ in range(iterations):
+            d, g = barriers.distances(q[None, :])
+            lack = clearance - d[0]
+            if np.all(lack <= 0.0):
+                break
+            q += 0.5 * (g[0] * np.maximum(lack, 0.0)[:, None]).sum(axis=0)
+        return q
+
+    def _profile(self, distance: float, v0: float) -> np.ndarray | None:
+        """Arc length covered at the end of each tail step: to rest at ``distance``, or None if too far."""
+        a, vmax = self.decel, max(self.cruise, v0)
+        t = self.dt * np.arange(1, self.steps + 1)
+        t_avail = self.steps * self.dt - self.settle
+        if distance <= v0 * v0 / (2.0 * a) + 1e-9:  # brake at once, a little harder if needed
+            a_b = v0 * v0 / (2.0 * max(distance, 1e-9)) if v0 > 0 else a
+            t_stop = v0 / a_b if a_b > 0 else 0.0
+            tt = np.minimum(t, t_stop)
+            return np.minimum(v0 * tt - 0.5 * a_b * tt * tt, distance)
+        # accelerate (or keep v0) to v_peak, then brake to rest at ``distance``
+        v_peak = math.sqrt(a * distance + 0.5 * v0 * v0)
+        if v_peak > vmax:
+            v_peak = vmax
+        t1 = (v_peak - v0) / a
+        d1 = v0 * t1 + 0.5 * a * t1 * t1
+        t3 = v_peak / a
+        d3 = 0.5 * v_peak * t3
+        t2 = max(distance - d1 - d3, 0.0) / v_peak
+        if t1 + t2 + t3 > t_avail:
+            return None
+        out = np.where(t <= t1, v0 * t + 0.5 * a * t * t, 0.0)
+        mid = (t > t1) & (t <= t1 + t2)
+        out = np.where(mid, d1 + v_peak * (t - t1), out)
+        brk = t > t1 + t2
+        tb = np.clip(t - t1 - t2, 0.0, t3)
+        out = np.where(brk, d1 + v_peak * t2 + v_peak * tb - 0.5 * a * tb * tb, out)
+        return np.minimum(out, distance)
+
+    def tail(self, x: np.ndarray) -> Tail | None:
+        """The stopping reference for a tail that starts at state ``x`` (6,), or None when no hold point
+        ahead is reachable in time.
+        """
+        p = x[:2]
+        k0 = int(np.argmin(np.sum((self.points - p) ** 2, axis=1)))
+        s0 = self.s[k0]
+        c, s_ = math.cos(x[2]), math.sin(x[2])
+        vel0 = np.array([c * x[3] - s_ * x[4], s_ * x[3] + c * x[4]])
+        t0 = np.array([math.cos(self.heading[k0]), math.sin(self.heading[k0])])
+        v0 = max(float(vel0 @ t0), 0.0)
+        s_min = s0 + v0 * v0 / (2.0 * self.decel)
+        cand = np.flatnonzero(self.ok & (self.s >= s_min - 1e-9))
+        if not len(cand):
+            return None
+        s_star = self.s[cand[0]]
+        prof = self._profile(s_star - s0, v0)
+        if prof is None:
+            return None
+        s_k = s0 + prof
+        speed = np.diff(np.concatenate([[s0], s_k])) / self.dt
+        pos = self.route.point(s_k)
+        idx = np.clip(np.searchsorted(self.s, s_k), 0, len(self.s) - 1)
+        heading = self.heading[idx]
+        tangent = np.column_stack([np.cos(heading), np.sin(heading)])
+        vel = tangent * speed[:, None]
+        # brake where the vessel is, parallel to the route: pulling it back to the route would ask for
+        # sway, which the thrusters give least of (the certificate checks the clearance either way);
+        # its velocity across the route brakes gently (sway is weak), drifting on meanwhile
+        normal = np.array([-t0[1], t0[0]])
+        v_lat = float(vel0 @ normal)
+        t = self.dt * np.arange(1, self.steps + 1)
+        tt = np.minimum(t, abs(v_lat) / self.lateral_decel)
+        drift = np.sign(v_lat) * (abs(v_lat) * tt - 0.5 * self.lateral_decel * tt * tt)
+        pos = pos + (p - self.points[k0]) + drift[:, None] * normal
+        vel = vel + (np.sign(v_lat) * (abs(v_lat) - self.lateral_decel * tt))[:, None] * normal
+        acc = np.diff(np.vstack([vel[:1], vel]), axis=0) / self.dt
+        heading = x[2] + np.angle(np.exp(1j * (heading - x[2])))  # near the vessel's heading, no 2 pi jumps
+        alpha = np.clip(prof / max(s_star - s0, 1e-9), 0.0, 1.0)
+        # it comes to rest at a heading at which the thrusters hold every flow of the box
+        psi_hold = self.hold_heading(float(heading[-1]))
+        heading = heading + alpha * (psi_hold - heading[-1])
+        ref = np.column_stack([pos, vel, heading, acc])
+        ref[-1, 2:4] = 0.0
+        ref[-1, 5:7] = 0.0
+        return Tail(ref=ref, alpha=alpha, p_star=pos[-1].copy())
+
+    def hold_here(self, x: np.ndarray) -> Tail:
+        """A reference that stops where the state ``x`` is (its current position, at rest)."""
+        psi = np.linspace(x[2], self.hold_heading(float(x[2])), self.steps)
+        ref = np.tile(np.array([x[0], x[1], 0.0, 0.0, x[2], 0.0, 0.0]), (self.steps, 1))
+        ref[:, 4] = psi
+        return Tail(ref=ref, alpha=np.ones(self.steps), p_star=x[:2].copy())

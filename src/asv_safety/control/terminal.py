@@ -1,0 +1,212 @@
+r"""Where a certified plan ends: at rest at a hold point, inside the stopping policy's robust tube.
+
+Every certified plan ends with the stopping policy :math:`\pi` of
+:mod:`~asv_safety.control.hold` tracking a reference that comes to rest at a hold
+point :math:`p^\star` with a heading :math:`\psi^\star`. Left running after the
+plan, the same policy keeps holding there, so the plan's promise for ever is the
+closed loop at rest, linearized: with :math:`x^\star = (p^\star, \psi^\star, 0, 0, 0)`,
+
+.. math::
+
+    \delta x_{n+1} = A\,\delta x_n + E\,(w_n - \hat w), \qquad
+    A = \frac{\partial f_d(x, \pi(x), w)}{\partial x}\Big|_{x^\star}, \quad
+    E = \frac{\partial f_d}{\partial w}\Big|_{x^\star},
+
+under any flow sequence of the box (the policy's feedforward is the estimate
+:math:`\hat w`). For a direction :math:`g` (a barrier's gradient) the position
+:math:`g^\top C \delta x_n` (:math:`C` picks the position) then never exceeds
+
+.. math::
+
+    R(\delta x_K) = \max_g \Big[\, \max_{n \ge 0} |g^\top C A^n|\, |\delta x_K|
+        + \sum_{n \ge 0} |g^\top C A^n E|\, \Delta \Big],
+    \qquad \Delta = |c - \hat w| + r,
+
+after the plan's last step :math:`K`, where :math:`|\delta x_K|` bounds how far
+the plan's last state may be from :math:`x^\star` (its nominal distance plus its
+tube, component by component) and :math:`(c, r)` is the box's centre and half
+width. The second sum is the minimal robust invariant set of the linear closed
+loop (Kolmanovsky and Gilbert, 1998), truncated where :math:`A^n` has decayed
+below :data:`_DECAY`. The certificate keeps the disk of radius :math:`R` around
+:math:`p^\star` clear of every barrier.
+
+**Holding needs thrust.** At rest the thrusters must cancel the flow, and with the
+printed thrust matrix a sway force comes with a yaw moment that the surge
+thrusters balance only up to about 1.6 N: a beam flow of 2 N (the box's corner
+at 45 degrees to the hull) cannot be held. :class:`TerminalSet` therefore lists
+the headings at which every corner of the box is held with
+:math:`B_T^{-1}\tau` inside the thrust bounds less a headroom for the feedback,
+and the plan comes to rest at the holdable heading nearest the route's. A box
+that no heading holds is refused: no plan could end safely.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from .._ops import CASADI
+from ..disturbance import DisturbanceSet
+from ..errors import ConfigError
+from ..model import NX, rk4, vessel_rhs
+from .hold import HoldLaw
+
+__all__ = ["TerminalSet"]
+
+_DECAY = 1e-6
+"""The tube sums stop once every entry of :math:`A^n` is below this."""
+_HEADINGS = 360
+"""Headings (a full turn) at which holding is checked and the tube bounds are computed."""
+_DIRECTIONS = 16
+"""Directions ``g`` (half a turn) over which the radius is maximized."""
+
+
+class TerminalSet:
+    """The hold points' robust tube (see the module docstring).
+
+    Parameters
+    ----------
+    law : HoldLaw
+        The stopping policy (it holds the last reference point for ever).
+    box : DisturbanceSet
+    dt : float
+        Control period (s).
+    headroom : float
+        Thrust (N per thruster) kept free of the holding force for the feedback.
+    """
+
+    def __init__(self, law: HoldLaw, box: DisturbanceSet, dt: float, headroom: float = 0.3) -> None:
+        self.law, self.box, self.dt, self.headroom = law, box, float(dt), float(headroom)
+        psi = np.linspace(0.0, 2.0 * math.pi, _HEADINGS, endpoint=False)
+        self.headings = psi
+        self.holdable = self._holdable(psi)
+        if not self.holdable.any():
+            raise ConfigError("flow.bound exceeds what the thrusters hold at rest at any heading "
+                              f"(keeping {headroom:g} N for the feedback): no plan could end at rest",
+                              field="flow.bound")
+        self._jac = self._jacobian()
+        g = np.linspace(0.0, math.pi, _DIRECTIONS, endpoint=False)
+        self.directions = np.column_stack([np.cos(g), np.sin(g)])
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per whole degree of heading
+
+    def __repr__(self) -> str:
+        return (f"TerminalSet(holdable={int(self.holdable.sum())}/{_HEADINGS} headings, "
+                f"rho={self.radius(0.0).max():.3f} m at rest)")
+
+    def _holdable(self, psi: np.ndarray) -> np.ndarray:
+        """Headings at which every corner of the box is held at rest inside the thrust bounds less the headroom."""
+        Binv = self.law.Binv
+        lo, hi = self.law.u_min + self.headroom, self.law.u_max - self.headroom
+        ok = np.ones(len(psi), dtype=bool)
+        c, s = np.cos(psi), np.sin(psi)
+        for w in self.box.vertices():
+            tau = np.column_stack([-(c * w[0] + s * w[1]), -(-s * w[0] + c * w[1]), np.zeros(len(psi))])
+            F = tau @ Binv.T
+            ok &= np.all((F >= lo) & (F <= hi), axis=1)
+        return ok
+
+    def nearest_heading(self, psi: float) -> float:
+        """The holdable heading nearest ``psi`` (rad), on the same branch as ``psi``."""
+        diff = np.angle(np.exp(1j * (self.headings - psi)))
+        diff[~self.holdable] = np.inf
+        j = int(np.argmin(np.abs(diff)))
+        return float(psi + diff[j])
+
+    def _jacobian(self) -> ca.Function:
+        """``(A, E)`` of the stopping policy's closed loop at a state, holding a reference at rest."""
+        p = self.law.model.params
+        x, w, ref, wff = ca.SX.sym("x", NX), ca.SX.sym("w", 2), ca.SX.sym("ref", 7), ca.SX.sym("wff", 2)
+        u = self.law.track(x, ref, CASADI, smooth=True, w_ff=wff)
+        xn = rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, self.dt, 1)
+        return ca.Function("hold_closed_loop", [x, w, ref, wff], [ca.jacobian(xn, x), ca.jacobian(xn, w)])
+
+    def gains(self, psi: float) -> tuple[np.ndarray, np.ndarray]:
+        r"""The closed loop at rest at heading ``psi``.
+
+        Returns
+        -------
+        CA : ndarray, shape (n, 2, 6)
+            :math:`C A^n` for ``n = 0 .. n-1``, until :math:`A^n` has decayed below :data:`_DECAY`.
+        CAE : ndarray, shape (n, 2, 2)
+            :math:`C A^n E`.
+        """
+        key = int(round(math.degrees(psi))) % 360
+        if key not in self._cache:
+            psi_k = math.radians(key)
+            x = np.array([0.0, 0.0, psi_k, 0.0, 0.0, 0.0])
+            ref = np.array([0.0, 0.0, 0.0, 0.0, psi_k, 0.0, 0.0])
+            A, E = (np.asarray(M) for M in self._jac(x, np.zeros(2), ref, np.zeros(2)))
+            if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+                raise ConfigError("the stopping policy does not hold a point at rest (unstable closed loop)",
+                                  field="filter")
+            CA, An = [], np.eye(NX)
+            while np.max(np.abs(An)) >= _DECAY and len(CA) < 10000:
+                CA.append(An[:2].copy())
+                An = A @ An
+            CA_arr = np.array(CA)
+            self._cache[key] = (CA_arr, CA_arr @ E)
+        return self._cache[key]
+
+    def spread(self, w_hat: np.ndarray) -> np.ndarray:
+        """``Delta = |c - w_hat| + r`` (2,): how far the true flow may be from the policy's feedforward."""
+        return np.abs(self.box.center - np.asarray(w_hat, dtype=float)) + self.box.half_width
+
+    def radius(self, psi: float, e: np.ndarray | None = None, S_w: np.ndarray | None = None,
+               w_hat: np.ndarray | None = None, S_0: np.ndarray | None = None, cov: np.ndarray | None = None,
+               kappa: float = 0.0, directions: np.ndarray | None = None, w_plan: np.ndarray | None = None
+               ) -> np.ndarray:
+        r"""How far from the hold point, along each direction, the held vessel may stray (m), for ever after the plan.
+
+        .. math::
+
+            R_g = \max_n \Big[ |g^\top C A^n e| + \sum_j |g^\top C A^n S_j|\,\Delta
+                + \kappa \sqrt{g^\top C A^n S_0 P S_0^\top A^{n\top} C^\top g}
+                + \sum_{i<n} |g^\top C A^i E|\,\Delta \Big]
+
+        For a barrier whose clearance :math:`d` is convex in the position (a disk, a half-plane)
+        and :math:`g` its gradient at :math:`p^\star`, :math:`d \ge d(p^\star) - R_g` over
+        the whole hold.
+
+        Parameters
+        ----------
+        psi : float
+            Heading at rest (rad).
+        e : ndarray, shape (6,), optional
+            The plan's last state minus the state at rest at the hold point (nominal flow).
+        S_w : ndarray, shape (6, 2K), optional
+            Its sensitivity to the plan's flows, step by step.
+        w_hat : ndarray, shape (2,), optional
+            The feedforward flow (the box's centre by default).
+        S_0, cov, kappa : optional
+            Its sensitivity to the initial state, that state's covariance and how many deviations count.
+        directions : ndarray, shape (n_g, 2), optional
+            Unit directions (the barriers' gradients); by default a fan of them.
+        w_plan : ndarray, shape (2,), optional
+            The flow the plan was predicted with (its flows' deviations multiply ``S_w``); ``w_hat`` by default.
+
+        Returns
+        -------
+        ndarray, shape (n_g,)
+        """
+        CA, CAE = self.gains(psi)
+        G = self.directions if directions is None else np.asarray(directions, dtype=float)
+        delta = self.spread(self.box.center if w_hat is None else w_hat)
+        T = np.einsum("gi,nij->ngj", G, CA)  # (n, n_g, 6)
+        new = np.abs(np.einsum("gi,nij->ngj", G, CAE)) @ delta  # (n, n_g)
+        total = np.concatenate([np.zeros((1, len(G))), np.cumsum(new, axis=0)[:-1]])
+        if e is not None:
+            total = total + np.abs(T @ e)
+        if S_w is not None:
+            K = S_w.shape[1] // 2
+            d_plan = delta if w_plan is None else self.spread(w_plan)
+            total = total + np.abs(T @ S_w).reshape(len(T), len(G), K, 2).sum(axis=2) @ d_plan
+        if cov is not None and S_0 is not None and kappa > 0.0:
+            TS = T @ S_0
+            total = total + kappa * np.sqrt(np.maximum(np.einsum("ngi,ij,ngj->ng", TS, cov, TS), 0.0))
+        return total.max(axis=0)
+
+    def rest(self, p_star: np.ndarray, psi_star: float) -> np.ndarray:
+        """The state at rest at the hold point (6,)."""
+        return np.array([p_star[0], p_star[1], psi_star, 0.0, 0.0, 0.0])
