@@ -35,6 +35,7 @@ __all__ = [
     "MAX_JOBS",
     "MAX_COORDINATE",
     "MAX_FILE_BYTES",
+    "MAX_GEOJSON_BYTES",
     "MAX_FILTER_GRID_TERMS",
     "MAX_GRID_ROWS",
     "MAX_HEADING",
@@ -43,6 +44,7 @@ __all__ = [
     "MAX_OBSTACLES",
     "MAX_PLANT_SUBSTEPS",
     "MAX_POSITION",
+    "MAX_RING_POINTS",
     "MAX_ROUTE_CORNERS",
     "MAX_SPEED",
     "MAX_SUBSTEPS",
@@ -54,6 +56,7 @@ __all__ = [
     "check_run_length",
     "robust_authority",
     "route_corners",
+    "waterway_corners",
     "stiffness",
     "top_speeds",
     "STIFFNESS_LIMIT",
@@ -63,6 +66,10 @@ MAX_FILE_BYTES = 1 << 20
 """Largest scenario file read (1 MiB); the shipped ones are about 1 kB."""
 MAX_COORDINATE = 1.0e5
 """Largest magnitude of a scenario coordinate, obstacle radius or border offset (m): 100 km."""
+MAX_RING_POINTS = 100_000
+"""Most points of one waterway ring (banks or a hole) or of a flow centre line."""
+MAX_GEOJSON_BYTES = 16 << 20
+"""Largest GeoJSON file of a ``[waterway]`` read (16 MiB: a detailed river reach is a few MB)."""
 MAX_HEADING = 100.0
 """Largest magnitude of a scenario heading (rad); any angle is representable below it."""
 MAX_SPEED = 20.0
@@ -82,7 +89,8 @@ MAX_OBSTACLES = 100
 MAX_BORDERS = 100
 """Most borders in a scenario."""
 MAX_ROUTE_CORNERS = 800
-"""Most polygon corners in the route planner's visibility graph (obstacles x corners per obstacle)."""
+"""Most polygon corners in the route planner's visibility graph (obstacles x corners per obstacle, plus
+the waterway's concave corners, :func:`waterway_corners`)."""
 MAX_LEVELS = 1000
 """Most quantization levels of the disturbance box per component."""
 MAX_GRID_ROWS = 10_000
@@ -117,6 +125,16 @@ def _refuse(field: str, message: str) -> ConfigError:
 def route_corners(n_obstacles: int, corner_points: int) -> int:
     """Corners of the route planner's visibility graph: ``4 max(2, corner_points // 4)`` per obstacle."""
     return n_obstacles * 4 * max(2, corner_points // 4)
+
+
+def waterway_corners(sc: Scenario) -> int:
+    """Corners the waterway adds to the route planner's graph: the concave corners of the water shrunk
+    by the hull radius plus ``route.clearance`` (0 without a ``[waterway]``).
+    """
+    from .planning import concave_corners, shrunk_water  # here: the control layer imports limits, not networkx
+
+    water = shrunk_water(sc, sc.route.clearance, sc.route.corner_points) if sc.waterway is not None else None
+    return 0 if water is None or water.is_empty else len(concave_corners(water))
 
 
 def check_run_length(t_max: float, dt: float, substeps: int, where: str = "simulation.t_max") -> None:
@@ -162,6 +180,10 @@ def _check_geometry(sc: Scenario) -> None:
     if corners > MAX_ROUTE_CORNERS:
         raise _refuse("route.corner_points", f"x obstacles = {corners} route corners exceeds the limit of "
                                              f"{MAX_ROUTE_CORNERS} (fewer corner_points or obstacles)")
+    corners += waterway_corners(sc)
+    if corners > MAX_ROUTE_CORNERS:
+        raise _refuse("waterway", f"with its obstacles gives the route planner {corners} corners, over the limit of "
+                                  f"{MAX_ROUTE_CORNERS} (a simpler polygon, fewer obstacles or corner_points)")
 
 
 def stiffness(params: VesselParams, nu: np.ndarray) -> float:
@@ -208,7 +230,7 @@ def top_speeds(sc: Scenario) -> np.ndarray:
     v, f = sc.vessel, sc.flow
     reach = np.maximum(np.abs(sc.controller.u_min), np.abs(sc.controller.u_max))
     thrust = np.abs(sc.vessel.B_T) @ reach
-    flow = math.sqrt(2.0) * max(_flow_peak(sc) + 3.0 * f.gust_sigma, f.bound)
+    flow = max(math.sqrt(2.0) * (_flow_peak(sc) + 3.0 * f.gust_sigma), math.hypot(*f.half_widths))
     return np.array([_terminal((-v.Xu, -v.Xuu, -v.Xuuu), thrust[0] + flow),
                      _terminal((-v.Yv, -v.Yvv, 0.0), thrust[1] + flow),
                      _terminal((-v.Nr, -v.Nrr, 0.0), thrust[2])])
@@ -233,10 +255,12 @@ def _check_integration(sc: Scenario) -> None:
 
 
 def _flow_peak(sc: Scenario) -> float:
-    """Largest component of the plant's flow field (N), gusts aside."""
+    """Largest component of the plant's flow field (N), gusts aside (the river's force mid-channel)."""
     f = sc.flow
     if f.field == "none":
         return 0.0
+    if f.field == "river":
+        return abs(f.max_force)
     return max(abs(v) for v in f.value) + (abs(f.scale) if f.field == "paper" else 0.0)
 
 
@@ -247,9 +271,10 @@ def _thrust_scale(sc: Scenario) -> float:
 def _check_flow(sc: Scenario) -> None:
     """The flow, its gusts and the robust set stay within :data:`FLOW_THRUST_RATIO` times the thrust."""
     f, limit, peak = sc.flow, FLOW_THRUST_RATIO * _thrust_scale(sc), _flow_peak(sc)
-    for field, value, what in (("flow.value", peak, "peak force"), ("flow.gust_sigma", 3.0 * f.gust_sigma,
-                                                                      "3-sigma gust"),
-                               ("flow.bound", f.bound, "disturbance bound")):
+    peak_field = "flow.max_force" if f.field == "river" else "flow.value"
+    for field, value, what in ((peak_field, peak, "peak force"), ("flow.gust_sigma", 3.0 * f.gust_sigma,
+                                                                    "3-sigma gust"),
+                               ("flow.bound", max(f.half_widths), "disturbance bound")):
         if value > limit:
             raise _refuse(field, f"gives a {what} of {value:g} N, over {FLOW_THRUST_RATIO:g} x the largest thrust "
                                  f"bound ({limit:g} N)")
@@ -258,13 +283,14 @@ def _check_flow(sc: Scenario) -> None:
 def robust_authority(sc: Scenario) -> str | None:
     r"""Why the thrusters cannot reject the robust set, or ``None`` when they can.
 
-    In the body frame the flow box :math:`[-b, b]^2` turns with the heading and fills the
-    disc of radius :math:`\rho = b\sqrt 2`. The translational thrust the box
+    In the body frame the flow box :math:`[-b_1, b_1] \times [-b_2, b_2]` (earth or channel
+    frame) turns with the heading and fills the disc of radius :math:`\rho = \sqrt{b_1^2 + b_2^2}`
+    (:math:`b\sqrt 2` for one bound on both components). The translational thrust the box
     ``[u_min, u_max]`` can produce along a body direction :math:`d` is the support
     :math:`\sum_j \max(c_j u_{max,j}, c_j u_{min,j})`, :math:`c = B_T[:2]^\top d`. The robust
     modes need :math:`\rho` to stay below :data:`ROBUST_MARGIN` times the least support.
     """
-    rho = sc.flow.bound * math.sqrt(2.0)
+    rho = math.hypot(*sc.flow.half_widths)
     if rho == 0.0:
         return None
     angles = np.linspace(0.0, 2.0 * math.pi, 720, endpoint=False)
@@ -274,7 +300,9 @@ def robust_authority(sc: Scenario) -> str | None:
     k = int(np.argmin(support))
     if rho <= ROBUST_MARGIN * support[k]:
         return None
-    return (f"flow.bound = {sc.flow.bound:g} N needs up to {rho:.3g} N of thrust in the body frame, but the "
+    bound = f"[{', '.join(f'{b:g}' for b in sc.flow.half_widths)}]" if isinstance(sc.flow.bound, tuple) else \
+        f"{sc.flow.bound:g}"
+    return (f"flow.bound = {bound} N needs up to {rho:.3g} N of thrust in the body frame, but the "
             f"thrusters give only {support[k]:.3g} N at {math.degrees(angles[k]):.0f} deg off the bow "
             f"(controller.u_min/u_max, vessel.thrust_matrix; at most {ROBUST_MARGIN:.0%} may go to the flow): "
             f"the robust modes cannot reject the disturbance set")

@@ -5,10 +5,12 @@ key is a :class:`~asv_safety.errors.ConfigError` naming it. Each settings class
 lives beside the class it configures (``VesselParams`` in :mod:`~asv_safety.model`,
 ``FlowConfig`` in :mod:`~asv_safety.disturbance`, ``ControllerConfig`` and
 ``FilterConfig`` in :mod:`~asv_safety.control`, ``EstimatorConfig`` in
-:mod:`~asv_safety.estimation`, ``RouteConfig`` in :mod:`~asv_safety.planning`)
+:mod:`~asv_safety.estimation`, ``RouteConfig`` in :mod:`~asv_safety.planning`,
+``WaterwayConfig`` in :mod:`~asv_safety.waterway`)
 and validates itself in ``__post_init__``, so scenarios built in Python are
-checked exactly as files are. This module holds the scenario's own tables
-(start, goal, simulation) and the loader. See ``docs/scenarios.md`` for every key.
+checked exactly as files are. This module holds the :class:`Scenario`, the loader and
+the ``--set`` overrides; the scenario's own tables (start, goal, simulation) are in
+:mod:`~asv_safety.scenario_tables` and re-exported here. See ``docs/scenarios.md`` for every key.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -29,13 +32,16 @@ from . import _checks as check
 from . import limits
 from ._files import read_text_file
 from .barriers import BarrierSet, Border, CircleObstacle
+from .centerline import Centerline
 from .control.certify import FilterConfig
 from .control.ocp import MODES, ControllerConfig
 from .disturbance import DisturbanceSet, FlowConfig, FlowField
 from .errors import ConfigError
 from .estimation import EstimatorConfig
-from .model import VesselParams, wrap_angle
+from .model import VesselParams
 from .planning import RouteConfig
+from .scenario_tables import GoalConfig, SimulationConfig, StartConfig, goal_error
+from .waterway import Waterway, WaterwayConfig
 
 __all__ = [
     "MODES",
@@ -52,96 +58,15 @@ __all__ = [
 ]
 
 
-def goal_error(x: np.ndarray, goal: np.ndarray) -> float:
-    """6-state error norm with the heading difference wrapped (Algorithm 1's goal test)."""
-    e = np.asarray(x, dtype=float) - goal
-    e[..., 2] = wrap_angle(e[..., 2])
-    return float(np.linalg.norm(e))
-
-
-def _pose(where: str, value: Any) -> tuple[float, float, float]:
-    """``[x, y, psi]`` with the coordinate and heading limits of :mod:`~asv_safety.limits`."""
-    x, y, psi = check.vector(where, value, 3)
-    for i, v in enumerate((x, y)):
-        if abs(v) > limits.MAX_COORDINATE:
-            raise ConfigError(f"{where}[{i}] must not exceed {limits.MAX_COORDINATE:g} m in magnitude, got {v:g}",
-                              field=where)
-    if abs(psi) > limits.MAX_HEADING:
-        raise ConfigError(f"{where}[2] (heading) must not exceed {limits.MAX_HEADING:g} rad in magnitude, "
-                          f"got {psi:g}", field=where)
-    return x, y, psi
-
-
-@dataclass(frozen=True)
-class StartConfig:
-    """``[start]``: initial pose and body velocity."""
-
-    pose: tuple[float, float, float]
-    """``[x, y, psi]`` (m, m, rad)."""
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """``[u, v, r]`` (m/s, m/s, rad/s)."""
-
-    def __post_init__(self) -> None:
-        check.set_field(self, "pose", _pose("start.pose", self.pose))
-        u, v, r = check.vector("start.velocity", self.velocity, 3)
-        for i, value, bound in ((0, u, limits.MAX_SPEED), (1, v, limits.MAX_SPEED), (2, r, limits.MAX_YAW_RATE)):
-            if abs(value) > bound:
-                raise ConfigError(f"start.velocity[{i}] must not exceed {bound:g} in magnitude, got {value:g}",
-                                  field="start.velocity")
-        check.set_field(self, "velocity", (u, v, r))
-
-    @property
-    def state(self) -> np.ndarray:
-        """Initial state, shape (6,)."""
-        return np.array(self.pose + self.velocity)
-
-
-@dataclass(frozen=True)
-class GoalConfig:
-    """``[goal]``: target pose (reached at rest) and tolerance."""
-
-    pose: tuple[float, float, float]
-    """``[x, y, psi]`` (m, m, rad)."""
-    tolerance: float = 0.3
-    """Goal reached when the 6-state error norm is below this (Algorithm 1)."""
-
-    def __post_init__(self) -> None:
-        check.set_field(self, "pose", _pose("goal.pose", self.pose))
-        check.set_field(self, "tolerance", check.positive("goal.tolerance", self.tolerance,
-                                                          maximum=limits.MAX_COORDINATE))
-
-    @property
-    def state(self) -> np.ndarray:
-        """Goal state with zero velocity, shape (6,)."""
-        return np.array(self.pose + (0.0, 0.0, 0.0))
-
-
-@dataclass(frozen=True)
-class SimulationConfig:
-    """``[simulation]``: horizon of the closed loop and randomness."""
-
-    t_max: float = 90.0
-    """Simulated time limit (s)."""
-    seed: int = 0
-    """Seed of the run's ``numpy.random.Generator``."""
-    substeps: int = 4
-    """RK4 sub-steps of the plant per control period (>= 4)."""
-
-    def __post_init__(self) -> None:
-        check.set_field(self, "t_max", check.positive("simulation.t_max", self.t_max))
-        check.set_field(self, "seed", check.integer("simulation.seed", self.seed, 0))
-        check.set_field(self, "substeps", check.integer("simulation.substeps", self.substeps, 4,
-                                                        limits.MAX_SUBSTEPS))
-
-
 @dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario.
 
-    Cross-field checks: the resource limits of :mod:`~asv_safety.limits`; start
-    and goal must lie inside the channel and outside every hull-inflated obstacle
-    (all barriers ``h >= 0``), and the goal must be farther from the start than its
-    tolerance.
+    Cross-field checks: the resource limits of :mod:`~asv_safety.limits`; start and goal must
+    lie inside the channel (inside the water with ``vessel.hull_radius`` of clearance) and
+    outside every hull-inflated obstacle (all barriers ``h >= 0``), and the goal must be
+    farther from the start than its tolerance; a ``river`` flow needs a ``[waterway]``; a
+    channel-frame flow box needs a centre line.
     """
 
     start: StartConfig
@@ -150,6 +75,7 @@ class Scenario:
     vessel: VesselParams = field(default_factory=VesselParams)
     borders: tuple[Border, ...] = ()
     obstacles: tuple[CircleObstacle, ...] = ()
+    waterway: WaterwayConfig | None = None
     flow: FlowConfig = field(default_factory=FlowConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -161,13 +87,19 @@ class Scenario:
         check.set_field(self, "name", check.label("name", self.name))
         check.set_field(self, "borders", tuple(self.borders))
         check.set_field(self, "obstacles", tuple(self.obstacles))
+        if self.flow.field == "river" and self.waterway is None:
+            raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
+                              field="flow.field")
+        if self.flow.bound_frame == "channel" and self.waterway is None and self.flow.centerline is None:
+            raise ConfigError("flow.bound_frame = 'channel' needs a centre line: a [waterway] or flow.centerline",
+                              field="flow.bound_frame")
         limits.check_scenario(self)
         barriers = self.barrier_set()
         for label, pose in (("start", self.start.pose), ("goal", self.goal.pose)):
             h = barriers.values(np.array(pose[:2]))
             for b, hv in zip(barriers, h, strict=True):
                 if hv < 0.0:
-                    where = "inside" if b.kind == "obstacle" else "outside the channel at"
+                    where = {"obstacle": "inside", "border": "outside the channel at"}.get(b.kind, "not inside the")
                     raise ConfigError(
                         f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 with the hull radius)",
                         field=f"{label}.pose",
@@ -179,22 +111,42 @@ class Scenario:
                               field="goal.tolerance")
 
     def __repr__(self) -> str:
+        water = ", waterway" if self.waterway is not None else ""
         return (f"Scenario(name={self.name!r}, mode={self.controller.mode!r}, obstacles={len(self.obstacles)}, "
-                f"borders={len(self.borders)}, flow={self.flow.field!r})")
+                f"borders={len(self.borders)}{water}, flow={self.flow.field!r})")
 
     # -- derived objects -----------------------------------------------------------
+    @cached_property
+    def _water(self) -> Waterway | None:
+        if self.waterway is None:
+            return None
+        return self.waterway.geometry(centerline=self.flow.centerline)
+
+    def water(self) -> Waterway | None:
+        """The waterway's geometry (built once per scenario), ``None`` without a ``[waterway]``.
+
+        Its centre line is ``flow.centerline`` when given, else computed from the banks.
+        """
+        return self._water
+
+    def centerline(self) -> Centerline | None:
+        """The reach's centre line: the waterway's, or ``flow.centerline`` alone, or ``None``."""
+        if self._water is not None:
+            return self._water.centerline()
+        return None if self.flow.centerline is None else Centerline(self.flow.centerline)
+
     def barrier_set(self) -> BarrierSet:
-        """The scenario's barriers with the controller's DCBF rates."""
+        """The scenario's barriers with the controller's DCBF rates (the waterway last)."""
         return BarrierSet(self.obstacles, self.borders, self.vessel.hull_radius, self.controller.gamma_obstacle,
-                          self.controller.gamma_border)
+                          self.controller.gamma_border, waterway=self._water)
 
     def flow_field(self) -> FlowField:
         """The true flow field of the plant."""
-        return self.flow.flow_field()
+        return self.flow.flow_field(self.centerline() if self.flow.field == "river" else None)
 
     def disturbance_set(self) -> DisturbanceSet:
-        """The controllers' quantized uncertainty box ``[-bound, bound]^2``."""
-        return self.flow.disturbance_set()
+        """The controllers' quantized uncertainty box ``[-bound, bound]`` (earth or channel frame)."""
+        return self.flow.disturbance_set(self.centerline() if self.flow.bound_frame == "channel" else None)
 
     @property
     def x0(self) -> np.ndarray:
@@ -226,6 +178,7 @@ _TABLES: dict[str, type] = {
     "route": RouteConfig,
     "simulation": SimulationConfig,
     "vessel": VesselParams,
+    "waterway": WaterwayConfig,
 }
 _ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle}
 _TOP_KEYS = {"name"}
@@ -244,8 +197,20 @@ def _table(cls: type, data: Any, where: str) -> Any:
     return cls(**dict(data))
 
 
-def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+def _resolved(table: Any, base_dir: str | Path | None) -> Any:
+    """``[waterway]`` with a relative ``geojson`` path made relative to ``base_dir``."""
+    if base_dir is None or not isinstance(table, Mapping) or not isinstance(table.get("geojson"), str):
+        return table
+    path = Path(table["geojson"])
+    return {**table, "geojson": str(path if path.is_absolute() else Path(base_dir) / path)}
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: str | Path | None = None
+                       ) -> Scenario:
     """Build a :class:`Scenario` from the parsed TOML mapping.
+
+    ``base_dir`` is where a relative ``waterway.geojson`` path starts (the scenario file's
+    folder when loading a file; the working directory by default).
 
     Raises
     ------
@@ -265,7 +230,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         kwargs["name"] = data["name"]
     for key, cls in _TABLES.items():
         if key in data:
-            kwargs[key] = _table(cls, data[key], key)
+            kwargs[key] = _table(cls, _resolved(data[key], base_dir) if key == "waterway" else data[key], key)
     for key, cls in _ARRAYS.items():
         items = data.get(key, [])
         if not isinstance(items, list):
@@ -323,15 +288,27 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
         If the file cannot be read or parsed, or any value is invalid.
     """
     data = apply_overrides(read_scenario_data(path), overrides)
-    return scenario_from_dict(data, source=str(path))
+    return scenario_from_dict(data, source=str(path), base_dir=Path(path).parent)
+
+
+def _plain(value: Any) -> Any:
+    """A settings value as plain data: a dataclass's init fields only (not what it derives, like the
+    waterway's rings read from a GeoJSON file), sequences as lists, no absent table.
+    """
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)
+                if f.init and not (f.name == "waterway" and getattr(value, f.name) is None)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
 
 
 def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     """A scenario as plain data in the TOML file's structure: ``scenario_from_dict`` rebuilds it exactly."""
-    d = dataclasses.asdict(sc)
+    d = _plain(sc)
     d["border"] = d.pop("borders")
     d["obstacle"] = d.pop("obstacles")
-    return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
+    return json.loads(json.dumps(d, default=str))
 
 
 _OVERRIDE = re.compile(r"^(?P<table>[A-Za-z_][\w-]*)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[A-Za-z_][\w-]*))?$")
