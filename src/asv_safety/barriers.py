@@ -319,7 +319,9 @@ class BarrierSet:
 
         Obstacle :math:`i`: :math:`d = \lVert p - o_i\rVert - (r_i + r_a)`; border :math:`j`: the
         signed distance to its line minus :math:`r_a` (its :math:`h`). Both are positive when
-        safe, and convex in the position (the border's is affine).
+        safe, and convex in the position (the border's is affine). The waterway (last): its signed
+        distance minus :math:`r_a`, with the nearest segment's separating normal as gradient
+        (neither convex nor concave: :meth:`waterway_planes` gives affine bounds).
 
         Parameters
         ----------
@@ -339,7 +341,33 @@ class BarrierSet:
         g_obs = rel / dist[..., None]
         d_bor = p @ normals.T + offsets[None, :]
         g_bor = np.broadcast_to(normals[None, :, :], (len(p), len(self.borders), 2))
-        return np.concatenate([d_obs, d_bor], axis=1), np.concatenate([g_obs, g_bor], axis=1)
+        d, g = [d_obs, d_bor], [g_obs, g_bor]
+        if self.waterway is not None:
+            d.append((self.waterway.signed_distance(p) - self.hull_radius)[:, None])
+            g.append(self.waterway.gradient(p)[:, None, :])
+        return np.concatenate(d, axis=1), np.concatenate(g, axis=1)
+
+    def waterway_planes(self, points: Any, k: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        r"""The waterway's ``k`` nearest separating half-planes at each point, as clearances.
+
+        Each is affine and below the hull's clearance to its segment
+        (:meth:`~asv_safety.waterway.Waterway.nearest_half_planes`, ``kind="separating"``), so
+        keeping every one of them keeps the waterway's clearance near the point, at a concave
+        corner of the water too (where the clearance is the smaller of two segments', which one
+        tangent does not bound).
+
+        Returns
+        -------
+        d : ndarray, shape (K, k)
+        grad : ndarray, shape (K, k, 2)
+        """
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        if self.waterway is None:
+            return np.zeros((len(p), 0)), np.zeros((len(p), 0, 2))
+        k = min(k, self.waterway.n_segments)
+        planes = self.waterway.nearest_half_planes(p, k, kind="separating")
+        g = planes[..., :2]
+        return np.einsum("kij,kj->ki", g, p) + planes[..., 2] - self.hull_radius, g
 
     @cached_property
     def casadi(self) -> ca.Function:

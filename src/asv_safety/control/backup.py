@@ -30,7 +30,7 @@ from ..barriers import BarrierSet
 from ..planning import Route
 from .rollout import Tail
 
-__all__ = ["StopPlanner"]
+__all__ = ["StopPlanner", "hold_tail"]
 
 
 
@@ -146,8 +146,8 @@ class StopPlanner:
         speed = np.diff(np.concatenate([[s0], s_k])) / self.dt
         pos = self.route.point(s_k)
         idx = np.clip(np.searchsorted(self.s, s_k), 0, len(self.s) - 1)
-        heading = self.heading[idx]
-        tangent = np.column_stack([np.cos(heading), np.sin(heading)])
+        tangent_heading = self.heading[idx]
+        tangent = np.column_stack([np.cos(tangent_heading), np.sin(tangent_heading)])
         vel = tangent * speed[:, None]
         # brake where the vessel is, parallel to the route: pulling it back to the route would ask for
         # sway, which the thrusters give least of (the certificate checks the clearance either way);
@@ -160,11 +160,11 @@ class StopPlanner:
         pos = pos + (p - self.points[k0]) + drift[:, None] * normal
         vel = vel + (np.sign(v_lat) * (abs(v_lat) - self.lateral_decel * tt))[:, None] * normal
         acc = np.diff(np.vstack([vel[:1], vel]), axis=0) / self.dt
-        heading = x[2] + np.angle(np.exp(1j * (heading - x[2])))  # near the vessel's heading, no 2 pi jumps
         alpha = np.clip(prof / max(s_star - s0, 1e-9), 0.0, 1.0)
-        # it comes to rest at a heading at which the thrusters hold every flow of the box
-        psi_hold = self.hold_heading(float(heading[-1]))
-        heading = heading + alpha * (psi_hold - heading[-1])
+        # the heading turns smoothly, as the vessel slows down, from its own to the nearest one at which
+        # the thrusters hold every flow of the box (the route's corners would ask for yaw jumps)
+        psi_hold = self.hold_heading(float(x[2]))
+        heading = x[2] + alpha * (psi_hold - x[2])
         ref = np.column_stack([pos, vel, heading, acc])
         ref[-1, 2:4] = 0.0
         ref[-1, 5:7] = 0.0
@@ -172,7 +172,12 @@ class StopPlanner:
 
     def hold_here(self, x: np.ndarray) -> Tail:
         """A reference that stops where the state ``x`` is (its current position, at rest)."""
-        psi = np.linspace(x[2], self.hold_heading(float(x[2])), self.steps)
-        ref = np.tile(np.array([x[0], x[1], 0.0, 0.0, x[2], 0.0, 0.0]), (self.steps, 1))
-        ref[:, 4] = psi
-        return Tail(ref=ref, alpha=np.ones(self.steps), p_star=x[:2].copy())
+        return hold_tail(x, self.steps, self.hold_heading(float(x[2])))
+
+
+def hold_tail(x: np.ndarray, steps: int, psi_hold: float | None = None) -> Tail:
+    """A reference of ``steps`` points at rest where the state ``x`` (6,) is, turning to ``psi_hold``."""
+    psi = np.linspace(x[2], x[2] if psi_hold is None else psi_hold, steps)
+    ref = np.tile(np.array([x[0], x[1], 0.0, 0.0, x[2], 0.0, 0.0]), (steps, 1))
+    ref[:, 4] = psi
+    return Tail(ref=ref, alpha=np.ones(steps), p_star=np.asarray(x[:2], dtype=float).copy())

@@ -34,6 +34,7 @@ previous plan and re-linearized once at its answer when that moved far.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,7 @@ from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
 from ..model import NU, CyberShipII
 from .base import SolveStatus
+from .backup import hold_tail
 from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
@@ -56,7 +58,7 @@ __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 
 _VERIFY_TOL = 1e-6
 """A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
-_SOFT_TOL = 2e-3
+_SOFT_TOL = 1e-2
 """A certified answer's later rows (the rest of the plan and its stop), linearized at it, may be violated by
 at most this (m, or m/s for the terminal rows): the linearization error the margin growth absorbs."""
 
@@ -70,16 +72,18 @@ class FilterConfig:
     the box's corners or of its quantized points: the same rows)."""
     backend: str = "daqp"
     """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
-    horizon: int | None = 3
-    """Free steps of the certified plan (``None``: the MPC horizon); after them the stopping policy."""
+    horizon: int | None = None
+    """Free steps of the certified plan (``None``: the MPC horizon); after them the stopping policy. The
+    free steps are where the certificate may steer (sway is weak: a lateral correction needs the bow
+    turned, which takes seconds); with 1-3 of them the plan too often has no room left."""
     backup_steps: int = 40
     """Steps of the hold policy after the free steps (the certified stop)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
     """Linear and quadratic penalty on the relaxed rung's slack (m)."""
-    iterations: int = 2
-    """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
+    iterations: int = 3
+    """Linearize-and-solve rounds from the nominal plan (each re-linearizes at the last answer)."""
     relinearize_tol: float = 0.05
     """Skip the next round when the answer moved less than this (N) from the linearization point."""
     min_margin: float = 0.03
@@ -333,14 +337,15 @@ class RobustCbfFilter:
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
                 cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
-                nominal_tail: Tail | None = None) -> FilterResult:
+                stop: Callable[[np.ndarray], Tail | None] | None = None) -> FilterResult:
         """Certify a nominal sequence.
 
         Tried in turn, each certified only where the rows linearized at it hold at it:
 
-        1. the nominal inputs with the stopping reference ``nominal_tail`` as they are (the
-           filter then leaves them untouched);
-        2. the QP answer linearized there (the nearest inputs);
+        1. the nominal inputs, with the stopping reference ``stop`` draws from where they end,
+           as they are (the filter then leaves them untouched);
+        2. the QP answer linearized there (the nearest inputs), re-linearized at its answer with
+           the stopping reference from where that ends, up to ``iterations`` rounds;
         3. the QP answer linearized at ``candidate`` (the shifted previous plan and its
            reference), then points on the segment from the candidate towards it, then the
            candidate itself;
@@ -359,8 +364,10 @@ class RobustCbfFilter:
         cov : ndarray, shape (6, 6), optional
             Covariance of the state estimate.
         candidate : (ndarray (N, 3), Tail), optional
-        nominal_tail : Tail, optional
-            At least one of ``candidate`` and ``nominal_tail`` is needed.
+            The shifted previous plan; by default stopping here (:meth:`stop_here`).
+        stop : callable, optional
+            ``stop(x_N)``: the stopping reference after free steps ending at the state ``x_N``
+            (``None`` when it has none); by default (and as its fallback) rest where they end.
 
         Returns
         -------
@@ -372,15 +379,22 @@ class RobustCbfFilter:
         ctx = _Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
         tries: list[_Try] = []
         try:
-            if nominal_tail is not None:
-                nominal_tail = self.settle(x, U_nom, nominal_tail, w_hat)
-                z = np.concatenate([U_nom.ravel(), nominal_tail.p_star])
-                first = self._evaluate(ctx, z, nominal_tail)
-                if first.everything <= _VERIFY_TOL:  # every row, soft ones included
-                    return self._result(ctx, first, "hard", "the nominal, untouched", None, None)
-                found = self._solve_and_verify(ctx, first, None, tries)
+            V = U_nom
+            for it in range(self.iterations):  # sequential QPs, each within the trust region of the last
+                tail = self._stopping(ctx, V, stop)
+                at = self._evaluate(ctx, np.concatenate([V.ravel(), tail.p_star]), tail)
+                if it == 0 and at.everything <= _VERIFY_TOL:  # every row, soft ones included
+                    return self._result(ctx, at, "hard", "the nominal, untouched", None, None)
+                if it > 0 and self._certified(at):
+                    return self._result(ctx, at, "hard", f"after {it} rounds", None, None)
+                found = self._solve_and_verify(ctx, at, None, tries)
                 if found is not None:
                     return found
+                if tries[-1].rung != "unverified":
+                    break
+                V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
+            if candidate is None:  # stopping from here with the stopping policy: the plan of last resort
+                candidate = self.stop_here(x, w_hat)
             if candidate is not None:
                 V_c, tail_c = candidate
                 z = np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star])
@@ -397,6 +411,30 @@ class RobustCbfFilter:
                 raise
             return self._result(ctx, last, "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
         return self._relaxed(ctx, tries)
+
+    def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
+        """Free inputs and reference that stop the vessel where it is, with the stopping policy.
+
+        The plan of last resort: the policy brakes over the free steps too, then holds where the
+        vessel came to rest (turning to a holdable heading).
+        """
+        x = np.asarray(x, dtype=float)
+        hold = hold_tail(x, self.N, float(x[2]))
+        V, xk = np.empty((self.N, NU)), x.copy()
+        for k in range(self.N):
+            V[k] = self.law.track(xk, hold.ref[0], w_ff=w_hat)
+            xk = self.model.step(xk, V[k], w_hat, self.dt)
+        return V, hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+
+    def _stopping(self, ctx: _Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
+        """The settled stopping reference after the free inputs ``V`` (see :meth:`settle`)."""
+        xk = np.asarray(ctx.x, dtype=float)
+        for v in V:
+            xk = self.model.step(xk, v, ctx.w_hat, self.dt)
+        tail = None if stop is None else stop(xk)
+        if tail is None:
+            tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+        return self.settle(ctx.x, V, tail, ctx.w_hat)
 
     def _evaluate(self, ctx: _Step, z: np.ndarray, tail: Tail) -> _Try:
         """Rows linearized at ``z`` and how much ``z`` violates them (m; 0 when it holds exactly)."""

@@ -88,12 +88,7 @@ class FilterController(PredictiveController):
             w_ff = w if tail.w_ff is None else tail.w_ff
             u_next = self.filter.law.track(xk, tail.ref[0], w_ff=w_ff)
             return np.vstack([V[1:], np.asarray(u_next, dtype=float)[None, :]]), tail.shifted()
-        hold = self.stops.hold_here(x)
-        V, xk = np.empty((self.filter.N, 3)), x.copy()
-        for k in range(self.filter.N):  # the stopping policy over the free steps too: the first candidate
-            V[k] = self.filter.law.track(xk, hold.ref[0], w_ff=w)
-            xk = self.model.step(xk, V[k], w, self.dt)
-        return V, self.stops.hold_here(xk)
+        return self.filter.stop_here(x, w)
 
     def shield(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None
                ) -> tuple[np.ndarray, StepInfo]:
@@ -134,19 +129,12 @@ class FilterController(PredictiveController):
             return U, "mpc", nom
         return self._candidate(x, w)[0], "shifted-plan", nom
 
-    def _nominal_tail(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Tail | None:
-        """The stopping reference after the nominal inputs (from their predicted end state)."""
-        xk = x.copy()
-        for k in range(self.filter.N):
-            xk = self.model.step(xk, U[k], w, self.dt)
-        return self.stops.tail(xk)
-
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         U_nom, source, nom = self._nominal(x, w)
         candidate = self._candidate(x, w)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate,
-                                 nominal_tail=self._nominal_tail(x, w, U_nom))
+                                 stop=self.stops.tail)
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive

@@ -138,8 +138,8 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
     lo, hi = bounds
     Js, bs0, kind, bar, stp = [], [], [], [], []
     if nb:  # barrier rows at every step, but only those some decision, flow or estimate could violate
-        d, g = barriers.distances(lin.X[1:, :2])
-        mu = margin[None, :] + growth * np.arange(1, K + 1)[:, None]
+        d, g, owner = _clearances(barriers, lin.X[1:, :2])
+        mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
         Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
         reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
         flow = Sp[:, :, cw].sum(axis=1) @ np.tile(terminal.spread(w_hat), K)  # |W - W_hat| over the box
@@ -150,7 +150,7 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
         Js.append(J)
         bs0.append(mu[k_i, b_i] - d[k_i, b_i])
         kind.append(np.full(len(k_i), BARRIER))
-        bar.append(b_i)
+        bar.append(owner[b_i])
         stp.append(k_i + 1)
     J = np.concatenate(Js) if Js else np.zeros((0, lin.S.shape[2]))
     worst, vert = _worst_flow(J[:, cw], w_hat, box, robust, points, N)
@@ -158,12 +158,12 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
     b = (np.concatenate(bs0) if bs0 else np.zeros(0)) - worst + _estimate(J[:, c0], cov, kappa) + A @ z_bar
     verts = [vert if vert is not None else np.full(len(J), -1)]
     if nb:  # the hold disk: where the plan comes to rest must stay clear for ever after it
-        At, bt = _hold_rows(lin, barriers, margin + growth * K, terminal, w_hat, cov, kappa)
+        At, bt, owner_t = _hold_rows(lin, barriers, margin + growth * K, terminal, w_hat, cov, kappa)
         A, b = np.vstack([A, At]), np.concatenate([b, bt])
-        kind.append(np.full(nb, TERMINAL))
-        bar.append(np.arange(nb))
-        stp.append(np.full(nb, K))
-        verts.append(np.full(nb, -1))
+        kind.append(np.full(len(bt), TERMINAL))
+        bar.append(owner_t)
+        stp.append(np.full(len(bt), K))
+        verts.append(np.full(len(bt), -1))
     keep = np.where(A > 0.0, A * lo, A * hi).sum(axis=1) < b  # exact: the row can bind somewhere in the box
     vertex = None if robust == "tube" else np.concatenate(verts)[keep]
     cat = (lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype))
@@ -173,8 +173,8 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
 
 def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
                 kappa: float, directions: np.ndarray | None = None) -> np.ndarray:
-    """The hold disk's reach after the plan ``lin`` along each direction (:meth:`TerminalSet.radius`): from
-    where its last state is, nominally and for every flow and initial error, to rest at its hold point for ever.
+    """The hold's reach against each direction after the plan ``lin`` (:meth:`TerminalSet.radius`): from
+    where its last state is, for every flow of the box and initial error, to rest at its hold point for ever.
     """
     K = lin.K
     psi = float(lin.tail.ref[-1, 4]) if lin.tail is not None else float(lin.X[K, 2])
@@ -185,16 +185,31 @@ def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, co
                            directions, w_plan=w_hat)
 
 
+def _clearances(barriers: BarrierSet, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, the waterway as its two nearest
+    half-planes, and the barrier each column belongs to (n_c,)."""
+    d, g = barriers.distances(points)
+    owner = np.arange(d.shape[1])
+    if barriers.waterway is not None:  # its signed distance is replaced by affine bounds that hold at corners
+        dw, gw = barriers.waterway_planes(points)
+        iw = d.shape[1] - 1
+        d, g = np.concatenate([d[:, :iw], dw], axis=1), np.concatenate([g[:, :iw], gw], axis=1)
+        owner = np.concatenate([owner[:iw], np.full(dw.shape[1], iw)])
+    return d, g, owner
+
+
 def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, terminal: TerminalSet,
-               w_hat: np.ndarray, cov: np.ndarray | None, kappa: float) -> tuple[np.ndarray, np.ndarray]:
-    """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``).
+               w_hat: np.ndarray, cov: np.ndarray | None, kappa: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``), and
+    the barrier of each row.
 
     ``R_i`` is the hold's reach along the barrier's gradient at the hold point: by the convexity of
-    the clearance, the whole hold then keeps the barrier's margin.
+    the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin.
     """
-    d, g = barriers.distances(lin.p_star[None, :])
+    d, g, owner = _clearances(barriers, lin.p_star[None, :])
     R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0])
     n = NU * lin.N
-    A = np.zeros((len(barriers), n + 2))
+    A = np.zeros((len(owner), n + 2))
     A[:, n:] = g[0]
-    return A, margin + R - d[0] + g[0] @ lin.p_star
+    return A, margin[owner] + R - d[0] + g[0] @ lin.p_star, owner

@@ -60,7 +60,7 @@ _DECAY = 1e-6
 _HEADINGS = 360
 """Headings (a full turn) at which holding is checked and the tube bounds are computed."""
 _DIRECTIONS = 16
-"""Directions ``g`` (half a turn) over which the radius is maximized."""
+"""Directions ``g`` (a full turn) of the default fan."""
 
 
 class TerminalSet:
@@ -87,13 +87,15 @@ class TerminalSet:
                               f"(keeping {headroom:g} N for the feedback): no plan could end at rest",
                               field="flow.bound")
         self._jac = self._jacobian()
-        g = np.linspace(0.0, math.pi, _DIRECTIONS, endpoint=False)
+        g = np.linspace(0.0, 2.0 * math.pi, _DIRECTIONS, endpoint=False)
         self.directions = np.column_stack([np.cos(g), np.sin(g)])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per whole degree of heading
+        self.factor = 1.0
+        self.factor = self._calibrate()
 
     def __repr__(self) -> str:
         return (f"TerminalSet(holdable={int(self.holdable.sum())}/{_HEADINGS} headings, "
-                f"rho={self.radius(0.0).max():.3f} m at rest)")
+                f"rho={self.radius(0.0).max():.3f} m at rest, nonlinear factor {self.factor:.2f})")
 
     def _holdable(self, psi: np.ndarray) -> np.ndarray:
         """Headings at which every corner of the box is held at rest inside the thrust bounds less the headroom."""
@@ -149,6 +151,53 @@ class TerminalSet:
             self._cache[key] = (CA_arr, CA_arr @ E)
         return self._cache[key]
 
+    def _calibrate(self, seconds: float = 60.0, seed: int = 0) -> float:
+        """How much the nonlinear, saturating hold strays beyond the linear spread: :attr:`factor`.
+
+        Simulates, in one batch on the nonlinear model, holds at holdable headings (at most 8), with
+        the feedforward at the box's centre and corners, under every corner of the box held constant
+        and under random sequences of the box, from rest and from deviations the size of a plan's
+        end; returns the least factor (at least 1, to 1 %) with which :meth:`radius` bounds every
+        excursion along every direction. Deterministic (``seed``).
+        """
+        rng = np.random.default_rng(seed)
+        psi_all = self.headings[self.holdable]
+        psi_all = psi_all[np.linspace(0, len(psi_all) - 1, min(8, len(psi_all))).astype(int)]
+        c, r = self.box.center, self.box.half_width
+        signs = np.array([[0, 0], [1, 1], [1, -1], [-1, 1], [-1, -1]], float)
+        w_ffs, flows = c + signs * r, self.box.vertices()
+        dev = np.array([0.0, 0.0, 0.02, 0.03, 0.03, 0.01])  # a plan's end: positions on target, some motion
+        cases = [(psi, wf, kind, sgn) for psi in psi_all for wf in w_ffs for kind in range(len(flows) + 1)
+                 for sgn in (0.0, 1.0)]
+        n = len(cases)
+        psi = np.array([k[0] for k in cases])
+        w_ff = np.array([k[1] for k in cases])
+        x = np.zeros((n, NX))
+        x[:, 2] = psi
+        x += np.array([k[3] for k in cases])[:, None] * dev * rng.choice([-1.0, 1.0], (n, NX))
+        e0 = x - np.column_stack([np.zeros((n, 2)), psi, np.zeros((n, 3))])
+        ref = np.zeros((n, 7))
+        ref[:, 4] = psi
+        kinds = np.array([k[2] for k in cases])
+        far = np.full((n, len(self.directions)), -np.inf)
+        for _ in range(int(round(seconds / self.dt))):
+            w = np.where((kinds < len(flows))[:, None], flows[np.minimum(kinds, len(flows) - 1)],
+                         c + r * rng.uniform(-1.0, 1.0, (n, 2)))
+            x = self.law.model.step(x, self.law.track(x, ref, w_ff=w_ff), w, self.dt)
+            far = np.maximum(far, -(x[:, :2] @ self.directions.T))
+        parts = [self._parts(float(psi[i]), e0[i], None, w_ff[i], None, None, 0.0, None, None) for i in range(n)]
+
+        def holds(f: float) -> bool:
+            return all(np.all(far[i] <= np.max(m + f * s, axis=0) + 1e-9) for i, (m, s) in enumerate(parts))
+
+        lo, hi = 1.0, 1.0
+        while not holds(hi):
+            lo, hi = hi, 2.0 * hi
+        while hi - lo > 0.01:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if holds(mid) else (mid, hi)
+        return hi
+
     def spread(self, w_hat: np.ndarray) -> np.ndarray:
         """``Delta = |c - w_hat| + r`` (2,): how far the true flow may be from the policy's feedforward."""
         return np.abs(self.box.center - np.asarray(w_hat, dtype=float)) + self.box.half_width
@@ -157,55 +206,77 @@ class TerminalSet:
                w_hat: np.ndarray | None = None, S_0: np.ndarray | None = None, cov: np.ndarray | None = None,
                kappa: float = 0.0, directions: np.ndarray | None = None, w_plan: np.ndarray | None = None
                ) -> np.ndarray:
-        r"""How far from the hold point, along each direction, the held vessel may stray (m), for ever after the plan.
+        r"""How far, against each direction, the held vessel may stray from the hold point (m), for ever
+        after the plan.
+
+        With :math:`m_n` the nominal offset after ``n`` more steps (the plan's end deviation and the
+        box's centre acting, both propagated) and :math:`\sigma_n` the spread the box's half width
+        and the initial estimate add,
 
         .. math::
 
-            R_g = \max_n \Big[ |g^\top C A^n e| + \sum_j |g^\top C A^n S_j|\,\Delta
-                + \kappa \sqrt{g^\top C A^n S_0 P S_0^\top A^{n\top} C^\top g}
-                + \sum_{i<n} |g^\top C A^i E|\,\Delta \Big]
+            R_g = \max_n \big[ -g^\top m_n + c_{nl}\, \sigma_{g,n} \big], \quad
+            m_n = C A^n \big(e + S_W \bar c\big) + \sum_{i<n} C A^i E\,(c - w_{ff}),
 
-        For a barrier whose clearance :math:`d` is convex in the position (a disk, a half-plane)
-        and :math:`g` its gradient at :math:`p^\star`, :math:`d \ge d(p^\star) - R_g` over
-        the whole hold.
+            \sigma_{g,n} = \sum_j |g^\top C A^n S_j|\, r + \sum_{i<n} |g^\top C A^i E|\, r
+                + \kappa \sqrt{g^\top C A^n S_0 P S_0^\top A^{n\top} C^\top g},
+
+        with :math:`\bar c = (c - \hat w, \dots)` the box's centre relative to the plan's flow and
+        :math:`c_{nl}` (:attr:`factor`) what the saturating nonlinear hold adds to the linear
+        spread (measured at construction). Both terms are those of the linear reachable set, so
+        the radius does not depend on the flow the plan was predicted with (to first order): the
+        shifted plan keeps its radius when the estimate changes. For a barrier whose clearance
+        :math:`d` is convex in the position and :math:`g` its gradient at :math:`p^\star`,
+        :math:`d \ge d(p^\star) - R_g` over the whole hold.
 
         Parameters
         ----------
         psi : float
             Heading at rest (rad).
         e : ndarray, shape (6,), optional
-            The plan's last state minus the state at rest at the hold point (nominal flow).
+            The plan's last state minus the state at rest at the hold point (under ``w_plan``).
         S_w : ndarray, shape (6, 2K), optional
             Its sensitivity to the plan's flows, step by step.
         w_hat : ndarray, shape (2,), optional
-            The feedforward flow (the box's centre by default).
+            The hold's feedforward flow (the box's centre by default).
         S_0, cov, kappa : optional
             Its sensitivity to the initial state, that state's covariance and how many deviations count.
         directions : ndarray, shape (n_g, 2), optional
-            Unit directions (the barriers' gradients); by default a fan of them.
+            Unit directions (the barriers' gradients); by default a full fan of them.
         w_plan : ndarray, shape (2,), optional
-            The flow the plan was predicted with (its flows' deviations multiply ``S_w``); ``w_hat`` by default.
+            The flow the plan was predicted with; ``w_hat`` by default.
 
         Returns
         -------
         ndarray, shape (n_g,)
         """
+        mean, spread = self._parts(psi, e, S_w, w_hat, S_0, cov, kappa, directions, w_plan)
+        return np.max(mean + self.factor * spread, axis=0)
+
+    def _parts(self, psi: float, e: np.ndarray | None, S_w: np.ndarray | None, w_ff: np.ndarray | None,
+               S_0: np.ndarray | None, cov: np.ndarray | None, kappa: float, directions: np.ndarray | None,
+               w_plan: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``-g^T m_n`` and ``sigma_{g,n}`` of :meth:`radius`, each (n, n_g)."""
         CA, CAE = self.gains(psi)
         G = self.directions if directions is None else np.asarray(directions, dtype=float)
-        delta = self.spread(self.box.center if w_hat is None else w_hat)
+        c, r = self.box.center, self.box.half_width
+        w_ff = c if w_ff is None else np.asarray(w_ff, dtype=float)
+        w_plan = w_ff if w_plan is None else np.asarray(w_plan, dtype=float)
         T = np.einsum("gi,nij->ngj", G, CA)  # (n, n_g, 6)
-        new = np.abs(np.einsum("gi,nij->ngj", G, CAE)) @ delta  # (n, n_g)
-        total = np.concatenate([np.zeros((1, len(G))), np.cumsum(new, axis=0)[:-1]])
-        if e is not None:
-            total = total + np.abs(T @ e)
+        TE = np.einsum("gi,nij->ngj", G, CAE)  # (n, n_g, 2)
+        zero = np.zeros((1, len(G)))
+        mean = np.concatenate([zero, np.cumsum(TE @ (c - w_ff), axis=0)[:-1]])
+        spread = np.concatenate([zero, np.cumsum(np.abs(TE) @ r, axis=0)[:-1]])
+        dx = np.zeros(NX) if e is None else np.asarray(e, dtype=float).copy()
         if S_w is not None:
             K = S_w.shape[1] // 2
-            d_plan = delta if w_plan is None else self.spread(w_plan)
-            total = total + np.abs(T @ S_w).reshape(len(T), len(G), K, 2).sum(axis=2) @ d_plan
+            dx = dx + S_w @ np.tile(c - w_plan, K)
+            spread = spread + np.abs(T @ S_w).reshape(len(T), len(G), K, 2).sum(axis=2) @ r
+        mean = mean + T @ dx
         if cov is not None and S_0 is not None and kappa > 0.0:
             TS = T @ S_0
-            total = total + kappa * np.sqrt(np.maximum(np.einsum("ngi,ij,ngj->ng", TS, cov, TS), 0.0))
-        return total.max(axis=0)
+            spread = spread + kappa * np.sqrt(np.maximum(np.einsum("ngi,ij,ngj->ng", TS, cov, TS), 0.0))
+        return -mean, spread
 
     def rest(self, p_star: np.ndarray, psi_star: float) -> np.ndarray:
         """The state at rest at the hold point (6,)."""

@@ -1,0 +1,100 @@
+"""The certificate's two promises, checked on the nonlinear model: the hold keeps its disk, and a certified
+plan leaves a certified plan for the next step whatever admissible flow acts meanwhile."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, FallbackWarning, make_controller
+from asv_safety.control.terminal import TerminalSet
+
+
+@pytest.fixture(scope="module")
+def ctrl(paper):
+    return make_controller(paper, "filter")
+
+
+def test_holdable_headings_hold_every_corner_at_rest(ctrl):
+    T = ctrl.filter.terminal
+    law = T.law
+    assert 0 < T.holdable.sum() < len(T.headings)  # the printed thrust matrix does not hold a corner at 45 deg
+    for psi, ok in zip(T.headings, T.holdable):
+        c, s = np.cos(psi), np.sin(psi)
+        F = np.array([law.Binv @ np.array([-(c * w[0] + s * w[1]), s * w[0] - c * w[1], 0.0])
+                      for w in T.box.vertices()])
+        inside = np.all(F >= law.u_min + T.headroom) and np.all(F <= law.u_max - T.headroom)
+        assert inside == ok, np.degrees(psi)
+    psi = T.nearest_heading(0.0)
+    assert T.holdable[int(round(np.degrees(psi))) % 360]
+
+
+def test_a_box_no_heading_holds_is_refused(paper, ctrl):
+    from asv_safety import DisturbanceSet
+
+    with pytest.raises(ConfigError, match="flow.bound"):
+        TerminalSet(ctrl.filter.law, DisturbanceSet.symmetric(2.5, 5), ctrl.filter.dt)
+
+
+def test_hold_stays_within_its_radius_for_every_vertex_on_the_nonlinear_model(ctrl):
+    """Fresh draws (not the calibration's): heading, feedforward, start deviation; every corner held constant
+    and random sequences of the box; 60 s of the saturating policy on the nonlinear model."""
+    f = ctrl.filter
+    T, box = f.terminal, f.disturbance
+    rng = np.random.default_rng(12345)
+    G = T.directions  # a full fan
+    for _ in range(12):
+        psi = float(rng.choice(T.headings[T.holdable]))
+        w_ff = box.lower + (np.array(box.upper) - box.lower) * rng.random(2)
+        e = rng.uniform(-1.0, 1.0, 6) * np.array([0.03, 0.03, 0.02, 0.03, 0.03, 0.01])
+        R = T.radius(psi, e=e, w_hat=w_ff, directions=G)
+        ref = np.array([0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0])
+        flows = [np.tile(v, (300, 1)) for v in box.vertices()]
+        flows.append(box.lower + (np.array(box.upper) - box.lower) * rng.random((300, 2)))
+        for W in flows:
+            x = np.array([0.0, 0.0, psi, 0.0, 0.0, 0.0]) + e
+            reach = np.zeros(len(G))
+            for w in W:
+                x = f.model.step(x, f.law.track(x, ref, w_ff=w_ff), w, f.dt)
+                reach = np.maximum(reach, -(G @ x[:2]))  # how far against each direction
+            assert np.all(reach <= R + 1e-6), (np.degrees(psi), w_ff, W[0], (reach / R).max())
+
+
+def _safe_state(rng, paper, bs):
+    """A random state of the paper channel, clear of everything by 0.3-2 m, moving moderately along it."""
+    while True:
+        p = np.array([rng.uniform(0.5, 23.0), rng.uniform(0.5, 4.5)])
+        d, _ = bs.distances(p[None, :])
+        if 0.3 <= d.min() <= 2.0:
+            return np.array([p[0], p[1], rng.uniform(-0.5, 0.5), rng.uniform(0.0, 0.35),
+                             rng.uniform(-0.03, 0.03), rng.uniform(-0.05, 0.05)])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recursive_feasibility_with_an_exact_state(paper, seed):
+    """From random safe states: certify, apply the first input under a random flow of the box on the
+    nonlinear model, certify again from the exact next state (with the same flow estimate: the state is
+    known, the flow is not). Every certified step must leave a certified plan (the hard rung: the
+    nominal, a QP answer or the shifted plan) for the next."""
+    ctrl = make_controller(paper, "filter")
+    bs, box = paper.barrier_set(), paper.disturbance_set()
+    rng = np.random.default_rng(seed)
+    certified = followed = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        for _ in range(60):
+            x = _safe_state(rng, paper, bs)
+            w = box.lower + (np.array(box.upper) - box.lower) * rng.random(2)
+            ctrl.reset()
+            F, info = ctrl.step(x, w)
+            if info.fallback is not None or info.extras["rung"] != "hard":
+                continue  # a state the certificate does not certify: nothing is promised from it
+            certified += 1
+            w_true = box.lower + (np.array(box.upper) - box.lower) * rng.random(2)
+            x1 = ctrl.model.step(x, F, w_true, ctrl.dt)
+            F1, info1 = ctrl.step(x1, w)
+            assert info1.fallback is None and info1.extras["rung"] == "hard", (x, w, w_true, info1.extras)
+            followed += 1
+    assert certified >= 40 and followed == certified
