@@ -21,7 +21,7 @@ def test_holdable_headings_hold_every_corner_at_rest(ctrl):
     T = ctrl.filter.terminal
     law = T.law
     assert 0 < T.holdable.sum() < len(T.headings)  # the printed thrust matrix does not hold a corner at 45 deg
-    for psi, ok in zip(T.headings, T.holdable):
+    for psi, ok in zip(T.headings, T.holdable, strict=True):
         c, s = np.cos(psi), np.sin(psi)
         F = np.array([law.Binv @ np.array([-(c * w[0] + s * w[1]), s * w[0] - c * w[1], 0.0])
                       for w in T.box.vertices()])

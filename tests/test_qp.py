@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from asv_safety import BackendNotFound, make_controller
 from asv_safety.control.qp_backends import CvxpyBackend, available_backends, exact_reference_backend, make_backend
 
-WANTED = ["qpsolvers:daqp", "qpsolvers:osqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
+WANTED = ["daqp", "qpsolvers:daqp", "qpsolvers:osqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
           "qpsolvers:clarabel", "osqp", "cvxpy", "cvxpy:CLARABEL"]
 BACKENDS = [b for b in WANTED if b in available_backends()]
 
@@ -21,22 +21,24 @@ def flt(paper):
 
 
 def _instance(flt, paper, seed, relaxed):
-    """A filter QP at a random state near the obstacles, with a random nominal sequence."""
+    """A certificate QP at a random state near the obstacles, with a random nominal sequence."""
     rng = np.random.default_rng(seed)
     o = paper.obstacles[rng.integers(len(paper.obstacles))]
     ang = rng.uniform(0, 2 * np.pi)
     dist = o.radius + paper.vessel.hull_radius + rng.uniform(0.1, 1.5)
     p = np.array(o.center) + dist * np.array([np.cos(ang), np.sin(ang)])
     p[1] = np.clip(p[1], 0.7, 4.3)
-    x = np.concatenate([p, [rng.uniform(-0.5, 0.5)], rng.uniform([0.0, -0.1, -0.2], [0.8, 0.1, 0.2])])
+    x = np.concatenate([p, [rng.uniform(-0.5, 0.5)], rng.uniform([0.0, -0.1, -0.2], [0.4, 0.1, 0.2])])
     U = rng.uniform(-8, 8, (flt.N, 3))
     w = rng.uniform(-1, 1, 2)
-    JU, b, _ = flt.rows(x, U, w)
-    return flt.problem(JU, b, U, relaxed)
+    V, tail = flt.stop_here(x, w)
+    lin = flt.linearize(x, V, tail.p_star, w, tail)
+    rows = flt.rows(lin, w, np.full(len(flt.barriers), flt.settings.min_margin), None)
+    return flt.problem(rows, U, np.concatenate([V.ravel(), tail.p_star]), relaxed)
 
 
 def test_registry_lists_and_refuses(paper):
-    assert "qpsolvers:daqp" in BACKENDS and "cvxpy" in BACKENDS and "osqp" in BACKENDS
+    assert {"daqp", "qpsolvers:daqp", "cvxpy", "osqp"} <= set(BACKENDS)
     with pytest.raises(BackendNotFound, match="installed: .*qpsolvers:daqp.*pip install"):
         make_backend("qpsolvers:nonexistent")
     with pytest.raises(BackendNotFound, match="not available"):
@@ -59,7 +61,12 @@ def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, pa
     sol = make_backend(backend).solve(qp)
     assert ref.found and sol.found
     scale = 1.0 + np.max(np.abs(ref.x))
-    np.testing.assert_allclose(sol.x, ref.x, atol=1e-4 * scale)
+    n = 3 * flt.N
+    np.testing.assert_allclose(sol.x[:n], ref.x[:n], atol=1e-4 * scale)
+    # the hold point's move is weighted 1e-3 (it only makes the QP strictly convex in it): within a
+    # first-order solver's optimality tolerance it is determined to about a millimetre
+    np.testing.assert_allclose(sol.x[n:n + 2], ref.x[n:n + 2], atol=1e-2)
+    np.testing.assert_allclose(sol.x[n + 2:], ref.x[n + 2:], atol=1e-4 * scale)
     assert qp.primal_residual(sol.x) <= 1e-6 * scale
     assert qp.dual_residual(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))
     assert qp.complementarity(sol.x, sol.z, sol.z_box) <= 1e-4 * (1.0 + np.max(np.abs(qp.q)))

@@ -144,7 +144,7 @@ def test_tube_is_at_least_as_conservative_as_constant_flows(paper, ctrl):
         lin = tube.linearize(x, rng.uniform(-8, 8, (tube.N, 3)), tail.p_star, W_HAT, tail)
         rt, rv = tube.rows(lin, W_HAT, margin, None), vert.rows(lin, W_HAT, margin, None)
         barrier_t, barrier_v = rt.kind == BARRIER, rv.kind == BARRIER
-        keys_v = {(b, k): i for i, (b, k) in enumerate(zip(rv.barrier[barrier_v], rv.step[barrier_v]))}
+        keys_v = {(b, k): i for i, (b, k) in enumerate(zip(rv.barrier[barrier_v], rv.step[barrier_v], strict=True))}
         for i in np.flatnonzero(barrier_t):
             j = keys_v.get((rt.barrier[i], rt.step[i]))
             if j is not None:  # same row, a larger right-hand side: a smaller feasible set

@@ -1,34 +1,23 @@
-r"""The robust certificate of the ``filter`` mode: a plan that stays safe now and stops safely later.
+r"""The robust certificate of the ``filter`` mode: a plan that stays safe now and can stop safely later.
 
-The nominal tracking MPC proposes inputs :math:`\bar U` (N x 3).
-:class:`RobustCbfFilter` returns the nearest inputs :math:`V` such that the
-prediction of ``N`` free steps with :math:`V`, followed by ``M`` steps of the hold
-policy of :mod:`~asv_safety.control.hold` towards a hold point :math:`p^\star`,
+The nominal tracking MPC proposes inputs :math:`\bar U` (N x 3). :class:`RobustCbfFilter`
+returns the nearest inputs :math:`V` such that the prediction of ``N`` free steps with
+:math:`V`, followed by ``M`` steps of the stopping policy of :mod:`~asv_safety.control.hold`
+towards a hold point :math:`p^\star` (the stopping reference, a :class:`Tail`),
 
-- keeps every barrier's clearance above its margin at every step, for every flow
-  sequence of the robust set (``tube``) or every constant flow of its points
-  (``vertices``, ``grid``), and for the estimation error of the initial state;
-- ends in the terminal set around :math:`p^\star` (nearly at rest, near
-  :math:`p^\star`), from which the hold policy keeps the vessel within
-  :math:`\rho_{hold}` of :math:`p^\star` for ever, under every constant flow of the box;
-- keeps that disk clear of every barrier.
+- keeps every barrier's clearance above its margin (growing by ``margin_growth`` per step)
+  at every step, for every flow sequence of the robust set (``tube``) or every constant flow
+  of its points (``vertices``, ``grid``), and for the estimation error of the initial state;
+- ends at :math:`p^\star` with every barrier farther than the hold radius of the
+  :class:`~asv_safety.control.terminal.TerminalSet` (how far the vessel holding
+  :math:`p^\star` at a holdable heading can be pushed by any flow of the box, for ever).
 
-So a certified plan always has a safe continuation, and the shifted plan (its free
-inputs moved by one step, the first hold input appended, the same hold point) is a
-candidate for the next step: the certificate is built to stay feasible
-(``docs/filter.md`` gives the argument and its assumptions). The rows are those of
-:mod:`~asv_safety.control.rows`; the QP is
-
-.. math::
-
-    \min_{V, p^\star, s}\; \sum_k \omega_k \lVert V_k - \bar U_k\rVert^2
-        + \epsilon \lVert p^\star - \bar p^\star\rVert^2 + \rho (s + s^2)
-    \quad\text{s.t.}\quad A (V, p^\star) + s \ge b,\quad u_{min} \le V_k \le u_{max},\quad
-    |p^\star - \bar p^\star|_\infty \le \rho_{tr},
-
-with :math:`s = 0` on the ``"hard"`` rung and :math:`s \ge 0` (metres of clearance
-given up, reported) on the ``"relaxed"`` rung. It is linearized at the shifted
-previous plan and re-linearized once at its answer when that moved far.
+A plan is certified only when the rows linearized *at it* hold there (its first step exactly,
+the rest within ``_SOFT_TOL``); the shifted certified plan is the next step's candidate, and
+when no new plan is certified the filter applies the certified plan's next input
+(:mod:`~asv_safety.control.filter_mode`). The rows are those of
+:mod:`~asv_safety.control.rows`, the QP that of :mod:`~asv_safety.control.certificate_qp`;
+``docs/filter.md`` gives the argument and its assumptions.
 """
 
 from __future__ import annotations
@@ -44,8 +33,10 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
 from ..model import NU, CyberShipII
-from .base import SolveStatus
 from .backup import hold_tail
+from .base import SolveStatus
+from .certificate_qp import CertificateQp
+from .certificate_result import FilterResult, Step, Try
 from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
@@ -127,89 +118,6 @@ class FilterConfig:
         check.set_field(self, "input_trust", check.positive("filter.input_trust", self.input_trust))
 
 
-@dataclass(frozen=True)
-class FilterResult:
-    """Result of :meth:`RobustCbfFilter.certify` (always returned).
-
-    Attributes
-    ----------
-    u : ndarray, shape (N, 3)
-        Certified free inputs (the nominal ones when ``rung`` is ``"failed"``).
-    u_tail : ndarray, shape (M, 3)
-        The hold policy's inputs along the certified prediction.
-    p_star : ndarray, shape (2,)
-        The certified hold point.
-    tail : Tail
-        The certified stopping reference (ending at ``p_star``).
-    x : ndarray, shape (K+1, 6)
-        The certified prediction (nominal flow).
-    u_nominal : ndarray, shape (N, 3)
-    status : SolveStatus
-    rung : str
-        ``"hard"``, ``"relaxed"`` (a QP answer) or ``"failed"`` (none).
-    detail : str
-        The backend's words when it failed.
-    slack : float
-        Clearance given up on the relaxed rung (m), 0 on the hard one.
-    binding, binding_kind : str or None
-        Barrier and kind (``"barrier"``, ``"terminal"``, ``"hold"``) of the tightest row.
-    binding_step : int
-    binding_vertex : int or None
-        Worst flow point of that row (``vertices``/``grid``).
-    binding_residual : float
-        ``a z + s - b`` of that row (0 when active).
-    soft_slack : dict
-        Largest slack (m, or m/s for ``"terminal"``) the answer uses on each kind of soft row:
-        ``"free"`` (the later free steps), ``"stop"`` (the stopping plan), ``"terminal"``.
-    rows : RowSet
-        The rows of the last linearization.
-    u_linearization : ndarray, shape (N, 3)
-    iterations : int
-    qp : QpProblem or None
-    solution : QpSolution or None
-    data_time, solve_time : float
-        Seconds in the prediction and rows, and in the solver(s).
-    """
-
-    u: np.ndarray
-    u_tail: np.ndarray
-    p_star: np.ndarray
-    tail: Tail
-    x: np.ndarray
-    u_nominal: np.ndarray
-    status: SolveStatus
-    rung: str
-    detail: str
-    slack: float
-    binding: str | None
-    binding_kind: str | None
-    binding_step: int
-    binding_vertex: int | None
-    binding_residual: float
-    soft_slack: dict[str, float]
-    rows: RowSet
-    u_linearization: np.ndarray
-    iterations: int
-    qp: QpProblem | None
-    solution: QpSolution | None
-    data_time: float
-    solve_time: float
-
-    @property
-    def found(self) -> bool:
-        """A QP answer (hard or relaxed) is present."""
-        return self.rung in ("hard", "relaxed")
-
-    @property
-    def slack_max(self) -> float:
-        """Clearance given up (m)."""
-        return self.slack
-
-    @property
-    def modified(self) -> float:
-        """``max |U - U_nominal|``."""
-        return float(np.max(np.abs(self.u - self.u_nominal), initial=0.0))
-
 
 class RobustCbfFilter:
     """The robust certificate (see the module docstring).
@@ -226,11 +134,15 @@ class RobustCbfFilter:
         Standard deviations of the estimation error the rows cover.
     backend : QpBackend, optional
         An already built backend (by default the one ``settings.backend`` names).
+    terminal : TerminalSet, optional
+        An already built terminal set of the same stopping policy, flow box and period (its
+        calibration simulates the hold for a few seconds; filters that differ only in their
+        barriers or horizon may share one).
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
                  controller: ControllerConfig, settings: FilterConfig | None = None, kappa: float = 0.0,
-                 backend: QpBackend | None = None) -> None:
+                 backend: QpBackend | None = None, terminal: TerminalSet | None = None) -> None:
         t0 = time.perf_counter()
         self.settings = settings = FilterConfig() if settings is None else settings
         self.model, self.barriers, self.disturbance, self.kappa = model, barriers, disturbance, float(kappa)
@@ -240,9 +152,11 @@ class RobustCbfFilter:
         self.backend = make_backend(settings.backend) if backend is None else backend
         self.law = HoldLaw(model, self.u_min, self.u_max, STOP_GAINS)
         """The stopping policy of the plan's last steps (it holds the hold point for ever after them)."""
-        self.terminal = TerminalSet(self.law, disturbance, self.dt)
+        self.terminal = TerminalSet(self.law, disturbance, self.dt) if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
+        self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
+                                     settings.slack_penalty, settings.trust_region, settings.input_trust)
         self.build_time = time.perf_counter() - t0
 
     def __repr__(self) -> str:
@@ -281,59 +195,11 @@ class RobustCbfFilter:
         """The certificate's rows at ``lin`` (see :mod:`asv_safety.control.rows`)."""
         return certificate_rows(lin, self.barriers, self.disturbance, w_hat, margin, self.terminal,
                                 robust=self.robust, points=self.points, growth=self.settings.margin_growth,
-                                cov=cov, kappa=self.kappa, bounds=self._bounds(lin.V, lin.p_star))
-
-    def _bounds(self, V_lin: np.ndarray, p_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The QP's box: the thrust bounds within the input trust region, the hold point's trust region."""
-        tr, tu = self.settings.trust_region, self.settings.input_trust
-        V = np.asarray(V_lin, dtype=float).ravel()
-        lo = np.maximum(np.tile(self.u_min, self.N), V - tu)
-        hi = np.minimum(np.tile(self.u_max, self.N), V + tu)
-        return np.concatenate([lo, p_lin - tr]), np.concatenate([hi, p_lin + tr])
+                                cov=cov, kappa=self.kappa, bounds=self.builder.bounds(lin.V, lin.p_star))
 
     def problem(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, relaxed: bool) -> QpProblem:
-        """The QP for given rows (``relaxed`` adds the slack variable)."""
-        s = self.settings
-        omega = np.ones(self.N)
-        omega[0] = s.first_step_weight
-        eps = 1e-3
-        diag = np.concatenate([2.0 * np.repeat(omega, NU), [2.0 * eps] * 2])
-        n = NU * self.N
-        p_lin = z_lin[n:]
-        q = np.concatenate([-2.0 * np.repeat(omega, NU) * U_nom.ravel(), -2.0 * eps * p_lin])
-        lb, ub = self._bounds(z_lin[:n], p_lin)
-        # one slack per soft row, so only the rows that must give way do: the rows of the first step are
-        # hard (on the hard rung), the later free steps' almost so, the stopping plan's a strong
-        # preference (a plan that cannot stop safely is avoided as long as one that can exists)
-        price = self._prices(rows, relaxed)
-        soft = np.flatnonzero(price > 0.0)
-        E = np.zeros((len(rows.b), len(soft)))
-        E[soft, np.arange(len(soft))] = -1.0
-        G, h = np.hstack([-rows.A, E]), -rows.b
-        diag, q = np.concatenate([diag, 2.0 * price[soft]]), np.concatenate([q, price[soft]])
-        lb, ub = np.concatenate([lb, np.zeros(len(soft))]), np.concatenate([ub, np.full(len(soft), np.inf)])
-        return QpProblem(np.diag(diag), q, G, h, lb, ub)
-
-    def _prices(self, rows: RowSet, relaxed: bool) -> np.ndarray:
-        """Slack price of every row: 0 for a hard row (the first step's, unless ``relaxed``)."""
-        p = self.settings.slack_penalty
-        price = np.where(rows.kind == TERMINAL, p,
-                         np.where(rows.step > self.N, p, 10.0 * p))
-        first = (rows.kind != TERMINAL) & (rows.step == 1)
-        price[first] = 100.0 * p if relaxed else 0.0
-        return price
-
-    def _slacks(self, rows: RowSet, x_qp: np.ndarray, relaxed: bool) -> tuple[float, dict[str, float]]:
-        """The slack a QP answer used: on the first step (the relaxed rung's), and per kind of soft row."""
-        price = self._prices(rows, relaxed)
-        soft = np.flatnonzero(price > 0.0)
-        values = np.zeros(len(rows.b))
-        values[soft] = np.maximum(x_qp[NU * self.N + 2: NU * self.N + 2 + len(soft)], 0.0)
-        barrier = rows.kind != TERMINAL
-        groups = {"first": barrier & (rows.step == 1), "free": barrier & (rows.step > 1) & (rows.step <= self.N),
-                  "stop": barrier & (rows.step > self.N), "terminal": ~barrier}
-        out = {k: float(np.max(values[m], initial=0.0)) for k, m in groups.items()}
-        return out["first"], out
+        """The QP for given rows (see :mod:`~asv_safety.control.certificate_qp`)."""
+        return self.builder.problem(rows, U_nom, z_lin, relaxed)
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
                 cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
@@ -376,8 +242,8 @@ class RobustCbfFilter:
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
         margin = np.full(len(self.barriers), self.settings.min_margin) if margin is None else margin
-        ctx = _Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
-        tries: list[_Try] = []
+        ctx = Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
+        tries: list[Try] = []
         try:
             V = U_nom
             for it in range(self.iterations):  # sequential QPs, each within the trust region of the last
@@ -426,7 +292,7 @@ class RobustCbfFilter:
             xk = self.model.step(xk, V[k], w_hat, self.dt)
         return V, hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
 
-    def _stopping(self, ctx: _Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
+    def _stopping(self, ctx: Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
         """The settled stopping reference after the free inputs ``V`` (see :meth:`settle`)."""
         xk = np.asarray(ctx.x, dtype=float)
         for v in V:
@@ -436,7 +302,7 @@ class RobustCbfFilter:
             tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
         return self.settle(ctx.x, V, tail, ctx.w_hat)
 
-    def _evaluate(self, ctx: _Step, z: np.ndarray, tail: Tail) -> _Try:
+    def _evaluate(self, ctx: Step, z: np.ndarray, tail: Tail) -> Try:
         """Rows linearized at ``z`` and how much ``z`` violates them (m; 0 when it holds exactly)."""
         n = NU * self.N
         t0 = time.perf_counter()
@@ -446,14 +312,14 @@ class RobustCbfFilter:
         r = rows.A @ z - rows.b
         hard = (rows.kind != TERMINAL) & (rows.step == 1)
         violation = max(0.0, -float(np.min(r[hard]))) if hard.any() else 0.0
-        return _Try(z.copy(), tail, lin, rows, violation, everything=max(0.0, -float(np.min(r, initial=0.0))))
+        return Try(z.copy(), tail, lin, rows, violation, everything=max(0.0, -float(np.min(r, initial=0.0))))
 
     @staticmethod
-    def _certified(t: _Try) -> bool:
+    def _certified(t: Try) -> bool:
         """``t`` keeps its first step exactly and the rest of its plan to within the linearization error."""
         return t.violation <= _VERIFY_TOL and t.everything <= _SOFT_TOL
 
-    def _solve_and_verify(self, ctx: _Step, at: _Try, base: _Try | None, tries: list[_Try]) -> FilterResult | None:
+    def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
         """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""
         rung, qp, sol = self._solve_rungs(at.rows, ctx.U_nom, at.z, ctx.times)
         at.qp, at.sol, at.rung = qp, sol, rung
@@ -461,7 +327,7 @@ class RobustCbfFilter:
         if rung != "hard":
             return None
         z_qp = np.clip(sol.x, qp.lb, qp.ub)[: NU * self.N + 2]
-        if max(self._slacks(at.rows, sol.x, False)[1].values()) > _SOFT_TOL:
+        if max(self.builder.slacks(at.rows, sol.x, False)[1].values()) > _SOFT_TOL:
             # the QP keeps the first step by giving up later clearance at this linearization: the answer
             # is a plan only if the rows linearized at it hold there
             trial = self._evaluate(ctx, z_qp, at.tail)
@@ -471,7 +337,7 @@ class RobustCbfFilter:
             tries.append(trial)
             return None
         if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol:  # the rows barely move
-            moved = _Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
+            moved = Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
             return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)
         steps = (1.0, 0.5, 0.25)[: max(1, self.iterations + 1)] if base is not None else (1.0,)
         for alpha in steps:
@@ -485,7 +351,7 @@ class RobustCbfFilter:
                 tries.append(trial)
         return None
 
-    def _relaxed(self, ctx: _Step, tries: list[_Try]) -> FilterResult:
+    def _relaxed(self, ctx: Step, tries: list[Try]) -> FilterResult:
         """No certified point: the relaxed rung.
 
         Preferred in turn: a point that keeps the first step's rows (the least later violation,
@@ -501,7 +367,8 @@ class RobustCbfFilter:
         if relaxed:
             t = relaxed[0]
             z = np.clip(t.sol.x, t.qp.lb, t.qp.ub)
-            moved = _Try(z[: NU * self.N + 2], t.tail, t.lin, t.rows, self._slacks(t.rows, z, True)[0], t.qp, t.sol)
+            first = self.builder.slacks(t.rows, z, True)[0]
+            moved = Try(z[: NU * self.N + 2], t.tail, t.lin, t.rows, first, t.qp, t.sol)
             return self._result(ctx, moved, "relaxed", "", t.qp, t.sol, slack=moved.violation, qp_rows=t.rows)
         if scored:  # the first step's clearance first, then the rest of the plan's
             t = min(scored, key=lambda tr: (tr.violation, tr.everything))
@@ -523,7 +390,7 @@ class RobustCbfFilter:
                 return ("relaxed" if relaxed else "hard"), qp, sol
         return "failed", qp, sol
 
-    def _result(self, ctx: _Step, t: _Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
+    def _result(self, ctx: Step, t: Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
                 slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None
                 ) -> FilterResult:
         n = NU * self.N
@@ -532,8 +399,8 @@ class RobustCbfFilter:
         rows = t.rows
         soft: dict[str, float] = {}
         if qp_rows is not None and sol is not None and np.all(np.isfinite(sol.x)):
-            relaxed = len(sol.x) - n - 2 == int(np.sum(self._prices(qp_rows, True) > 0.0))
-            first, soft = self._slacks(qp_rows, sol.x, relaxed)
+            relaxed = len(sol.x) - n - 2 == int(np.sum(self.builder.prices(qp_rows, True) > 0.0))
+            first, soft = self.builder.slacks(qp_rows, sol.x, relaxed)
             slack = max(slack, first)
         binding = kind = None
         step, vertex, resid = -1, None, float("nan")
@@ -554,29 +421,3 @@ class RobustCbfFilter:
                             iterations=len(ctx.times), qp=qp, solution=sol, data_time=ctx.times[0],
                             solve_time=ctx.times[1])
 
-
-@dataclass
-class _Step:
-    """What one certification works with."""
-
-    x: np.ndarray
-    U_nom: np.ndarray
-    w_hat: np.ndarray
-    margin: np.ndarray
-    cov: np.ndarray | None
-    times: list[float]
-
-
-@dataclass
-class _Try:
-    """A point tried: its linearization, its rows, how much it violates them, the QP solved there."""
-
-    z: np.ndarray
-    tail: Tail
-    lin: Linearization
-    rows: RowSet
-    violation: float
-    qp: QpProblem | None = None
-    sol: QpSolution | None = None
-    rung: str = ""
-    everything: float = 0.0

@@ -75,7 +75,8 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
     # settled) and the margin it has at the end of a plan
     need = 1.5 * float(flt.terminal.radius(0.0).max()) + scenario.filter.min_margin + \
         scenario.filter.margin_growth * (flt.N + flt.M)
-    stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed, hold_heading=flt.terminal.nearest_heading)
+    stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed,
+                        hold_heading=flt.terminal.nearest_heading)
     return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime)
 
 

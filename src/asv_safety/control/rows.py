@@ -9,10 +9,12 @@ the initial state:
 - **barrier rows**, every step :math:`k = 1..K` and barrier :math:`i`:
   :math:`d_i(p_k) \ge \mu_i + \delta k`, with :math:`d_i` the hull's clearance (m),
   linearized along the prediction (:math:`d_i` is convex in the position, so its
-  tangent bounds it from below; a border's is exact); at the last step the margin
-  also holds the hold disk: :math:`d_i(p_K) \ge \mu_i + \delta K + \rho_{hold}`;
-- **terminal rows**: the plan ends nearly at rest, :math:`|u_K|, |v_K| \le \nu_{in}`,
-  :math:`|r_K| \le r_{in}`.
+  tangent bounds it from below; a border's is exact; the waterway's is replaced by the
+  separating half-planes of its two nearest boundary segments, affine and exact);
+- **hold rows** (kind ``TERMINAL``), one per barrier: the disk the held vessel stays in
+  after the plan clears it, :math:`d_i(p^\star) \ge \mu_i + \delta K + R_i`, with
+  :math:`R_i` the hold radius of :meth:`TerminalSet.radius` against the barrier's
+  gradient (:func:`hold_radius`).
 
 **Robustness.** A row's linear model in the flows is :math:`a_W^\top (W - \hat W)`
 with :math:`\hat W = (\hat w, .., \hat w)`; its worst case over the flow set is
@@ -41,15 +43,16 @@ import numpy as np
 
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
-from .terminal import TerminalSet
 from ..model import NU
 from .rollout import Linearization
+from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "HOLD", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
 
-BARRIER, TERMINAL, HOLD = 0, 1, 2
-KINDS = ("barrier", "terminal", "hold")
-"""Row kinds (``RowSet.kind`` holds their codes)."""
+BARRIER, TERMINAL = 0, 1
+KINDS = ("barrier", "terminal")
+"""Row kinds (``RowSet.kind`` holds their codes): a barrier at a prediction step, or a hold row (the
+hold disk around the stopping point clear of a barrier)."""
 
 
 
@@ -166,7 +169,10 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
         verts.append(np.full(len(bt), -1))
     keep = np.where(A > 0.0, A * lo, A * hi).sum(axis=1) < b  # exact: the row can bind somewhere in the box
     vertex = None if robust == "tube" else np.concatenate(verts)[keep]
-    cat = (lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype))
+
+    def cat(parts: list[np.ndarray], dtype: type) -> np.ndarray:
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
     return RowSet(A=A[keep], b=b[keep], kind=cat(kind, int)[keep], barrier=cat(bar, int)[keep],
                   step=cat(stp, int)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
 
@@ -186,8 +192,10 @@ def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, co
 
 
 def _clearances(barriers: BarrierSet, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, the waterway as its two nearest
-    half-planes, and the barrier each column belongs to (n_c,)."""
+    """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, and each column's barrier (n_c,).
+
+    The waterway gives two columns: the separating half-planes of its two nearest boundary segments.
+    """
     d, g = barriers.distances(points)
     owner = np.arange(d.shape[1])
     if barriers.waterway is not None:  # its signed distance is replaced by affine bounds that hold at corners

@@ -151,7 +151,7 @@ class TerminalSet:
             self._cache[key] = (CA_arr, CA_arr @ E)
         return self._cache[key]
 
-    def _calibrate(self, seconds: float = 60.0, seed: int = 0) -> float:
+    def _calibrate(self, seconds: float = 20.0, seed: int = 0) -> float:
         """How much the nonlinear, saturating hold strays beyond the linear spread: :attr:`factor`.
 
         Simulates, in one batch on the nonlinear model, holds at holdable headings (at most 8), with
