@@ -61,6 +61,11 @@ _HEADINGS = 360
 """Headings (a full turn) at which holding is checked and the tube bounds are computed."""
 _DIRECTIONS = 16
 """Directions ``g`` (a full turn) of the default fan."""
+_SLACK = 1e-3
+"""Excursion (m) the calibration leaves to the radius's own rounding: with a box of zero width the
+spread is zero and only the nonlinear error of the nominal drift remains, which no factor scales."""
+_MAX_FACTOR = 64.0
+"""A hold that strays further than this many linear tubes is not described by them: refused."""
 
 
 class TerminalSet:
@@ -188,10 +193,14 @@ class TerminalSet:
         parts = [self._parts(float(psi[i]), e0[i], None, w_ff[i], None, None, 0.0, None, None) for i in range(n)]
 
         def holds(f: float) -> bool:
-            return all(np.all(far[i] <= np.max(m + f * s, axis=0) + 1e-9) for i, (m, s) in enumerate(parts))
+            return all(np.all(far[i] <= np.max(m + f * s, axis=0) + _SLACK) for i, (m, s) in enumerate(parts))
 
         lo, hi = 1.0, 1.0
         while not holds(hi):
+            if hi >= _MAX_FACTOR:
+                raise ConfigError(f"the stopping policy strays more than {_MAX_FACTOR:g} times its linear tube "
+                                  "beyond it under the flow box: the hold radius would not bound it",
+                                  field="flow.bound")
             lo, hi = hi, 2.0 * hi
         while hi - lo > 0.01:
             mid = 0.5 * (lo + hi)
