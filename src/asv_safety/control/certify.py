@@ -1,193 +1,126 @@
-r"""The robust multi-step CBF certificate of the ``filter`` mode: the QP and its rungs.
+r"""The robust certificate of the ``filter`` mode: a plan that stays safe now and can stop safely later.
 
-The nominal tracking MPC proposes an input sequence :math:`\bar U` (N x 3)
-computed with the flow estimate :math:`\hat w`. :class:`RobustCbfFilter` returns
-the nearest sequence that keeps every barrier's DCBF condition at every step of
-the horizon for every disturbance the robust set admits, on the linearized
-prediction.
+The nominal tracking MPC proposes inputs :math:`\bar U` (N x 3). :class:`RobustCbfFilter`
+returns the nearest inputs :math:`V` such that the prediction of ``N`` free steps with
+:math:`V`, followed by ``M`` steps of the stopping policy of :mod:`~asv_safety.control.hold`
+towards a hold point :math:`p^\star` (the stopping reference, a :class:`Tail`),
 
-**Linearization.** Let :math:`c(U, W) \in \mathbb R^{N n_b}` stack the DCBF
-conditions :math:`(h_i(p_{k+1}) - \mu_i) - (1-\gamma_i)(h_i(p_k) - \mu_i)` along the RK4
-prediction from the current estimate, with one disturbance :math:`w_k` per step
-(:math:`\mu_i` a margin). One CasADi Function, built
-once, returns :math:`\bar c = c(\bar U, \bar W)`, :math:`J_U` and :math:`J_W` at
-:math:`\bar W = (\hat w, .., \hat w)`. Obstacle barriers are convex in the
-position, so this linearization bounds them from below; border barriers are
-affine, so for them it is exact.
+- keeps every barrier's clearance above its margin (growing by ``margin_growth`` per step)
+  at every step, for every flow sequence of the robust set (``tube``) or every constant flow
+  of its points (``vertices``, ``grid``), and for the estimation error of the initial state;
+- ends at :math:`p^\star` with every barrier farther than the hold radius of the
+  :class:`~asv_safety.control.terminal.TerminalSet` (how far the vessel holding
+  :math:`p^\star` at a holdable heading can be pushed by any flow of the box, for ever).
 
-**Robustness.** A disturbance only moves the right-hand side, because
-:math:`J_U` does not depend on it:
-
-- ``vertices`` (and ``grid``): a constant disturbance :math:`w` over the horizon,
-  for each corner (each of the ``levels^2`` quantized points) of the box
-  :math:`\mathcal W`: :math:`J_U U \ge J_U\bar U - \bar c - \min_w S (w - \hat w)` with
-  :math:`S = \sum_j J_{W,j}`. Duplicate parallel rows are merged into the tightest one.
-- ``tube``: every time-varying sequence :math:`w_j \in \mathcal W`, the worst case of an
-  affine function over a box taken step by step:
-  :math:`\sum_j J_{W,j}(c_{\mathcal W} - \hat w) - |J_{W,j}|\,r_{\mathcal W}`.
-
-**QP.** The decision variables are :math:`z = (U, s)` with one slack
-:math:`s_k \ge 0` per step, shared by that step's rows, and one for the terminal
-look-ahead rows (see ``docs/filter.md``):
-
-.. math::
-
-    \min_{U,s} \sum_k \omega_k \lVert U_k - \bar U_k\rVert^2 + \rho \sum_k (s_k + s_k^2)
-    \quad\text{s.t.}\quad J_U U + s_{k(r)} \ge b_r,\quad u_{min} \le U_k \le u_{max},
-
-with :math:`\omega_0` = ``first_step_weight`` and :math:`\omega_{k>0} = 1`.
-Rung ``"hard"`` fixes :math:`s_0 = 0`: the first step's conditions are hard.
-Rung ``"relaxed"`` frees :math:`s_0` as a last resort. When the solver itself
-fails the rung is ``"failed"`` and the controller falls back.
+A plan is certified only when the rows linearized *at it* hold there (its first step exactly,
+the rest within ``_SOFT_TOL``); the shifted certified plan is the next step's candidate, and
+when no new plan is certified the filter applies the certified plan's next input
+(:mod:`~asv_safety.control.filter_mode`). The rows are those of
+:mod:`~asv_safety.control.rows`, the QP that of :mod:`~asv_safety.control.certificate_qp`;
+``docs/filter.md`` gives the argument and its assumptions.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from .. import _checks as check
-from ..barriers import BarrierSet, dcbf_residual
+from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
-from ..model import NU, NW, NX, CyberShipII
+from ..model import NU, CyberShipII
+from .backup import hold_tail
 from .base import SolveStatus
+from .certificate_qp import CertificateQp
+from .certificate_result import FilterResult, Step, Try
+from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
+from .rollout import Linearization, Prediction, Tail
+from .rows import KINDS, TERMINAL, RowSet, certificate_rows
+from .terminal import TerminalSet
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 
-
-def _lookahead(value: Any) -> tuple[float, float]:
-    """``filter.lookahead``: one number (both axes) or two, each finite and >= 0."""
-    if isinstance(value, (list, tuple, np.ndarray)):
-        tu, tv = check.vector("filter.lookahead", value, 2)
-    else:
-        tu = tv = check.number("filter.lookahead", value)
-    return check.nonnegative("filter.lookahead", tu), check.nonnegative("filter.lookahead", tv)
+_VERIFY_TOL = 1e-6
+"""A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
+_SOFT_TOL = 1e-2
+"""A certified answer's later rows (the rest of the plan and its stop), linearized at it, may be violated by
+at most this (m, or m/s for the terminal rows): the linearization error the margin growth absorbs."""
 
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """``[filter]``: the robust multi-step CBF safety filter."""
+    """``[filter]``: the robust certificate of the ``filter`` mode."""
 
-    robust: str = "vertices"
-    """``"vertices"``, ``"grid"`` (same constraints, literal form) or ``"tube"``."""
-    backend: str = "qpsolvers:daqp"
-    """``"cvxpy"`` (DPP + OSQP), ``"cvxpy:<SOLVER>"``, ``"osqp"`` or ``"qpsolvers:<solver>"``."""
+    robust: str = "tube"
+    """``"tube"`` (every flow sequence in the box), ``"vertices"`` or ``"grid"`` (every constant flow of
+    the box's corners or of its quantized points: the same rows)."""
+    backend: str = "daqp"
+    """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
     horizon: int | None = None
-    """Steps checked by the filter; ``None`` uses the MPC horizon."""
+    """Free steps of the certified plan (``None``: the MPC horizon); after them the stopping policy. The
+    free steps are where the certificate may steer (sway is weak: a lateral correction needs the bow
+    turned, which takes seconds); with 1-3 of them the plan too often has no room left."""
+    backup_steps: int = 40
+    """Steps of the hold policy after the free steps (the certified stop)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
-    """Linear and quadratic penalty on constraint slacks (large enough to be exact)."""
-    iterations: int = 2
-    """Linearize-and-solve rounds per step (the second re-linearizes at the first answer)."""
+    """Linear and quadratic penalty on the relaxed rung's slack (m)."""
+    iterations: int = 3
+    """Linearize-and-solve rounds from the nominal plan (each re-linearizes at the last answer)."""
     relinearize_tol: float = 0.05
     """Skip the next round when the answer moved less than this (N) from the linearization point."""
-    lookahead: tuple[float, float] = (1.0, 4.0)
-    """``[tau_u, tau_v]`` (s): terminal rows ``h(p_N + R(psi_N) [tau_u u_N, tau_v v_N]) >= 0``, the
-    final surge and sway velocities extrapolated over their own stopping times. One number sets
-    both; ``0`` drops the rows (the plain DCBF chain)."""
     min_margin: float = 0.03
-    """Least barrier margin, as a clearance (m): the filter aims at least this far from every
-    barrier even when the state is known exactly, for the linearization error it does not bound.
-    The estimator's tightening applies where it is larger."""
+    """Least clearance (m) kept from every barrier, also with an exact state."""
+    margin_growth: float = 0.0005
+    """Clearance (m) added per prediction step: room for the linearization error, which makes the
+    shifted plan feasible at the next step."""
+    trust_region: float = 0.3
+    """How far (m) the hold point may move per linearization."""
+    input_trust: float = 1.0
+    """How far (N) an input may move from its linearization point per QP: the steps the linearization
+    describes well; the plan moves towards the nominal over successive steps."""
+
+    nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
+    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``). With the paper's
+    weights the tracking MPC cuts the route's corners by up to 1.5 m (into the obstacles the route
+    avoids, where the certificate must then slow it down); 25 times the position weight keeps it within
+    0.2 m of the route (measured on the ``paper`` and ``slalom`` layouts)."""
 
     def __post_init__(self) -> None:
-        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("vertices", "grid", "tube")))
+        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
+        if self.nominal_Q is not None:
+            d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
+            if any(v < 0.0 for v in d):
+                raise ConfigError("filter.nominal_Q must be non-negative (diagonal weights)", field="filter.nominal_Q")
+            check.set_field(self, "nominal_Q", d)
         b = self.backend
-        if not isinstance(b, str) or not (b in ("cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
-            raise ConfigError(f"filter.backend must be 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or 'qpsolvers:<name>', "
-                              f"got {b!r}", field="filter.backend")
+        if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
+            raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "
+                              f"'qpsolvers:<name>', got {b!r}", field="filter.backend")
         if self.horizon is not None:
-            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1))
+            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
+        check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
         check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
         check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
-        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1))
+        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))
         check.set_field(self, "relinearize_tol", check.nonnegative("filter.relinearize_tol", self.relinearize_tol))
-        check.set_field(self, "lookahead", _lookahead(self.lookahead))
         check.set_field(self, "min_margin", check.nonnegative("filter.min_margin", self.min_margin))
+        check.set_field(self, "margin_growth", check.nonnegative("filter.margin_growth", self.margin_growth))
+        check.set_field(self, "trust_region", check.positive("filter.trust_region", self.trust_region))
+        check.set_field(self, "input_trust", check.positive("filter.input_trust", self.input_trust))
 
-
-@dataclass(frozen=True)
-class FilterResult:
-    """Result of :meth:`RobustCbfFilter.certify` (always returned).
-
-    Attributes
-    ----------
-    u : ndarray, shape (N, 3)
-        Certified input sequence (the nominal one when ``rung`` is ``"failed"``).
-    u_nominal : ndarray, shape (N, 3)
-    status : SolveStatus
-        Status of the last QP solved (``SOLVER_ERROR`` when the backend crashed).
-    rung : str
-        ``"hard"``, ``"relaxed"`` (a QP answer) or ``"failed"`` (no QP answer).
-    detail : str
-        The backend's words when it failed (its status, or the crash message).
-    slack : ndarray, shape (N,) or (N+1,)
-        Slack per step (0 when unused), then the terminal look-ahead block's own.
-    binding : str or None
-        Barrier of the tightest row.
-    binding_step : int
-        Its step ``k`` (the condition between ``k`` and ``k+1``; ``N`` is the look-ahead row).
-    binding_vertex : int or None
-        Index of the worst disturbance point (``vertices``/``grid``), ``None`` for ``tube``.
-    binding_residual : float
-        ``J_U U + s - b`` of that row (0 when active).
-    rows : tuple of ndarray
-        ``(J_U, b)``: the linearized constraints ``J_U U + s_k >= b``.
-    u_linearization : ndarray, shape (N, 3)
-        The sequence the last ``rows`` were linearized at.
-    iterations : int
-        Linearize-and-solve rounds used.
-    qp : QpProblem or None
-    solution : QpSolution or None
-    data_time, solve_time : float
-        Seconds spent building the QP data and in the solver(s).
-    """
-
-    u: np.ndarray
-    u_nominal: np.ndarray
-    status: SolveStatus
-    rung: str
-    detail: str
-    slack: np.ndarray
-    binding: str | None
-    binding_step: int
-    binding_vertex: int | None
-    binding_residual: float
-    rows: tuple[np.ndarray, np.ndarray]
-    u_linearization: np.ndarray
-    iterations: int
-    qp: QpProblem | None
-    solution: QpSolution | None
-    data_time: float
-    solve_time: float
-
-    @property
-    def found(self) -> bool:
-        """A QP answer (hard or relaxed) is present."""
-        return self.rung in ("hard", "relaxed")
-
-    @property
-    def slack_max(self) -> float:
-        """Largest slack used."""
-        return float(np.max(self.slack, initial=0.0))
-
-    @property
-    def modified(self) -> float:
-        """``max |U - U_nominal|``."""
-        return float(np.max(np.abs(self.u - self.u_nominal), initial=0.0))
 
 
 class RobustCbfFilter:
-    """The robust multi-step CBF-QP (see the module docstring).
+    """The robust certificate (see the module docstring).
 
     Parameters
     ----------
@@ -197,124 +130,92 @@ class RobustCbfFilter:
     controller : ControllerConfig
         Horizon (unless ``settings.horizon``), control period and thrust bounds.
     settings : FilterConfig
+    kappa : float
+        Standard deviations of the estimation error the rows cover.
     backend : QpBackend, optional
         An already built backend (by default the one ``settings.backend`` names).
+    terminal : TerminalSet, optional
+        An already built terminal set of the same stopping policy, flow box and period (its
+        calibration simulates the hold for a few seconds; filters that differ only in their
+        barriers or horizon may share one).
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
-                 controller: ControllerConfig, settings: FilterConfig | None = None,
-                 backend: QpBackend | None = None) -> None:
-        settings = FilterConfig() if settings is None else settings
-        self.settings = settings
-        self.model, self.barriers, self.disturbance = model, barriers, disturbance
-        self.N = settings.horizon or controller.horizon
+                 controller: ControllerConfig, settings: FilterConfig | None = None, kappa: float = 0.0,
+                 backend: QpBackend | None = None, terminal: TerminalSet | None = None) -> None:
+        t0 = time.perf_counter()
+        self.settings = settings = FilterConfig() if settings is None else settings
+        self.model, self.barriers, self.disturbance, self.kappa = model, barriers, disturbance, float(kappa)
+        self.N, self.M = settings.horizon or controller.horizon, settings.backup_steps
         self.dt, self.robust = controller.dt, settings.robust
         self.u_min, self.u_max = np.asarray(controller.u_min, dtype=float), np.asarray(controller.u_max, dtype=float)
         self.backend = make_backend(settings.backend) if backend is None else backend
-        self.lookahead = settings.lookahead
-        """``(tau_u, tau_v)``: surge and sway look-ahead times (s)."""
-        self.n_row_steps = self.N + (1 if max(self.lookahead) > 0.0 else 0)
-        """Blocks of n_b rows: one per step, plus the terminal look-ahead block."""
+        self.law = HoldLaw(model, self.u_min, self.u_max, STOP_GAINS)
+        """The stopping policy of the plan's last steps (it holds the hold point for ever after them)."""
+        self.terminal = TerminalSet(self.law, disturbance, self.dt) if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
-        t0 = time.perf_counter()
-        self._data = self._build_data_function()
-        self._build_qp_constants()
+        self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
+        self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
+                                     settings.slack_penalty, settings.trust_region, settings.input_trust)
         self.build_time = time.perf_counter() - t0
 
     def __repr__(self) -> str:
-        return (f"RobustCbfFilter(N={self.N}, robust={self.robust!r}, backend={self.backend.name!r}, "
-                f"barriers={len(self.barriers)})")
+        return (f"RobustCbfFilter(N={self.N}, M={self.M}, robust={self.robust!r}, backend={self.backend.name!r}, "
+                f"barriers={len(self.barriers)}, terminal={self.terminal!r})")
 
-    # -- built once ---------------------------------------------------------------------
-    def _build_data_function(self) -> ca.Function:
-        N, nb = self.N, len(self.barriers)
-        fd = self.model.discrete(self.dt)
-        x0 = ca.SX.sym("x0", NX)
-        U = ca.SX.sym("U", NU * N)
-        W = ca.SX.sym("W", NW * N)
-        mu = ca.SX.sym("mu", nb)
-        hfun = self.barriers.casadi
-        gamma = ca.DM(self.barriers.gammas)
-        x, rows = x0, []
-        h_prev = hfun(x0[0:2]) - mu
-        for k in range(N):
-            x = fd(x, U[NU * k:NU * (k + 1)], W[NW * k:NW * (k + 1)])
-            h_next = hfun(x[0:2]) - mu
-            rows.append(dcbf_residual(h_next, h_prev, gamma))
-            h_prev = h_next
-        if max(self.lookahead) > 0.0:
-            # terminal rows: still safe where the final body velocities lead within their own
-            # stopping times (surge brakes in about a second, a sideways drift takes seconds)
-            tu, tv = self.lookahead
-            c_, s_ = ca.cos(x[2]), ca.sin(x[2])
-            du, dv = tu * x[3], tv * x[4]
-            p_ahead = x[0:2] + ca.vertcat(c_ * du - s_ * dv, s_ * du + c_ * dv)
-            rows.append(hfun(p_ahead) - mu)
-        c = ca.vertcat(*rows) if nb else ca.SX(0, 1)
-        return ca.Function("cbf_rows", [x0, U, W, mu], [c, ca.jacobian(c, U), ca.jacobian(c, W)],
-                           ["x0", "U", "W", "mu"], ["c", "J_U", "J_W"])
+    @property
+    def iterations(self) -> int:
+        """Linearize-and-solve rounds per step."""
+        return self.settings.iterations
 
-    def _build_qp_constants(self) -> None:
-        N = self.N
-        w = np.ones(N)
-        w[0] = self.settings.first_step_weight
-        self._omega = w
-        rho = self.settings.slack_penalty
-        nb = len(self.barriers)
-        ns = self.n_row_steps  # one slack per step, and its own for the terminal block
-        self._P = np.diag(np.concatenate([2.0 * np.repeat(w, NU), 2.0 * rho * np.ones(ns)]))
-        self._q_slack = rho * np.ones(ns)
-        m = ns * nb
-        self._step_of_row = np.repeat(np.arange(ns), nb)
-        self._S = np.zeros((m, ns))
-        self._S[np.arange(m), self._step_of_row] = 1.0
-        self._lb = np.concatenate([np.tile(self.u_min, N), np.zeros(ns)])
-        self._ub_hard = np.concatenate([np.tile(self.u_max, N), [0.0], np.full(ns - 1, np.inf)])
-        self._ub_relaxed = np.concatenate([np.tile(self.u_max, N), np.full(ns, np.inf)])
-        self._box_center, self._box_radius = self.disturbance.center, self.disturbance.half_width
+    def linearize(self, x: np.ndarray, V: np.ndarray, p_star: np.ndarray, w_hat: np.ndarray, tail: Tail
+                  ) -> Linearization:
+        """The free-then-stopping prediction from ``x`` and its sensitivities, under the flow estimate."""
+        w_ff = w_hat if tail.w_ff is None else tail.w_ff
+        return self.prediction(x, V, p_star, np.tile(w_hat, (self.N + self.M, 1)), tail, w_ff=w_ff)
 
-    # -- per step ---------------------------------------------------------------------------
-    def data(self, x: np.ndarray, U: np.ndarray, W: np.ndarray, margin: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The stacked conditions and their Jacobians ``(c, J_U, J_W)`` at ``(U, W)`` (flattened)."""
-        c, JU, JW = self._data(x, U, W, margin)
-        return np.asarray(c).ravel(), np.asarray(JU), np.asarray(JW)
+    def settle(self, x: np.ndarray, V: np.ndarray, tail: Tail, w_hat: np.ndarray, rounds: int = 2) -> Tail:
+        """``tail`` with its hold point moved to where the predicted vessel comes to rest.
 
-    def rows(self, x: np.ndarray, U_lin: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Linearized robust constraints ``J_U U + s_k >= b``, linearized at the sequence ``U_lin``.
-
-        Returns
-        -------
-        J_U : ndarray, shape (m, 3N)
-            ``m = N n_b``, plus ``n_b`` terminal look-ahead rows when a look-ahead time is positive.
-        b : ndarray, shape (m,)
-        worst_point : ndarray of int, shape (m,) or None
-            Index into :attr:`points` of the disturbance defining each row (``None`` for tube).
+        A stopping reference drawn along the route may ask for a sideways move the thrusters give
+        slowly (sway is the weakest direction, and a beam flow takes most of it); the vessel then has
+        not settled when the plan ends. Moving the hold point to the plan's last position (the
+        reference follows, each point by its ``alpha``) makes the plan end at rest where it can.
         """
-        N, nb = self.N, len(self.barriers)
-        mu = np.zeros(nb) if margin is None else np.asarray(margin, dtype=float)
-        Ubar = np.asarray(U_lin, dtype=float).ravel()
-        c, JU, JW = self.data(x, Ubar, np.tile(w_hat, N), mu)
-        base = JU @ Ubar - c
-        m = len(c)
-        JWs = JW.reshape(m, N, NW)
-        if self.robust == "tube":
-            worst = np.sum(JWs @ (self._box_center - w_hat), axis=1) - np.abs(JWs).sum(axis=1) @ self._box_radius
-            return JU, base - worst, None
-        shift = JWs.sum(axis=1) @ (self.points - w_hat).T  # (rows, points)
-        idx = np.argmin(shift, axis=1)
-        return JU, base - shift[np.arange(m), idx], idx
+        for _ in range(rounds):
+            lin = self.prediction(x, V, tail.p_star, np.tile(w_hat, (self.N + self.M, 1)), tail,
+                                  w_ff=w_hat if tail.w_ff is None else tail.w_ff)
+            gap = lin.X[-1, :2] - tail.p_star
+            if float(np.hypot(*gap)) < 0.01:
+                break
+            tail = tail.moved(tail.p_star + gap)
+        return tail
 
-    def problem(self, JU: np.ndarray, b: np.ndarray, U_nom: np.ndarray, relaxed: bool) -> QpProblem:
-        """The QP for given rows (``relaxed`` frees the first step's slack)."""
-        q = np.concatenate([-2.0 * np.repeat(self._omega, NU) * U_nom.ravel(), self._q_slack])
-        G = -np.hstack([JU, self._S])
-        return QpProblem(self._P, q, G, -b, self._lb, self._ub_relaxed if relaxed else self._ub_hard)
+    def rows(self, lin: Linearization, w_hat: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> RowSet:
+        """The certificate's rows at ``lin`` (see :mod:`asv_safety.control.rows`)."""
+        return certificate_rows(lin, self.barriers, self.disturbance, w_hat, margin, self.terminal,
+                                robust=self.robust, points=self.points, growth=self.settings.margin_growth,
+                                cov=cov, kappa=self.kappa, bounds=self.builder.bounds(lin.V, lin.p_star))
+
+    def problem(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, relaxed: bool) -> QpProblem:
+        """The QP for given rows (see :mod:`~asv_safety.control.certificate_qp`)."""
+        return self.builder.problem(rows, U_nom, z_lin, relaxed)
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
-                U_lin: np.ndarray | None = None) -> FilterResult:
-        """Filter a nominal sequence.
+                cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
+                stop: Callable[[np.ndarray], Tail | None] | None = None) -> FilterResult:
+        """Certify a nominal sequence.
+
+        Tried in turn, each certified only where the rows linearized at it hold at it:
+
+        1. the nominal inputs, with the stopping reference ``stop`` draws from where they end,
+           as they are (the filter then leaves them untouched);
+        2. the QP answer linearized there (the nearest inputs), re-linearized at its answer with
+           the stopping reference from where that ends, up to ``iterations`` rounds;
+        3. the QP answer linearized at ``candidate`` (the shifted previous plan and its
+           reference), then points on the segment from the candidate towards it, then the
+           candidate itself;
+        4. else the relaxed rung (the clearance given up is reported as slack).
 
         Parameters
         ----------
@@ -323,77 +224,200 @@ class RobustCbfFilter:
         U_nom : ndarray, shape (N, 3)
             The sequence to stay close to.
         w_hat : ndarray, shape (2,)
-            Flow estimate: the linearization point of the disturbance.
+            Flow estimate: the prediction's flow and the linearization point of the flows.
         margin : ndarray, shape (n_b,), optional
-            Tightening subtracted from every barrier.
-        U_lin : ndarray, shape (N, 3), optional
-            Where to linearize first (default ``U_nom``). A sequence that keeps the
-            vessel out of the obstacles (the shifted previous certified plan) gives
-            tight linearizations; a nominal plan through an obstacle gives loose ones.
+            Base clearance of every barrier (m); ``min_margin`` by default.
+        cov : ndarray, shape (6, 6), optional
+            Covariance of the state estimate.
+        candidate : (ndarray (N, 3), Tail), optional
+            The shifted previous plan; by default stopping here (:meth:`stop_here`).
+        stop : callable, optional
+            ``stop(x_N)``: the stopping reference after free steps ending at the state ``x_N``
+            (``None`` when it has none); by default (and as its fallback) rest where they end.
 
         Returns
         -------
         FilterResult
-            Its ``rows`` are those of the last linearization: ``u`` satisfies them (up to
-            the reported slack). A crashed backend gives the rung ``"failed"``.
+            A crashed backend gives the rung ``"failed"``.
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
-        U_at = U_nom if U_lin is None else np.clip(np.asarray(U_lin, dtype=float).reshape(self.N, NU),
-                                                    self.u_min, self.u_max)
-        init = np.concatenate([U_nom.ravel(), np.zeros(self.n_row_steps)])
-        times = [0.0, 0.0]  # QP data, solver
-        qp: QpProblem | None = None
-        sol: QpSolution | None = None
-        rung, detail, status, it, z = "failed", "", SolveStatus.SOLVER_ERROR, 0, init
-        JU, b, worst = np.zeros((0, NU * self.N)), np.zeros(0), None
+        margin = np.full(len(self.barriers), self.settings.min_margin) if margin is None else margin
+        ctx = Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
+        tries: list[Try] = []
         try:
-            for it in range(self.iterations):
-                t0 = time.perf_counter()
-                JU, b, worst = self.rows(x, U_at, w_hat, margin)
-                times[0] += time.perf_counter() - t0
-                rung, qp, sol = self._solve_rungs(JU, b, U_nom, init, times)
-                status = sol.status
-                if rung == "failed":
-                    z, detail = init, f"{self.backend.name}: {status.value}"
+            V = U_nom
+            for it in range(self.iterations):  # sequential QPs, each within the trust region of the last
+                tail = self._stopping(ctx, V, stop)
+                at = self._evaluate(ctx, np.concatenate([V.ravel(), tail.p_star]), tail)
+                if it == 0 and at.everything <= _VERIFY_TOL:  # every row, soft ones included
+                    return self._result(ctx, at, "hard", "the nominal, untouched", None, None)
+                if it > 0 and self._certified(at):
+                    return self._result(ctx, at, "hard", f"after {it} rounds", None, None)
+                found = self._solve_and_verify(ctx, at, None, tries)
+                if found is not None:
+                    return found
+                if tries[-1].rung != "unverified":
                     break
-                z = np.clip(sol.x, qp.lb, qp.ub)  # solver tolerance only; the box is always hard
-                U_new = z[: NU * self.N].reshape(self.N, NU)
-                # Re-linearize at the answer while it is far from the last linearization point.
-                if it + 1 == self.iterations or np.max(np.abs(U_new - U_at)) <= self.settings.relinearize_tol:
-                    break
-                U_at = U_new
+                V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
+            if candidate is None:  # stopping from here with the stopping policy: the plan of last resort
+                candidate = self.stop_here(x, w_hat)
+            if candidate is not None:
+                V_c, tail_c = candidate
+                z = np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star])
+                first = self._evaluate(ctx, z, tail_c)
+                base = first if self._certified(first) else None
+                found = self._solve_and_verify(ctx, first, base, tries)
+                if found is not None:
+                    return found
+                if base is not None:
+                    return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
         except SolverError as exc:
-            rung, detail, status, z = "failed", str(exc), SolveStatus.SOLVER_ERROR, init
-        U = z[: NU * self.N].reshape(self.N, NU)
-        s = np.maximum(z[NU * self.N:], 0.0)  # per step, then the terminal block's
-        binding, k, v, resid = self._binding(JU, b, U, s, worst)
-        return FilterResult(u=U, u_nominal=U_nom, status=status, rung=rung, detail=detail, slack=s, binding=binding,
-                            binding_step=k, binding_vertex=v, binding_residual=resid, rows=(JU, b),
-                            u_linearization=U_at, iterations=it + 1, qp=qp, solution=sol, data_time=times[0],
-                            solve_time=times[1])
+            last = tries[-1] if tries else None
+            if last is None:
+                raise
+            return self._result(ctx, last, "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
+        return self._relaxed(ctx, tries)
 
-    def _solve_rungs(self, JU: np.ndarray, b: np.ndarray, U_nom: np.ndarray, init: np.ndarray,
-                     times: list[float]) -> tuple[str, QpProblem, QpSolution]:
+    def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
+        """Free inputs and reference that stop the vessel where it is, with the stopping policy.
+
+        The plan of last resort: the policy brakes over the free steps too, then holds where the
+        vessel came to rest (turning to a holdable heading).
+        """
+        x = np.asarray(x, dtype=float)
+        hold = hold_tail(x, self.N, float(x[2]))
+        V, xk = np.empty((self.N, NU)), x.copy()
+        for k in range(self.N):
+            V[k] = self.law.track(xk, hold.ref[0], w_ff=w_hat)
+            xk = self.model.step(xk, V[k], w_hat, self.dt)
+        return V, hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+
+    def _stopping(self, ctx: Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
+        """The settled stopping reference after the free inputs ``V`` (see :meth:`settle`)."""
+        xk = np.asarray(ctx.x, dtype=float)
+        for v in V:
+            xk = self.model.step(xk, v, ctx.w_hat, self.dt)
+        tail = None if stop is None else stop(xk)
+        if tail is None:
+            tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+        return self.settle(ctx.x, V, tail, ctx.w_hat)
+
+    def _evaluate(self, ctx: Step, z: np.ndarray, tail: Tail) -> Try:
+        """Rows linearized at ``z`` and how much ``z`` violates them (m; 0 when it holds exactly)."""
+        n = NU * self.N
+        t0 = time.perf_counter()
+        lin = self.linearize(ctx.x, z[:n].reshape(self.N, NU), z[n:], ctx.w_hat, tail)
+        rows = self.rows(lin, ctx.w_hat, ctx.margin, ctx.cov)
+        ctx.times[0] += time.perf_counter() - t0
+        r = rows.A @ z - rows.b
+        hard = (rows.kind != TERMINAL) & (rows.step == 1)
+        violation = max(0.0, -float(np.min(r[hard]))) if hard.any() else 0.0
+        return Try(z.copy(), tail, lin, rows, violation, everything=max(0.0, -float(np.min(r, initial=0.0))))
+
+    @staticmethod
+    def _certified(t: Try) -> bool:
+        """``t`` keeps its first step exactly and the rest of its plan to within the linearization error."""
+        return t.violation <= _VERIFY_TOL and t.everything <= _SOFT_TOL
+
+    def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
+        """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""
+        rung, qp, sol = self._solve_rungs(at.rows, ctx.U_nom, at.z, ctx.times)
+        at.qp, at.sol, at.rung = qp, sol, rung
+        tries.append(at)
+        if rung != "hard":
+            return None
+        z_qp = np.clip(sol.x, qp.lb, qp.ub)[: NU * self.N + 2]
+        if max(self.builder.slacks(at.rows, sol.x, False)[1].values()) > _SOFT_TOL:
+            # the QP keeps the first step by giving up later clearance at this linearization: the answer
+            # is a plan only if the rows linearized at it hold there
+            trial = self._evaluate(ctx, z_qp, at.tail)
+            if self._certified(trial):
+                return self._result(ctx, trial, "hard", "", qp, sol)
+            trial.qp, trial.sol, trial.rung = qp, sol, "unverified"
+            tries.append(trial)
+            return None
+        if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol:  # the rows barely move
+            moved = Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
+            return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)
+        steps = (1.0, 0.5, 0.25)[: max(1, self.iterations + 1)] if base is not None else (1.0,)
+        for alpha in steps:
+            z_a = z_qp if base is None else base.z + alpha * (z_qp - base.z)
+            trial = self._evaluate(ctx, z_a, at.tail)
+            if self._certified(trial):
+                return self._result(ctx, trial, "hard", "" if alpha == 1.0 else f"{alpha:g} of the way to the QP "
+                                    "answer", qp, sol, qp_rows=at.rows if alpha == 1.0 else None)
+            if alpha == 1.0:
+                trial.qp, trial.sol, trial.rung = qp, sol, "unverified"
+                tries.append(trial)
+        return None
+
+    def _relaxed(self, ctx: Step, tries: list[Try]) -> FilterResult:
+        """No certified point: the relaxed rung.
+
+        Preferred in turn: a point that keeps the first step's rows (the least later violation,
+        reported as slack), the relaxed QP's answer, the least violating point tried.
+        """
+        scored = [t for t in tries if t.rung in ("hard", "unverified")]
+        keeps = [t for t in scored if t.violation <= _VERIFY_TOL]
+        if keeps:
+            t = min(keeps, key=lambda tr: tr.everything)
+            return self._result(ctx, t, "relaxed", "the first step certified, the plan's later clearance given up",
+                                t.qp, t.sol, slack=t.everything)
+        relaxed = [t for t in tries if t.rung == "relaxed" and t.sol is not None]
+        if relaxed:
+            t = relaxed[0]
+            z = np.clip(t.sol.x, t.qp.lb, t.qp.ub)
+            first = self.builder.slacks(t.rows, z, True)[0]
+            moved = Try(z[: NU * self.N + 2], t.tail, t.lin, t.rows, first, t.qp, t.sol)
+            return self._result(ctx, moved, "relaxed", "", t.qp, t.sol, slack=moved.violation, qp_rows=t.rows)
+        if scored:  # the first step's clearance first, then the rest of the plan's
+            t = min(scored, key=lambda tr: (tr.violation, tr.everything))
+            return self._result(ctx, t, "relaxed", "the least violating point (no certified one)", t.qp, t.sol,
+                                slack=t.violation)
+        last = tries[-1]
+        status = SolveStatus.SOLVER_ERROR if last.sol is None else last.sol.status
+        return self._result(ctx, last, "failed", f"{self.backend.name}: {status.value}", last.qp, last.sol,
+                            status=status)
+
+    def _solve_rungs(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, times: list[float]
+                     ) -> tuple[str, QpProblem, QpSolution]:
         """The hard rung, then the relaxed one; ``"failed"`` when neither has a solution."""
         for relaxed in (False, True):
-            qp = self.problem(JU, b, U_nom, relaxed)
-            sol = self.backend.solve(qp, initvals=init)
+            qp = self.problem(rows, U_nom, z_lin, relaxed)
+            sol = self.backend.solve(qp)
             times[1] += sol.solve_time
             if sol.found:
                 return ("relaxed" if relaxed else "hard"), qp, sol
         return "failed", qp, sol
 
-    @property
-    def iterations(self) -> int:
-        """Linearize-and-solve rounds per step."""
-        return self.settings.iterations
+    def _result(self, ctx: Step, t: Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
+                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None
+                ) -> FilterResult:
+        n = NU * self.N
+        z = t.z
+        V, p = z[:n].reshape(self.N, NU), z[n:n + 2]
+        rows = t.rows
+        soft: dict[str, float] = {}
+        if qp_rows is not None and sol is not None and np.all(np.isfinite(sol.x)):
+            relaxed = len(sol.x) - n - 2 == int(np.sum(self.builder.prices(qp_rows, True) > 0.0))
+            first, soft = self.builder.slacks(qp_rows, sol.x, relaxed)
+            slack = max(slack, first)
+        binding = kind = None
+        step, vertex, resid = -1, None, float("nan")
+        if len(rows.b):
+            r = rows.A @ z + slack - rows.b
+            j = int(np.argmin(r))
+            bi = int(rows.barrier[j])
+            binding, kind = (self.barriers.names[bi] if bi >= 0 else "terminal"), KINDS[int(rows.kind[j])]
+            step, resid = int(rows.step[j]), float(r[j])
+            vertex = None if rows.vertex is None else int(rows.vertex[j])
+        if sol is not None and status is SolveStatus.OPTIMAL:
+            status = sol.status
+        return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=t.tail.moved(p).with_feedforward(
+                                t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat), x=t.lin.X,
+                            u_nominal=ctx.U_nom, status=status, rung=rung, detail=detail, slack=slack,
+                            binding=binding, binding_kind=kind, binding_step=step, binding_vertex=vertex,
+                            binding_residual=resid, soft_slack=soft, rows=rows, u_linearization=t.lin.V,
+                            iterations=len(ctx.times), qp=qp, solution=sol, data_time=ctx.times[0],
+                            solve_time=ctx.times[1])
 
-    def _binding(self, JU: np.ndarray, b: np.ndarray, U: np.ndarray, s: np.ndarray, worst: np.ndarray | None
-                 ) -> tuple[str | None, int, int | None, float]:
-        if b.size == 0:
-            return None, -1, None, float("nan")
-        r = JU @ U.ravel() + s[self._step_of_row] - b
-        j = int(np.argmin(r))
-        nb = len(self.barriers)
-        # binding_step N is the terminal look-ahead row
-        return self.barriers.names[j % nb], j // nb, (None if worst is None else int(worst[j])), float(r[j])

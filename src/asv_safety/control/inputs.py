@@ -21,12 +21,13 @@ from ..model import NW, NX, VesselParams
 __all__ = ["check_step_inputs", "implausibility", "real_array"]
 
 
-def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
+def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,) and (2, 2).
+    """Validate ``step`` arguments: real finite arrays of shapes (6,), (2,), (2, 2) and (6, 6).
 
-    ``position_cov`` must also be symmetric positive semi-definite, up to a relative
-    tolerance of ``1e-9`` (it is symmetrized).
+    A covariance must also be symmetric positive semi-definite, up to a relative tolerance of
+    ``1e-9`` (it is symmetrized). Returns ``x``, ``w`` and the state covariance (6, 6):
+    ``state_cov``, or ``position_cov`` in its position block, or ``None``.
 
     Raises
     ------
@@ -38,19 +39,28 @@ def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None
     """
     x = real_array("x_hat", x_hat, (NX,))
     w = real_array("w_hat", w_hat, (NW,))
+    if state_cov is not None:
+        return x, w, _covariance("state_cov", state_cov, NX)
     if position_cov is None:
         return x, w, None
-    cov = real_array("position_cov", position_cov, (2, 2))
+    cov = np.zeros((NX, NX))
+    cov[:2, :2] = _covariance("position_cov", position_cov, 2)
+    return x, w, cov
+
+
+def _covariance(name: str, value: Any, n: int) -> np.ndarray:
+    """A symmetric positive semi-definite (n, n) matrix (symmetrized), or an error naming ``name``."""
+    cov = real_array(name, value, (n, n))
     scale = max(1.0, float(np.max(np.abs(cov))))
-    if abs(cov[0, 1] - cov[1, 0]) > 1e-9 * scale:
-        raise ConfigError(f"position_cov must be symmetric, got off-diagonal {cov[0, 1]:g} and {cov[1, 0]:g}",
-                          field="position_cov")
+    asym = float(np.max(np.abs(cov - cov.T)))
+    if asym > 1e-9 * scale:
+        i, j = np.unravel_index(int(np.argmax(np.abs(cov - cov.T))), cov.shape)
+        raise ConfigError(f"{name} must be symmetric, got off-diagonal {cov[i, j]:g} and {cov[j, i]:g}", field=name)
     cov = 0.5 * (cov + cov.T)
     smallest = float(np.linalg.eigvalsh(cov)[0])
     if smallest < -1e-9 * scale:
-        raise ConfigError(f"position_cov must be positive semi-definite, got an eigenvalue of {smallest:.3g}",
-                          field="position_cov")
-    return x, w, cov
+        raise ConfigError(f"{name} must be positive semi-definite, got an eigenvalue of {smallest:.3g}", field=name)
+    return cov
 
 
 _KINDS = {"b": "booleans", "c": "complex numbers", "O": "Python objects", "U": "strings", "S": "bytes",

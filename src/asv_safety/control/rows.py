@@ -1,0 +1,223 @@
+r"""The rows of the certificate's QP, from a :class:`~asv_safety.control.rollout.Linearization`.
+
+Decision variables :math:`z = (V, p^\star)`: the free inputs and where the stopping
+reference ends.
+Every row is linear, :math:`a^\top z \ge b`, and holds for every admissible flow
+sequence and, to :math:`\kappa` standard deviations, for the estimation error of
+the initial state:
+
+- **barrier rows**, every step :math:`k = 1..K` and barrier :math:`i`:
+  :math:`d_i(p_k) \ge \mu_i + \delta k`, with :math:`d_i` the hull's clearance (m),
+  linearized along the prediction (:math:`d_i` is convex in the position, so its
+  tangent bounds it from below; a border's is exact; the waterway's is replaced by the
+  separating half-planes of its two nearest boundary segments, affine and exact);
+- **hold rows** (kind ``TERMINAL``), one per barrier: the disk the held vessel stays in
+  after the plan clears it, :math:`d_i(p^\star) \ge \mu_i + \delta K + R_i`, with
+  :math:`R_i` the hold radius of :meth:`TerminalSet.radius` against the barrier's
+  gradient (:func:`hold_radius`).
+
+**Robustness.** A row's linear model in the flows is :math:`a_W^\top (W - \hat W)`
+with :math:`\hat W = (\hat w, .., \hat w)`; its worst case over the flow set is
+subtracted from the right-hand side:
+
+- ``tube``: every sequence of the box over the free steps, step by step,
+  :math:`\sum_{j<N} a_{W,j}^\top (c - \hat w) - |a_{W,j}|^\top r`, and one constant
+  flow of the box over the stopping steps (the vessel slows down in a field that does
+  not change in time: the flow it meets changes little), its worst corner;
+- ``vertices`` / ``grid``: every constant flow of the listed points,
+  :math:`\min_v (\sum_j a_{W,j})^\top (w_v - \hat w)` (the two give the same rows).
+
+**Estimation error.** With the covariance :math:`P` of the state estimate the row is
+tightened by :math:`\kappa \sqrt{a_{x_0}^\top P a_{x_0}}`, the initial-state error
+propagated along the prediction (closed loop in the hold steps).
+
+Rows that the variable bounds make redundant are dropped: a row is kept only when
+:math:`\min_{lb \le z \le ub} a^\top z < b`, which is exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..barriers import BarrierSet
+from ..disturbance import DisturbanceSet
+from ..model import NU
+from .rollout import Linearization
+from .terminal import TerminalSet
+
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
+
+BARRIER, TERMINAL = 0, 1
+KINDS = ("barrier", "terminal")
+"""Row kinds (``RowSet.kind`` holds their codes): a barrier at a prediction step, or a hold row (the
+hold disk around the stopping point clear of a barrier)."""
+
+
+
+@dataclass(frozen=True)
+class RowSet:
+    """Rows ``A z >= b`` with what each one is.
+
+    Attributes
+    ----------
+    A : ndarray, shape (m, 3N + 2)
+    b : ndarray, shape (m,)
+    kind : ndarray of int, shape (m,)
+        :data:`BARRIER` or :data:`TERMINAL` (names in :data:`KINDS`).
+    barrier : ndarray of int, shape (m,)
+        Barrier index (-1 for terminal rows).
+    step : ndarray of int, shape (m,)
+        Prediction step ``k`` (``K`` for terminal and hold rows).
+    vertex : ndarray of int, shape (m,) or None
+        Worst flow point of each row (``vertices``/``grid``), ``None`` for ``tube``.
+    dropped : int
+        Redundant rows left out after they were assembled (rows far from every reachable
+        position are not even assembled).
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    kind: np.ndarray
+    barrier: np.ndarray
+    step: np.ndarray
+    vertex: np.ndarray | None
+    dropped: int
+
+
+def _worst_flow(aw: np.ndarray, w_hat: np.ndarray, box: DisturbanceSet, robust: str, points: np.ndarray,
+                N: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Worst ``a_W (W - W_hat)`` of each row over the flow set; ``aw`` has shape (m, 2K), step by step.
+
+    ``tube``: any sequence over the ``N`` free steps, then one constant flow over the stopping
+    steps (the vessel slows down in a stationary field); ``vertices``/``grid``: one constant flow.
+    """
+    K = aw.shape[1] // 2
+    if robust == "tube":
+        worst = aw @ np.tile(box.center - w_hat, K) - np.abs(aw) @ np.tile(box.half_width, K)
+        return worst, None
+    shift = aw.reshape(len(aw), K, 2).sum(axis=1) @ (points - w_hat).T  # (m, points)
+    idx = np.argmin(shift, axis=1)
+    return shift[np.arange(len(aw)), idx], idx
+
+
+def _estimate(a0: np.ndarray, cov: np.ndarray | None, kappa: float) -> np.ndarray:
+    if cov is None or kappa == 0.0:
+        return np.zeros(len(a0))
+    return kappa * np.sqrt(np.maximum(np.einsum("mi,ij,mj->m", a0, cov, a0), 0.0))
+
+
+def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceSet, w_hat: np.ndarray,
+                     margin: np.ndarray, terminal: TerminalSet, *, robust: str, points: np.ndarray,
+                     growth: float, cov: np.ndarray | None, kappa: float,
+                     bounds: tuple[np.ndarray, np.ndarray]) -> RowSet:
+    """Every row of the module docstring, for the linearization ``lin``.
+
+    Parameters
+    ----------
+    lin : Linearization
+    barriers : BarrierSet
+    box : DisturbanceSet
+    w_hat : ndarray, shape (2,)
+        The flow the prediction used.
+    margin : ndarray, shape (n_b,)
+        Base margin of every barrier (m).
+    terminal : TerminalSet
+    robust : {"tube", "vertices", "grid"}
+    points : ndarray, shape (n_p, 2)
+        Flow points of ``vertices``/``grid``.
+    growth : float
+        Margin added per prediction step (m).
+    cov : ndarray, shape (6, 6) or None
+        Covariance of the state estimate.
+    kappa : float
+    bounds : (ndarray, ndarray)
+        Bounds of ``z`` (for dropping redundant rows).
+    """
+    K, N, nb = lin.K, lin.N, len(barriers)
+    z_bar = np.concatenate([lin.V.ravel(), lin.p_star])
+    cv, cp, cw, c0 = lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
+    lo, hi = bounds
+    Js, bs0, kind, bar, stp = [], [], [], [], []
+    if nb:  # barrier rows at every step, but only those some decision, flow or estimate could violate
+        d, g, owner = _clearances(barriers, lin.X[1:, :2])
+        mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
+        Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
+        reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
+        flow = Sp[:, :, cw].sum(axis=1) @ np.tile(terminal.spread(w_hat), K)  # |W - W_hat| over the box
+        spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", lin.S[1:, 0:2, c0], cov,
+                                                                   lin.S[1:, 0:2, c0]))
+        k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
+        J = g[k_i, b_i, 0, None] * lin.S[1 + k_i, 0, :] + g[k_i, b_i, 1, None] * lin.S[1 + k_i, 1, :]
+        Js.append(J)
+        bs0.append(mu[k_i, b_i] - d[k_i, b_i])
+        kind.append(np.full(len(k_i), BARRIER))
+        bar.append(owner[b_i])
+        stp.append(k_i + 1)
+    J = np.concatenate(Js) if Js else np.zeros((0, lin.S.shape[2]))
+    worst, vert = _worst_flow(J[:, cw], w_hat, box, robust, points, N)
+    A = np.concatenate([J[:, cv], J[:, cp]], axis=1)
+    b = (np.concatenate(bs0) if bs0 else np.zeros(0)) - worst + _estimate(J[:, c0], cov, kappa) + A @ z_bar
+    verts = [vert if vert is not None else np.full(len(J), -1)]
+    if nb:  # the hold disk: where the plan comes to rest must stay clear for ever after it
+        At, bt, owner_t = _hold_rows(lin, barriers, margin + growth * K, terminal, w_hat, cov, kappa)
+        A, b = np.vstack([A, At]), np.concatenate([b, bt])
+        kind.append(np.full(len(bt), TERMINAL))
+        bar.append(owner_t)
+        stp.append(np.full(len(bt), K))
+        verts.append(np.full(len(bt), -1))
+    keep = np.where(A > 0.0, A * lo, A * hi).sum(axis=1) < b  # exact: the row can bind somewhere in the box
+    vertex = None if robust == "tube" else np.concatenate(verts)[keep]
+
+    def cat(parts: list[np.ndarray], dtype: type) -> np.ndarray:
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+    return RowSet(A=A[keep], b=b[keep], kind=cat(kind, int)[keep], barrier=cat(bar, int)[keep],
+                  step=cat(stp, int)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
+
+
+def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
+                kappa: float, directions: np.ndarray | None = None) -> np.ndarray:
+    """The hold's reach against each direction after the plan ``lin`` (:meth:`TerminalSet.radius`): from
+    where its last state is, for every flow of the box and initial error, to rest at its hold point for ever.
+    """
+    K = lin.K
+    psi = float(lin.tail.ref[-1, 4]) if lin.tail is not None else float(lin.X[K, 2])
+    e = lin.X[K] - terminal.rest(lin.p_star, psi)
+    e[2] = np.angle(np.exp(1j * e[2]))
+    w_ff = w_hat if lin.tail is None or lin.tail.w_ff is None else lin.tail.w_ff  # what the hold cancels
+    return terminal.radius(psi, e, lin.S[K][:, lin.cols_w], w_ff, lin.S[K][:, lin.cols_x0], cov, kappa,
+                           directions, w_plan=w_hat)
+
+
+def _clearances(barriers: BarrierSet, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, and each column's barrier (n_c,).
+
+    The waterway gives two columns: the separating half-planes of its two nearest boundary segments.
+    """
+    d, g = barriers.distances(points)
+    owner = np.arange(d.shape[1])
+    if barriers.waterway is not None:  # its signed distance is replaced by affine bounds that hold at corners
+        dw, gw = barriers.waterway_planes(points)
+        iw = d.shape[1] - 1
+        d, g = np.concatenate([d[:, :iw], dw], axis=1), np.concatenate([g[:, :iw], gw], axis=1)
+        owner = np.concatenate([owner[:iw], np.full(dw.shape[1], iw)])
+    return d, g, owner
+
+
+def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, terminal: TerminalSet,
+               w_hat: np.ndarray, cov: np.ndarray | None, kappa: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``), and
+    the barrier of each row.
+
+    ``R_i`` is the hold's reach along the barrier's gradient at the hold point: by the convexity of
+    the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin.
+    """
+    d, g, owner = _clearances(barriers, lin.p_star[None, :])
+    R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0])
+    n = NU * lin.N
+    A = np.zeros((len(owner), n + 2))
+    A[:, n:] = g[0]
+    return A, margin[owner] + R - d[0] + g[0] @ lin.p_star, owner
