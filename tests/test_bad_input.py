@@ -218,6 +218,9 @@ def test_weak_thrusters_warn_that_the_robust_set_cannot_be_rejected(paper):
     weak = _with_thrust(paper, (-0.5,) * 3, (0.5,) * 3, paper.flow.bound)
     assert limits.robust_authority(weak) is not None
     with pytest.warns(RobustnessWarning, match="the robust modes cannot reject the disturbance set"):
+        simulate(weak, mode="rmpc-cbf", t_max=0.2)
+    # the certificate needs a plan that ends at rest: a box the thrusters cannot hold is refused
+    with pytest.raises(ConfigError, match="flow.bound exceeds what the thrusters hold at rest at any heading"):
         simulate(weak, mode="filter", t_max=0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RobustnessWarning)

@@ -109,16 +109,13 @@ def test_aggregate_is_order_independent():
     assert a["violation_rate"] == 0.25 and a["violations"] == [1] and a["success_rate"] == 0.75
 
 
-# Campaign episodes where an earlier filter crossed a barrier: 22 with the EKF (a 4 s surge
-# look-ahead braked it into a pocket between an obstacle and the bank), 89 with perfect
-# information (no least clearance: it aimed at h = 0 and grazed the bank by 1.8 cm). The EKF is the
-# one of the time (a single random walk for the flow): the crossing depended on its errors.
+# Campaign episodes where an earlier filter (the DCBF chain with a look-ahead) crossed a barrier: 22
+# with the EKF (braked into a pocket between an obstacle and the bank), 89 with perfect information
+# (it aimed at h = 0 and grazed the bank by 1.8 cm). The EKF is the one of the time (a single random
+# walk for the flow): the crossing depended on its errors.
 @pytest.mark.slow
-@pytest.mark.parametrize("index, estimator, old", [
-    (22, True, {"lookahead": 4.0}),
-    (89, False, {"min_margin": 0.0}),
-], ids=["pocket-ekf", "bank-perfect"])
-def test_former_campaign_violations_stay_safe(paper, index, estimator, old):
+@pytest.mark.parametrize("index, estimator", [(22, True), (89, False)], ids=["pocket-ekf", "bank-perfect"])
+def test_former_campaign_violations_stay_safe(paper, index, estimator):
     import dataclasses
 
     from asv_safety import simulate
@@ -130,9 +127,8 @@ def test_former_campaign_violations_stay_safe(paper, index, estimator, old):
                                                             flow_model="random-walk")))
     res = simulate(sc, mode="filter", t_max=50.0)
     assert res.safe, float(res.h.min())
-    # not vacuous: with the earlier setting the same episode comes at least 2 cm closer (it crossed)
-    before = simulate(sc.replace(filter=dataclasses.replace(sc.filter, **old)), mode="filter", t_max=50.0)
-    assert np.min(before.h) < np.min(res.h) - 0.02
+    # the true hull keeps the least clearance from every barrier, up to the linearization tolerance
+    assert float(res.clearance.min()) >= sc.filter.min_margin - 0.01, float(res.clearance.min())
 
 
 def test_progress_bar_counts_and_never_prints_none(capsys):

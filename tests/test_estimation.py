@@ -9,8 +9,8 @@ import pytest
 from scipy.stats import chi2
 
 from asv_safety import CyberShipII, load_scenario, make_controller, simulate
-from asv_safety.barriers import distance_margins, position_margins
 from asv_safety.estimation import EkfEstimator, Sensors
+from asv_safety.margins import distance_margins, position_margins
 
 from .conftest import CONFIGS, no_budget
 
@@ -122,18 +122,40 @@ def test_distance_margins_are_a_clearance_in_metres(paper):
 def test_filter_tightens_with_position_uncertainty(paper):
     ctrl = make_controller(paper, "filter")
     assert ctrl.kappa == paper.estimator.kappa > 0
-    x = np.array([3.4, 2.6, 0.2, 0.6, 0.0, 0.0])
-    _, loose = ctrl.step(x, np.zeros(2))
-    ctrl.reset()
-    _, tight = ctrl.step(x, np.zeros(2), position_cov=np.eye(2) * 0.05**2)
-    # without a covariance only the least clearance applies; 5 cm of position sigma exceed it
-    floor = distance_margins(paper.barrier_set(), x[:2], paper.filter.min_margin)
-    assert ctrl.min_margin == paper.filter.min_margin > 0.0
-    assert loose.extras["margin_max"] == pytest.approx(floor.max())
-    assert tight.extras["margin_max"] > loose.extras["margin_max"]
-    fr = ctrl.last_result
-    JU, b = fr.rows
-    assert np.all(JU @ fr.u.ravel() + fr.slack[ctrl.filter._step_of_row] - b >= -1e-6)
+    flt, kappa, sigma = ctrl.filter, ctrl.kappa, 0.05
+    x = np.array([3.85, 2.0, 0.0, 0.1, 0.0, 0.0])  # 0.1 m of clearance from obstacle 0, moving towards it
+    w = np.zeros(2)
+    V, tail = flt.stop_here(x, w)
+    lin = flt.linearize(x, V, tail.p_star, w, tail)
+    margin = np.full(len(flt.barriers), flt.settings.min_margin)
+    cov = np.diag([sigma**2, sigma**2, 0.0, 0.0, 0.0, 0.0])
+    loose, tight = flt.rows(lin, w, margin, None), flt.rows(lin, w, margin, cov)
+
+    def keyed(r):
+        return {(int(k), int(b), int(s)): i for i, (k, b, s) in enumerate(zip(r.kind, r.barrier, r.step, strict=True))}
+
+    kl, kt = keyed(loose), keyed(tight)
+    assert set(kl) <= set(kt)  # the tightened set keeps every row (and may add some)
+    obstacle0 = flt.barriers.names.index("obstacle[0]")
+    checked = 0
+    for key, i in kl.items():
+        j = kt[key]
+        np.testing.assert_allclose(tight.A[j], loose.A[i])
+        assert tight.b[j] >= loose.b[i] - 1e-12
+        if key[:2] == (0, obstacle0) and checked < 3:
+            # against finite differences of the prediction in the initial position: kappa sigma |d d_k / d p_0|
+            k, grad = key[2], np.zeros(2)
+            for axis in range(2):
+                dx = np.zeros(6)
+                dx[axis] = 1e-5
+                ends = [flt.linearize(x + sgn * dx, V, tail.p_star, w, tail).X[k, :2] for sgn in (1.0, -1.0)]
+                d = [flt.barriers.distances(e[None, :])[0][0, obstacle0] for e in ends]
+                grad[axis] = (d[0] - d[1]) / 2e-5
+            assert tight.b[j] - loose.b[i] == pytest.approx(kappa * sigma * np.linalg.norm(grad), rel=1e-3)
+            checked += 1
+    assert checked == 3
+    F, _ = ctrl.step(x, w, state_cov=cov)
+    assert np.all(np.isfinite(F))
     with pytest.raises(ValueError, match="position_cov"):
         ctrl.step(x, np.zeros(2), position_cov=np.eye(3))
 

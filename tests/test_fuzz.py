@@ -107,7 +107,7 @@ class _Coast:
     def __init__(self, dt: float) -> None:
         self.dt = dt
 
-    def step(self, x_hat, w_hat, position_cov=None):
+    def step(self, x_hat, w_hat, position_cov=None, state_cov=None):
         return np.zeros(3), StepInfo(SolveStatus.OPTIMAL, 0.0)
 
     def reset(self) -> None:

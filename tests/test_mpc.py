@@ -24,7 +24,8 @@ def test_plan_respects_bounds_dynamics_and_dcbf(mpc_cbf, paper):
     assert info.status is SolveStatus.OPTIMAL and info.fallback is None
     U, X = info.plan_u, info.plan_x
     lo, hi = np.array(paper.controller.u_min), np.array(paper.controller.u_max)
-    assert np.all(U >= lo - 1e-8) and np.all(U <= hi + 1e-8)
+    tol = 2e-8 * np.maximum(1.0, np.abs(lo))  # IPOPT relaxes bounds by bound_relax_factor = 1e-8 (relative)
+    assert np.all(U >= lo - tol) and np.all(U <= hi + tol)
     np.testing.assert_allclose(F, U[0])
     model, bs = mpc_cbf.model, paper.barrier_set()
     for k in range(len(U)):

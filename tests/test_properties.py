@@ -17,7 +17,7 @@ BOUNDS = (0.0, 0.5, 1.0)
 """Flow bounds drawn: a few, since each needs its own terminal set (whose calibration simulates the hold)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _terminal(bound: float) -> TerminalSet:
     """One terminal set per flow bound (its calibration simulates the hold; the barriers do not enter)."""
     flt = RobustCbfFilter(MODEL, BarrierSet([], [], MODEL.params.hull_radius, 0.1, 0.1),

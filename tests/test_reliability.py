@@ -50,18 +50,27 @@ def test_nan_from_the_nlp_solver_is_a_solver_error_and_falls_back(paper, monkeyp
 
 def test_nan_from_the_qp_backend_falls_back(paper, monkeypatch):
     ctrl = make_controller(paper, "filter")
-    ctrl.step(paper.x0, np.zeros(2))
+    x = np.array([3.2, 2.0, 0.0, 0.4, 0.0, 0.0])  # heading for obstacle 0, 0.75 m of clearance
+    ctrl.step(x, np.zeros(2))  # a certified plan exists
     real = ctrl.filter.backend.solve
+    calls = []
 
     def nan_solve(problem, initvals=None):
         sol = real(problem, initvals)
+        calls.append(1)
         return QpSolution(np.full_like(sol.x, np.nan), sol.z, sol.z_box, SolveStatus.OPTIMAL, "injected nan",
                           sol.solve_time, sol.backend)
 
     monkeypatch.setattr(ctrl.filter.backend, "solve", nan_solve)
-    with pytest.warns(FallbackWarning, match="shifted-plan"):
-        F, info = ctrl.step(paper.x0, np.zeros(2))
-    assert info.fallback.rung == "shifted-plan" and np.all(np.isfinite(F))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        F, info = ctrl.shield(x, np.zeros(2), [0.0, 8.0, 8.0])  # full ahead: the QP must act
+    fr = ctrl.last_result
+    assert calls and np.all(np.isfinite(F))
+    # a NaN answer is never applied: the step applies a plan verified without it (the candidate), or the
+    # last certified plan's continuation
+    assert (fr.rung == "hard" and fr.qp is None) or info.fallback.rung == "backup"
+    assert not np.allclose(F, [0.0, 8.0, 8.0])
 
 
 @pytest.mark.parametrize("mode", ["mpc", "filter", "rmpc-cbf"])
@@ -109,8 +118,8 @@ BASE = {"start": {"pose": [0.0, 2.0, 0.0]}, "goal": {"pose": [25.0, 3.0, 0.0]},
     ("filter", "relinearize_tol", -1.0, "filter.relinearize_tol must be >= 0"),
     ("filter", "backend", "gurobi", "filter.backend must be"),
     ("filter", "iterations", 0, "filter.iterations must be >= 1"),
-    ("filter", "lookahead", [1.0, -4.0], "filter.lookahead must be >= 0"),
-    ("filter", "lookahead", [1.0, 2.0, 3.0], "filter.lookahead must have 2 components"),
+    ("filter", "backup_steps", 0, "filter.backup_steps must be"),
+    ("filter", "nominal_Q", [1.0, -1.0, 1.0, 1.0, 1.0, 1.0], "filter.nominal_Q must be non-negative"),
     ("filter", "min_margin", -0.01, "filter.min_margin must be >= 0"),
     ("controller", "time_budget", 0.0, "time_budget must be positive"),
     ("controller", "cruise_speed", -0.5, "cruise_speed must be positive"),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from asv_safety import AsvSafetyError, ConfigError, load_scenario, plan_route, scenario_from_dict, simulate
-from asv_safety.barriers import position_margins
+from asv_safety.margins import position_margins
 from asv_safety.planning import shrunk_water
 
 from .conftest import CONFIGS

@@ -48,8 +48,7 @@ from .errors import AsvSafetyError, ConfigError
 from .limits import MAX_COORDINATE
 from .waterway import Waterway
 
-__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual", "position_margins",
-           "distance_margins"]
+__all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual"]
 
 
 @dataclass(frozen=True)
@@ -376,49 +375,3 @@ class BarrierSet:
         rows = self.expr(p, CASADI)
         out = ca.vertcat(*rows) if rows else ca.SX(0, 1)
         return ca.Function("h", [p], [out], ["p"], ["h"])
-
-
-def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: np.ndarray | None,
-                     kappa: float) -> np.ndarray:
-    r"""Barrier tightening from position uncertainty: :math:`\mu_i = \kappa \sqrt{\nabla h_i^\top \Sigma_p \nabla h_i}`.
-
-    Parameters
-    ----------
-    barriers : BarrierSet
-    position : ndarray, shape (2,)
-        Estimated position.
-    cov_position : ndarray, shape (2, 2) or None
-        Its covariance; ``None`` (exact knowledge) gives zero margins.
-    kappa : float
-        Number of standard deviations.
-
-    Returns
-    -------
-    ndarray, shape (n_barriers,)
-    """
-    if cov_position is None or kappa == 0.0 or len(barriers) == 0:
-        return np.zeros(len(barriers))
-    G = barriers.gradients(position)
-    return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))
-
-
-def distance_margins(barriers: BarrierSet, position: np.ndarray, distance: float) -> np.ndarray:
-    r"""Margins worth a clearance of ``distance`` metres: :math:`\mu_i = d\,\lVert\nabla h_i(p)\rVert`.
-
-    To first order, :math:`h_i(p) \ge \mu_i` keeps the hull ``distance`` metres clear of
-    barrier :math:`i` (exactly so for a border, whose gradient has unit norm).
-
-    Parameters
-    ----------
-    barriers : BarrierSet
-    position : ndarray, shape (2,)
-    distance : float
-        Clearance (m), >= 0.
-
-    Returns
-    -------
-    ndarray, shape (n_barriers,)
-    """
-    if distance == 0.0 or len(barriers) == 0:
-        return np.zeros(len(barriers))
-    return distance * np.linalg.norm(barriers.gradients(position), axis=1)

@@ -27,10 +27,12 @@ from collections.abc import Callable
 import numpy as np
 
 from ..barriers import BarrierSet
+from ..model import NU
 from ..planning import Route
+from .hold import HoldLaw
 from .rollout import Tail
 
-__all__ = ["StopPlanner", "hold_tail"]
+__all__ = ["StopPlanner", "hold_tail", "stop_here"]
 
 
 
@@ -181,3 +183,20 @@ def hold_tail(x: np.ndarray, steps: int, psi_hold: float | None = None) -> Tail:
     ref = np.tile(np.array([x[0], x[1], 0.0, 0.0, x[2], 0.0, 0.0]), (steps, 1))
     ref[:, 4] = psi
     return Tail(ref=ref, alpha=np.ones(steps), p_star=np.asarray(x[:2], dtype=float).copy())
+
+
+def stop_here(law: HoldLaw, nearest_heading: Callable[[float], float], x: np.ndarray, w_hat: np.ndarray,
+              N: int, M: int, dt: float) -> tuple[np.ndarray, Tail]:
+    """Free inputs (N, 3) and reference (M steps) that stop the vessel where it is, with ``law``.
+
+    The plan of last resort: the policy brakes over the free steps too (holding the present
+    position), then holds where the vessel came to rest, turning to the holdable heading
+    ``nearest_heading`` gives.
+    """
+    x = np.asarray(x, dtype=float)
+    hold = hold_tail(x, N, float(x[2]))
+    V, xk = np.empty((N, NU)), x.copy()
+    for k in range(N):
+        V[k] = law.track(xk, hold.ref[0], w_ff=w_hat)
+        xk = law.model.step(xk, V[k], w_hat, dt)
+    return V, hold_tail(xk, M, nearest_heading(float(xk[2])))

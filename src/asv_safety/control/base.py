@@ -29,8 +29,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from .. import limits
-from ..barriers import BarrierSet, position_margins
+from ..barriers import BarrierSet
 from ..errors import FallbackWarning
+from ..margins import position_margins
 from ..model import CyberShipII
 from .fallback import FallbackLadder, braking_action
 from .inputs import check_step_inputs, implausibility, real_array

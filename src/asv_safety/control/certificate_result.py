@@ -9,9 +9,9 @@ import numpy as np
 from .base import SolveStatus
 from .qp import QpProblem, QpSolution
 from .rollout import Linearization, Tail
-from .rows import RowSet
+from .rows import KINDS, RowSet
 
-__all__ = ["FilterResult"]
+__all__ = ["FilterResult", "binding_row"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +123,15 @@ class Try:
     sol: QpSolution | None = None
     rung: str = ""
     everything: float = 0.0
+
+
+def binding_row(rows: RowSet, z: np.ndarray, slack: float, names: list[str]
+                ) -> tuple[str | None, str | None, int, int | None, float]:
+    """The tightest row at ``z``: its barrier's name, kind, step, flow point and residual ``a z + s - b``."""
+    if not len(rows.b):
+        return None, None, -1, None, float("nan")
+    r = rows.A @ z + slack - rows.b
+    j = int(np.argmin(r))
+    bi = int(rows.barrier[j])
+    vertex = None if rows.vertex is None else int(rows.vertex[j])
+    return (names[bi] if bi >= 0 else "terminal"), KINDS[int(rows.kind[j])], int(rows.step[j]), vertex, float(r[j])

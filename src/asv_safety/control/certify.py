@@ -33,16 +33,16 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import ConfigError, SolverError
 from ..model import NU, CyberShipII
-from .backup import hold_tail
+from .backup import hold_tail, stop_here
 from .base import SolveStatus
 from .certificate_qp import CertificateQp
-from .certificate_result import FilterResult, Step, Try
+from .certificate_result import FilterResult, Step, Try, binding_row
 from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
 from .rollout import Linearization, Prediction, Tail
-from .rows import KINDS, TERMINAL, RowSet, certificate_rows
+from .rows import TERMINAL, RowSet, certificate_rows
 from .terminal import TerminalSet
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
@@ -50,8 +50,8 @@ __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 _VERIFY_TOL = 1e-6
 """A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
 _SOFT_TOL = 1e-2
-"""A certified answer's later rows (the rest of the plan and its stop), linearized at it, may be violated by
-at most this (m, or m/s for the terminal rows): the linearization error the margin growth absorbs."""
+"""A certified answer's later rows (the rest of the plan, its stop, its hold disk), linearized at it, may be
+violated by at most this (m): the linearization error the margin growth absorbs."""
 
 
 @dataclass(frozen=True)
@@ -64,9 +64,8 @@ class FilterConfig:
     backend: str = "daqp"
     """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
     horizon: int | None = None
-    """Free steps of the certified plan (``None``: the MPC horizon); after them the stopping policy. The
-    free steps are where the certificate may steer (sway is weak: a lateral correction needs the bow
-    turned, which takes seconds); with 1-3 of them the plan too often has no room left."""
+    """Free steps of the certified plan (``None``: the MPC horizon), where it may steer (sway is weak:
+    a lateral correction needs the bow turned, which takes seconds); then the stopping policy."""
     backup_steps: int = 40
     """Steps of the hold policy after the free steps (the certified stop)."""
     first_step_weight: float = 10.0
@@ -89,10 +88,8 @@ class FilterConfig:
     describes well; the plan moves towards the nominal over successive steps."""
 
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
-    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``). With the paper's
-    weights the tracking MPC cuts the route's corners by up to 1.5 m (into the obstacles the route
-    avoids, where the certificate must then slow it down); 25 times the position weight keeps it within
-    0.2 m of the route (measured on the ``paper`` and ``slalom`` layouts)."""
+    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
+    paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
@@ -135,9 +132,8 @@ class RobustCbfFilter:
     backend : QpBackend, optional
         An already built backend (by default the one ``settings.backend`` names).
     terminal : TerminalSet, optional
-        An already built terminal set of the same stopping policy, flow box and period (its
-        calibration simulates the hold for a few seconds; filters that differ only in their
-        barriers or horizon may share one).
+        A terminal set of the same stopping policy, flow box and period, to share (its calibration
+        simulates the hold; filters that differ only in barriers or horizon may share one).
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
@@ -177,10 +173,9 @@ class RobustCbfFilter:
     def settle(self, x: np.ndarray, V: np.ndarray, tail: Tail, w_hat: np.ndarray, rounds: int = 2) -> Tail:
         """``tail`` with its hold point moved to where the predicted vessel comes to rest.
 
-        A stopping reference drawn along the route may ask for a sideways move the thrusters give
-        slowly (sway is the weakest direction, and a beam flow takes most of it); the vessel then has
-        not settled when the plan ends. Moving the hold point to the plan's last position (the
-        reference follows, each point by its ``alpha``) makes the plan end at rest where it can.
+        A reference drawn along the route may ask for a sideways move the weak sway gives slowly, so
+        the vessel has not settled when the plan ends; moving the hold point to the plan's last
+        position (the reference follows) makes the plan end at rest where it can.
         """
         for _ in range(rounds):
             lin = self.prediction(x, V, tail.p_star, np.tile(w_hat, (self.N + self.M, 1)), tail,
@@ -206,16 +201,10 @@ class RobustCbfFilter:
                 stop: Callable[[np.ndarray], Tail | None] | None = None) -> FilterResult:
         """Certify a nominal sequence.
 
-        Tried in turn, each certified only where the rows linearized at it hold at it:
-
-        1. the nominal inputs, with the stopping reference ``stop`` draws from where they end,
-           as they are (the filter then leaves them untouched);
-        2. the QP answer linearized there (the nearest inputs), re-linearized at its answer with
-           the stopping reference from where that ends, up to ``iterations`` rounds;
-        3. the QP answer linearized at ``candidate`` (the shifted previous plan and its
-           reference), then points on the segment from the candidate towards it, then the
-           candidate itself;
-        4. else the relaxed rung (the clearance given up is reported as slack).
+        Tried in turn, each certified only where the rows linearized at it hold at it: the nominal
+        as it is; up to ``iterations`` SQP rounds from it (each with the stopping reference from
+        where its answer ends); the QP linearized at ``candidate``, points towards its answer, the
+        candidate itself; else the relaxed rung (the clearance given up reported as slack).
 
         Parameters
         ----------
@@ -224,7 +213,7 @@ class RobustCbfFilter:
         U_nom : ndarray, shape (N, 3)
             The sequence to stay close to.
         w_hat : ndarray, shape (2,)
-            Flow estimate: the prediction's flow and the linearization point of the flows.
+            Flow estimate (the prediction's flow, the flows' linearization point).
         margin : ndarray, shape (n_b,), optional
             Base clearance of every barrier (m); ``min_margin`` by default.
         cov : ndarray, shape (6, 6), optional
@@ -232,17 +221,17 @@ class RobustCbfFilter:
         candidate : (ndarray (N, 3), Tail), optional
             The shifted previous plan; by default stopping here (:meth:`stop_here`).
         stop : callable, optional
-            ``stop(x_N)``: the stopping reference after free steps ending at the state ``x_N``
-            (``None`` when it has none); by default (and as its fallback) rest where they end.
+            ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``);
+            by default, and as its fallback, rest where they end.
 
         Returns
         -------
         FilterResult
-            A crashed backend gives the rung ``"failed"``.
+            Always; a crashed backend gives the rung ``"failed"``.
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
-        margin = np.full(len(self.barriers), self.settings.min_margin) if margin is None else margin
-        ctx = Step(x, U_nom, w_hat, margin, cov, [0.0, 0.0])
+        ctx = Step(x, U_nom, w_hat, np.full(len(self.barriers), self.settings.min_margin) if margin is None
+                   else margin, cov, [0.0, 0.0])
         tries: list[Try] = []
         try:
             V = U_nom
@@ -259,38 +248,29 @@ class RobustCbfFilter:
                 if tries[-1].rung != "unverified":
                     break
                 V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
-            if candidate is None:  # stopping from here with the stopping policy: the plan of last resort
-                candidate = self.stop_here(x, w_hat)
-            if candidate is not None:
-                V_c, tail_c = candidate
-                z = np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star])
-                first = self._evaluate(ctx, z, tail_c)
-                base = first if self._certified(first) else None
-                found = self._solve_and_verify(ctx, first, base, tries)
-                if found is not None:
-                    return found
-                if base is not None:
-                    return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
+            found = self._from_candidate(ctx, self.stop_here(x, w_hat) if candidate is None else candidate, tries)
+            if found is not None:
+                return found
         except SolverError as exc:
-            last = tries[-1] if tries else None
-            if last is None:
+            if not tries:
                 raise
-            return self._result(ctx, last, "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
+            return self._result(ctx, tries[-1], "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
         return self._relaxed(ctx, tries)
 
-    def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
-        """Free inputs and reference that stop the vessel where it is, with the stopping policy.
+    def _from_candidate(self, ctx: Step, candidate: tuple[np.ndarray, Tail], tries: list[Try]) -> FilterResult | None:
+        """The QP linearized at the candidate, points towards its answer, else the candidate itself."""
+        V_c, tail_c = candidate
+        first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
+                               tail_c)
+        base = first if self._certified(first) else None
+        found = self._solve_and_verify(ctx, first, base, tries)
+        if found is None and base is not None:
+            return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
+        return found
 
-        The plan of last resort: the policy brakes over the free steps too, then holds where the
-        vessel came to rest (turning to a holdable heading).
-        """
-        x = np.asarray(x, dtype=float)
-        hold = hold_tail(x, self.N, float(x[2]))
-        V, xk = np.empty((self.N, NU)), x.copy()
-        for k in range(self.N):
-            V[k] = self.law.track(xk, hold.ref[0], w_ff=w_hat)
-            xk = self.model.step(xk, V[k], w_hat, self.dt)
-        return V, hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+    def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
+        """Free inputs and reference that stop the vessel where it is (:func:`~.backup.stop_here`)."""
+        return stop_here(self.law, self.terminal.nearest_heading, x, w_hat, self.N, self.M, self.dt)
 
     def _stopping(self, ctx: Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
         """The settled stopping reference after the free inputs ``V`` (see :meth:`settle`)."""
@@ -402,15 +382,7 @@ class RobustCbfFilter:
             relaxed = len(sol.x) - n - 2 == int(np.sum(self.builder.prices(qp_rows, True) > 0.0))
             first, soft = self.builder.slacks(qp_rows, sol.x, relaxed)
             slack = max(slack, first)
-        binding = kind = None
-        step, vertex, resid = -1, None, float("nan")
-        if len(rows.b):
-            r = rows.A @ z + slack - rows.b
-            j = int(np.argmin(r))
-            bi = int(rows.barrier[j])
-            binding, kind = (self.barriers.names[bi] if bi >= 0 else "terminal"), KINDS[int(rows.kind[j])]
-            step, resid = int(rows.step[j]), float(r[j])
-            vertex = None if rows.vertex is None else int(rows.vertex[j])
+        binding, kind, step, vertex, resid = binding_row(rows, z, slack, self.barriers.names)
         if sol is not None and status is SolveStatus.OPTIMAL:
             status = sol.status
         return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=t.tail.moved(p).with_feedforward(

@@ -141,20 +141,12 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
     lo, hi = bounds
     Js, bs0, kind, bar, stp = [], [], [], [], []
     if nb:  # barrier rows at every step, but only those some decision, flow or estimate could violate
-        d, g, owner = _clearances(barriers, lin.X[1:, :2])
-        mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
-        Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
-        reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
-        flow = Sp[:, :, cw].sum(axis=1) @ np.tile(terminal.spread(w_hat), K)  # |W - W_hat| over the box
-        spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", lin.S[1:, 0:2, c0], cov,
-                                                                   lin.S[1:, 0:2, c0]))
-        k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
-        J = g[k_i, b_i, 0, None] * lin.S[1 + k_i, 0, :] + g[k_i, b_i, 1, None] * lin.S[1 + k_i, 1, :]
+        J, b0, owner, step = _barrier_rows(lin, barriers, margin, growth, terminal.spread(w_hat), cov, kappa, lo, hi)
         Js.append(J)
-        bs0.append(mu[k_i, b_i] - d[k_i, b_i])
-        kind.append(np.full(len(k_i), BARRIER))
-        bar.append(owner[b_i])
-        stp.append(k_i + 1)
+        bs0.append(b0)
+        kind.append(np.full(len(b0), BARRIER))
+        bar.append(owner)
+        stp.append(step)
     J = np.concatenate(Js) if Js else np.zeros((0, lin.S.shape[2]))
     worst, vert = _worst_flow(J[:, cw], w_hat, box, robust, points, N)
     A = np.concatenate([J[:, cv], J[:, cp]], axis=1)
@@ -175,6 +167,27 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
 
     return RowSet(A=A[keep], b=b[keep], kind=cat(kind, int)[keep], barrier=cat(bar, int)[keep],
                   step=cat(stp, int)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
+
+
+def _barrier_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, growth: float,
+                  flow_spread: np.ndarray, cov: np.ndarray | None, kappa: float, lo: np.ndarray, hi: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Barrier rows ``J dz >= b0`` (before the flow's worst case) that could bind, their barriers and steps.
+
+    A row is left out when its clearance exceeds what every decision in the box, every flow and
+    the estimate's spread could take away (first order).
+    """
+    K, cv, cp, cw, c0 = lin.K, lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
+    d, g, owner = _clearances(barriers, lin.X[1:, :2])
+    mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
+    Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
+    reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
+    flow = Sp[:, :, cw].sum(axis=1) @ np.tile(flow_spread, K)  # |W - W_hat| over the box
+    spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", lin.S[1:, 0:2, c0], cov,
+                                                               lin.S[1:, 0:2, c0]))
+    k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
+    J = g[k_i, b_i, 0, None] * lin.S[1 + k_i, 0, :] + g[k_i, b_i, 1, None] * lin.S[1 + k_i, 1, :]
+    return J, mu[k_i, b_i] - d[k_i, b_i], owner[b_i], k_i + 1
 
 
 def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
