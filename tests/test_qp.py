@@ -72,7 +72,8 @@ def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, pa
     np.testing.assert_allclose(sol.x[:n], ref.x[:n], atol=(1e-3 if first_order else 1e-4) * scale)
     # the hold point's move is weighted 1e-3 (it only makes the QP strictly convex in it): strong convexity
     # with modulus mu = 2e-3 bounds its error by sqrt(2 |f(x) - f(x*)| / mu), a few cm for a gap of 1e-6
-    gap = abs(qp.objective(sol.x) - qp.objective(ref.x))
+    # (plus 1e-6 for the objective a first-order solver's primal residual is worth)
+    gap = abs(qp.objective(sol.x) - qp.objective(ref.x)) + 1e-6
     np.testing.assert_allclose(sol.x[n:n + 2], ref.x[n:n + 2], atol=np.sqrt(2.0 * gap / 2e-3) + 1e-3)
     np.testing.assert_allclose(sol.x[n + 2:], ref.x[n + 2:], atol=(1e-3 if first_order else 1e-4) * scale)
     assert qp.primal_residual(sol.x) <= 1e-6 * scale
