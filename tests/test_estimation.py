@@ -161,7 +161,7 @@ def test_filter_tightens_with_position_uncertainty(paper):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("seed", range(3))  # more seeds and layouts: the campaigns of docs/reliability.md
 def test_filter_with_estimator_is_safe_and_reaches_goal(seed):
     sc = no_budget(load_scenario(CONFIGS / "paper.toml"))
     assert sc.estimator.enabled

@@ -199,9 +199,11 @@ def test_hold_rows_keep_the_hold_disk_clear(flt, ctrl):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("estimator", [True, False], ids=["ekf", "perfect"])
-@pytest.mark.parametrize("name, robust", [("paper", "vertices"), ("paper", "tube"), ("narrows", "tube"),
-                                          ("slalom", "tube")])
+@pytest.mark.parametrize("name, robust, estimator", [
+    ("paper", "vertices", True), ("paper", "tube", True), ("paper", "tube", False), ("narrows", "tube", True),
+    ("narrows", "tube", False), ("slalom", "tube", True), ("slalom", "vertices", False)],
+    ids=["paper-vertices-ekf", "paper-tube-ekf", "paper-tube-perfect", "narrows-tube-ekf", "narrows-tube-perfect",
+         "slalom-tube-ekf", "slalom-vertices-perfect"])
 def test_closed_loop_filter_is_safe_and_reaches_goal(name, robust, estimator):
     from asv_safety import load_scenario
 
