@@ -10,7 +10,7 @@ import pytest
 
 from asv_safety import CyberShipII, FallbackWarning, SolverError, make_controller, simulate
 from asv_safety.control import FilterConfig, RobustCbfFilter
-from asv_safety.control.rows import BARRIER, TERMINAL
+from asv_safety.control.rows import BARRIER, TERMINAL, nonlinear_clearance
 
 from .conftest import CONFIGS, no_budget
 
@@ -229,3 +229,28 @@ def test_shield_leaves_a_safe_desired_input_and_modifies_an_unsafe_one(paper):
     assert info.extras["modified"] > 1.0 and np.all(np.abs(F) <= 8.0 + 1e-9)
     with pytest.raises(ValueError, match="u_desired"):
         sh.filter(CALM, W_HAT, [0.0, 1.0])
+
+
+def test_vertex_rollouts_match_the_numpy_model_and_catch_a_crossing(paper):
+    ctrl = make_controller(paper, "filter")
+    flt = ctrl.filter
+    x, w = np.array([3.2, 2.0, 0.1, 0.4, 0.05, 0.0]), np.array([0.2, -0.3])
+    V, tail = flt.stop_here(x, w)
+    tail = tail.with_feedforward(w)
+    flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center[None, :]])
+    P = flt.rollouts(x, V, tail, flows, w)
+    for i, fl in enumerate(flows):  # the compiled rollouts against the NumPy model, step by step
+        xk = x.copy()
+        for k, v in enumerate(V):
+            xk = flt.model.step(xk, v, fl, flt.dt)
+            np.testing.assert_allclose(P[i, k], xk[:2], atol=1e-9)
+        for j, r in enumerate(tail.ref):
+            xk = flt.model.step(xk, flt.law.track(xk, r, w_ff=w), fl, flt.dt)
+            np.testing.assert_allclose(P[i, len(V) + j], xk[:2], atol=1e-9)
+    # full ahead at obstacle 0 crosses it on the nonlinear model: never certified as it is
+    fast = np.tile([0.0, 8.0, 8.0], (flt.N, 1))
+    c = nonlinear_clearance(flt.rollouts, flt.barriers, flt.disturbance, x, fast, tail)
+    assert c < 0.0
+    res = flt.certify(x, fast, w)
+    assert res.rung != "hard" or nonlinear_clearance(flt.rollouts, flt.barriers, flt.disturbance, x, res.u,
+                                                     res.tail) >= 0.0

@@ -41,8 +41,8 @@ from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
-from .rollout import Linearization, Prediction, Tail
-from .rows import TERMINAL, RowSet, certificate_rows
+from .rollout import Linearization, Prediction, Tail, VertexRollouts
+from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
 from .terminal import TerminalSet
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
@@ -151,6 +151,7 @@ class RobustCbfFilter:
         self.terminal = TerminalSet(self.law, disturbance, self.dt) if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
+        self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1)
         self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
                                      settings.slack_penalty, settings.trust_region, settings.input_trust)
         self.build_time = time.perf_counter() - t0
@@ -385,8 +386,11 @@ class RobustCbfFilter:
         binding, kind, step, vertex, resid = binding_row(rows, z, slack, self.barriers.names)
         if sol is not None and status is SolveStatus.OPTIMAL:
             status = sol.status
-        return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=t.tail.moved(p).with_feedforward(
-                                t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat), x=t.lin.X,
+        tail = t.tail.moved(p).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
+        if rung == "hard" and (c := nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V,
+                                                        tail)) < 0.0:
+            rung, detail, slack = "relaxed", f"on the nonlinear model a corner flow crosses a barrier by {-c:.3f} m", -c
+        return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=tail, x=t.lin.X,
                             u_nominal=ctx.U_nom, status=status, rung=rung, detail=detail, slack=slack,
                             binding=binding, binding_kind=kind, binding_step=step, binding_vertex=vertex,
                             binding_residual=resid, soft_slack=soft, rows=rows, u_linearization=t.lin.V,

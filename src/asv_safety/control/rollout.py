@@ -42,7 +42,7 @@ from .codegen import compiled
 from .fastcall import FastFunction
 from .hold import HoldLaw
 
-__all__ = ["Linearization", "Prediction", "Tail"]
+__all__ = ["Linearization", "Prediction", "Tail", "VertexRollouts"]
 
 
 @dataclass(frozen=True)
@@ -267,3 +267,43 @@ class Prediction:
         S[1:N + 1] = Sf.reshape(NX, N, n_s).transpose(1, 0, 2)
         return Linearization(X=X, U=U, S=S, V=V, p_star=p_star, W=W, tail=tail)
 
+
+class VertexRollouts:
+    """A plan's positions on the nonlinear, saturating model, one rollout per constant flow (compiled).
+
+    The free inputs ``V`` (N, 3), then the stopping policy tracking the tail's reference with its
+    feedforward, from ``x0`` under each of ``n_flows`` flows held constant. Built once per filter.
+
+    Parameters
+    ----------
+    model : CyberShipII
+    law : HoldLaw
+    dt : float
+    N, M : int
+        Free and stopping steps.
+    n_flows : int
+    """
+
+    def __init__(self, model: CyberShipII, law: HoldLaw, dt: float, N: int, M: int, n_flows: int) -> None:
+        p = model.params
+        x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
+        ref, wff = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2)
+        free = ca.Function("free", [x, u, w], [rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, dt, 1)])
+        uh = law.track(x, ref, CASADI, w_ff=wff)
+        hold = ca.Function("hold", [x, w, ref, wff], [rk4(lambda z: vessel_rhs(z, uh, w, p, CASADI), x, dt, 1)])
+        X0, Vs, Wv = ca.MX.sym("x0", NX), ca.MX.sym("V", NU, N), ca.MX.sym("w", NW)
+        R, Wff = ca.MX.sym("R", 7, M), ca.MX.sym("wff", NW)
+        Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
+        Xh = hold.mapaccum("hold_roll", M)(Xf[:, N - 1], ca.repmat(Wv, 1, M), R, ca.repmat(Wff, 1, M))
+        one = ca.Function("vertex_rollout", [X0, Vs, Wv, R, Wff], [ca.horzcat(Xf[0:2, :], Xh[0:2, :])])
+        self.N, self.M, self.n_flows = N, M, n_flows
+        self._fn = FastFunction(compiled(one.map(n_flows)))
+
+    def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray) -> np.ndarray:
+        """Positions, shape (n_flows, N + M, 2)."""
+        n = self.n_flows
+        (P,) = self._fn(np.tile(np.asarray(x0, dtype=float)[:, None], (1, n)),
+                        np.tile(np.asarray(V, dtype=float).reshape(self.N, NU).T, (1, n)),
+                        np.asarray(flows, dtype=float).T, np.tile(tail.ref.T, (1, n)),
+                        np.tile(np.asarray(w_ff, dtype=float)[:, None], (1, n)))
+        return P.reshape(2, self.n_flows, self.N + self.M).transpose(1, 2, 0)

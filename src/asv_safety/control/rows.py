@@ -44,10 +44,10 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..model import NU
-from .rollout import Linearization
+from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "nonlinear_clearance"]
 
 BARRIER, TERMINAL = 0, 1
 KINDS = ("barrier", "terminal")
@@ -234,3 +234,19 @@ def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, ter
     A = np.zeros((len(owner), n + 2))
     A[:, n:] = g[0]
     return A, margin[owner] + R - d[0] + g[0] @ lin.p_star, owner
+
+
+def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: DisturbanceSet, x0: np.ndarray,
+                        V: np.ndarray, tail: Tail) -> float:
+    """The least hull clearance (m) of a plan on the nonlinear model, under every corner of the box and its centre.
+
+    The rows are the plan linearized; where the stopping policy saturates a thruster for long
+    (braking a sideways drift against the flow) its true path leaves that linear tube. This is
+    the check at the plan itself, with the saturating policy and its frozen feedforward.
+    """
+    if not len(barriers):
+        return float("inf")
+    flows = np.vstack([box.vertices(), box.center[None, :]])
+    P = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
+    d, _ = barriers.distances(P.reshape(-1, 2))
+    return float(d.min())
