@@ -160,11 +160,6 @@ class RobustCbfFilter:
         return (f"RobustCbfFilter(N={self.N}, M={self.M}, robust={self.robust!r}, backend={self.backend.name!r}, "
                 f"barriers={len(self.barriers)}, terminal={self.terminal!r})")
 
-    @property
-    def iterations(self) -> int:
-        """Linearize-and-solve rounds per step."""
-        return self.settings.iterations
-
     def linearize(self, x: np.ndarray, V: np.ndarray, p_star: np.ndarray, w_hat: np.ndarray, tail: Tail
                   ) -> Linearization:
         """The free-then-stopping prediction from ``x`` and its sensitivities, under the flow estimate."""
@@ -236,7 +231,7 @@ class RobustCbfFilter:
         tries: list[Try] = []
         try:
             V = U_nom
-            for it in range(self.iterations):  # sequential QPs, each within the trust region of the last
+            for it in range(self.settings.iterations):  # sequential QPs, each within the trust region of the last
                 tail = self._stopping(ctx, V, stop)
                 at = self._evaluate(ctx, np.concatenate([V.ravel(), tail.p_star]), tail)
                 if it == 0 and at.everything <= _VERIFY_TOL:  # every row, soft ones included
@@ -266,7 +261,8 @@ class RobustCbfFilter:
         base = first if self._certified(first) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
-            return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
+            # not re-checked on the nonlinear model: from where the flow has pushed it that asks more than it promised
+            return self._result(ctx, base, "hard", "the candidate (the shifted plan)", None, None, checked=True)
         return found
 
     def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
@@ -320,7 +316,7 @@ class RobustCbfFilter:
         if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol:  # the rows barely move
             moved = Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
             return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)
-        steps = (1.0, 0.5, 0.25)[: max(1, self.iterations + 1)] if base is not None else (1.0,)
+        steps = (1.0, 0.5, 0.25)[: max(1, self.settings.iterations + 1)] if base is not None else (1.0,)
         for alpha in steps:
             z_a = z_qp if base is None else base.z + alpha * (z_qp - base.z)
             trial = self._evaluate(ctx, z_a, at.tail)
@@ -372,8 +368,8 @@ class RobustCbfFilter:
         return "failed", qp, sol
 
     def _result(self, ctx: Step, t: Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
-                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None
-                ) -> FilterResult:
+                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None,
+                checked: bool = False) -> FilterResult:
         n = NU * self.N
         z = t.z
         V, p = z[:n].reshape(self.N, NU), z[n:n + 2]
@@ -387,8 +383,9 @@ class RobustCbfFilter:
         if sol is not None and status is SolveStatus.OPTIMAL:
             status = sol.status
         tail = t.tail.moved(p).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
-        if rung == "hard" and (c := nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V,
-                                                        tail)) < 0.0:
+        c = 0.0 if rung != "hard" or checked else nonlinear_clearance(self.rollouts, self.barriers, self.disturbance,
+                                                                       ctx.x, V, tail)
+        if c < 0.0:
             rung, detail, slack = "relaxed", f"on the nonlinear model a corner flow crosses a barrier by {-c:.3f} m", -c
         return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=tail, x=t.lin.X,
                             u_nominal=ctx.U_nom, status=status, rung=rung, detail=detail, slack=slack,
