@@ -234,9 +234,9 @@ class RobustCbfFilter:
             for it in range(self.settings.iterations):  # sequential QPs, each within the trust region of the last
                 tail = self._stopping(ctx, V, stop)
                 at = self._evaluate(ctx, np.concatenate([V.ravel(), tail.p_star]), tail)
-                if it == 0 and at.everything <= _VERIFY_TOL:  # every row, soft ones included
+                if it == 0 and at.everything <= _VERIFY_TOL and self._holds(ctx, at):  # every row, soft ones too
                     return self._result(ctx, at, "hard", "the nominal, untouched", None, None)
-                if it > 0 and self._certified(at):
+                if it > 0 and self._certified(ctx, at):
                     return self._result(ctx, at, "hard", f"after {it} rounds", None, None)
                 found = self._solve_and_verify(ctx, at, None, tries)
                 if found is not None:
@@ -258,11 +258,10 @@ class RobustCbfFilter:
         V_c, tail_c = candidate
         first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
                                tail_c)
-        base = first if self._certified(first) else None
+        base = first if self._certified(ctx, first, nonlinear=False) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
-            # not re-checked on the nonlinear model: from where the flow has pushed it that asks more than it promised
-            return self._result(ctx, base, "hard", "the candidate (the shifted plan)", None, None, checked=True)
+            return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
         return found
 
     def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:
@@ -291,10 +290,20 @@ class RobustCbfFilter:
         violation = max(0.0, -float(np.min(r[hard]))) if hard.any() else 0.0
         return Try(z.copy(), tail, lin, rows, violation, everything=max(0.0, -float(np.min(r, initial=0.0))))
 
-    @staticmethod
-    def _certified(t: Try) -> bool:
-        """``t`` keeps its first step exactly and the rest of its plan to within the linearization error."""
-        return t.violation <= _VERIFY_TOL and t.everything <= _SOFT_TOL
+    def _certified(self, ctx: Step, t: Try, nonlinear: bool = True) -> bool:
+        """``t`` keeps its first step exactly, the rest of its plan to within the linearization error, and
+        (``nonlinear``) every barrier on the nonlinear model under each corner of the box (:meth:`_holds`).
+        """
+        return t.violation <= _VERIFY_TOL and t.everything <= _SOFT_TOL and (not nonlinear or self._holds(ctx, t))
+
+    def _holds(self, ctx: Step, t: Try) -> bool:
+        """Every barrier holds on the nonlinear, saturating model under each corner flow and the centre (not
+        asked of the shifted candidate: checked when certified, from where the flow pushed it, it asks more).
+        """
+        n = NU * self.N
+        tail = t.tail.moved(t.z[n:]).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
+        V = t.z[:n].reshape(self.N, NU)
+        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V, tail) >= 0.0
 
     def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
         """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""
@@ -308,19 +317,19 @@ class RobustCbfFilter:
             # the QP keeps the first step by giving up later clearance at this linearization: the answer
             # is a plan only if the rows linearized at it hold there
             trial = self._evaluate(ctx, z_qp, at.tail)
-            if self._certified(trial):
+            if self._certified(ctx, trial):
                 return self._result(ctx, trial, "hard", "", qp, sol)
             trial.qp, trial.sol, trial.rung = qp, sol, "unverified"
             tries.append(trial)
             return None
-        if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol:  # the rows barely move
-            moved = Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
-            return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)
+        moved = Try(z_qp, at.tail, at.lin, at.rows, 0.0, qp, sol, "hard")
+        if np.max(np.abs(z_qp - at.z)) <= self.settings.relinearize_tol and self._holds(ctx, moved):
+            return self._result(ctx, moved, "hard", "", qp, sol, qp_rows=at.rows)  # the rows barely move
         steps = (1.0, 0.5, 0.25)[: max(1, self.settings.iterations + 1)] if base is not None else (1.0,)
         for alpha in steps:
             z_a = z_qp if base is None else base.z + alpha * (z_qp - base.z)
             trial = self._evaluate(ctx, z_a, at.tail)
-            if self._certified(trial):
+            if self._certified(ctx, trial):
                 return self._result(ctx, trial, "hard", "" if alpha == 1.0 else f"{alpha:g} of the way to the QP "
                                     "answer", qp, sol, qp_rows=at.rows if alpha == 1.0 else None)
             if alpha == 1.0:
@@ -368,8 +377,8 @@ class RobustCbfFilter:
         return "failed", qp, sol
 
     def _result(self, ctx: Step, t: Try, rung: str, detail: str, qp: QpProblem | None, sol: QpSolution | None,
-                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None,
-                checked: bool = False) -> FilterResult:
+                slack: float = 0.0, status: SolveStatus = SolveStatus.OPTIMAL, qp_rows: RowSet | None = None
+                ) -> FilterResult:
         n = NU * self.N
         z = t.z
         V, p = z[:n].reshape(self.N, NU), z[n:n + 2]
@@ -383,10 +392,6 @@ class RobustCbfFilter:
         if sol is not None and status is SolveStatus.OPTIMAL:
             status = sol.status
         tail = t.tail.moved(p).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
-        c = 0.0 if rung != "hard" or checked else nonlinear_clearance(self.rollouts, self.barriers, self.disturbance,
-                                                                       ctx.x, V, tail)
-        if c < 0.0:
-            rung, detail, slack = "relaxed", f"on the nonlinear model a corner flow crosses a barrier by {-c:.3f} m", -c
         return FilterResult(u=V, u_tail=t.lin.U[self.N:].copy(), p_star=p.copy(), tail=tail, x=t.lin.X,
                             u_nominal=ctx.U_nom, status=status, rung=rung, detail=detail, slack=slack,
                             binding=binding, binding_kind=kind, binding_step=step, binding_vertex=vertex,
