@@ -132,8 +132,7 @@ class RobustCbfFilter:
     backend : QpBackend, optional
         An already built backend (by default the one ``settings.backend`` names).
     terminal : TerminalSet, optional
-        A terminal set of the same stopping policy, flow box and period, to share (its calibration
-        simulates the hold; filters that differ only in barriers or horizon may share one).
+        A terminal set of the same stopping policy, flow box and period, to share (its calibration is costly).
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
