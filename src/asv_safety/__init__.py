@@ -31,6 +31,7 @@ from .planning import Route, plan_route
 from .result import Result
 from .scenario import Scenario, load_scenario, scenario_from_dict
 from .simulation import Plant, simulate
+from .traffic import TrafficObservation, TrafficVessel, observe_traffic
 
 # The library's one logger; applications decide where its records go.
 _logging.getLogger(__name__).addHandler(_logging.NullHandler())
@@ -59,10 +60,13 @@ __all__ = [
     "SolveStatus",
     "SolverError",
     "StepInfo",
+    "TrafficObservation",
+    "TrafficVessel",
     "VesselParams",
     "load_scenario",
     "make_controller",
     "make_flow_field",
+    "observe_traffic",
     "plan_route",
     "scenario_from_dict",
     "shield",

@@ -153,14 +153,20 @@ def _scene(result: Result, dpi: int) -> tuple[Figure, list[Any], Any]:
     body, bow = draw_hull(ax, result.x[0], v.length, v.beam, color, alpha=1.0)
     text = ax.text(0.01, 1.02, "", transform=ax.transAxes, fontsize=9)
     ax.legend(handles=[trail, plan], loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=2, fontsize=8)
-    clearance = np.asarray(result.clearance)
+    clearance = np.column_stack([np.asarray(result.clearance), result.traffic_clearance])
     predicted = _predictions(result)
+    poses = result.traffic_poses()
+    others = [draw_hull(ax, poses[0, j, 0:3], tv.length, tv.beam, "dimgray", alpha=0.9)
+              for j, tv in enumerate(sc.traffic)]
 
     def update(k: int) -> None:
         x = result.x[k]
         trail.set_data(result.x[: k + 1, 0], result.x[: k + 1, 1])
         body.set_xy(hull_polygon(x[0], x[1], x[2], v.length, v.beam))
         bow.set_xy(bow_polygon(x[0], x[1], x[2], v.length, v.beam))
+        for (t_body, t_bow), tv, q in zip(others, sc.traffic, poses[k], strict=True):
+            t_body.set_xy(hull_polygon(q[0], q[1], q[2], tv.length, tv.beam))
+            t_bow.set_xy(bow_polygon(q[0], q[1], q[2], tv.length, tv.beam))
         info = result.infos[k] if k < result.steps else None
         px = predicted(k)
         plan.set_data(([], []) if px is None else (px[:, 0], px[:, 1]))
@@ -168,7 +174,7 @@ def _scene(result: Result, dpi: int) -> tuple[Figure, list[Any], Any]:
         text.set_text(f"{sc.name} / {result.name}   t = {result.t[k]:5.1f} s   least clearance "
                       f"{np.min(clearance[k], initial=np.inf):.2f} m{note}")
 
-    return fig, [trail, plan, body, bow, text], update
+    return fig, [trail, plan, body, bow, text, *[a for pair in others for a in pair]], update
 
 
 def _predictions(result: Result) -> Any:

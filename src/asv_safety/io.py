@@ -141,6 +141,18 @@ def write_trajectory_csv(result: Result, path: str | Path) -> None:
     _write_csv(trajectory_table(result), len(result.t), path)
 
 
+def write_traffic_csv(result: Result, path: str | Path) -> None:
+    """``t,name,x,y,psi,clearance``: every traffic vessel at every control instant (its motion as the
+    scenario defines it) and our hull circle's clearance to its hull circle (m).
+    """
+    P, c = result.traffic_poses(), result.traffic_clearance
+    names = [tv.name for tv in result.scenario.traffic]
+    n = len(names)
+    table = {"t": np.repeat(result.t, n), "name": np.array(names * len(result.t), dtype=object),
+             "x": P[:, :, 0].ravel(), "y": P[:, :, 1].ravel(), "psi": P[:, :, 2].ravel(), "clearance": c.ravel()}
+    _write_csv(table, n * len(result.t), path)
+
+
 def write_steps_csv(result: Result, path: str | Path) -> None:
     """One row per control step (see :func:`steps_table`), ``t`` at full precision, empty words for none."""
     _write_csv(steps_table(result), result.steps, path)
@@ -278,8 +290,8 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[str, Any]:
-    """Write ``summary.json``, ``trajectory.csv``, ``steps.csv``, ``result.npz`` and ``trajectory.png``
-    into ``out_dir``.
+    """Write ``summary.json``, ``trajectory.csv``, ``steps.csv``, ``result.npz``, ``trajectory.png``
+    and, with traffic, ``traffic.csv`` into ``out_dir``.
 
     Returns
     -------
@@ -291,6 +303,8 @@ def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[st
     summary = {**result.summary(), "version": __version__, "scenario_data": resolved_scenario_data(result)}
     write_trajectory_csv(result, out / "trajectory.csv")
     write_steps_csv(result, out / "steps.csv")
+    if result.scenario.traffic:
+        write_traffic_csv(result, out / "traffic.csv")
     arrays = {name: np.asarray(getattr(result, name)) for name in _ARRAYS}
     if result.P is not None:
         arrays["P"] = result.P

@@ -203,6 +203,17 @@ def _draw_run(ax: Axes, result: Result, color: str) -> None:
             ax.plot(result.x[k, 0], result.x[k, 1], zorder=6, **STEP_MARKERS[name])
 
 
+def _draw_traffic(ax: Axes, result: Result) -> None:
+    """Every traffic vessel's track, and its hull at the times our hull is drawn."""
+    P = result.traffic_poses()
+    every = _tick_step(float(result.t[-1]))
+    ticks = np.flatnonzero(np.isclose(np.mod(result.t + 1e-9, every), 0.0, atol=1e-6))
+    for j, tv in enumerate(result.scenario.traffic):
+        ax.plot(P[:, j, 0], P[:, j, 1], color="dimgray", lw=1.0, ls="-.", label=f"{tv.name} (traffic)", zorder=4)
+        for k in ticks:
+            draw_hull(ax, P[k, j, 0:3], tv.length, tv.beam, "dimgray", alpha=0.6)
+
+
 def _draw_clearance(ax: Axes, results: Sequence[Result], split: bool) -> None:
     """Least hull clearance (m) over time: to obstacles and to banks (``split``), or to anything."""
     for i, r in enumerate(results):
@@ -213,6 +224,8 @@ def _draw_clearance(ax: Axes, results: Sequence[Result], split: bool) -> None:
                 ax.plot(r.t, c[:, r.is_obstacle].min(axis=1), color=color, lw=1.5, label="to obstacles")
             if (~r.is_obstacle).any():
                 ax.plot(r.t, c[:, ~r.is_obstacle].min(axis=1), color=color, lw=1.2, ls=":", label="to banks")
+            if r.traffic_clearance.size:
+                ax.plot(r.t, r.traffic_clearance.min(axis=1), color=color, lw=1.2, ls="-.", label="to traffic")
         elif c.size:
             ax.plot(r.t, c.min(axis=1), color=color, lw=1.3, label=r.name)
     ax.axhline(0.0, color="black", lw=0.8)
@@ -241,6 +254,7 @@ def plot_trajectory(result: Result, path: str | Path | None = None) -> Figure:
         wp = result.route.waypoints
         ax.plot(wp[:, 0], wp[:, 1], color="gray", ls=":", lw=1.2, marker=".", label="planned route")
     _draw_run(ax, result, color)
+    _draw_traffic(ax, result)
     ax.plot(*sc.start.pose[:2], "ks", label="start")
     ax.plot(*sc.goal.pose[:2], "k*", ms=12, label="goal")
     ax.set_title(result.title(), fontsize=10)

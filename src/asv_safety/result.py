@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from .control import StepInfo
 from .planning import Route
+from .traffic import traffic_clearances, traffic_poses
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -118,8 +120,27 @@ class Result:
 
     @property
     def safe(self) -> bool:
-        """Every barrier ``h >= 0`` at every sample of the true trajectory."""
-        return bool(self.h.size == 0 or np.min(self.h) >= 0.0)
+        """Every barrier ``h >= 0`` at every sample of the true trajectory, every traffic vessel's included."""
+        return bool((self.h.size == 0 or np.min(self.h) >= 0.0) and np.all(self.traffic_h >= 0.0))
+
+    @cached_property
+    def _traffic(self) -> tuple[np.ndarray, np.ndarray]:
+        return traffic_clearances(self.scenario.traffic, self.t, self.x[:, :2], self.scenario.vessel.hull_radius)
+
+    @property
+    def traffic_h(self) -> np.ndarray:
+        """The moving barrier of every traffic vessel along the true trajectory, shape (K+1, n_traffic)."""
+        return self._traffic[0]
+
+    @property
+    def traffic_clearance(self) -> np.ndarray:
+        """Hull circle to each traffic vessel's hull circle (m), shape (K+1, n_traffic)."""
+        return self._traffic[1]
+
+    def traffic_poses(self) -> np.ndarray:
+        """Every traffic vessel's ``(x, y, psi, vx, vy)`` at every instant, shape (K+1, n_traffic, 5)."""
+        return np.array([traffic_poses(self.scenario.traffic, tk) for tk in self.t]).reshape(
+            len(self.t), len(self.scenario.traffic), 5)
 
     def progress(self, k0: int, k1: int) -> float:
         """Progress (m) from instant ``k0`` to ``k1``: along the route, or towards the goal without one."""
@@ -190,6 +211,10 @@ class Result:
             "min_clearance_border": _min(clearance[:, ~self.is_obstacle]),
             "min_h_obstacle": _min(obst),
             "min_h_border": _min(bord),
+            "min_clearance_traffic": _min(self.traffic_clearance),
+            "min_h_traffic": _min(self.traffic_h),
+            "clearance_traffic": {tv.name: float(np.min(self.traffic_clearance[:, j]))
+                                  for j, tv in enumerate(self.scenario.traffic)},
             "steps": self.steps,
             "t_final": float(self.t[-1]),
             "t_max": self.t_max,
@@ -280,11 +305,13 @@ def summary_line(s: dict[str, Any]) -> str:
     are the barrier values themselves (dimensionless for obstacles, metres for borders).
     """
     word = s["outcome"] if s["outcome"] == "success" else s["outcome"].upper()
+    c_t = s.get("min_clearance_traffic")
+    traffic = "" if c_t is None else f"clearance_traffic={_fmt(c_t, '.3f', 'm')} "
     return (f"{word} safe={s['safe']} reached_goal={s['reached_goal']} stalled={s['stalled']} "
             f"fallbacks={s['fallbacks']} slack_steps={s['slack_steps']} "
             f"clearance_obstacle={_fmt(s['min_clearance_obstacle'], '.3f', 'm')} "
             f"clearance_border={_fmt(s['min_clearance_border'], '.3f', 'm')} "
-            f"time_to_goal={_fmt(s['time_to_goal'], '.1f')} "
+            f"{traffic}time_to_goal={_fmt(s['time_to_goal'], '.1f')} "
             f"min_h_obstacle={_fmt(s['min_h_obstacle'], '.4f')} min_h_border={_fmt(s['min_h_border'], '.4f')} "
             f"solve_ms_median={_fmt(s['solve_ms_median'], '.2f')}")
 
@@ -298,4 +325,6 @@ def summary_title(s: dict[str, Any]) -> str:
     return (f"{s['scenario']} / {s['label']}: {verdict}\n"
             f"fallbacks {s['fallbacks']}, slack steps {s['slack_steps']}; least clearance "
             f"{_fmt(s['min_clearance_obstacle'], '.3f', ' m')} to obstacles, "
-            f"{_fmt(s['min_clearance_border'], '.3f', ' m')} to banks")
+            f"{_fmt(s['min_clearance_border'], '.3f', ' m')} to banks"
+            + ("" if s.get("min_clearance_traffic") is None
+               else f", {_fmt(s['min_clearance_traffic'], '.3f', ' m')} to traffic"))

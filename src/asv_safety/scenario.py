@@ -41,6 +41,7 @@ from .estimation import EstimatorConfig
 from .model import VesselParams
 from .planning import RouteConfig
 from .scenario_tables import GoalConfig, SimulationConfig, StartConfig, goal_error
+from .traffic import TrafficVessel, check_clear_start, name_traffic
 from .waterway import Waterway, WaterwayConfig
 
 __all__ = [
@@ -75,6 +76,7 @@ class Scenario:
     vessel: VesselParams = field(default_factory=VesselParams)
     borders: tuple[Border, ...] = ()
     obstacles: tuple[CircleObstacle, ...] = ()
+    traffic: tuple[TrafficVessel, ...] = ()
     waterway: WaterwayConfig | None = None
     flow: FlowConfig = field(default_factory=FlowConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -87,6 +89,7 @@ class Scenario:
         check.set_field(self, "name", check.label("name", self.name))
         check.set_field(self, "borders", tuple(self.borders))
         check.set_field(self, "obstacles", tuple(self.obstacles))
+        check.set_field(self, "traffic", name_traffic(self.traffic))
         if self.flow.field == "river" and self.waterway is None:
             raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
                               field="flow.field")
@@ -104,6 +107,7 @@ class Scenario:
                         f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 with the hull radius)",
                         field=f"{label}.pose",
                     )
+        check_clear_start(self.traffic, self.start.pose, self.vessel.hull_radius)
         error = goal_error(self.start.state, self.goal.state)
         if error <= self.goal.tolerance:
             raise ConfigError(f"goal.tolerance = {self.goal.tolerance:g} is not below the start's distance to the goal "
@@ -180,7 +184,8 @@ _TABLES: dict[str, type] = {
     "vessel": VesselParams,
     "waterway": WaterwayConfig,
 }
-_ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle}
+_ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle, "traffic": TrafficVessel}
+_FIELDS = {"border": "borders", "obstacle": "obstacles", "traffic": "traffic"}  # [[key]] -> Scenario field
 _TOP_KEYS = {"name"}
 
 
@@ -243,7 +248,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir
                 parsed.append(_table(cls, item, key))
             except ConfigError as exc:
                 raise exc.within(key, f"{key}[{i}]") from None
-        kwargs[key + "s"] = tuple(parsed)
+        kwargs[_FIELDS[key]] = tuple(parsed)
     return Scenario(**kwargs)
 
 
@@ -308,6 +313,8 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     d = _plain(sc)
     d["border"] = d.pop("borders")
     d["obstacle"] = d.pop("obstacles")
+    if not d["traffic"]:
+        d.pop("traffic")
     return json.loads(json.dumps(d, default=str))
 
 

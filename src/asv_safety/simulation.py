@@ -26,6 +26,7 @@ from .model import CyberShipII, rk4, vessel_rhs
 from .planning import Route, plan_route
 from .result import Result
 from .scenario import goal_error
+from .traffic import observe_traffic
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -164,7 +165,7 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     if mode in limits.ROBUST_MODES and (why := limits.robust_authority(scenario)) is not None:
         warnings.warn(f"{scenario.name} / {mode}: {why}", RobustnessWarning, stacklevel=2)
     # independent streams: sensor noise, plant gusts, the estimator's prior draw
-    rng_sensors, rng_gusts, rng_prior = np.random.default_rng(seed).spawn(3)
+    rng_sensors, rng_gusts, rng_prior, rng_traffic = np.random.default_rng(seed).spawn(4)
     dt = scenario.controller.dt
     route = plan_route(scenario) if scenario.controller.reference == "path" else None
     t0 = time.perf_counter()
@@ -179,13 +180,17 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     sensors = make_sensors(scenario, rng_sensors) if sensors is None else sensors
     controller.reset()
     horizon_t = scenario.simulation.t_max if t_max is None else t_max
-    rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, rng_gusts, horizon_t)
+    rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, (rng_gusts, rng_traffic), horizon_t)
     return rec.result(scenario, mode, seed, route, build_s, reached, t_goal, horizon_t)
 
 
 def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sensors: Any, plant: Plant,
-          rng_gusts: np.random.Generator, horizon_t: float) -> tuple[Recorder, bool, float | None]:
-    """The closed loop until the goal or ``horizon_t``: sense, estimate, control, integrate."""
+          rngs: tuple[np.random.Generator, np.random.Generator], horizon_t: float
+          ) -> tuple[Recorder, bool, float | None]:
+    """The closed loop until the goal or ``horizon_t``: sense, estimate, observe the traffic, control,
+    integrate (``rngs``: the gusts' and the traffic observation's streams).
+    """
+    rng_gusts, rng_traffic = rngs
     dt, gust_sigma = scenario.controller.dt, scenario.flow.gust_sigma
     k_max = int(math.floor(horizon_t / dt + 1e-9))
     goal, tol = scenario.x_goal, scenario.goal.tolerance
@@ -206,7 +211,8 @@ def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sens
         if reached or k == k_max:
             rec.last_instant()
             break
-        F, info = controller.step(x_hat, w_hat, state_cov=None if cov is None else cov[:6, :6])
+        seen = {"traffic": observe_traffic(scenario.traffic, t, rng_traffic)} if scenario.traffic else {}
+        F, info = controller.step(x_hat, w_hat, state_cov=None if cov is None else cov[:6, :6], **seen)
         gust = rng_gusts.normal(0.0, gust_sigma, 2) if gust_sigma > 0.0 else np.zeros(2)
         rec.step(F, gust, info)
         x = plant.step(x, F, gust)

@@ -29,6 +29,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..model import NU
 from ..planning import Route
+from ..traffic import TrafficForecast
 from .hold import HoldLaw
 from .rollout import Tail
 
@@ -81,15 +82,22 @@ class StopPlanner:
         d, _ = barriers.distances(self.points) if len(barriers) else (np.full((len(self.s), 1), np.inf), None)
         self.ok = d.min(axis=1) >= clearance
         self.ok[-1] = True  # the goal's own hold point is clear by construction (or as clear as it gets)
+        self.barriers, self.clearance = barriers, clearance
 
     @staticmethod
-    def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20) -> np.ndarray:
-        """``p`` moved away from the barriers until its clearance reaches ``clearance`` (or as far as it gets)."""
+    def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20,
+                     forecast: TrafficForecast | None = None, tau: float = 0.0) -> np.ndarray:
+        """``p`` moved away from the barriers (and the traffic's courses, for a hold reached ``tau`` s ahead)
+        until its clearance reaches ``clearance`` (or as far as it gets).
+        """
         q = np.asarray(p, dtype=float).copy()
-        if not len(barriers):
+        if not len(barriers) and forecast is None:
             return q
         for _ in range(iterations):
             d, g = barriers.distances(q[None, :])
+            if forecast is not None:
+                dt_, gt = forecast.hold_distances(q[None, :], tau)
+                d, g = np.concatenate([d, dt_], axis=1), np.concatenate([g, gt], axis=1)
             lack = clearance - d[0]
             if np.all(lack <= 0.0):
                 break
@@ -125,10 +133,27 @@ class StopPlanner:
         out = np.where(brk, d1 + v_peak * t2 + v_peak * tb - 0.5 * a * tb * tb, out)
         return np.minimum(out, distance)
 
-    def tail(self, x: np.ndarray) -> Tail | None:
+    def tail(self, x: np.ndarray, forecast: TrafficForecast | None = None, tau: float = 0.0) -> Tail | None:
         """The stopping reference for a tail that starts at state ``x`` (6,), or None when no hold point
         ahead is reachable in time.
+
+        With a traffic ``forecast`` (the tail ending ``tau`` s ahead), a hold point on a traffic
+        vessel's course is moved off it (and the reference towards it, progressively): stopping in
+        the way of a vessel that keeps its course is never safe.
         """
+        tail = self._along_route(x)
+        if tail is None or forecast is None:
+            return tail
+        q = self._clear_point(tail.p_star, self.barriers, self.clearance, forecast=forecast, tau=tau)
+        shift = q - tail.p_star
+        if float(np.hypot(*shift)) < 1e-6:
+            return tail
+        ref = tail.ref.copy()
+        ref[:, 0:2] += tail.alpha[:, None] * shift[None, :]
+        return Tail(ref=ref, alpha=tail.alpha, p_star=q)
+
+    def _along_route(self, x: np.ndarray) -> Tail | None:
+        """:meth:`tail` without traffic."""
         p = x[:2]
         k0 = int(np.argmin(np.sum((self.points - p) ** 2, axis=1)))
         s0 = self.s[k0]

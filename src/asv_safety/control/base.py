@@ -33,6 +33,7 @@ from ..barriers import BarrierSet
 from ..errors import FallbackWarning
 from ..margins import position_margins
 from ..model import CyberShipII
+from ..traffic import TrafficForecast, TrafficModel
 from .fallback import FallbackLadder, braking_action
 from .inputs import check_step_inputs, implausibility, real_array
 
@@ -202,12 +203,13 @@ class Controller(Protocol):
     mode: str
     dt: float
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None
              ) -> tuple[np.ndarray, StepInfo]:
         """Thrust to apply over the next control period, shape (3,), and a report.
 
         ``position_cov`` (2, 2) or ``state_cov`` (6, 6), optional: covariance of the estimate,
-        used by the controllers that tighten their barriers.
+        used by the controllers that tighten their barriers. ``traffic``: a
+        :class:`~asv_safety.traffic.TrafficObservation` (required when the scenario has traffic).
         """
 
     def reset(self) -> None:
@@ -240,10 +242,13 @@ class PredictiveController(abc.ABC):
         Wall-time deadline of a step (s); a later step is a deadline miss. ``None``: no deadline.
     realtime : bool
         Discard an answer that misses the deadline and take the fallback ladder instead.
+    traffic : TrafficModel, optional
+        The traffic the controller is built for (none by default).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet, dt: float, u_min: Any, u_max: Any,
-                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False) -> None:
+                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
+                 traffic: TrafficModel | None = None) -> None:
         self.mode = mode
         self.model = model
         self.barriers = barriers
@@ -253,6 +258,7 @@ class PredictiveController(abc.ABC):
         self.kappa = float(kappa)
         self.deadline = deadline
         self.realtime = realtime
+        self.traffic = TrafficModel(0, barriers.hull_radius) if traffic is None else traffic
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
 
     def __repr__(self) -> str:
@@ -260,8 +266,11 @@ class PredictiveController(abc.ABC):
                 f"kappa={self.kappa}, deadline={self.deadline}, realtime={self.realtime})")
 
     @abc.abstractmethod
-    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> Plan:
-        """The mode's optimizer: a :class:`Plan` for the checked estimate, the margins and the state covariance."""
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None,
+             forecast: TrafficForecast | None = None) -> Plan:
+        """The mode's optimizer: a :class:`Plan` for the checked estimate, the margins, the state covariance
+        and the traffic's forecast.
+        """
 
     @abc.abstractmethod
     def commit(self, x: np.ndarray, F: np.ndarray) -> None:
@@ -279,7 +288,7 @@ class PredictiveController(abc.ABC):
         """Forget the fallback ladder's plan (modes extend this)."""
         self.ladder.reset()
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None
              ) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period, shape (3,), and a :class:`StepInfo`.
 
@@ -295,6 +304,8 @@ class PredictiveController(abc.ABC):
         state_cov : array_like, shape (6, 6), optional
             Covariance of the whole state estimate (used instead of ``position_cov``; the
             filter propagates it along its prediction).
+        traffic : TrafficObservation, optional
+            The traffic now (:func:`~asv_safety.traffic.observe_traffic`); required if built for traffic.
 
         Raises
         ------
@@ -306,11 +317,12 @@ class PredictiveController(abc.ABC):
         """
         t0 = time.perf_counter()
         x, w, cov = check_step_inputs(x_hat, w_hat, position_cov, state_cov)
+        forecast = self.traffic.forecast(traffic)
         thrust = float(np.max(np.abs(np.concatenate([self.u_min, self.u_max]))))
         if (why := implausibility(x, w, thrust, self.model.params, self.dt)) is not None:
             return self._brake(x, w, thrust, why, t0)
         margin = self.margins(x, cov)
-        plan = self.plan(x, w, margin, cov)
+        plan = self.plan(x, w, margin, cov, forecast)
         elapsed = time.perf_counter() - t0
         late = self.deadline is not None and elapsed > self.deadline
         fallback = None

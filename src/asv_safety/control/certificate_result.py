@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..traffic import TrafficForecast
 from .base import SolveStatus
 from .qp import QpProblem, QpSolution
 from .rollout import Linearization, Tail
@@ -108,6 +109,7 @@ class Step:
     margin: np.ndarray
     cov: np.ndarray | None
     times: list[float]
+    forecast: TrafficForecast | None = None
 
 
 @dataclass

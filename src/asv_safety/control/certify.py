@@ -24,19 +24,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
-from .. import _checks as check
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
-from ..errors import ConfigError, SolverError
+from ..errors import SolverError
 from ..model import NU, CyberShipII
+from ..traffic import TrafficForecast
 from .backup import hold_tail, stop_here
 from .base import SolveStatus
 from .certificate_qp import CertificateQp
 from .certificate_result import FilterResult, Step, Try, binding_row
+from .filter_config import FilterConfig
 from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
@@ -52,68 +52,6 @@ _VERIFY_TOL = 1e-6
 _SOFT_TOL = 1e-2
 """A certified answer's later rows (the rest of the plan, its stop, its hold disk), linearized at it, may be
 violated by at most this (m): the linearization error the margin growth absorbs."""
-
-
-@dataclass(frozen=True)
-class FilterConfig:
-    """``[filter]``: the robust certificate of the ``filter`` mode."""
-
-    robust: str = "tube"
-    """``"tube"`` (every flow sequence in the box), ``"vertices"`` or ``"grid"`` (every constant flow of
-    the box's corners or of its quantized points: the same rows)."""
-    backend: str = "daqp"
-    """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
-    horizon: int | None = None
-    """Free steps of the certified plan (``None``: the MPC horizon), where it may steer (sway is weak:
-    a lateral correction needs the bow turned, which takes seconds); then the stopping policy."""
-    backup_steps: int = 40
-    """Steps of the hold policy after the free steps (the certified stop)."""
-    first_step_weight: float = 10.0
-    """Weight of the first input in the least-squares objective (later steps weigh 1)."""
-    slack_penalty: float = 1.0e5
-    """Linear and quadratic penalty on the relaxed rung's slack (m)."""
-    iterations: int = 3
-    """Linearize-and-solve rounds from the nominal plan (each re-linearizes at the last answer)."""
-    relinearize_tol: float = 0.05
-    """Skip the next round when the answer moved less than this (N) from the linearization point."""
-    min_margin: float = 0.03
-    """Least clearance (m) kept from every barrier, also with an exact state."""
-    margin_growth: float = 0.0005
-    """Clearance (m) added per prediction step: room for the linearization error, which makes the
-    shifted plan feasible at the next step."""
-    trust_region: float = 0.3
-    """How far (m) the hold point may move per linearization."""
-    input_trust: float = 1.0
-    """How far (N) an input may move from its linearization point per QP: the steps the linearization
-    describes well; the plan moves towards the nominal over successive steps."""
-
-    nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
-    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
-    paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
-
-    def __post_init__(self) -> None:
-        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
-        if self.nominal_Q is not None:
-            d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
-            if any(v < 0.0 for v in d):
-                raise ConfigError("filter.nominal_Q must be non-negative (diagonal weights)", field="filter.nominal_Q")
-            check.set_field(self, "nominal_Q", d)
-        b = self.backend
-        if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
-            raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "
-                              f"'qpsolvers:<name>', got {b!r}", field="filter.backend")
-        if self.horizon is not None:
-            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
-        check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
-        check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
-        check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
-        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))
-        check.set_field(self, "relinearize_tol", check.nonnegative("filter.relinearize_tol", self.relinearize_tol))
-        check.set_field(self, "min_margin", check.nonnegative("filter.min_margin", self.min_margin))
-        check.set_field(self, "margin_growth", check.nonnegative("filter.margin_growth", self.margin_growth))
-        check.set_field(self, "trust_region", check.positive("filter.trust_region", self.trust_region))
-        check.set_field(self, "input_trust", check.positive("filter.input_trust", self.input_trust))
-
 
 
 class RobustCbfFilter:
@@ -181,11 +119,13 @@ class RobustCbfFilter:
             tail = tail.moved(tail.p_star + gap)
         return tail
 
-    def rows(self, lin: Linearization, w_hat: np.ndarray, margin: np.ndarray, cov: np.ndarray | None) -> RowSet:
+    def rows(self, lin: Linearization, w_hat: np.ndarray, margin: np.ndarray, cov: np.ndarray | None,
+             forecast: TrafficForecast | None = None) -> RowSet:
         """The certificate's rows at ``lin`` (see :mod:`asv_safety.control.rows`)."""
         return certificate_rows(lin, self.barriers, self.disturbance, w_hat, margin, self.terminal,
                                 robust=self.robust, points=self.points, growth=self.settings.margin_growth,
-                                cov=cov, kappa=self.kappa, bounds=self.builder.bounds(lin.V, lin.p_star))
+                                cov=cov, kappa=self.kappa, bounds=self.builder.bounds(lin.V, lin.p_star),
+                                forecast=forecast, dt=self.dt)
 
     def problem(self, rows: RowSet, U_nom: np.ndarray, z_lin: np.ndarray, relaxed: bool) -> QpProblem:
         """The QP for given rows (see :mod:`~asv_safety.control.certificate_qp`)."""
@@ -193,7 +133,8 @@ class RobustCbfFilter:
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
                 cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
-                stop: Callable[[np.ndarray], Tail | None] | None = None) -> FilterResult:
+                stop: Callable[[np.ndarray], Tail | None] | None = None, forecast: TrafficForecast | None = None
+                ) -> FilterResult:
         """Certify a nominal sequence.
 
         Tried in turn, each certified only where the rows linearized at it hold at it: the nominal
@@ -203,21 +144,19 @@ class RobustCbfFilter:
 
         Parameters
         ----------
-        x : ndarray, shape (6,)
-            Current state estimate.
-        U_nom : ndarray, shape (N, 3)
-            The sequence to stay close to.
+        x, U_nom : ndarray, shape (6,) and (N, 3)
+            Current state estimate; the sequence to stay close to.
         w_hat : ndarray, shape (2,)
             Flow estimate (the prediction's flow, the flows' linearization point).
-        margin : ndarray, shape (n_b,), optional
-            Base clearance of every barrier (m); ``min_margin`` by default.
-        cov : ndarray, shape (6, 6), optional
-            Covariance of the state estimate.
+        margin, cov : ndarray, shape (n_b,) and (6, 6), optional
+            Base clearance of every barrier (m; ``min_margin`` by default); the estimate's covariance.
         candidate : (ndarray (N, 3), Tail), optional
             The shifted previous plan; by default stopping here (:meth:`stop_here`).
         stop : callable, optional
             ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``);
             by default, and as its fallback, rest where they end.
+        forecast : TrafficForecast, optional
+            The traffic (a barrier per vessel along the plan, its course kept clear of the hold).
 
         Returns
         -------
@@ -226,7 +165,7 @@ class RobustCbfFilter:
         """
         U_nom = np.clip(np.asarray(U_nom, dtype=float).reshape(self.N, NU), self.u_min, self.u_max)
         ctx = Step(x, U_nom, w_hat, np.full(len(self.barriers), self.settings.min_margin) if margin is None
-                   else margin, cov, [0.0, 0.0])
+                   else margin, cov, [0.0, 0.0], forecast)
         tries: list[Try] = []
         try:
             V = U_nom
@@ -282,7 +221,7 @@ class RobustCbfFilter:
         n = NU * self.N
         t0 = time.perf_counter()
         lin = self.linearize(ctx.x, z[:n].reshape(self.N, NU), z[n:], ctx.w_hat, tail)
-        rows = self.rows(lin, ctx.w_hat, ctx.margin, ctx.cov)
+        rows = self.rows(lin, ctx.w_hat, ctx.margin, ctx.cov, ctx.forecast)
         ctx.times[0] += time.perf_counter() - t0
         r = rows.A @ z - rows.b
         hard = (rows.kind != TERMINAL) & (rows.step == 1)
@@ -302,7 +241,8 @@ class RobustCbfFilter:
         n = NU * self.N
         tail = t.tail.moved(t.z[n:]).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
         V = t.z[:n].reshape(self.N, NU)
-        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V, tail) >= 0.0
+        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V, tail,
+                                   ctx.forecast) >= 0.0
 
     def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
         """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""
@@ -387,7 +327,8 @@ class RobustCbfFilter:
             relaxed = len(sol.x) - n - 2 == int(np.sum(self.builder.prices(qp_rows, True) > 0.0))
             first, soft = self.builder.slacks(qp_rows, sol.x, relaxed)
             slack = max(slack, first)
-        binding, kind, step, vertex, resid = binding_row(rows, z, slack, self.barriers.names)
+        names = self.barriers.names + ([] if ctx.forecast is None else ctx.forecast.names)
+        binding, kind, step, vertex, resid = binding_row(rows, z, slack, names)
         if sol is not None and status is SolveStatus.OPTIMAL:
             status = sol.status
         tail = t.tail.moved(p).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)

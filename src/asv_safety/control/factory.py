@@ -15,10 +15,12 @@ import numpy as np
 from ..errors import ConfigError
 from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, plan_route
+from ..traffic import TrafficModel
 from .backup import StopPlanner
 from .base import Controller
 from .certify import RobustCbfFilter
 from .filter_mode import FilterController, Shield
+from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
 from .ocp import MODES, BarrierKind
 from .rmpc import RMPC_MODES, build_rmpc_problem
@@ -26,16 +28,31 @@ from .rmpc import RMPC_MODES, build_rmpc_problem
 if TYPE_CHECKING:
     from ..scenario import Scenario
 
-__all__ = ["make_controller", "make_reference", "make_shield"]
+__all__ = ["make_controller", "make_reference", "make_shield", "traffic_model"]
 
 
-def make_reference(scenario: Scenario, route: Route | None = None) -> Callable[[np.ndarray], np.ndarray]:
-    """The reference generator the scenario asks for: along ``route`` (planned if not given) or the goal."""
+def make_reference(scenario: Scenario, route: Route | None = None, clearance: float = 0.3, margin: float = 0.1
+                   ) -> Callable[[np.ndarray], np.ndarray]:
+    """The reference generator the scenario asks for: along ``route`` (planned if not given) or the goal.
+
+    With traffic, the route's reference gives way (:class:`~.give_way.GiveWay`), keeping ``clearance``
+    (m) beyond every traffic vessel's course and ``margin`` (m) from every barrier.
+    """
     c = scenario.controller
     if c.reference == "goal":
         return GoalReference(scenario.x_goal, c.horizon)
-    return PathReference(plan_route(scenario) if route is None else route, scenario.x_goal, c.cruise_speed, c.dt,
-                         c.horizon)
+    route = plan_route(scenario) if route is None else route
+    ref = PathReference(route, scenario.x_goal, c.cruise_speed, c.dt, c.horizon)
+    if not scenario.traffic:
+        return ref
+    return GiveWay(ref, route, scenario.barrier_set(), clearance, margin, c.cruise_speed, c.passing)
+
+
+def traffic_model(scenario: Scenario) -> TrafficModel:
+    """What the scenario's controllers assume of its traffic (``controller.traffic_*``)."""
+    c = scenario.controller
+    return TrafficModel(len(scenario.traffic), scenario.vessel.hull_radius, c.traffic_margin, c.traffic_rate,
+                        c.traffic_hold)
 
 
 def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nominal: bool = False) -> MpcController:
@@ -47,19 +64,21 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
         c = dataclasses.replace(c, Q=scenario.filter.nominal_Q)
     kind = BarrierKind.DCBF if mode == "mpc-cbf" else BarrierKind.NONE
     barriers = scenario.barrier_set()
+    traffic = traffic_model(scenario)
     problem = build_tracking_problem(model, barriers, c, kind, mode,
-                                     max_wall_time=None if nominal else c.wall_time_limit)
+                                     max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.count)
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
-                         realtime=c.realtime)
+                         realtime=c.realtime, traffic=traffic)
 
 
 def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:
     c = scenario.controller
     barriers = scenario.barrier_set()
+    traffic = traffic_model(scenario)
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
-                                 max_wall_time=c.wall_time_limit)
+                                 max_wall_time=c.wall_time_limit, n_traffic=traffic.count)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
-                         deadline=c.deadline, realtime=c.realtime)
+                         deadline=c.deadline, realtime=c.realtime, traffic=traffic)
 
 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
@@ -77,7 +96,10 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
         scenario.filter.margin_growth * (flt.N + flt.M)
     stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed,
                         hold_heading=flt.terminal.nearest_heading)
-    return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime)
+    if isinstance(reference, GiveWay):  # the reference keeps room for a certified hold wherever it leads
+        reference.clearance = reference.margin = need
+    return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime,
+                            traffic=traffic_model(scenario))
 
 
 def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,

@@ -12,10 +12,12 @@ only before any plan was certified.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 
+from ..traffic import TrafficForecast, TrafficModel
 from .backup import StopPlanner
 from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
@@ -39,12 +41,14 @@ class FilterController(PredictiveController):
         Wall-time deadline of a step (s).
     realtime : bool
         Enforce it (discard late answers).
+    traffic : TrafficModel, optional
+        The traffic it is built for (its forecast enters the certificate's rows).
     """
 
     def __init__(self, nominal: MpcController, safety_filter: RobustCbfFilter, stops: StopPlanner,
-                 deadline: float | None = None, realtime: bool = False) -> None:
+                 deadline: float | None = None, realtime: bool = False, traffic: TrafficModel | None = None) -> None:
         super().__init__("filter", nominal.model, safety_filter.barriers, nominal.dt, nominal.u_min, nominal.u_max,
-                         safety_filter.kappa, deadline, realtime)
+                         safety_filter.kappa, deadline, realtime, traffic)
         self.nominal = nominal
         self.filter = safety_filter
         self.stops = stops
@@ -90,8 +94,8 @@ class FilterController(PredictiveController):
             return np.vstack([V[1:], np.asarray(u_next, dtype=float)[None, :]]), tail.shifted()
         return self.filter.stop_here(x, w)
 
-    def shield(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None
-               ) -> tuple[np.ndarray, StepInfo]:
+    def shield(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
+               traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
         """Certify ONE desired input from any source (a policy, a joystick, a PID) instead of the nominal MPC.
 
         The desired input, held over the horizon, is the sequence the certificate stays closest
@@ -105,6 +109,8 @@ class FilterController(PredictiveController):
             Thrust wanted over the next period (N); clipped to the bounds.
         position_cov : array_like, shape (2, 2), optional
         state_cov : array_like, shape (6, 6), optional
+        traffic : TrafficObservation, optional
+            The traffic now (required when the scenario has traffic).
 
         Returns
         -------
@@ -115,26 +121,29 @@ class FilterController(PredictiveController):
         """
         self._desired = np.clip(real_array("u_desired", u_desired, (3,)), self.u_min, self.u_max)
         try:
-            return self.step(x_hat, w_hat, position_cov, state_cov)
+            return self.step(x_hat, w_hat, position_cov, state_cov, traffic)
         finally:
             self._desired = None
 
-    def _nominal(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str, Any]:
+    def _nominal(self, x: np.ndarray, w: np.ndarray, forecast: TrafficForecast | None
+                 ) -> tuple[np.ndarray, str, Any]:
         N = self.filter.N
         if self._desired is not None:
             return np.tile(self._desired, (N, 1)), "desired", None
-        nom = self.nominal.optimize(x, w)
+        nom = self.nominal.optimize(x, w, forecast=forecast)
         if nom.found:
             U = nom.u[:N] if len(nom.u) >= N else np.vstack([nom.u, np.repeat(nom.u[-1:], N - len(nom.u), axis=0)])
             return U, "mpc", nom
         return self._candidate(x, w)[0], "shifted-plan", nom
 
-    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None) -> Plan:
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
+             forecast: TrafficForecast | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
-        U_nom, source, nom = self._nominal(x, w)
+        U_nom, source, nom = self._nominal(x, w, forecast)
         candidate = self._candidate(x, w)
-        fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate,
-                                 stop=self.stops.tail)
+        stop = self.stops.tail if forecast is None else functools.partial(
+            self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M))
+        fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate, stop=stop, forecast=forecast)
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
@@ -180,10 +189,10 @@ class Shield:
     def __repr__(self) -> str:
         return f"Shield({self.controller.filter!r})"
 
-    def filter(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None
-               ) -> tuple[np.ndarray, StepInfo]:
+    def filter(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
+               traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
         """The safe thrust nearest ``u_desired`` (see :meth:`FilterController.shield`)."""
-        return self.controller.shield(x_hat, w_hat, u_desired, position_cov, state_cov)
+        return self.controller.shield(x_hat, w_hat, u_desired, position_cov, state_cov, traffic)
 
     def reset(self) -> None:
         """Forget the certified plan (start of a new episode)."""

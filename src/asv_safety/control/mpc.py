@@ -10,12 +10,14 @@ problem (:mod:`asv_safety.control.rmpc`); ``filter`` uses it as its nominal.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
 
 from ..barriers import BarrierSet
 from ..model import CyberShipII
+from ..traffic import TrafficForecast, TrafficModel
 from .base import FallbackCause, Plan, PredictiveController
 from .nlp import MpcResult, NlpProblem
 from .ocp import BarrierKind, ControllerConfig, OcpBuilder
@@ -24,9 +26,11 @@ __all__ = ["MpcController", "build_tracking_problem"]
 
 
 def build_tracking_problem(model: CyberShipII, barriers: BarrierSet, config: ControllerConfig, barrier: BarrierKind,
-                           name: str, max_wall_time: float | None = None) -> NlpProblem:
-    """The tracking OCP with the nominal cost and the given barrier kind, built once."""
-    builder = OcpBuilder(model, barriers, config, barrier)
+                           name: str, max_wall_time: float | None = None, n_traffic: int = 0) -> NlpProblem:
+    """The tracking OCP with the nominal cost and the given barrier kind (with rows for ``n_traffic``
+    traffic vessels unless the kind is ``none``), built once.
+    """
+    builder = OcpBuilder(model, barriers, config, barrier, n_traffic)
     solver = config.nlp_solver(constrained=barrier is not BarrierKind.NONE)
     return builder.build(builder.nominal_cost(), f"{name.replace('-', '_')}_nlp", solver, max_wall_time)
 
@@ -51,13 +55,16 @@ class MpcController(PredictiveController):
         Wall-time deadline of a step (s).
     realtime : bool
         Enforce it (discard late answers).
+    traffic : TrafficModel, optional
+        The traffic its problem has rows for.
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet,
                  reference: Callable[[np.ndarray], np.ndarray], config: ControllerConfig, problem: NlpProblem,
-                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False) -> None:
+                 kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
+                 traffic: TrafficModel | None = None) -> None:
         super().__init__(mode, model, barriers, config.dt, config.u_min, config.u_max, kappa, deadline,
-                         realtime)
+                         realtime, traffic)
         self.reference = reference
         self.problem = problem
         self.N = config.horizon
@@ -72,28 +79,35 @@ class MpcController(PredictiveController):
         if hasattr(self.reference, "reset"):
             self.reference.reset()
 
-    def optimize(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None) -> MpcResult:
+    def optimize(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None,
+                 forecast: TrafficForecast | None = None, cov: np.ndarray | None = None) -> MpcResult:
         """Reference, warm start and solve for the current estimate (no fallback).
 
-        With ``flow_model = "none"`` the problem predicts with zero flow whatever the estimate.
+        With ``flow_model = "none"`` the problem predicts with zero flow whatever the estimate. The
+        traffic's rows keep ``kappa`` standard deviations of the position estimate (its largest axis)
+        on top of the forecast's margins.
         """
+        extra = 0.0 if cov is None else self.kappa * float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
+        solve = functools.partial(self.problem.solve, forecast=forecast, traffic_margin=extra)
         w = w if self.flow_model == "estimate" else np.zeros_like(w)
-        ref = self.reference(x)
+        ref = self.reference(x, forecast) if getattr(self.reference, "gives_way", False) else self.reference(x)
         # at start-up the thrusters are taken to hold the previous "net" input u~ = 0 against the flow
         F_prev, psi_prev = self._prev if self._prev is not None else (self.model.thrust_equivalent(x[2], w), x[2])
         warm = self.problem.has_warm_start
-        res = self.problem.solve(x, w, ref, F_prev, psi_prev, margin)
+        res = solve(x, w, ref, F_prev, psi_prev, margin)
         if not res.found and warm:
             # One cold retry: a stale warm start is the usual cause of a failed re-solve.
-            cold = self.problem.solve(x, w, ref, F_prev, psi_prev, margin, warm=False)
+            cold = solve(x, w, ref, F_prev, psi_prev, margin, warm=False)
             if cold.found:
                 res = cold
         return res
 
-    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None) -> Plan:
+    def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
+             forecast: TrafficForecast | None = None) -> Plan:
         """One NLP solve as a :class:`Plan`, with its tightest barrier constraint."""
-        res = self.optimize(x, w, margin)
-        binding, value = _binding(self.barriers.names, res.constraint_values)
+        res = self.optimize(x, w, margin, forecast, cov)
+        names = self.barriers.names + ([] if forecast is None else forecast.names)
+        binding, value = _binding(names, res.constraint_values)
         return Plan(u=res.u, x=res.x, status=res.status, found=res.found,
                     cause=None if res.found else FallbackCause.of(res.status),
                     detail=f"{self.problem.solver_name}: {res.native_status or res.status.value}",

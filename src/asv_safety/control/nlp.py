@@ -20,8 +20,10 @@ import casadi as ca
 import numpy as np
 
 from ..model import NU, NX, CyberShipII
+from ..traffic import TrafficForecast
 from .banks import BankPlanes
 from .base import SOLUTION_PRESENT, SolveStatus
+from .traffic_ocp import TrafficParameters
 
 __all__ = ["IPOPT_STATUS_MAP", "SQPMETHOD_STATUS_MAP", "MpcResult", "NlpLayout", "NlpProblem", "nlp_options",
            "nlp_status"]
@@ -151,7 +153,7 @@ class NlpLayout:
     ``z = [vec(X), vec(U), t (n_t), vec(X_v) per extra prediction]``;
     ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``; the barrier
     rows are, per prediction and step, the symbolic barriers' then ``n_planes`` half-plane rows
-    of the waterway (the last of the ``n_barriers``).
+    of the waterway (the last of the ``n_barriers``), then ``n_traffic`` rows, one per traffic vessel.
     """
 
     N: int
@@ -163,6 +165,7 @@ class NlpLayout:
     n_t: int
     n_predictions: int
     n_planes: int = 0
+    n_traffic: int = 0
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``z`` -> X (N+1, 6), U (N, 3), t (n_t,), extra predictions (n_v, N+1, 6)."""
@@ -175,17 +178,17 @@ class NlpLayout:
         return X, U, t, Xv
 
     def barrier_values(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Barrier rows ``g[n_eq + n_epigraph:]`` -> per barrier (n_predictions * N, n_barriers), and the
-        half-plane rows (n_predictions * N, n_planes); the waterway's column is the least of its planes.
+        """Barrier rows ``g[n_eq + n_epigraph:]`` -> per barrier then per traffic vessel
+        (n_predictions * N, n_barriers + n_traffic), and the half-plane rows (n_predictions * N, n_planes);
+        the waterway's column is the least of its planes.
         """
         if not self.n_cbf:
             return np.zeros((self.N, 0)), np.zeros((0, 0))
         n_sym = self.n_barriers - (1 if self.n_planes else 0)
-        g = rows.reshape(self.n_predictions * self.N, n_sym + self.n_planes)
-        planes = g[:, n_sym:]
-        if not self.n_planes:
-            return g, planes
-        return np.column_stack([g[:, :n_sym], planes.min(axis=1)]), planes
+        g = rows.reshape(self.n_predictions * self.N, n_sym + self.n_planes + self.n_traffic)
+        planes = g[:, n_sym:n_sym + self.n_planes]
+        water = [planes.min(axis=1)] if self.n_planes else []
+        return np.column_stack([g[:, :n_sym], *water, g[:, n_sym + self.n_planes:]]), planes
 
 
 class NlpProblem:
@@ -206,12 +209,15 @@ class NlpProblem:
     banks : BankPlanes, optional
         The waterway's half-plane parameters (the last parameters), chosen at every solve at the
         positions of the initial guess of each prediction.
+    traffic : TrafficParameters, optional
+        The traffic's parameters (the very last), set from the forecast of each solve.
     """
 
     def __init__(self, solver: ca.Function, layout: NlpLayout, solver_name: str, model: CyberShipII, dt: float,
                  u_min: Sequence[float], u_max: Sequence[float], prediction_flows: Sequence[np.ndarray],
-                 banks: BankPlanes | None = None) -> None:
+                 banks: BankPlanes | None = None, traffic: TrafficParameters | None = None) -> None:
         self.solver, self.layout, self.solver_name, self.banks = solver, layout, solver_name, banks
+        self.traffic = traffic
         self.model, self.dt = model, dt
         self.prediction_flows = list(prediction_flows)
         L, N = layout, layout.N
@@ -261,7 +267,8 @@ class NlpProblem:
         return np.concatenate([X.ravel(), U.ravel(), t] + [xv.ravel() for xv in Xv])
 
     def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
-              margin: np.ndarray | None = None, warm: bool = True) -> MpcResult:
+              margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
+              traffic_margin: float = 0.0) -> MpcResult:
         """Solve the OCP once.
 
         Parameters
@@ -278,6 +285,10 @@ class NlpProblem:
             Tightening subtracted from every barrier.
         warm : bool
             Start from the shifted previous solution and multipliers.
+        forecast : TrafficForecast, optional
+            The traffic now (its rows are off without one).
+        traffic_margin : float
+            A further clearance from every traffic vessel (m): the estimate's uncertainty.
 
         Returns
         -------
@@ -288,7 +299,8 @@ class NlpProblem:
         z0 = self.initial_guess(x0, w, warm)
         planes = self.planes_at(z0)
         p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin,
-                            planes.ravel() if planes is not None else []])
+                            planes.ravel() if planes is not None else [],
+                            self.traffic.values(forecast, traffic_margin) if self.traffic is not None else []])
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self.lbz, ubx=self.ubz, lbg=self.lbg, ubg=self.ubg)
         if warm and self._lam_g is not None:
             args["lam_g0"] = self._lam_g

@@ -44,6 +44,7 @@ from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
 from .banks import BankPlanes
 from .nlp import NlpLayout, NlpProblem, nlp_options
+from .traffic_ocp import TrafficParameters
 
 __all__ = ["MODES", "BarrierKind", "ControllerConfig", "OcpBuilder"]
 
@@ -109,6 +110,16 @@ class ControllerConfig:
     """The flow the predictions of the MPC modes (and the filter's nominal) use: ``"estimate"`` (the
     flow estimate, held over the horizon) or ``"none"`` (zero flow: the paper's conventional MPC that
     does not know the flow). The filter's certificate and the rmpc disturbance set are unaffected."""
+    traffic_margin: float = 0.05
+    """Clearance (m) kept from every traffic vessel's hull circle, beyond the observation noise."""
+    traffic_rate: float = 0.05
+    """Growth (m/s) of the traffic margin with the prediction time: what a constant course at a speed
+    between a stop and the present one does not cover (a turn, an acceleration)."""
+    traffic_hold: float = 120.0
+    """``filter``: how long (s) a certified plan's hold point must stay clear of the traffic's course."""
+    passing: str = "any"
+    """With traffic, the side the route reference gives way on: ``"any"`` (the nearest clear offset) or
+    ``"starboard"`` (an oncoming vessel is passed port to port, keeping to the right)."""
     realtime: bool = False
     """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
     is replaced by the fallback ladder. Off by default, so that a simulated run depends only on the
@@ -142,6 +153,9 @@ class ControllerConfig:
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
+        check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
+        for name, top in (("traffic_margin", 10.0), ("traffic_rate", 10.0), ("traffic_hold", 3600.0)):
+            check.set_field(self, name, check.nonnegative(f"controller.{name}", getattr(self, name), maximum=top))
         check.set_field(self, "flow_model",
                         check.choice("controller.flow_model", self.flow_model, ("estimate", "none")))
 
@@ -173,6 +187,8 @@ class OcpBuilder:
     config : ControllerConfig
     barrier : BarrierKind
         How the barriers enter (none, the DCBF condition, or the hard state constraint).
+    n_traffic : int
+        Traffic vessels (their rows, :mod:`~asv_safety.control.traffic_ocp`, enter like the barriers).
 
     Attributes
     ----------
@@ -184,8 +200,10 @@ class OcpBuilder:
     """
 
     def __init__(self, model: CyberShipII, barriers: BarrierSet, config: ControllerConfig,
-                 barrier: BarrierKind) -> None:
+                 barrier: BarrierKind, n_traffic: int = 0) -> None:
         self.model, self.barriers, self.config, self.barrier = model, barriers, config, barrier
+        self.traffic = TrafficParameters(n_traffic, config.dt) if n_traffic and barrier is not BarrierKind.NONE \
+            else None
         N, nb = config.horizon, len(barriers)
         self.N = N
         self.fd = model.discrete(config.dt)
@@ -254,9 +272,10 @@ class OcpBuilder:
         """The barrier constraints (``>= 0``) on every prediction, nominal first.
 
         One column per prediction and step: the symbolic barriers' rows, then the ``K`` rows of
-        ``banks`` (the waterway's half-planes, with the waterway's margin and rate).
+        ``banks`` (the waterway's half-planes, with the waterway's margin and rate), then one row per
+        traffic vessel.
         """
-        if self.barrier is BarrierKind.NONE or not len(self.barriers):
+        if self.barrier is BarrierKind.NONE or not (len(self.barriers) or self.traffic is not None):
             return []
         hard = self.barrier is BarrierKind.HARD
         sym = self.barriers.symbolic
@@ -275,6 +294,8 @@ class OcpBuilder:
                     col.append(h1 if hard else dcbf_residual(h1, h0, gamma))
                 if banks is not None:
                     col.append(banks.rows(index, k, Xp, self.margin[i_w], float(self.barriers.gammas[i_w]), hard))
+                if self.traffic is not None:
+                    col.append(self.traffic.rows(k, Xp, self.config.gamma_obstacle, hard))
                 rows.append(ca.vertcat(*col))
         return rows
 
@@ -300,11 +321,13 @@ class OcpBuilder:
         g_all = ca.vertcat(*self.equalities, *self.inequalities, *cbf)
         z = ca.vertcat(*self.blocks)
         planes = banks.symbol if banks is not None else ca.SX(0, 1)
-        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes)
+        traffic = self.traffic.symbol if self.traffic is not None else ca.SX(0, 1)
+        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes, traffic)
         nlp = ca.nlpsol(name, solver, {"x": z, "p": p, "f": cost, "g": g_all},
                         nlp_options(solver, max_wall_time=max_wall_time))
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
-                           n_planes=banks.per_step if banks is not None else 0)
+                           n_planes=banks.per_step if banks is not None else 0,
+                           n_traffic=self.traffic.count if self.traffic is not None else 0)
         return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
-                          self.prediction_flows, banks)
+                          self.prediction_flows, banks, self.traffic)

@@ -73,9 +73,10 @@ def add_robust_predictions(builder: OcpBuilder, points: np.ndarray) -> None:
 
 
 def build_rmpc_problem(mode: str, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
-                       config: ControllerConfig, max_wall_time: float | None = None) -> NlpProblem:
-    """The NLP of ``rmpc-cbf`` or ``rmpc-hard``, built once."""
-    builder = OcpBuilder(model, barriers, config, RMPC_MODES[mode])
+                       config: ControllerConfig, max_wall_time: float | None = None, n_traffic: int = 0
+                       ) -> NlpProblem:
+    """The NLP of ``rmpc-cbf`` or ``rmpc-hard`` with rows for ``n_traffic`` traffic vessels, built once."""
+    builder = OcpBuilder(model, barriers, config, RMPC_MODES[mode], n_traffic)
     minmax = np.asarray(disturbance.points(config.minmax), dtype=float).reshape(-1, 2)
     cost = add_minmax_epigraph(builder, minmax)
     if config.robust_prediction == "vertices":

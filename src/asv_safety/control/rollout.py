@@ -296,7 +296,7 @@ class VertexRollouts:
         Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
         Xh = hold.mapaccum("hold_roll", M)(Xf[:, N - 1], ca.repmat(Wv, 1, M), R, ca.repmat(Wff, 1, M))
         one = ca.Function("vertex_rollout", [X0, Vs, Wv, R, Wff], [ca.horzcat(Xf[0:2, :], Xh[0:2, :])])
-        self.N, self.M, self.n_flows = N, M, n_flows
+        self.N, self.M, self.n_flows, self.dt = N, M, n_flows, float(dt)
         self._fn = FastFunction(compiled(one.map(n_flows)))
 
     def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray) -> np.ndarray:

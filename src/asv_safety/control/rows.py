@@ -44,6 +44,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..model import NU
+from ..traffic import TrafficForecast
 from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
@@ -111,37 +112,38 @@ def _estimate(a0: np.ndarray, cov: np.ndarray | None, kappa: float) -> np.ndarra
 def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceSet, w_hat: np.ndarray,
                      margin: np.ndarray, terminal: TerminalSet, *, robust: str, points: np.ndarray,
                      growth: float, cov: np.ndarray | None, kappa: float,
-                     bounds: tuple[np.ndarray, np.ndarray]) -> RowSet:
+                     bounds: tuple[np.ndarray, np.ndarray], forecast: TrafficForecast | None = None,
+                     dt: float = 0.0) -> RowSet:
     """Every row of the module docstring, for the linearization ``lin``.
 
     Parameters
     ----------
-    lin : Linearization
-    barriers : BarrierSet
-    box : DisturbanceSet
+    lin, barriers, box, terminal : Linearization, BarrierSet, DisturbanceSet, TerminalSet
     w_hat : ndarray, shape (2,)
         The flow the prediction used.
     margin : ndarray, shape (n_b,)
         Base margin of every barrier (m).
-    terminal : TerminalSet
-    robust : {"tube", "vertices", "grid"}
-    points : ndarray, shape (n_p, 2)
-        Flow points of ``vertices``/``grid``.
+    robust, points : {"tube", "vertices", "grid"}, ndarray (n_p, 2)
+        The flow set's form, and its points for ``vertices``/``grid``.
     growth : float
         Margin added per prediction step (m).
-    cov : ndarray, shape (6, 6) or None
-        Covariance of the state estimate.
-    kappa : float
+    cov, kappa : ndarray (6, 6) or None, float
+        Covariance of the state estimate; the standard deviations covered.
     bounds : (ndarray, ndarray)
         Bounds of ``z`` (for dropping redundant rows).
+    forecast, dt : TrafficForecast or None, float
+        The traffic, one more barrier per vessel (its clearance at step ``k`` the one ``k dt`` ahead,
+        its hold row against its course), and the prediction step (s).
     """
-    K, N, nb = lin.K, lin.N, len(barriers)
+    K, N, moving = lin.K, lin.N, _Moving(forecast, dt)
+    nb, margin = len(barriers) + len(moving), np.concatenate([margin, np.zeros(len(moving))])
     z_bar = np.concatenate([lin.V.ravel(), lin.p_star])
     cv, cp, cw, c0 = lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
     lo, hi = bounds
     Js, bs0, kind, bar, stp = [], [], [], [], []
     if nb:  # barrier rows at every step, but only those some decision, flow or estimate could violate
-        J, b0, owner, step = _barrier_rows(lin, barriers, margin, growth, terminal.spread(w_hat), cov, kappa, lo, hi)
+        J, b0, owner, step = _barrier_rows(lin, barriers, moving, margin, growth, terminal.spread(w_hat), cov, kappa,
+                                           lo, hi)
         Js.append(J)
         bs0.append(b0)
         kind.append(np.full(len(b0), BARRIER))
@@ -153,7 +155,7 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
     b = (np.concatenate(bs0) if bs0 else np.zeros(0)) - worst + _estimate(J[:, c0], cov, kappa) + A @ z_bar
     verts = [vert if vert is not None else np.full(len(J), -1)]
     if nb:  # the hold disk: where the plan comes to rest must stay clear for ever after it
-        At, bt, owner_t = _hold_rows(lin, barriers, margin + growth * K, terminal, w_hat, cov, kappa)
+        At, bt, owner_t = _hold_rows(lin, barriers, moving, margin + growth * K, terminal, w_hat, cov, kappa)
         A, b = np.vstack([A, At]), np.concatenate([b, bt])
         kind.append(np.full(len(bt), TERMINAL))
         bar.append(owner_t)
@@ -169,7 +171,7 @@ def certificate_rows(lin: Linearization, barriers: BarrierSet, box: DisturbanceS
                   step=cat(stp, int)[keep], vertex=vertex, dropped=int(np.sum(~keep)))
 
 
-def _barrier_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, growth: float,
+def _barrier_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, margin: np.ndarray, growth: float,
                   flow_spread: np.ndarray, cov: np.ndarray | None, kappa: float, lo: np.ndarray, hi: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Barrier rows ``J dz >= b0`` (before the flow's worst case) that could bind, their barriers and steps.
@@ -178,7 +180,7 @@ def _barrier_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, 
     the estimate's spread could take away (first order).
     """
     K, cv, cp, cw, c0 = lin.K, lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
-    d, g, owner = _clearances(barriers, lin.X[1:, :2])
+    d, g, owner = _clearances(barriers, lin.X[1:, :2], moving.at(lin.X[1:, :2], np.arange(1, K + 1)))
     mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
     Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
     reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
@@ -204,10 +206,13 @@ def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, co
                            directions, w_plan=w_hat)
 
 
-def _clearances(barriers: BarrierSet, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _clearances(barriers: BarrierSet, points: np.ndarray, traffic: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, and each column's barrier (n_c,).
 
     The waterway gives two columns: the separating half-planes of its two nearest boundary segments.
+    ``traffic``: the traffic's clearances and gradients at the points, appended (barriers
+    ``len(barriers) + j``).
     """
     d, g = barriers.distances(points)
     owner = np.arange(d.shape[1])
@@ -216,10 +221,13 @@ def _clearances(barriers: BarrierSet, points: np.ndarray) -> tuple[np.ndarray, n
         iw = d.shape[1] - 1
         d, g = np.concatenate([d[:, :iw], dw], axis=1), np.concatenate([g[:, :iw], gw], axis=1)
         owner = np.concatenate([owner[:iw], np.full(dw.shape[1], iw)])
+    if traffic is not None:
+        d, g = np.concatenate([d, traffic[0]], axis=1), np.concatenate([g, traffic[1]], axis=1)
+        owner = np.concatenate([owner, len(barriers) + np.arange(traffic[0].shape[1])])
     return d, g, owner
 
 
-def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, terminal: TerminalSet,
+def _hold_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, margin: np.ndarray, terminal: TerminalSet,
                w_hat: np.ndarray, cov: np.ndarray | None, kappa: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``), and
@@ -228,7 +236,7 @@ def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, ter
     ``R_i`` is the hold's reach along the barrier's gradient at the hold point: by the convexity of
     the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin.
     """
-    d, g, owner = _clearances(barriers, lin.p_star[None, :])
+    d, g, owner = _clearances(barriers, lin.p_star[None, :], moving.held(lin.p_star, lin.K))
     R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0])
     n = NU * lin.N
     A = np.zeros((len(owner), n + 2))
@@ -236,17 +244,44 @@ def _hold_rows(lin: Linearization, barriers: BarrierSet, margin: np.ndarray, ter
     return A, margin[owner] + R - d[0] + g[0] @ lin.p_star, owner
 
 
+@dataclass(frozen=True)
+class _Moving:
+    """The traffic's clearances along a plan (none without a forecast)."""
+
+    forecast: TrafficForecast | None
+    dt: float
+
+    def __len__(self) -> int:
+        return 0 if self.forecast is None else len(self.forecast)
+
+    def at(self, points: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Clearances (K, n) and gradients (K, n, 2) of the points (K, 2) of prediction steps ``steps`` (K,)."""
+        if self.forecast is None:
+            return None
+        return self.forecast.distances(points, self.dt * np.asarray(steps, dtype=float))
+
+    def held(self, p_star: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The hold point's clearances and gradients (reached ``K dt`` ahead, held for the hold time)."""
+        if self.forecast is None:
+            return None
+        return self.forecast.hold_distances(p_star[None, :], K * self.dt)
+
+
 def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: DisturbanceSet, x0: np.ndarray,
-                        V: np.ndarray, tail: Tail) -> float:
+                        V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None) -> float:
     """The least hull clearance (m) of a plan on the nonlinear model, under every corner of the box and its centre.
 
     The rows are the plan linearized; where the stopping policy saturates a thruster for long
     (braking a sideways drift against the flow) its true path leaves that linear tube. This is
     the check at the plan itself, with the saturating policy and its frozen feedforward.
     """
-    if not len(barriers):
+    if not len(barriers) and forecast is None:
         return float("inf")
     flows = np.vstack([box.vertices(), box.center[None, :]])
     P = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
     d, _ = barriers.distances(P.reshape(-1, 2))
-    return float(d.min())
+    least = float(d.min(initial=np.inf))
+    if forecast is not None:  # each rollout's step k against the traffic k dt ahead
+        tau = np.tile(rollouts.dt * np.arange(1, P.shape[1] + 1), P.shape[0])
+        least = min(least, float(forecast.distances(P.reshape(-1, 2), tau)[0].min(initial=np.inf)))
+    return least

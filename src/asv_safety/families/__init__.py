@@ -26,10 +26,11 @@ from .narrows import narrows_episode
 from .paper import paper_episode, paper_misfit
 from .start_state import start_state_episode
 from .straight import misfit as straight_misfit
+from .traffic import traffic_episode
 
 __all__ = ["ALIASES", "DEFAULT_FAMILY", "FAMILIES", "Family", "bend_episode", "canonical_family", "check_family",
            "clutter_episode", "crossflow_episode", "family_lines", "generate", "narrows_episode", "paper_episode",
-           "paper_misfit", "start_state_episode"]
+           "paper_misfit", "start_state_episode", "traffic_episode"]
 
 
 def _bend_misfit(base: Scenario) -> str | None:
@@ -69,6 +70,8 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
            "up to 0.5 m/s, small sway and yaw rate", start_state_episode, straight_misfit),
     Family("bend", "polygon waterways: new piers and obstacles along the reach, in the way of its route",
            bend_episode, _bend_misfit, flow_offset=False),
+    Family("traffic", "paper slots and one other vessel: oncoming, slower ahead, or crossing the channel",
+           traffic_episode, straight_misfit),
 )}
 """The families by name."""
 ALIASES = {"slots": "paper"}

@@ -1,0 +1,73 @@
+"""``[filter]``: the settings of the ``filter`` mode's robust certificate
+(:class:`~asv_safety.control.certify.RobustCbfFilter`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .. import _checks as check
+from ..errors import ConfigError
+
+__all__ = ["FilterConfig"]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """``[filter]``: the robust certificate of the ``filter`` mode."""
+
+    robust: str = "tube"
+    """``"tube"`` (every flow sequence in the box), ``"vertices"`` or ``"grid"`` (every constant flow of
+    the box's corners or of its quantized points: the same rows)."""
+    backend: str = "daqp"
+    """QP solver: ``"daqp"`` (called directly), ``"qpsolvers:<name>"``, ``"osqp"``, ``"cvxpy"``, ``"cvxpy:<S>"``."""
+    horizon: int | None = None
+    """Free steps of the certified plan (``None``: the MPC horizon), where it may steer (sway is weak:
+    a lateral correction needs the bow turned, which takes seconds); then the stopping policy."""
+    backup_steps: int = 40
+    """Steps of the hold policy after the free steps (the certified stop)."""
+    first_step_weight: float = 10.0
+    """Weight of the first input in the least-squares objective (later steps weigh 1)."""
+    slack_penalty: float = 1.0e5
+    """Linear and quadratic penalty on the relaxed rung's slack (m)."""
+    iterations: int = 3
+    """Linearize-and-solve rounds from the nominal plan (each re-linearizes at the last answer)."""
+    relinearize_tol: float = 0.05
+    """Skip the next round when the answer moved less than this (N) from the linearization point."""
+    min_margin: float = 0.03
+    """Least clearance (m) kept from every barrier, also with an exact state."""
+    margin_growth: float = 0.0005
+    """Clearance (m) added per prediction step: room for the linearization error, which makes the
+    shifted plan feasible at the next step."""
+    trust_region: float = 0.3
+    """How far (m) the hold point may move per linearization."""
+    input_trust: float = 1.0
+    """How far (N) an input may move from its linearization point per QP: the steps the linearization
+    describes well; the plan moves towards the nominal over successive steps."""
+
+    nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
+    """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
+    paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
+
+    def __post_init__(self) -> None:
+        check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
+        if self.nominal_Q is not None:
+            d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
+            if any(v < 0.0 for v in d):
+                raise ConfigError("filter.nominal_Q must be non-negative (diagonal weights)", field="filter.nominal_Q")
+            check.set_field(self, "nominal_Q", d)
+        b = self.backend
+        if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
+            raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "
+                              f"'qpsolvers:<name>', got {b!r}", field="filter.backend")
+        if self.horizon is not None:
+            check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
+        check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
+        check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
+        check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
+        check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))
+        check.set_field(self, "relinearize_tol", check.nonnegative("filter.relinearize_tol", self.relinearize_tol))
+        check.set_field(self, "min_margin", check.nonnegative("filter.min_margin", self.min_margin))
+        check.set_field(self, "margin_growth", check.nonnegative("filter.margin_growth", self.margin_growth))
+        check.set_field(self, "trust_region", check.positive("filter.trust_region", self.trust_region))
+        check.set_field(self, "input_trust", check.positive("filter.input_trust", self.input_trust))

@@ -1,0 +1,155 @@
+r"""A route reference that gives way to traffic: a lateral offset, or a stop before the conflict.
+
+The route is planned once, without traffic (:mod:`asv_safety.planning`). :class:`GiveWay` wraps
+the route's reference and, at every step, looks ``preview`` seconds ahead along the route. A
+route point :math:`\gamma(s)` shifted by :math:`\delta` along the route's left normal
+:math:`n(s)` is *clear* when it keeps
+
+- ``clearance`` (m) beyond every traffic vessel's forecast course
+  (:meth:`~asv_safety.traffic.TrafficForecast.hold_distances`: where a stopped vessel would not
+  be run into by one that keeps its course), and
+- ``margin`` (m) from every scenario barrier (hull-inflated obstacles, banks), or as much as the
+  route itself keeps there (the route is planned around them; an offset must not make it worse).
+
+The offset :math:`\delta` is the one, on a grid over ``[-width, width]``, that keeps the whole
+preview window clear, preferring the current offset (no dithering between sides), then with
+``passing = "starboard"`` the starboard side (:math:`\delta \le 0`, to the right of the route's
+direction) of an oncoming vessel, then the smallest :math:`|\delta|`. When no offset clears the
+whole window, the reference keeps the offset that clears the longest stretch and stops
+``standoff`` metres before the first point that none clears: it waits there, beside the route,
+until the traffic has passed. Near the goal the offset fades out (the goal is where it is).
+
+The reference only guides: the safety comes from the certificate (``filter``) or the constraints
+(the OCP modes), which hold the traffic's barriers whatever the reference asks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..barriers import BarrierSet
+from ..planning import Route
+from ..traffic import TrafficForecast
+
+__all__ = ["GiveWay"]
+
+
+class GiveWay:
+    """A traffic-aware wrapper of a route reference (see the module docstring).
+
+    Parameters
+    ----------
+    reference : callable
+        ``reference(x) -> (N+1, 6)`` along ``route``, with ``reset()`` and ``progress`` (arc length).
+    route : Route
+    barriers : BarrierSet
+    clearance : float
+        Clearance (m) kept beyond every traffic vessel's course.
+    margin : float
+        Clearance (m) kept from every barrier.
+    speed : float
+        The reference's cruise speed (m/s): the preview window is ``speed * preview`` long.
+    passing : {"any", "starboard"}
+    preview : float
+        How far ahead (s) conflicts are looked for.
+    width : float
+        The largest offset (m) either side.
+    standoff : float
+        How far (m) before a conflict nobody can clear the reference stops.
+    """
+
+    gives_way = True
+
+    def __init__(self, reference: Callable[[np.ndarray], np.ndarray], route: Route, barriers: BarrierSet,
+                 clearance: float, margin: float, speed: float, passing: str = "any", preview: float = 20.0,
+                 width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25) -> None:
+        self.reference, self.route, self.barriers = reference, route, barriers
+        self.clearance, self.margin, self.passing = float(clearance), float(margin), passing
+        self.window = max(float(speed) * float(preview), 1.0)
+        self.offsets = np.linspace(-width, width, int(round(2 * width / 0.1)) + 1)
+        self.standoff, self.spacing = float(standoff), float(spacing)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to no offset, and the wrapped reference to its start."""
+        self.delta = 0.0
+        if hasattr(self.reference, "reset"):
+            self.reference.reset()
+
+    def __call__(self, x: np.ndarray, forecast: TrafficForecast | None = None) -> np.ndarray:
+        """Reference states (N+1, 6): the route's, shifted by the offset, or stopping before a conflict."""
+        ref = self.reference(x)
+        if forecast is None or not len(forecast):
+            self.delta = 0.0
+            return ref
+        s0 = float(getattr(self.reference, "progress", self.route.project(x[:2])))
+        s = np.arange(s0, min(s0 + self.window, self.route.length) + 1e-9, self.spacing)
+        clear = self._clear(s, forecast)  # (n_s, n_offsets)
+        blocked = ~clear.all(axis=0)
+        ok = np.flatnonzero(~blocked)
+        if ok.size:
+            j, s_stop = self._choose(ok, x, forecast), None
+        else:  # the offset that clears the longest stretch; stop before its first conflict
+            reach = np.where(clear.all(axis=0), len(s), np.argmin(clear, axis=0))
+            j = int(np.argmax(reach - 1e-3 * np.abs(self.offsets)))
+            s_stop = s[min(int(reach[j]), len(s) - 1)] - self.standoff
+        self.delta = float(self.offsets[j])
+        return self._shifted(ref, s0, s_stop)
+
+    def _clear(self, s: np.ndarray, forecast: TrafficForecast) -> np.ndarray:
+        """Whether each route point, shifted by each offset, is clear: shape (n_s, n_offsets)."""
+        base, n = self._frame(s)
+        pts = base[:, None, :] + self.offsets[None, :, None] * n[:, None, :]
+        flat = pts.reshape(-1, 2)
+        d_t, _ = forecast.hold_distances(flat, 0.0)
+        ok = d_t.min(axis=1) >= self.clearance
+        ok = ok.reshape(len(s), len(self.offsets))
+        if len(self.barriers):  # an offset may not take the route closer to a barrier than margin, or than it is
+            d_b = self.barriers.distances(flat)[0].min(axis=1).reshape(len(s), len(self.offsets))
+            d_0 = self.barriers.distances(base)[0].min(axis=1)
+            ok &= d_b >= np.minimum(self.margin, d_0)[:, None] - 1e-9
+        return ok
+
+    def _frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Route points (n, 2) and their left unit normals (n, 2)."""
+        p = self.route.point(s)
+        t = self.route.point(np.minimum(s + 0.1, self.route.length)) - self.route.point(np.maximum(s - 0.1, 0.0))
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+        return p, np.column_stack([-t[:, 1], t[:, 0]])
+
+    def _choose(self, ok: np.ndarray, x: np.ndarray, forecast: TrafficForecast) -> int:
+        """Among the offsets that clear the window: the current one, else the preferred side's smallest."""
+        current = int(np.argmin(np.abs(self.offsets - self.delta)))
+        if current in ok:
+            return current
+        if self.passing == "starboard" and self._oncoming(x, forecast):
+            starboard = ok[self.offsets[ok] <= 0.0]
+            if starboard.size:
+                ok = starboard
+        return int(ok[np.argmin(np.abs(self.offsets[ok]))])
+
+    def _oncoming(self, x: np.ndarray, forecast: TrafficForecast) -> bool:
+        """Some traffic vessel ahead comes towards us (its velocity against the route's direction)."""
+        s0 = self.route.project(x[:2])
+        _, n = self._frame(np.array([s0]))
+        t = np.array([n[0, 1], -n[0, 0]])
+        obs = forecast.observation
+        ahead = (obs.position - x[:2]) @ t > 0.0
+        return bool(np.any(ahead & (obs.velocity @ t < -0.05)))
+
+    def _shifted(self, ref: np.ndarray, s0: float, s_stop: float | None) -> np.ndarray:
+        """``ref`` moved by the offset along the normal (fading out near the goal), and held at ``s_stop``."""
+        out = ref.copy()
+        s = np.array([self.route.project(p, s0 - 0.5, s0 + 5.0) for p in ref[:, :2]])
+        if s_stop is not None and np.any(s > s_stop):
+            s_hold = max(s_stop, s0)
+            beyond = s > s_hold
+            out[beyond, 0:2] = self.route.point(np.full(int(beyond.sum()), s_hold))
+            out[beyond, 3] = 0.0
+            s = np.minimum(s, s_hold)
+        _, n = self._frame(s)
+        fade = np.clip((self.route.length - s) / max(self.window / 4.0, 1.0), 0.0, 1.0)
+        out[:, 0:2] += (self.delta * fade)[:, None] * n
+        return out

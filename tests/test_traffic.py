@@ -1,0 +1,194 @@
+"""Traffic: the motion a scenario defines, its forecast, the moving barriers in the OCP and the filter."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, load_scenario, simulate
+from asv_safety.control import make_controller
+from asv_safety.control.factory import make_reference
+from asv_safety.control.traffic_ocp import TrafficParameters
+from asv_safety.scenario import read_scenario_data, scenario_from_dict
+from asv_safety.traffic import TrafficModel, TrafficVessel, observe_traffic
+
+from .conftest import CONFIGS
+
+
+def reference_position(waypoints, speed, start_time, t):
+    """Position along a polyline at constant speed after ``start_time``, by arc-length interpolation."""
+    pts = np.asarray(waypoints, dtype=float)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = min(max(0.0, t - start_time) * speed, arc[-1])
+    return np.array([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])])
+
+
+def with_traffic(path, *traffic, **controller):
+    data = read_scenario_data(path)
+    data["traffic"] = list(traffic)
+    data.setdefault("controller", {}).update(controller)
+    return scenario_from_dict(data)
+
+
+def test_motion_follows_the_polyline_at_its_speed():
+    wp = [[20.0, 3.0], [12.0, 3.0], [8.0, 1.0]]
+    tv = TrafficVessel(waypoints=wp, speed=0.3, start_time=4.0)
+    for t in np.linspace(0.0, 120.0, 241):
+        x, y, psi, vx, vy = tv.pose(float(t))
+        assert np.allclose([x, y], reference_position(wp, 0.3, 4.0, t), atol=1e-12)
+        moving = 4.0 <= t and (t - 4.0) * 0.3 < 8.0 + math.hypot(4.0, 2.0)
+        assert math.isclose(math.hypot(vx, vy), 0.3 if moving else 0.0, abs_tol=1e-12)
+        if moving:  # heading along the segment it is on
+            assert math.isclose(math.atan2(vy, vx), psi, abs_tol=1e-12)
+
+
+@pytest.mark.parametrize(("entry", "field"), [
+    ({"waypoints": [[5.0, 3.0]], "speed": -0.1}, "traffic[0].speed"),
+    ({"waypoints": [[5.0, 3.0], [5.0, 3.0]], "speed": 0.1}, "traffic[0].waypoints"),
+    ({"waypoints": [], "speed": 0.1}, "traffic[0].waypoints"),
+    ({"waypoints": [["5", 3.0]], "speed": 0.1}, "traffic[0].waypoints[0]"),
+    ({"waypoints": [[5.0, 3.0]], "length": 0.0}, "traffic[0].length"),
+    ({"waypoints": [[5.0, 3.0]], "colour": "red"}, "traffic[0]"),
+    ({"waypoints": [[0.5, 2.0]]}, "traffic[0]"),  # on top of our start
+])
+def test_bad_traffic_is_refused_naming_the_field(entry, field):
+    with pytest.raises(ConfigError) as err:
+        with_traffic(CONFIGS / "paper.toml", entry)
+    assert err.value.field is not None and err.value.field.startswith(field), err.value.field
+
+
+def test_forecast_gradient_matches_finite_differences_and_covers_a_slower_vessel():
+    tv = [TrafficVessel(waypoints=((12.0, 3.0), (0.0, 3.0)), speed=0.3)]
+    fc = TrafficModel(1, 0.644, margin=0.0, rate=0.0).forecast(observe_traffic(tv, 0.0))
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([0.0, 0.0], [14.0, 5.0], (50, 2))
+    tau = rng.uniform(0.0, 20.0, 50)
+    d, g = fc.distances(pts, tau)
+    eps = 1e-6
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = eps
+        fd = (fc.distances(pts + e, tau)[0] - fc.distances(pts - e, tau)[0]) / (2 * eps)
+        assert np.allclose(fd[:, 0], g[:, 0, i], atol=1e-5)
+    # a vessel that slows down on its course stays inside the swept segment: clearance 0 there
+    for tau_k in (2.0, 8.0, 15.0):
+        slower = np.array([[12.0 - s * 0.3 * tau_k, 3.0] for s in np.linspace(0, 1, 11)])
+        d_on, _ = fc.distances(slower, np.full(len(slower), tau_k))
+        assert np.allclose(d_on + 0.644 + tv[0].radius, 0.0, atol=1e-9)
+
+
+def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differences():
+    tv = [TrafficVessel(waypoints=((12.0, 3.0), (0.0, 3.5)), speed=0.4, position_sigma=0.02)]
+    fc = TrafficModel(1, 0.644).forecast(observe_traffic(tv, 3.0))
+    tp = TrafficParameters(1, 0.2)
+    p, tau = ca.SX.sym("p", 2), ca.SX.sym("tau")
+    rows = TrafficParameters(1, 0.2)
+    h_sym = rows.barrier(0, p, 1.0)  # one second ahead
+    f = ca.Function("h", [p, rows.symbol], [h_sym, ca.jacobian(h_sym, p)])
+    par = tp.values(fc)
+    R = fc.inflation(np.array([1.0]))[0, 0]
+    for q in np.random.default_rng(0).uniform([0.0, 0.0], [14.0, 5.0], (30, 2)):
+        h, J = (np.array(v).ravel() for v in f(q, par))
+        d, g = fc.distances(q[None, :], np.array([1.0]))
+        assert math.isclose(float(h[0]), ((d[0, 0] + R) / R) ** 2 - 1.0, rel_tol=1e-9, abs_tol=1e-9)
+        eps = 1e-6
+        fd = [(float(f(q + e, par)[0]) - float(f(q - e, par)[0])) / (2 * eps) for e in (np.r_[eps, 0], np.r_[0, eps])]
+        assert np.allclose(J, fd, atol=1e-5)
+    del tau
+
+
+def test_a_controller_built_for_traffic_asks_for_the_observation():
+    sc = with_traffic(CONFIGS / "paper.toml", {"waypoints": [[20.0, 3.0], [0.0, 3.0]], "speed": 0.3},
+                      mode="mpc-cbf")
+    ctl = make_controller(sc)
+    with pytest.raises(ConfigError, match="traffic"):
+        ctl.step(sc.x0, np.zeros(2))
+    with pytest.raises(ConfigError, match="2 vessels"):
+        two = observe_traffic([sc.traffic[0], TrafficVessel(waypoints=((9.0, 1.0),))], 0.0)
+        ctl.step(sc.x0, np.zeros(2), traffic=two)
+
+
+def test_the_filter_gives_way_to_a_vessel_cutting_in_front():
+    """A ferry crosses just ahead: the certificate moves the nominal plan; without it, it does not."""
+    base = with_traffic(CONFIGS / "paper.toml", mode="filter")
+    sc = with_traffic(CONFIGS / "paper.toml", {"waypoints": [[4.0, 5.5], [4.0, -1.0]], "speed": 0.4},
+                      mode="filter")
+    x = np.array([0.5, 2.0, 0.0, 0.3, 0.0, 0.0])
+    obs = observe_traffic(sc.traffic, 0.0)
+    F_free, info_free = make_controller(base).step(x, np.zeros(2))
+    ctl = make_controller(sc)
+    F, info = ctl.step(x, np.zeros(2), traffic=obs)
+    assert info_free.fallback is None and info.fallback is None
+    assert np.max(np.abs(F_free - info_free.extras["nominal_u"])) < 1e-6, "without traffic the nominal is safe"
+    assert np.max(np.abs(F - info.extras["nominal_u"])) > 0.1, "the crossing vessel must change the input"
+    fr = ctl.last_result
+    fc = ctl.traffic.forecast(obs)
+    d, _ = fc.distances(fr.x[1:, :2], 0.2 * np.arange(1, len(fr.x)))
+    assert fr.rung == "hard" and d.min() >= -1e-2  # the certified plan keeps the forecast (linearization error)
+
+
+def test_traffic_csv_holds_the_motion_and_safe_includes_traffic(tmp_path):
+    wp = [[4.0, 2.0], [-2.0, 2.0]]
+    sc = with_traffic(CONFIGS / "paper.toml", {"name": "ram", "waypoints": wp, "speed": 0.6}, mode="mpc")
+    res = simulate(sc, t_max=6.0)
+    res.save(tmp_path, plot=False)
+    with open(tmp_path / "traffic.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(res.t) and {r["name"] for r in rows} == {"ram"}
+    for r in rows:
+        assert np.allclose([float(r["x"]), float(r["y"])], reference_position(wp, 0.6, 0.0, float(r["t"])), atol=1e-12)
+    # the vessel that runs straight at our start meets us: the run is unsafe, and says so
+    assert res.traffic_clearance.min() < 0.0 and not res.safe and res.summary()["min_clearance_traffic"] < 0.0
+    assert "clearance_traffic=" in res.headline()
+    res.plot(tmp_path / "trajectory.png")
+    assert res.animate(tmp_path / "run.gif", max_frames=5).stat().st_size > 0
+
+
+def test_shipped_traffic_scenarios_load():
+    for name in ("oncoming", "crossing", "overtake"):
+        sc = load_scenario(CONFIGS / f"{name}.toml")
+        assert len(sc.traffic) >= 1
+
+
+@pytest.mark.parametrize(("passing", "side"), [("any", 1.0), ("starboard", -1.0)])
+def test_the_reference_gives_way_on_the_side_the_rule_asks(passing, side):
+    """An oncoming vessel below the route: the nearest clear side is port (up), the rule's is starboard."""
+    data = read_scenario_data(CONFIGS / "paper.toml")
+    data["obstacle"] = []
+    data["start"]["pose"], data["goal"]["pose"] = [0.0, 3.0, 0.0], [25.0, 3.0, 0.0]
+    data["traffic"] = [{"waypoints": [[24.0, 2.5], [0.0, 2.5]], "speed": 0.3}]
+    data["controller"].update(mode="mpc-cbf", passing=passing)
+    sc = scenario_from_dict(data)
+    ref = make_reference(sc)
+    x = sc.x0.copy()
+    obs = observe_traffic(sc.traffic, 0.0)
+    fc = TrafficModel(1, sc.vessel.hull_radius).forecast(obs)
+    plain = ref.reference(x).copy()
+    out = ref(x, fc)
+    assert side * ref.delta > 1.0, ref.delta
+    assert np.all(side * (out[:, 1] - plain[:, 1]) > 0.0), "every reference point moves to that side"
+    # off the vessel's course by the clearance, and inside the banks by the margin
+    d, _ = fc.hold_distances(out[:, :2], 0.0)
+    assert d.min() >= ref.clearance - 1e-9 and sc.barrier_set().distances(out[:, :2])[0].min() >= ref.margin - 1e-9
+    # without traffic the reference is the route's
+    ref.reset()
+    assert np.allclose(ref(x, None), ref.reference(x))
+
+
+def test_the_reference_stops_before_a_crossing_nobody_can_clear():
+    data = read_scenario_data(CONFIGS / "paper.toml")
+    data["obstacle"] = []
+    data["traffic"] = [{"waypoints": [[3.0, 6.0], [3.0, -1.0]], "speed": 0.2}]
+    data["controller"].update(mode="mpc-cbf")
+    sc = scenario_from_dict(data)
+    ref = make_reference(sc)
+    x = sc.x0.copy()
+    x[3] = 0.5
+    fc = TrafficModel(1, sc.vessel.hull_radius).forecast(observe_traffic(sc.traffic, 0.0))
+    out = ref(x, fc)
+    d, _ = fc.hold_distances(out[:, :2], 0.0)
+    assert out[-1, 3] == 0.0 and d.min() >= 0.0, "it waits before the ferry's course"
