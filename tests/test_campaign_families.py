@@ -287,7 +287,7 @@ def test_no_feasible_draw_is_a_clear_error(paper):
 
 def test_family_lines_one_per_family():
     lines = family_lines()
-    assert [line.split()[0] for line in lines] == list(FAMILIES) == [*STRAIGHT[:4], "start-state", "bend"]
+    assert [line.split()[0] for line in lines] == list(FAMILIES) == [*STRAIGHT[:4], "start-state", "bend", "traffic"]
 
 
 CLI = ["--mode", "mpc", "--t-max", "0.4", "--seed", "2", "--jobs", "1", "--no-progress"]

@@ -160,7 +160,7 @@ def test_the_reference_gives_way_on_the_side_the_rule_asks(passing, side):
     data = read_scenario_data(CONFIGS / "paper.toml")
     data["obstacle"] = []
     data["start"]["pose"], data["goal"]["pose"] = [0.0, 3.0, 0.0], [25.0, 3.0, 0.0]
-    data["traffic"] = [{"waypoints": [[24.0, 2.5], [0.0, 2.5]], "speed": 0.3}]
+    data["traffic"] = [{"waypoints": [[10.0, 2.5], [0.0, 2.5]], "speed": 0.3}]
     data["controller"].update(mode="mpc-cbf", passing=passing)
     sc = scenario_from_dict(data)
     ref = make_reference(sc)
@@ -192,3 +192,24 @@ def test_the_reference_stops_before_a_crossing_nobody_can_clear():
     out = ref(x, fc)
     d, _ = fc.hold_distances(out[:, :2], 0.0)
     assert out[-1, 3] == 0.0 and d.min() >= 0.0, "it waits before the ferry's course"
+
+
+def test_traffic_family_episodes_are_valid_deterministic_and_take_the_kinds_in_turn():
+    from asv_safety.families import generate
+    from asv_safety.families.traffic import GIVE_WAY_ROOM, KINDS, OBSTACLE_GAP
+
+    base = load_scenario(CONFIGS / "paper.toml")
+    for i in range(6):
+        sc = generate(base, i, 3, family="traffic")
+        assert sc == generate(base, i, 3, family="traffic")
+        (tv,) = sc.traffic
+        assert tv.name == KINDS[i % 3]
+        a, b = (np.asarray(p) for p in (tv.waypoints[0], tv.waypoints[-1]))
+        for o in sc.obstacles:  # the course keeps its hull off every obstacle
+            c = np.asarray(o.center)
+            s = np.clip((c - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+            assert np.linalg.norm(c - a - s * (b - a)) >= o.radius + tv.radius + OBSTACLE_GAP - 1e-9
+        if tv.name != "crossing":  # water to give way in beside the lane, along the whole channel
+            lo, hi = 0.0, 5.0
+            room = max(hi - (tv.waypoints[0][1] + tv.radius), tv.waypoints[0][1] - tv.radius - lo)
+            assert room >= 2 * sc.vessel.hull_radius + GIVE_WAY_ROOM

@@ -223,7 +223,7 @@ class TrafficForecast:
     hull_radius: float
     margin: float = 0.05
     rate: float = 0.05
-    hold_time: float = 120.0
+    hold_time: float = 30.0
 
     def __len__(self) -> int:
         return len(self.observation)
@@ -334,7 +334,7 @@ class TrafficModel:
     hull_radius: float
     margin: float = 0.05
     rate: float = 0.05
-    hold_time: float = 120.0
+    hold_time: float = 30.0
 
     def forecast(self, observation: Any) -> TrafficForecast | None:
         """The forecast of an observation (``None`` for a controller without traffic and no observation).

@@ -115,7 +115,7 @@ class ControllerConfig:
     traffic_rate: float = 0.05
     """Growth (m/s) of the traffic margin with the prediction time: what a constant course at a speed
     between a stop and the present one does not cover (a turn, an acceleration)."""
-    traffic_hold: float = 120.0
+    traffic_hold: float = 30.0
     """``filter``: how long (s) a certified plan's hold point must stay clear of the traffic's course."""
     passing: str = "any"
     """With traffic, the side the route reference gives way on: ``"any"`` (the nearest clear offset) or
