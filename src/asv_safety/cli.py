@@ -253,12 +253,32 @@ def _cmd_run(args: argparse.Namespace) -> int:
     else:
         out = _out(args, scenario.name)
     out = check_output_dir(out)
+    if scenario.fleet:
+        return _run_fleet(scenario, mode, args, out)
     result = simulate(scenario, mode=mode, seed=args.seed, t_max=args.t_max)
     summary = result.save(out, plot=not args.no_plot)
     extra = ""
     if args.animate:
         extra = f", {result.animate(out / default_animation_name()).name}"
     print(f"{scenario.name} / {mode}: {summary_line(summary)} -> {out}{extra}")
+    return 0
+
+
+def _run_fleet(scenario: Any, mode: str, args: argparse.Namespace, out: Any) -> int:
+    """``run`` on a scenario with a fleet: one folder per member and ``fleet.json``, one line per member."""
+    from .fleet import simulate_fleet
+    from .result import summary_line
+
+    if args.animate:
+        raise _UsageError("--animate is not available for a fleet (each member's folder has its figure)")
+    fleet = simulate_fleet(scenario, mode=mode, seed=args.seed, t_max=args.t_max)
+    summary = fleet.save(out, plot=not args.no_plot)
+    width = max(len(n) for n in fleet.names)
+    for name in fleet.names:
+        print(f"{scenario.name} / {mode} / {name:<{width}}: {summary_line(summary['vessels'][name])}")
+    pairs = ", ".join(f"{k} {v:.3f} m" for k, v in summary["min_separation"].items())
+    print(f"{scenario.name} / {mode}: fleet safe={summary['safe']} reached_goal={summary['reached_goal']} "
+          f"least separation {pairs} -> {out}")
     return 0
 
 

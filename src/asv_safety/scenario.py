@@ -40,7 +40,8 @@ from .errors import ConfigError
 from .estimation import EstimatorConfig
 from .model import VesselParams
 from .planning import RouteConfig
-from .scenario_tables import GoalConfig, SimulationConfig, StartConfig, goal_error
+from .scenario_fleet import check_fleet, fleet_member, member_view
+from .scenario_tables import FleetVessel, GoalConfig, SimulationConfig, StartConfig, goal_error
 from .traffic import TrafficVessel, check_clear_start, name_traffic
 from .waterway import Waterway, WaterwayConfig
 
@@ -77,6 +78,7 @@ class Scenario:
     borders: tuple[Border, ...] = ()
     obstacles: tuple[CircleObstacle, ...] = ()
     traffic: tuple[TrafficVessel, ...] = ()
+    fleet: tuple[FleetVessel, ...] = ()
     waterway: WaterwayConfig | None = None
     flow: FlowConfig = field(default_factory=FlowConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -90,6 +92,7 @@ class Scenario:
         check.set_field(self, "borders", tuple(self.borders))
         check.set_field(self, "obstacles", tuple(self.obstacles))
         check.set_field(self, "traffic", name_traffic(self.traffic))
+        check.set_field(self, "fleet", tuple(self.fleet))
         if self.flow.field == "river" and self.waterway is None:
             raise ConfigError("flow.field = 'river' needs a [waterway] (its banks give the channel's width)",
                               field="flow.field")
@@ -108,6 +111,7 @@ class Scenario:
                         field=f"{label}.pose",
                     )
         check_clear_start(self.traffic, self.start.pose, self.vessel.hull_radius)
+        check_fleet(self)
         error = goal_error(self.start.state, self.goal.state)
         if error <= self.goal.tolerance:
             raise ConfigError(f"goal.tolerance = {self.goal.tolerance:g} is not below the start's distance to the goal "
@@ -166,6 +170,22 @@ class Scenario:
         """A copy with top-level fields replaced (validated again)."""
         return dataclasses.replace(self, **changes)
 
+    def member(self, i: int) -> Scenario:
+        """The fleet's member ``i`` alone: ``0`` is this scenario's vessel, ``i >= 1`` the ``[[fleet]]`` table
+        ``i - 1`` (its start and goal), without the fleet.
+        """
+        return fleet_member(self, i)
+
+    def member_name(self, i: int) -> str:
+        """``own`` for the scenario's vessel, else the ``[[fleet]]`` table's name (``fleet[i-1]`` by default)."""
+        return "own" if i == 0 else (self.fleet[i - 1].name or f"fleet[{i - 1}]")
+
+    def for_member(self, i: int) -> Scenario:
+        """Member ``i`` as its controller sees it: every other member is one more traffic vessel (its hull,
+        at its start; a controller is told where it is at every step).
+        """
+        return member_view(self, i)
+
     def with_mode(self, mode: str) -> Scenario:
         """A copy whose controller runs ``mode``."""
         return self.replace(controller=dataclasses.replace(self.controller, mode=mode))
@@ -184,8 +204,9 @@ _TABLES: dict[str, type] = {
     "vessel": VesselParams,
     "waterway": WaterwayConfig,
 }
-_ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle, "traffic": TrafficVessel}
-_FIELDS = {"border": "borders", "obstacle": "obstacles", "traffic": "traffic"}  # [[key]] -> Scenario field
+_ARRAYS: dict[str, type] = {"border": Border, "obstacle": CircleObstacle, "traffic": TrafficVessel,
+                            "fleet": FleetVessel}
+_FIELDS = {"border": "borders", "obstacle": "obstacles", "traffic": "traffic", "fleet": "fleet"}  # [[key]] -> field
 _TOP_KEYS = {"name"}
 
 
@@ -313,8 +334,9 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     d = _plain(sc)
     d["border"] = d.pop("borders")
     d["obstacle"] = d.pop("obstacles")
-    if not d["traffic"]:
-        d.pop("traffic")
+    for key in ("traffic", "fleet"):
+        if not d[key]:
+            d.pop(key)
     return json.loads(json.dumps(d, default=str))
 
 

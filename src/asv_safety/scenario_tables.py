@@ -7,6 +7,8 @@ re-exports them). Positions and headings obey the limits of :mod:`~asv_safety.li
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +19,7 @@ from . import limits
 from .errors import ConfigError
 from .model import wrap_angle
 
-__all__ = ["GoalConfig", "SimulationConfig", "StartConfig", "goal_error"]
+__all__ = ["FleetVessel", "GoalConfig", "SimulationConfig", "StartConfig", "goal_error"]
 
 
 def goal_error(x: np.ndarray, goal: np.ndarray) -> float:
@@ -100,3 +102,35 @@ class SimulationConfig:
         check.set_field(self, "seed", check.integer("simulation.seed", self.seed, 0))
         check.set_field(self, "substeps", check.integer("simulation.substeps", self.substeps, 4,
                                                         limits.MAX_SUBSTEPS))
+
+
+@dataclass(frozen=True)
+class FleetVessel:
+    """``[[fleet]]``: one more vessel of ours, with its own start and goal (``docs/traffic.md``).
+
+    ``start`` and ``goal`` are tables like ``[start]`` and ``[goal]`` (inline in TOML:
+    ``start = { pose = [0.0, 4.0, 0.0] }``); the hull, controller and estimator are the scenario's.
+    """
+
+    start: StartConfig
+    goal: GoalConfig
+    name: str = ""
+    """A label (``fleet[i]`` by default), unique in the fleet; ``own`` is the scenario's vessel."""
+
+    def __post_init__(self) -> None:
+        for key, cls in (("start", StartConfig), ("goal", GoalConfig)):
+            value = getattr(self, key)
+            if isinstance(value, Mapping):
+                names = [f.name for f in dataclasses.fields(cls)]
+                check.unknown_keys(f"[fleet.{key}]", list(value), names, table=f"fleet.{key}")
+                if "pose" not in value:
+                    raise ConfigError(f"fleet.{key} needs a pose", field=f"fleet.{key}.pose")
+                try:
+                    value = cls(**dict(value))
+                except ConfigError as exc:
+                    raise exc.within(key, f"fleet.{key}") from None
+            if not isinstance(value, cls):
+                raise ConfigError(f"fleet.{key} must be a table with a pose", field=f"fleet.{key}")
+            check.set_field(self, key, value)
+        if self.name != "":
+            check.set_field(self, "name", check.label("fleet.name", self.name))

@@ -20,7 +20,7 @@ from . import limits
 from ._ops import NUMPY
 from .control import Controller, StepInfo, make_controller
 from .disturbance import FlowField
-from .errors import RobustnessWarning
+from .errors import ConfigError, RobustnessWarning
 from .estimation import Estimator, make_estimator, make_sensors
 from .model import CyberShipII, rk4, vessel_rhs
 from .planning import Route, plan_route
@@ -150,13 +150,16 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     ------
     ConfigError
         On a ``t_max`` or ``seed`` override that is invalid or over the limits of
-        :mod:`~asv_safety.limits`.
+        :mod:`~asv_safety.limits`, or a scenario with a fleet.
 
     Warns
     -----
     RobustnessWarning
         A robust mode on a scenario whose thrust cannot reject its disturbance set.
     """
+    if scenario.fleet:
+        raise ConfigError(f"{scenario.name} has a [[fleet]]: run it with asv_safety.fleet.simulate_fleet",
+                          field="fleet")
     mode = scenario.controller.mode if mode is None else mode
     seed = scenario.simulation.seed if seed is None else check.integer("seed", seed, 0)
     if t_max is not None:
