@@ -12,11 +12,12 @@ import os
 import re
 import stat
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ["atomic_write_text", "check_output_dir", "publish", "read_text_file", "safe_file_name"]
+__all__ = ["atomic_write_text", "check_output_dir", "irregular_kind", "publish", "read_text_file", "safe_file_name"]
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 _KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
@@ -52,6 +53,17 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def _kind(mode: int) -> str:
     return next((name for test, name in _KINDS if test(mode)), "not a regular file")
+
+
+def irregular_kind(path: str | Path) -> str | None:
+    """What stands at ``path`` when it is neither absent nor a regular file (a broken link counts)."""
+    if not os.path.lexists(path):
+        return None
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return "a broken symbolic link"
+    return None if stat.S_ISREG(mode) else _kind(mode)
 
 
 def read_text_file(path: str | Path, what: str, limit: int) -> str:
@@ -110,11 +122,14 @@ def safe_file_name(label: str, max_length: int = 100) -> str:
     return name[:max_length] or "scenario"
 
 
-def check_output_dir(path: str | Path, option: str = "--out") -> Path:
+def check_output_dir(path: str | Path, option: str = "--out", files: Iterable[str] = ()) -> Path:
     """Refuse an output folder that is a file, or that cannot be created or written.
 
     Nothing is created: the folder itself, or its nearest existing ancestor, must be a
     directory in which a file can be made (tried with a temporary file, removed at once).
+    Each of ``files`` (the names the command writes or reads there) must be a regular file
+    where it exists: a directory, a FIFO or a device in its place would make the work fail at
+    its end, or a read of it block.
 
     Raises
     ------
@@ -136,6 +151,10 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
         fd, tmp = tempfile.mkstemp(dir=probe, prefix=".asv-safety-probe-")
         os.close(fd)
         os.unlink(tmp)
+        for name in files if probe == p.absolute() else ():  # only an existing folder holds them
+            kind = irregular_kind(p / name)
+            if kind is not None:
+                raise ConfigError(f"{option} {shown}: {name} is {kind}, not a regular file", field=option)
     except ConfigError:
         raise
     except (OSError, ValueError) as exc:

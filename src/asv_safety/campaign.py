@@ -38,6 +38,7 @@ from . import limits
 from ._files import atomic_write_text, check_output_dir
 from ._parallel import call_in_worker, replay
 from .campaign_store import (
+    CAMPAIGN_FILES,
     EPISODES,
     FAMILY,
     MANIFEST,
@@ -139,7 +140,7 @@ def run_campaign(base: Scenario, mode: str, episodes: int, out_dir: str | Path, 
 
     _check_arguments(base, episodes, jobs, seed, flow_offset, t_max)
     family = check_family(base, family, flow_offset)
-    out = check_output_dir(out_dir, "out")
+    out = check_output_dir(out_dir, "out", files=CAMPAIGN_FILES)
     done = prepare(out, campaign_manifest(base, mode, seed, flow_offset, t_max, family), resume)
     finished = {e["episode"] for e in done}
     todo = [i for i in range(episodes) if i not in finished]

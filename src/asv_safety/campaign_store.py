@@ -15,16 +15,18 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ._files import atomic_write_text, read_text_file
+from ._files import atomic_write_text, irregular_kind, read_text_file
 from .errors import ConfigError
 from .families import ALIASES, DEFAULT_FAMILY
 from .scenario import Scenario, scenario_to_dict
 
-__all__ = ["EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
+__all__ = ["CAMPAIGN_FILES", "EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
            "open_for_append", "prepare", "read_episodes", "scenario_hash", "scenario_to_dict"]
 
 EPISODES, MANIFEST = "episodes.jsonl", "manifest.json"
 """The files of a campaign directory (beside ``aggregate.json`` and ``aggregate.md``)."""
+CAMPAIGN_FILES = (MANIFEST, EPISODES, "aggregate.json", "aggregate.md")
+"""Every file a campaign reads or writes in its directory."""
 FAMILY = DEFAULT_FAMILY
 """The family of a campaign that names none (``paper``: one obstacle per slot along the channel)."""
 _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed"),
@@ -37,8 +39,17 @@ def read_episodes(path: str | Path) -> list[dict[str, Any]]:
     """Finished episodes of a campaign file, first record of each episode.
 
     A line that is not a JSON record of an episode (a line cut by a kill mid-write) is ignored.
+
+    Raises
+    ------
+    ConfigError
+        When ``path`` is a directory, a FIFO or a device (reading a FIFO would block).
     """
     p = Path(path)
+    kind = irregular_kind(p)
+    if kind is not None:
+        raise ConfigError(f"cannot read campaign episodes {str(p)!r}: it is {kind}, not a regular file",
+                          field="episodes")
     if not p.exists():
         return []
     out, seen = [], set()

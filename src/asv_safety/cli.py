@@ -202,12 +202,12 @@ def _modes(text: str) -> list[str]:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .compare import compare
+    from .compare import COMPARISON_FILES, compare
     from .result import summary_line
     from .scenario import load_scenario
 
     scenario = load_scenario(args.scenario, args.settings)
-    out = check_output_dir(_out(args, scenario.name, "-compare"))
+    out = check_output_dir(_out(args, scenario.name, "-compare"), files=COMPARISON_FILES)
     results = compare(scenario, args.modes, seed=args.seed, out_dir=out, t_max=args.t_max, plot=not args.no_plot,
                       jobs=args.jobs, progress=not args.no_progress)
     width = max(len(r.name) for r in results)
@@ -240,6 +240,7 @@ def _run_scenario(args: argparse.Namespace) -> Any:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .animation import default_animation_name
+    from .io import RUN_FILES
     from .result import summary_line
     from .simulation import simulate
 
@@ -252,7 +253,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         out = args.from_dir.with_name(args.from_dir.name + tail)
     else:
         out = _out(args, scenario.name)
-    out = check_output_dir(out)
+    out = check_output_dir(out, files=(*RUN_FILES, default_animation_name()) if args.animate else RUN_FILES)
     result = simulate(scenario, mode=mode, seed=args.seed, t_max=args.t_max)
     summary = result.save(out, plot=not args.no_plot)
     extra = ""

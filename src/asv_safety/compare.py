@@ -25,8 +25,11 @@ from .result import STALL_WINDOW, Result
 from .scenario import MODES, Scenario, apply_overrides, scenario_from_dict, scenario_to_dict
 from .simulation import simulate
 
-__all__ = ["COMPARISON_COLUMNS", "Variant", "compare", "comparison_row", "format_cell", "parse_variant",
-           "run_folder", "write_comparison"]
+__all__ = ["COMPARISON_COLUMNS", "COMPARISON_FILES", "Variant", "compare", "comparison_row", "format_cell",
+           "parse_variant", "run_folder", "write_comparison"]
+
+COMPARISON_FILES = ("comparison.csv", "comparison.md", "trajectories.png", "speed_thrust.png")
+"""The files :func:`write_comparison` writes beside the runs' folders."""
 
 COMPARISON_COLUMNS = [
     "mode", "outcome", "safe", "reached_goal", "stalled", "fallbacks", "slack_steps", "min_clearance_obstacle",

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._files import atomic_write_text, publish
+from ._files import atomic_write_text, irregular_kind, publish, read_text_file
 from ._version import __version__
 from .control import Fallback, FallbackCause, SolveStatus, StepInfo
 from .errors import ConfigError
@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from .result import Result
 
 __all__ = ["CSV_COLUMNS", "STEPS_CSV_COLUMNS", "STEP_COLUMNS", "atomic_write_text", "read_run", "read_steps_csv",
-           "read_summary", "read_trajectory_csv", "resolved_scenario_data", "run_table", "steps_table",
+           "RUN_FILES", "read_summary", "read_trajectory_csv", "resolved_scenario_data", "run_table", "steps_table",
            "trajectory_table", "write_run", "write_steps_csv", "write_summary", "write_trajectory_csv"]
 
 CSV_COLUMNS = (
@@ -214,12 +214,16 @@ def read_summary(directory: str | Path) -> dict[str, Any]:
         If it cannot be read or is not a run's summary.
     """
     path = Path(directory) / "summary.json"
+    text = read_text_file(path, "the run summary", SUMMARY_LIMIT)  # a FIFO or a directory: one line, no hang
     try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"cannot read the run summary {str(path)!r}: {exc}") from exc
+        summary = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"cannot read the run summary {str(path)!r}: {exc}") from None
     if not isinstance(summary, dict) or "scenario_data" not in summary:
         raise ConfigError(f"{path} holds no scenario_data (written by an older version?)")
+    if not isinstance(summary["scenario_data"], dict):
+        raise ConfigError(f"{path}: scenario_data must be a table, got {type(summary['scenario_data']).__name__}",
+                          field="scenario_data")
     return summary
 
 
@@ -233,6 +237,10 @@ def resolved_scenario_data(result: Result) -> dict[str, Any]:
 
 
 _ARRAYS = ("t", "x", "x_hat", "w_hat", "w", "gust", "F", "solve_ms")
+SUMMARY_LIMIT = 1 << 26
+"""Largest ``summary.json`` read back (bytes): its scenario may hold a waterway of many points."""
+RUN_FILES = ("summary.json", "trajectory.csv", "steps.csv", "result.npz", "trajectory.png")
+"""The files :func:`write_run` writes into a run's folder."""
 
 
 def _padded(arrays: list[np.ndarray | None], width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -336,6 +344,8 @@ def read_run(directory: str | Path) -> dict[str, Any]:
     d = Path(directory)
     summary = read_summary(d)
     scenario = scenario_from_dict(summary["scenario_data"], source=str(d / "summary.json"))
+    if (kind := irregular_kind(d / "result.npz")) is not None:
+        raise ConfigError(f"cannot read {str(d / 'result.npz')!r}: it is {kind}, not a regular file")
     try:
         with np.load(d / "result.npz", allow_pickle=False) as z:
             arrays = {name: z[name] for name in _ARRAYS}

@@ -334,6 +334,8 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
     ConfigError
         On a malformed setting, an unknown table or an element that does not exist.
     """
+    if not isinstance(data, Mapping):
+        raise ConfigError("a scenario must be a table")
     out = copy.deepcopy(dict(data))
     for item in overrides:
         target, sep, text = item.partition("=")
@@ -351,9 +353,16 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
             if index is None or not isinstance(items, list) or int(index) >= len(items):
                 raise ConfigError(f"setting {item!r}: name an existing element, {table}[0] to "
                                   f"{table}[{len(items) - 1 if isinstance(items, list) else -1}]", field=table)
-            items[int(index)][key] = value
+            _section(items[int(index)], item, f"{table}[{index}]")[key] = value
         elif index is not None:
             raise ConfigError(f"setting {item!r}: [{table}] is a table, not an array of tables", field=table)
         else:
-            out.setdefault(table, {})[key] = value
+            _section(out.setdefault(table, {}), item, table)[key] = value
     return out
+
+
+def _section(value: Any, item: str, where: str) -> dict[str, Any]:
+    """The table a setting writes into; a scenario that holds something else there is refused."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"setting {item!r}: {where} must be a table, got {type(value).__name__}", field=where)
+    return value
