@@ -147,8 +147,18 @@ def test_a_run_that_never_leaves_the_start_is_not_a_success(parked, tmp_path):
     write_comparison([r], tmp_path, plot=False)
     row = (tmp_path / "comparison.md").read_text().splitlines()[-1]
     assert "| mpc | stalled | yes | **no** | **yes** |" in row
+
+
+
+def test_a_short_run_that_never_moves_is_stalled_too(parked, paper):
+    """Shorter than the window, the whole run is judged, at the same rate (0.25 m per 20 s)."""
     short = simulate(parked, mode="mpc", t_max=2.0)
-    assert short.outcome == "timeout" and short.headline().startswith("TIMEOUT ")
+    s = short.summary()
+    assert s["outcome"] == "stalled" and s["stall_window"] == pytest.approx(2.0)
+    assert short.headline().startswith("STALLED safe=True reached_goal=False stalled=True ")
+    assert "STALLED: safe, no progress over the last 2 s" in summary_title(s)
+    moving = simulate(paper, mode="mpc", t_max=2.0)  # from rest, the paper's vessel makes ~0.3 m in 2 s
+    assert moving.progress(0, moving.steps) > 0.1 and moving.outcome == "timeout"
 
 
 def test_success_reads_success():

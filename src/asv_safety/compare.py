@@ -193,7 +193,8 @@ def write_comparison(results: Sequence[Result], out_dir: str | Path, plot: bool 
     head = (f"# Comparison on `{sc.name}` (seed {results[0].seed})\n\n"
             "Clearances are in metres: hull to the obstacle's edge, hull to the bank. `min_h_*` are the "
             "barrier values (dimensionless for obstacles, metres for banks). A run is a `success` only when "
-            f"it is safe and reaches the goal; `stalled` means no progress over the last {STALL_WINDOW:g} s.\n\n")
+            f"it is safe and reaches the goal; `stalled` means no progress over the last {STALL_WINDOW:g} s "
+            "(over the whole run when it is shorter).\n\n")
     atomic_write_text(out / "comparison.md", head + "\n".join(md) + "\n")
     if plot:
         from .plotting import plot_comparison, plot_speed_thrust

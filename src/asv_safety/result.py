@@ -11,7 +11,8 @@ The verdict of a run (:attr:`Result.outcome`) is one word:
 
 - ``success``: every barrier held on the true trajectory and the goal was reached;
 - ``unsafe``: some barrier was violated (whatever else happened);
-- ``stalled``: safe, but no progress over the last :data:`STALL_WINDOW` seconds;
+- ``stalled``: safe, but no progress over the last :data:`STALL_WINDOW` seconds (over the whole
+  run, at the same rate, when it is shorter);
 - ``timeout``: safe and still moving, but the goal was not reached within ``t_max``.
 
 A run that never leaves its start is therefore never a plain success.
@@ -44,7 +45,8 @@ FALLBACK_RECORDS_KEPT = 50
 STALL_WINDOW = 20.0
 """A run that has not reached its goal is *stalled* when, over its last ``STALL_WINDOW`` seconds, ..."""
 STALL_PROGRESS = 0.25
-"""... the vessel progressed less than this (m) along its route (towards the goal without a route)."""
+"""... the vessel progressed less than this (m) along its route (towards the goal without a route);
+a run shorter than the window is judged over its whole length, against the same rate."""
 
 MODIFIED_TOL = 0.01
 """A step's input counts as *modified* by the filter when it differs from the nominal by more than this (N)."""
@@ -130,14 +132,21 @@ class Result:
         return float(np.linalg.norm(a - goal) - np.linalg.norm(b - goal))
 
     @property
+    def stall_window(self) -> float:
+        """The time (s) :attr:`stalled` judges: the last :data:`STALL_WINDOW` s, or the whole run when shorter."""
+        return float(min(STALL_WINDOW, self.t[-1] - self.t[0]))
+
+    @property
     def stalled(self) -> bool:
-        """The goal was not reached and the last :data:`STALL_WINDOW` s brought less than
-        :data:`STALL_PROGRESS` m of progress (never true for a run shorter than the window).
+        """The goal was not reached and the last :attr:`stall_window` s brought less progress than
+        :data:`STALL_PROGRESS` m per :data:`STALL_WINDOW` s (a shorter run is held to the same rate,
+        so that one that never moved is never reported as merely out of time).
         """
-        if self.reached_goal or self.t[-1] - self.t[0] < STALL_WINDOW - 1e-9:
+        window = self.stall_window
+        if self.reached_goal or window <= 0.0:
             return False
-        k0 = int(np.searchsorted(self.t, self.t[-1] - STALL_WINDOW - 1e-9))
-        return self.progress(k0, len(self.t) - 1) < STALL_PROGRESS
+        k0 = int(np.searchsorted(self.t, self.t[-1] - window - 1e-9))
+        return self.progress(k0, len(self.t) - 1) < STALL_PROGRESS * window / STALL_WINDOW
 
     @property
     def outcome(self) -> str:
@@ -185,7 +194,7 @@ class Result:
             "time_to_goal": self.time_to_goal,
             "safe": self.safe,
             "stalled": self.stalled,
-            "stall_window": STALL_WINDOW,
+            "stall_window": self.stall_window,
             "min_clearance_obstacle": _min(clearance[:, self.is_obstacle]),
             "min_clearance_border": _min(clearance[:, ~self.is_obstacle]),
             "min_h_obstacle": _min(obst),
