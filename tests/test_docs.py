@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import re
 import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -55,17 +57,22 @@ def test_tutorial_runs_as_written(workdir, capsys):
     assert (workdir / "results" / "tutorial-compare" / "comparison.md").exists()
 
 
+CITATION = re.compile(r"\bSPEC\b|(?i:(?<![a-z])the[ _]spec(?![a-z])|(?<![a-z])spec[ _]section|\bspec\.md\b)")
+
+
 def test_docs_stand_on_their_own():
+    """No file cites an internal specification: not in prose, not in a test's name."""
     offenders = []
-    for folder in ("configs", "docs", "src", "examples", "tests", "benchmarks"):
-        for path in (ROOT / folder).rglob("*"):
-            if path.is_file() and path.suffix in (".md", ".py", ".toml") and path.name != "test_docs.py":
-                if re.search(r"\bSPEC\b", path.read_text(encoding="utf-8")):
+    for folder, dirs, files in os.walk(ROOT):
+        dirs[:] = [d for d in dirs if not (d.startswith(".") or d in ("results", "build") or d.endswith(".egg-info"))]
+        for name in files:
+            path = Path(folder) / name
+            if path.suffix in (".md", ".py", ".toml", ".txt", ".cfg") and name != "test_docs.py":
+                if CITATION.search(path.read_text(encoding="utf-8", errors="replace")):
                     offenders.append(str(path.relative_to(ROOT)))
-    for name in ("README.md", "CHANGELOG.md"):
-        if re.search(r"\bSPEC\b", (ROOT / name).read_text()):
-            offenders.append(name)
     assert not offenders
+    assert CITATION.search("def test_paper_scenario_is_the_spec(paper):") and CITATION.search("SPEC section 4")
+    assert not CITATION.search("as specified; format(v, spec); importlib.util.find_spec")
 
 
 def test_packaging_license_and_one_version():

@@ -24,7 +24,7 @@ def _with(**tables):
     return data
 
 
-def test_paper_scenario_is_the_spec(paper):
+def test_paper_scenario_is_the_papers(paper):
     assert paper.name == "paper"
     assert paper.start.pose == (0.0, 2.0, 0.0) and paper.start.velocity == (0.0, 0.0, 0.0)
     assert paper.goal.pose == (25.0, 3.0, 0.0) and paper.goal.tolerance == 0.3
