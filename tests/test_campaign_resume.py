@@ -182,3 +182,14 @@ def test_check_manifest_refuses_a_family_version_or_mode_change(key, value, fini
     check_manifest({**held, "family": "slots"}, held, "here")
     with pytest.raises(ConfigError, match="family = 'paper', not 'crossflow' \\(--family differs\\)"):
         check_manifest(legacy, {**held, "family": "crossflow"}, "here")
+
+
+def test_the_manifest_version_is_the_package_version(paper, monkeypatch):
+    """One source of truth: ``asv_safety.__version__``, not the metadata of whatever is installed."""
+    import importlib.metadata
+
+    import asv_safety
+    from asv_safety.campaign import campaign_manifest
+
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "9.9.9-installed-elsewhere")
+    assert campaign_manifest(paper, "mpc", 0, 0.0, 1.0)["version"] == asv_safety.__version__

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ._files import atomic_write_text, irregular_kind, read_text_file
+from ._version import __version__
 from .errors import ConfigError
 from .families import ALIASES, DEFAULT_FAMILY
 from .scenario import Scenario, scenario_to_dict
@@ -70,22 +71,13 @@ def scenario_hash(sc: Scenario) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("asv_safety")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree without metadata
-        return "unknown"
-
-
 def campaign_manifest(base: Scenario, mode: str, seed: int, flow_offset: float, t_max: float | None,
                       family: str = FAMILY) -> dict[str, Any]:
     """What a campaign's episodes depend on: the content of ``manifest.json``."""
     return {"format": 1, "scenario": base.name, "scenario_sha256": scenario_hash(base), "mode": mode,
             "family": ALIASES.get(family, family), "seed": seed, "estimator": base.estimator.enabled,
             "flow_offset": flow_offset, "t_max": base.simulation.t_max if t_max is None else t_max,
-            "version": _version()}
+            "version": __version__}
 
 
 def check_manifest(held: dict[str, Any], wanted: dict[str, Any], where: str) -> None:
