@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import subprocess
@@ -206,15 +207,16 @@ def test_default_output_folder_stays_under_results(tmp_path, monkeypatch, capsys
 
 # -- physical sanity that warns -----------------------------------------------------------------------------------
 def _with_thrust(sc, u_min, u_max, bound):
-    import dataclasses
-
     return sc.replace(controller=dataclasses.replace(sc.controller, u_min=u_min, u_max=u_max),
                       flow=dataclasses.replace(sc.flow, bound=bound))
 
 
 def test_weak_thrusters_warn_that_the_robust_set_cannot_be_rejected(paper):
-    with pytest.raises(ConfigError, match=r"flow.value gives a peak force of 1 N, over 10 x the largest thrust"):
+    with pytest.raises(ConfigError, match=r"flow.scale gives a peak force of 1 N, over 10 x the largest thrust"):
         _with_thrust(paper, (-0.01,) * 3, (0.01,) * 3, 0.0001)  # the paper's 1 N field against 0.01 N thrusters
+    offset = paper.replace(flow=dataclasses.replace(paper.flow, value=(3.0, 0.0)))
+    with pytest.raises(ConfigError, match=r"flow.value gives a peak force of 4 N, over 10 x the largest thrust"):
+        _with_thrust(offset, (-0.01,) * 3, (0.01,) * 3, 0.0001)  # an offset larger than the field: its key
     weak = _with_thrust(paper, (-0.5,) * 3, (0.5,) * 3, paper.flow.bound)
     assert limits.robust_authority(weak) is not None
     with pytest.warns(RobustnessWarning, match="the robust modes cannot reject the disturbance set"):

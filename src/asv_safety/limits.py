@@ -271,7 +271,10 @@ def _thrust_scale(sc: Scenario) -> float:
 def _check_flow(sc: Scenario) -> None:
     """The flow, its gusts and the robust set stay within :data:`FLOW_THRUST_RATIO` times the thrust."""
     f, limit, peak = sc.flow, FLOW_THRUST_RATIO * _thrust_scale(sc), _flow_peak(sc)
-    peak_field = "flow.max_force" if f.field == "river" else "flow.value"
+    # the key that sets the peak: the paper field's own 1 N comes from its scale, not from the offset
+    peak_field = {"river": "flow.max_force", "paper": "flow.scale"}.get(f.field, "flow.value")
+    if f.field == "paper" and max(abs(v) for v in f.value) > abs(f.scale):
+        peak_field = "flow.value"
     for field, value, what in ((peak_field, peak, "peak force"), ("flow.gust_sigma", 3.0 * f.gust_sigma,
                                                                     "3-sigma gust"),
                                ("flow.bound", max(f.half_widths), "disturbance bound")):
