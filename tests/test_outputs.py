@@ -212,3 +212,18 @@ def test_reprs_are_short(filter_run, paper):
     assert len(repr(filter_run)) < 250 and "outcome='timeout'" in repr(filter_run)
     assert len(repr(filter_run.infos[0])) < 200
     assert repr(make_controller(paper, "mpc")).startswith("MpcController(mode='mpc'")
+
+
+def test_the_file_writers_are_exported_without_their_import_cost(filter_run, tmp_path):
+    import subprocess
+    import sys
+
+    from asv_safety import plot_trajectory, write_run
+
+    summary = write_run(filter_run, tmp_path, plot=False)
+    assert summary["steps"] == filter_run.steps and (tmp_path / "summary.json").exists()
+    plot_trajectory(filter_run, tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 0
+    code = "import sys, asv_safety; print('matplotlib' in sys.modules, 'pandas' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.split() == \
+        ["False", "False"]

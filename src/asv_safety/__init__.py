@@ -35,6 +35,18 @@ from .simulation import Plant, simulate
 # The library's one logger; applications decide where its records go.
 _logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
+# Exported but imported on first use: the file writers bring pandas' and matplotlib's import time
+_LAZY = {"write_run": "io", "plot_trajectory": "plotting"}
+
+
+def __getattr__(name: str):
+    """``write_run`` and ``plot_trajectory``, imported when first asked for."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 __all__ = [
     "AsvSafetyError",
     "AsvSafetyWarning",
@@ -64,7 +76,9 @@ __all__ = [
     "make_controller",
     "make_flow_field",
     "plan_route",
+    "plot_trajectory",
     "scenario_from_dict",
     "shield",
     "simulate",
+    "write_run",
 ]
