@@ -112,3 +112,18 @@ def test_a_setting_into_a_table_the_file_holds_as_a_value(tmp_path, capsys):
         apply_overrides(data, ["obstacle[0].radius=1"])
     with pytest.raises(ConfigError, match="a scenario must be a table"):
         apply_overrides("x", [])
+
+
+def test_run_from_a_geojson_run_needs_no_file_and_ignores_its_edits(tmp_path, capsys):
+    from .test_campaign_resume import _geojson_scenario
+
+    path = _geojson_scenario(tmp_path, 5)
+    first, again = tmp_path / "first", tmp_path / "again"
+    assert main(["run", str(path), *FAST, "--no-plot", "--out", str(first)]) == 0
+    _geojson_scenario(tmp_path, 3)  # the file changes after the run ...
+    (tmp_path / "reach.geojson").unlink()  # ... and disappears
+    assert main(["run", "--from", str(first), "--no-plot", "--out", str(again)]) == 0
+    assert (first / "trajectory.csv").read_text().splitlines()[1:][-1].split(",")[:7] == \
+        (again / "trajectory.csv").read_text().splitlines()[1:][-1].split(",")[:7]
+    data = json.loads((first / "summary.json").read_text())["scenario_data"]["waterway"]
+    assert "geojson" not in data and data["polygon"][2] == [30.0, 5.0]

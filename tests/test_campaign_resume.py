@@ -193,3 +193,21 @@ def test_the_manifest_version_is_the_package_version(paper, monkeypatch):
 
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "9.9.9-installed-elsewhere")
     assert campaign_manifest(paper, "mpc", 0, 0.0, 1.0)["version"] == asv_safety.__version__
+
+
+def _geojson_scenario(folder, top):
+    (folder / "reach.geojson").write_text(json.dumps(
+        {"type": "Polygon", "coordinates": [[[0, 0], [30, 0], [30, top], [0, top], [0, 0]]]}))
+    (folder / "s.toml").write_text('name = "reach"\n[start]\npose = [1.0, 2.0, 0.0]\n[goal]\npose = [20.0, 2.0, 0.0]\n'
+                                   '[waterway]\ngeojson = "reach.geojson"\n[flow]\nfield = "none"\nbound = 0.2\n')
+    return folder / "s.toml"
+
+
+def test_an_edited_geojson_file_is_another_scenario(tmp_path):
+    from asv_safety import load_scenario
+
+    path = _geojson_scenario(tmp_path, 5)
+    before = scenario_hash(load_scenario(path))
+    _geojson_scenario(tmp_path, 4.5)  # same path, other banks
+    assert scenario_hash(load_scenario(path)) != before
+    assert scenario_hash(load_scenario(path)) == scenario_hash(load_scenario(path))

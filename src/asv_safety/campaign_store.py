@@ -66,8 +66,15 @@ def read_episodes(path: str | Path) -> list[dict[str, Any]]:
 
 
 def scenario_hash(sc: Scenario) -> str:
-    """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON."""
-    text = json.dumps(scenario_to_dict(sc), sort_keys=True, separators=(",", ":"))
+    """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON.
+
+    A waterway read from a GeoJSON file counts with its rings, not only its path: an edited file
+    is another scenario.
+    """
+    data = scenario_to_dict(sc)
+    if sc.waterway is not None and sc.waterway.geojson is not None:
+        data["waterway"]["rings"] = [sc.waterway.exterior, *sc.waterway.interiors]
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 

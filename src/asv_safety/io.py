@@ -228,8 +228,16 @@ def read_summary(directory: str | Path) -> dict[str, Any]:
 
 
 def resolved_scenario_data(result: Result) -> dict[str, Any]:
-    """The run's scenario as data, with the mode, seed and time limit it actually ran with."""
+    """The run's scenario as data, with the mode, seed and time limit it actually ran with.
+
+    A waterway read from a GeoJSON file is written as the polygon and holes it gave (the origin
+    subtracted), so the data repeats the run without the file, and unchanged if it is edited.
+    """
     data = scenario_to_dict(result.scenario)
+    water = result.scenario.waterway
+    if water is not None and water.geojson is not None:
+        data["waterway"] = {"polygon": [list(p) for p in water.exterior],
+                            "holes": [[list(p) for p in ring] for ring in water.interiors]}
     data["simulation"].update(seed=int(result.seed), t_max=float(result.t_max or data["simulation"]["t_max"]))
     if result.mode in MODES:
         data["controller"]["mode"] = result.mode
