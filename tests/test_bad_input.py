@@ -250,3 +250,12 @@ def test_scenarios_built_in_python_obey_the_limits():
                             "obstacle": [{"center": [100.0 + i, 50.0], "radius": 0.1} for i in range(26)]})
     with pytest.raises(ConfigError, match=r"t_max / controller.dt"):
         simulate(load_scenario(CONFIGS / "paper.toml"), mode="mpc", t_max=1e5)
+
+
+@pytest.mark.parametrize("argv", [["--t-max", "0.1"], ["--t-max", "1e-9"], ["--set", "simulation.t_max=0.05"]])
+def test_a_run_shorter_than_one_control_period_is_refused(argv, tmp_path, capsys):
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc", *argv, "--no-plot",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "shorter than one control period (controller.dt = 0.2 s)" in err
+    assert "t_max" in err and not (tmp_path / "o").exists()

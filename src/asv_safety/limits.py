@@ -138,8 +138,13 @@ def waterway_corners(sc: Scenario) -> int:
 
 
 def check_run_length(t_max: float, dt: float, substeps: int, where: str = "simulation.t_max") -> None:
-    """Refuse a run of more than :data:`MAX_CONTROL_STEPS` steps or :data:`MAX_PLANT_SUBSTEPS` sub-steps."""
+    """Refuse a run of no step, or of more than :data:`MAX_CONTROL_STEPS` steps or :data:`MAX_PLANT_SUBSTEPS`
+    sub-steps.
+    """
     steps = t_max / dt
+    if steps < 1.0 - 1e-9:  # a run that takes no step has no verdict: it could only read "safe"
+        raise _refuse(where, f"= {t_max:g} s is shorter than one control period (controller.dt = {dt:g} s): "
+                             f"the run would take no step")
     if steps > MAX_CONTROL_STEPS:
         raise _refuse(where, f"/ controller.dt = {steps:.3g} control steps exceeds the limit of "
                              f"{MAX_CONTROL_STEPS} (raise dt or lower t_max)")
