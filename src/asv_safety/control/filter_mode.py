@@ -166,7 +166,10 @@ class Shield:
     """A safety shield for any policy: ``filter(x_hat, w_hat, u_desired) -> (F, info)``.
 
     Built by :func:`asv_safety.shield`; it runs the ``filter`` mode's certificate on the
-    desired input instead of the nominal MPC's plan.
+    desired input instead of the nominal MPC's plan. Between calls it keeps the last certified
+    plan, whose next input is the fallback when no new plan is certified: call :meth:`reset` at
+    the start of each episode and whenever the state jumps (a reset of the simulation, a large
+    correction of the estimate), or the fallback is a plan made for another state.
 
     Parameters
     ----------
