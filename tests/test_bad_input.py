@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import subprocess
@@ -206,15 +207,16 @@ def test_default_output_folder_stays_under_results(tmp_path, monkeypatch, capsys
 
 # -- physical sanity that warns -----------------------------------------------------------------------------------
 def _with_thrust(sc, u_min, u_max, bound):
-    import dataclasses
-
     return sc.replace(controller=dataclasses.replace(sc.controller, u_min=u_min, u_max=u_max),
                       flow=dataclasses.replace(sc.flow, bound=bound))
 
 
 def test_weak_thrusters_warn_that_the_robust_set_cannot_be_rejected(paper):
-    with pytest.raises(ConfigError, match=r"flow.value gives a peak force of 1 N, over 10 x the largest thrust"):
+    with pytest.raises(ConfigError, match=r"flow.scale gives a peak force of 1 N, over 10 x the largest thrust"):
         _with_thrust(paper, (-0.01,) * 3, (0.01,) * 3, 0.0001)  # the paper's 1 N field against 0.01 N thrusters
+    offset = paper.replace(flow=dataclasses.replace(paper.flow, value=(3.0, 0.0)))
+    with pytest.raises(ConfigError, match=r"flow.value gives a peak force of 4 N, over 10 x the largest thrust"):
+        _with_thrust(offset, (-0.01,) * 3, (0.01,) * 3, 0.0001)  # an offset larger than the field: its key
     weak = _with_thrust(paper, (-0.5,) * 3, (0.5,) * 3, paper.flow.bound)
     assert limits.robust_authority(weak) is not None
     with pytest.warns(RobustnessWarning, match="the robust modes cannot reject the disturbance set"):
@@ -248,3 +250,12 @@ def test_scenarios_built_in_python_obey_the_limits():
                             "obstacle": [{"center": [100.0 + i, 50.0], "radius": 0.1} for i in range(26)]})
     with pytest.raises(ConfigError, match=r"t_max / controller.dt"):
         simulate(load_scenario(CONFIGS / "paper.toml"), mode="mpc", t_max=1e5)
+
+
+@pytest.mark.parametrize("argv", [["--t-max", "0.1"], ["--t-max", "1e-9"], ["--set", "simulation.t_max=0.05"]])
+def test_a_run_shorter_than_one_control_period_is_refused(argv, tmp_path, capsys):
+    assert main(["run", str(CONFIGS / "paper.toml"), "--mode", "mpc", *argv, "--no-plot",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "shorter than one control period (controller.dt = 0.2 s)" in err
+    assert "t_max" in err and not (tmp_path / "o").exists()

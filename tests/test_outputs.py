@@ -147,8 +147,18 @@ def test_a_run_that_never_leaves_the_start_is_not_a_success(parked, tmp_path):
     write_comparison([r], tmp_path, plot=False)
     row = (tmp_path / "comparison.md").read_text().splitlines()[-1]
     assert "| mpc | stalled | yes | **no** | **yes** |" in row
+
+
+
+def test_a_short_run_that_never_moves_is_stalled_too(parked, paper):
+    """Shorter than the window, the whole run is judged, at the same rate (0.25 m per 20 s)."""
     short = simulate(parked, mode="mpc", t_max=2.0)
-    assert short.outcome == "timeout" and short.headline().startswith("TIMEOUT ")
+    s = short.summary()
+    assert s["outcome"] == "stalled" and s["stall_window"] == pytest.approx(2.0)
+    assert short.headline().startswith("STALLED safe=True reached_goal=False stalled=True ")
+    assert "STALLED: safe, no progress over the last 2 s" in summary_title(s)
+    moving = simulate(paper, mode="mpc", t_max=2.0)  # from rest, the paper's vessel makes ~0.3 m in 2 s
+    assert moving.progress(0, moving.steps) > 0.1 and moving.outcome == "timeout"
 
 
 def test_success_reads_success():
@@ -202,3 +212,18 @@ def test_reprs_are_short(filter_run, paper):
     assert len(repr(filter_run)) < 250 and "outcome='timeout'" in repr(filter_run)
     assert len(repr(filter_run.infos[0])) < 200
     assert repr(make_controller(paper, "mpc")).startswith("MpcController(mode='mpc'")
+
+
+def test_the_file_writers_are_exported_without_their_import_cost(filter_run, tmp_path):
+    import subprocess
+    import sys
+
+    from asv_safety import plot_trajectory, write_run
+
+    summary = write_run(filter_run, tmp_path, plot=False)
+    assert summary["steps"] == filter_run.steps and (tmp_path / "summary.json").exists()
+    plot_trajectory(filter_run, tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 0
+    code = "import sys, asv_safety; print('matplotlib' in sys.modules, 'pandas' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.split() == \
+        ["False", "False"]

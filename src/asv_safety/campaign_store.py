@@ -15,16 +15,19 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ._files import atomic_write_text, read_text_file
+from ._files import atomic_write_text, irregular_kind, read_text_file
+from ._version import __version__
 from .errors import ConfigError
 from .families import ALIASES, DEFAULT_FAMILY
 from .scenario import Scenario, scenario_to_dict
 
-__all__ = ["EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
+__all__ = ["CAMPAIGN_FILES", "EPISODES", "FAMILY", "MANIFEST", "append_line", "campaign_manifest", "check_manifest",
            "open_for_append", "prepare", "read_episodes", "scenario_hash", "scenario_to_dict"]
 
 EPISODES, MANIFEST = "episodes.jsonl", "manifest.json"
 """The files of a campaign directory (beside ``aggregate.json`` and ``aggregate.md``)."""
+CAMPAIGN_FILES = (MANIFEST, EPISODES, "aggregate.json", "aggregate.md")
+"""Every file a campaign reads or writes in its directory."""
 FAMILY = DEFAULT_FAMILY
 """The family of a campaign that names none (``paper``: one obstacle per slot along the channel)."""
 _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed"),
@@ -37,8 +40,17 @@ def read_episodes(path: str | Path) -> list[dict[str, Any]]:
     """Finished episodes of a campaign file, first record of each episode.
 
     A line that is not a JSON record of an episode (a line cut by a kill mid-write) is ignored.
+
+    Raises
+    ------
+    ConfigError
+        When ``path`` is a directory, a FIFO or a device (reading a FIFO would block).
     """
     p = Path(path)
+    kind = irregular_kind(p)
+    if kind is not None:
+        raise ConfigError(f"cannot read campaign episodes {str(p)!r}: it is {kind}, not a regular file",
+                          field="episodes")
     if not p.exists():
         return []
     out, seen = [], set()
@@ -54,18 +66,16 @@ def read_episodes(path: str | Path) -> list[dict[str, Any]]:
 
 
 def scenario_hash(sc: Scenario) -> str:
-    """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON."""
-    text = json.dumps(scenario_to_dict(sc), sort_keys=True, separators=(",", ":"))
+    """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON.
+
+    A waterway read from a GeoJSON file counts with its rings, not only its path: an edited file
+    is another scenario.
+    """
+    data = scenario_to_dict(sc)
+    if sc.waterway is not None and sc.waterway.geojson is not None:
+        data["waterway"]["rings"] = [sc.waterway.exterior, *sc.waterway.interiors]
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("asv_safety")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree without metadata
-        return "unknown"
 
 
 def campaign_manifest(base: Scenario, mode: str, seed: int, flow_offset: float, t_max: float | None,
@@ -74,7 +84,7 @@ def campaign_manifest(base: Scenario, mode: str, seed: int, flow_offset: float, 
     return {"format": 1, "scenario": base.name, "scenario_sha256": scenario_hash(base), "mode": mode,
             "family": ALIASES.get(family, family), "seed": seed, "estimator": base.estimator.enabled,
             "flow_offset": flow_offset, "t_max": base.simulation.t_max if t_max is None else t_max,
-            "version": _version()}
+            "version": __version__}
 
 
 def check_manifest(held: dict[str, Any], wanted: dict[str, Any], where: str) -> None:

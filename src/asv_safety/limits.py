@@ -138,8 +138,13 @@ def waterway_corners(sc: Scenario) -> int:
 
 
 def check_run_length(t_max: float, dt: float, substeps: int, where: str = "simulation.t_max") -> None:
-    """Refuse a run of more than :data:`MAX_CONTROL_STEPS` steps or :data:`MAX_PLANT_SUBSTEPS` sub-steps."""
+    """Refuse a run of no step, or of more than :data:`MAX_CONTROL_STEPS` steps or :data:`MAX_PLANT_SUBSTEPS`
+    sub-steps.
+    """
     steps = t_max / dt
+    if steps < 1.0 - 1e-9:  # a run that takes no step has no verdict: it could only read "safe"
+        raise _refuse(where, f"= {t_max:g} s is shorter than one control period (controller.dt = {dt:g} s): "
+                             f"the run would take no step")
     if steps > MAX_CONTROL_STEPS:
         raise _refuse(where, f"/ controller.dt = {steps:.3g} control steps exceeds the limit of "
                              f"{MAX_CONTROL_STEPS} (raise dt or lower t_max)")
@@ -271,7 +276,10 @@ def _thrust_scale(sc: Scenario) -> float:
 def _check_flow(sc: Scenario) -> None:
     """The flow, its gusts and the robust set stay within :data:`FLOW_THRUST_RATIO` times the thrust."""
     f, limit, peak = sc.flow, FLOW_THRUST_RATIO * _thrust_scale(sc), _flow_peak(sc)
-    peak_field = "flow.max_force" if f.field == "river" else "flow.value"
+    # the key that sets the peak: the paper field's own 1 N comes from its scale, not from the offset
+    peak_field = {"river": "flow.max_force", "paper": "flow.scale"}.get(f.field, "flow.value")
+    if f.field == "paper" and max(abs(v) for v in f.value) > abs(f.scale):
+        peak_field = "flow.value"
     for field, value, what in ((peak_field, peak, "peak force"), ("flow.gust_sigma", 3.0 * f.gust_sigma,
                                                                     "3-sigma gust"),
                                ("flow.bound", max(f.half_widths), "disturbance bound")):
