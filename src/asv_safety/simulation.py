@@ -158,8 +158,7 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
         A robust mode on a scenario whose thrust cannot reject its disturbance set.
     """
     if scenario.fleet:
-        raise ConfigError(f"{scenario.name} has a [[fleet]]: run it with asv_safety.fleet.simulate_fleet",
-                          field="fleet")
+        raise ConfigError(f"{scenario.name} has a [[fleet]]: use asv_safety.fleet.simulate_fleet", field="fleet")
     mode = scenario.controller.mode if mode is None else mode
     seed = scenario.simulation.seed if seed is None else check.integer("seed", seed, 0)
     if t_max is not None:
