@@ -254,3 +254,22 @@ def test_vertex_rollouts_match_the_numpy_model_and_catch_a_crossing(paper):
     res = flt.certify(x, fast, w)
     assert res.rung != "hard" or nonlinear_clearance(flt.rollouts, flt.barriers, flt.disturbance, x, res.u,
                                                      res.tail) >= 0.0
+
+
+def test_a_jump_of_the_state_drops_the_stored_plan_and_modified_follows_the_applied_input():
+    """After a certified step at one state, a call for a state far from where the plan led brakes: the
+    stored plan (made for the other state) is not applied, and ``modified`` is measured on what was."""
+    from asv_safety import load_scenario, shield
+    from asv_safety.control.filter_mode import JUMP
+
+    sc = load_scenario(CONFIGS / "paper.toml")
+    guard = shield(sc)
+    x0 = sc.x0.copy()
+    F0, info0 = guard.filter(x0, np.zeros(2), [0.0, 0.0, 0.0])
+    assert info0.fallback is None
+    far = np.array([3.6, 2.0, 0.0, 0.6, 0.0, 0.0])
+    assert np.hypot(*(far[:2] - x0[:2])) > JUMP[0]
+    F, info = guard.filter(far, np.zeros(2), [8.0, 0.0, 0.0])
+    assert info.fallback is None or info.fallback.rung != "backup", "a plan made for another state is not the backup"
+    if info.fallback is not None:  # what was applied, not the uncertified answer
+        assert info.extras["modified"] == pytest.approx(float(np.max(np.abs(F - info.extras["nominal_u"]))))

@@ -24,7 +24,18 @@ from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
 
-__all__ = ["FilterController", "Shield"]
+__all__ = ["JUMP", "FilterController", "Shield"]
+
+JUMP = (0.5, 0.5)
+"""A stored certified plan is dropped when the estimate lands farther than this (m, rad) from where the
+plan put the vessel one step before (a jump of the estimate, or a call for another state): the plan
+certifies nothing for a state it was not made for, and the fallback is then braking."""
+
+
+def _jumped(x: np.ndarray, expected: np.ndarray) -> bool:
+    """The estimate ``x`` is more than :data:`JUMP` from the expected state (position, heading)."""
+    e = np.asarray(x, dtype=float) - expected
+    return bool(np.hypot(e[0], e[1]) > JUMP[0] or abs(np.angle(np.exp(1j * e[2]))) > JUMP[1])
 
 
 class FilterController(PredictiveController):
@@ -57,6 +68,8 @@ class FilterController(PredictiveController):
         self._desired: np.ndarray | None = None  # set only during a shield() step
         self._certified: tuple[np.ndarray, np.ndarray, Tail] | None = None  # (V, tail inputs, reference) certified
         self._backup: np.ndarray | None = None  # the certified plan's next input, when this step has no new one
+        self._expected: np.ndarray | None = None  # where the stored plan puts the vessel at the next step
+        self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
 
     def reset(self) -> None:
         """Forget the nominal's warm start, the certified plan and the last result."""
@@ -65,6 +78,7 @@ class FilterController(PredictiveController):
         self.last_result = None
         self._certified = None
         self._backup = None
+        self._expected = None
 
     def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
         """The least clearance for every barrier (the estimate's error is covered inside the rows)."""
@@ -73,9 +87,12 @@ class FilterController(PredictiveController):
     def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
         """The last certified plan continued from here (its stopping policy in feedback), else braking."""
         if self._backup is not None:
-            F, self._backup = self._backup, None
-            return F, "backup"
-        return self.ladder.fallback(x, w)
+            F, rung, self._backup = self._backup, "backup", None
+        else:
+            F, rung = self.ladder.fallback(x, w)
+        if "nominal_u" in self._extras:  # what was applied, not the uncertified answer
+            self._extras["modified"] = float(np.max(np.abs(np.asarray(F) - self._extras["nominal_u"])))
+        return F, rung
 
     def _candidate(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, Tail]:
         """The last certified plan from where the vessel is, else stopping from here with the stopping policy.
@@ -139,6 +156,8 @@ class FilterController(PredictiveController):
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
              forecast: TrafficForecast | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
+        if self._expected is not None and _jumped(x, self._expected):
+            self._certified = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast)
         candidate = self._candidate(x, w)
         stop = self.stops.tail if forecast is None else functools.partial(
@@ -148,23 +167,31 @@ class FilterController(PredictiveController):
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
         found = fr.rung == "hard" or (fr.found and self._certified is None)
+        self._expected = None
         if fr.rung == "hard":
             self._certified = (fr.u.copy(), fr.u_tail.copy(), fr.tail)
+            self._expected = fr.x[1].copy()
         elif self._certified is not None:  # the stored plan ages by one step; its next input is the fallback
             self._backup = candidate[0][0].copy()
             V, u_tail, tail = self._certified
             self._certified = (candidate[0], np.vstack([u_tail[1:], u_tail[-1:]]), tail.shifted())
+            self._expected = self.model.step(x, self._backup, w, self.dt)
         cause = None if found else (FallbackCause.INFEASIBLE if fr.found else FallbackCause.of(fr.status))
+        self._extras = extras = self._report(fr, U_nom, source, nom)
         return Plan(u=np.vstack([fr.u, fr.u_tail]), x=fr.x, status=fr.status, found=found,
                     cause=cause, detail=fr.detail or f"no certified plan ({fr.rung} rung)",
-                    binding=fr.binding, binding_value=fr.binding_residual, slack_max=fr.slack,
-                    extras={"nominal_u": U_nom[0].copy(), "nominal_status": "-" if nom is None else nom.status.value,
-                            "nominal_source": source, "rung": fr.rung, "binding_kind": fr.binding_kind,
-                            "binding_vertex": fr.binding_vertex, "binding_step": fr.binding_step,
-                            "modified": fr.modified, "p_star": fr.p_star.copy(),
-                            "nlp_time": 0.0 if nom is None else nom.solve_time,
-                            "qp_data_time": fr.data_time, "qp_solve_time": fr.solve_time,
-                            "rows": len(fr.rows.b), "rows_dropped": fr.rows.dropped})
+                    binding=fr.binding, binding_value=fr.binding_residual, slack_max=fr.slack, extras=extras)
+
+    @staticmethod
+    def _report(fr: FilterResult, U_nom: np.ndarray, source: str, nom: Any) -> dict[str, Any]:
+        """The step's extras: the nominal, the rung, the binding row, how far the input moved, the timings."""
+        return {"nominal_u": U_nom[0].copy(), "nominal_status": "-" if nom is None else nom.status.value,
+                "nominal_source": source, "rung": fr.rung, "binding_kind": fr.binding_kind,
+                "binding_vertex": fr.binding_vertex, "binding_step": fr.binding_step,
+                "modified": fr.modified, "p_star": fr.p_star.copy(),
+                "nlp_time": 0.0 if nom is None else nom.solve_time,
+                "qp_data_time": fr.data_time, "qp_solve_time": fr.solve_time,
+                "rows": len(fr.rows.b), "rows_dropped": fr.rows.dropped}
 
     def commit(self, x: np.ndarray, F: np.ndarray) -> None:
         """The nominal MPC takes its next input increment against the applied input."""
@@ -176,9 +203,9 @@ class Shield:
 
     Built by :func:`asv_safety.shield`; it runs the ``filter`` mode's certificate on the
     desired input instead of the nominal MPC's plan. Between calls it keeps the last certified
-    plan, whose next input is the fallback when no new plan is certified: call :meth:`reset` at
-    the start of each episode and whenever the state jumps (a reset of the simulation, a large
-    correction of the estimate), or the fallback is a plan made for another state.
+    plan, whose next input is the fallback when no new plan is certified. A state more than
+    :data:`JUMP` from where that plan put the vessel drops it (the fallback is then braking); call
+    :meth:`reset` at the start of each episode all the same.
 
     Parameters
     ----------
