@@ -202,3 +202,28 @@ def test_warnings_are_one_line_each_without_source(tmp_path, capsys, monkeypatch
     assert err == ["asv-safety: warning: UserWarning: first line second line",
                    "asv-safety: warning: filter: fell back to brake (infeasible: test)"]
     assert not logging.getLogger("asv_safety").handlers[1:]  # the command's handler is gone afterwards
+
+
+def test_ctrl_c_inside_a_solver_still_stops_the_command():
+    """IPOPT catches an interrupt that lands inside it and carries on; the CLI's handler interrupts again."""
+    import signal
+    import threading
+    import time
+
+    import casadi as ca
+
+    from asv_safety.cli import _interruptible
+
+    x = ca.SX.sym("x", 60)
+    g = ca.vertcat(*[x[i] ** 2 + x[i + 1] ** 2 for i in range(59)])
+    nlp = ca.nlpsol("s", "ipopt", {"x": x, "f": ca.sumsqr(ca.sin(x) + x**2), "g": g},
+                    {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes"})
+    solves = 0
+    threading.Timer(0.5, signal.raise_signal, args=(signal.SIGINT,)).start()
+    t0 = time.time()
+    with pytest.raises(KeyboardInterrupt), _interruptible():
+        while time.time() - t0 < 20.0:
+            nlp(x0=np.ones(60), lbg=1, ubg=4)
+            solves += 1
+    assert time.time() - t0 < 10.0, "the interrupt was lost"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back

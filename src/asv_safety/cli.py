@@ -8,10 +8,13 @@ and the library's log records (``asv_safety`` logger) are shown as one line each
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import contextlib
 import logging
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -313,6 +316,41 @@ def _one_line_warnings() -> Iterator[None]:
         logger.removeHandler(handler)
 
 
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """Ctrl-C stops the command even when it arrives inside a solver.
+
+    CasADi's solvers catch an interrupt that lands inside them and carry on (IPOPT logs
+    ``KeyboardInterruptException`` and returns its answer), so a Ctrl-C could be lost and a
+    campaign run to its end. After the first one, the main thread is interrupted again every
+    0.1 s until the interrupt reaches Python code and the command ends.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    stop = threading.Event()
+
+    def repeat() -> None:
+        while not stop.wait(0.1):
+            _thread.interrupt_main()
+
+    repeater = threading.Thread(target=repeat, daemon=True)
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if not repeater.is_alive() and not stop.is_set():
+            repeater.start()
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        stop.set()
+        if repeater.is_alive():
+            repeater.join()
+        signal.signal(signal.SIGINT, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``asv-safety`` and ``python -m asv_safety``."""
     parser = _build_parser()
@@ -320,7 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         _check_common(args)
         commands = {"run": _cmd_run, "compare": _cmd_compare, "bench": _cmd_bench, "campaign": _cmd_campaign}
-        with _one_line_warnings():
+        with _one_line_warnings(), _interruptible():
             return commands[args.command](args)
     except SystemExit as exc:  # --version and --help
         return int(exc.code or 0)
