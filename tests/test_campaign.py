@@ -62,7 +62,9 @@ def test_interrupted_campaign_resumes_to_the_same_aggregate(tmp_path):
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(["campaign", str(CONFIGS / "paper.toml"), *args, "--out", str(full)]) == 0
     proc = subprocess.Popen([sys.executable, "-m", "asv_safety", "campaign", str(CONFIGS / "paper.toml"), *args,
-                             "--out", str(cut)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             "--out", str(cut)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            # Ctrl-C as a terminal gives it: a background job (make &, nohup) would ignore it
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline and len(read_episodes(cut / "episodes.jsonl")) < 2:
         time.sleep(0.01)

@@ -218,12 +218,14 @@ def test_ctrl_c_inside_a_solver_still_stops_the_command():
     g = ca.vertcat(*[x[i] ** 2 + x[i + 1] ** 2 for i in range(59)])
     nlp = ca.nlpsol("s", "ipopt", {"x": x, "f": ca.sumsqr(ca.sin(x) + x**2), "g": g},
                     {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes"})
-    solves = 0
-    threading.Timer(0.5, signal.raise_signal, args=(signal.SIGINT,)).start()
-    t0 = time.time()
-    with pytest.raises(KeyboardInterrupt), _interruptible():
-        while time.time() - t0 < 20.0:
-            nlp(x0=np.ones(60), lbg=1, ubg=4)
-            solves += 1
-    assert time.time() - t0 < 10.0, "the interrupt was lost"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job (make, nohup) ignores it
+    try:
+        threading.Timer(0.5, signal.raise_signal, args=(signal.SIGINT,)).start()
+        t0 = time.time()
+        with pytest.raises(KeyboardInterrupt), _interruptible():
+            while time.time() - t0 < 20.0:
+                nlp(x0=np.ones(60), lbg=1, ubg=4)
+        assert time.time() - t0 < 10.0, "the interrupt was lost"
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, before)

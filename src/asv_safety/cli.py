@@ -325,8 +325,8 @@ def _interruptible() -> Iterator[None]:
     campaign run to its end. After the first one, the main thread is interrupted again every
     0.1 s until the interrupt reaches Python code and the command ends.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield  # a background job that ignores Ctrl-C keeps ignoring it
         return
     stop = threading.Event()
 
