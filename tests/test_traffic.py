@@ -85,10 +85,9 @@ def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differe
     tv = [TrafficVessel(waypoints=((12.0, 3.0), (0.0, 3.5)), speed=0.4, position_sigma=0.02)]
     fc = TrafficModel(1, 0.644).forecast(observe_traffic(tv, 3.0))
     tp = TrafficParameters(1, 0.2)
-    p, tau = ca.SX.sym("p", 2), ca.SX.sym("tau")
-    rows = TrafficParameters(1, 0.2)
-    h_sym = rows.barrier(0, p, 1.0)  # one second ahead
-    f = ca.Function("h", [p, rows.symbol], [h_sym, ca.jacobian(h_sym, p)])
+    p = ca.SX.sym("p", 2)
+    h_sym = tp.barrier(0, p, 1.0)  # one second ahead
+    f = ca.Function("h", [p, tp.symbol], [h_sym, ca.jacobian(h_sym, p)])
     par = tp.values(fc)
     R = fc.inflation(np.array([1.0]))[0, 0]
     for q in np.random.default_rng(0).uniform([0.0, 0.0], [14.0, 5.0], (30, 2)):
@@ -98,7 +97,6 @@ def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differe
         eps = 1e-6
         fd = [(float(f(q + e, par)[0]) - float(f(q - e, par)[0])) / (2 * eps) for e in (np.r_[eps, 0], np.r_[0, eps])]
         assert np.allclose(J, fd, atol=1e-5)
-    del tau
 
 
 def test_a_controller_built_for_traffic_asks_for_the_observation():

@@ -20,6 +20,7 @@ speed up to its present one, which a member that gives way does not. ``docs/traf
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,8 +30,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import _checks as check
+from ._files import atomic_write_text, safe_file_name
 from .control import make_controller
 from .estimation import make_estimator, make_sensors
+from .margins import largest_position_sigma
 from .model import CyberShipII
 from .planning import plan_route
 from .result import Result
@@ -48,8 +51,7 @@ def broadcast(x_hat: np.ndarray, cov: np.ndarray | None) -> tuple[np.ndarray, np
     """A member's broadcast: position (2,), earth-frame velocity (2,) and position standard deviation (m)."""
     c, s = math.cos(x_hat[2]), math.sin(x_hat[2])
     vel = np.array([c * x_hat[3] - s * x_hat[4], s * x_hat[3] + c * x_hat[4]])
-    sigma = 0.0 if cov is None else float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
-    return np.asarray(x_hat[:2], dtype=float).copy(), vel, sigma
+    return np.asarray(x_hat[:2], dtype=float).copy(), vel, largest_position_sigma(cov)
 
 
 def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndarray, np.ndarray, float]],
@@ -107,15 +109,11 @@ class FleetResult:
 
     def save(self, directory: str | Path, plot: bool = True) -> dict[str, Any]:
         """Each member's run in ``directory/<name>/`` (:meth:`Result.save`) and ``fleet.json``."""
-        from ._files import atomic_write_text, safe_file_name
-
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         for name, r in zip(self.names, self.results, strict=True):
             r.save(out / safe_file_name(name), plot=plot)
         summary = self.summary()
-        import json
-
         atomic_write_text(out / "fleet.json", json.dumps(summary, indent=2, default=str) + "\n")
         return summary
 

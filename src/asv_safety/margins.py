@@ -6,7 +6,7 @@ import numpy as np
 
 from .barriers import BarrierSet
 
-__all__ = ["distance_margins", "position_margins"]
+__all__ = ["distance_margins", "largest_position_sigma", "position_margins"]
 
 
 def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: np.ndarray | None,
@@ -53,3 +53,12 @@ def distance_margins(barriers: BarrierSet, position: np.ndarray, distance: float
     if distance == 0.0 or len(barriers) == 0:
         return np.zeros(len(barriers))
     return distance * np.linalg.norm(barriers.gradients(position), axis=1)
+
+
+def largest_position_sigma(cov: np.ndarray | None) -> float:
+    """The position estimate's standard deviation along its largest axis (m), from the covariance's
+    leading (2, 2) block; 0 without a covariance (the margin of a direction-free barrier, such as traffic).
+    """
+    if cov is None:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(cov)[:2, :2])[-1], 0.0)))

@@ -126,8 +126,14 @@ class Result:
         return bool((self.h.size == 0 or np.min(self.h) >= 0.0) and np.all(self.traffic_h >= 0.0))
 
     @cached_property
+    def _poses(self) -> np.ndarray:
+        return np.array([traffic_poses(self.scenario.traffic, tk) for tk in self.t]).reshape(
+            len(self.t), len(self.scenario.traffic), 5)
+
+    @cached_property
     def _traffic(self) -> tuple[np.ndarray, np.ndarray]:
-        return traffic_clearances(self.scenario.traffic, self.t, self.x[:, :2], self.scenario.vessel.hull_radius)
+        return traffic_clearances(self.scenario.traffic, self._poses[:, :, 0:2], self.x[:, :2],
+                                  self.scenario.vessel.hull_radius)
 
     @property
     def traffic_h(self) -> np.ndarray:
@@ -141,8 +147,7 @@ class Result:
 
     def traffic_poses(self) -> np.ndarray:
         """Every traffic vessel's ``(x, y, psi, vx, vy)`` at every instant, shape (K+1, n_traffic, 5)."""
-        return np.array([traffic_poses(self.scenario.traffic, tk) for tk in self.t]).reshape(
-            len(self.t), len(self.scenario.traffic), 5)
+        return self._poses
 
     def progress(self, k0: int, k1: int) -> float:
         """Progress (m) from instant ``k0`` to ``k1``: along the route, or towards the goal without one."""

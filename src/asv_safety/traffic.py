@@ -364,15 +364,15 @@ class TrafficModel:
         return TrafficForecast(observation, self.hull_radius, self.margin, self.rate, self.hold_time)
 
 
-def traffic_clearances(traffic: Sequence[TrafficVessel], t: Any, positions: Any, hull_radius: float
+def traffic_clearances(traffic: Sequence[TrafficVessel], centres: Any, positions: Any, hull_radius: float
                        ) -> tuple[np.ndarray, np.ndarray]:
     r"""Our hull circle against every traffic vessel's along a trajectory.
 
     Parameters
     ----------
     traffic : sequence of TrafficVessel
-    t : array_like, shape (K,)
-        Times (s).
+    centres : array_like, shape (K, n, 2)
+        The vessels' positions at each instant (:func:`traffic_poses`).
     positions : array_like, shape (K, 2)
         Our positions (m).
     hull_radius : float
@@ -385,11 +385,8 @@ def traffic_clearances(traffic: Sequence[TrafficVessel], t: Any, positions: Any,
     clearance : ndarray, shape (K, n)
         :math:`\lVert p - c_j(t)\rVert - r_j - r_a` (m): hull circle to hull circle.
     """
-    t = np.asarray(t, dtype=float).reshape(-1)
     p = np.asarray(positions, dtype=float).reshape(-1, 2)
-    if not len(traffic):
-        return np.zeros((len(t), 0)), np.zeros((len(t), 0))
-    c = np.array([traffic_poses(traffic, tk)[:, 0:2] for tk in t])  # (K, n, 2)
+    c = np.asarray(centres, dtype=float).reshape(len(p), len(traffic), 2)
     r = np.array([tv.radius for tv in traffic]) + hull_radius
     dist = np.linalg.norm(p[:, None, :] - c, axis=-1)
     return dist**2 / r**2 - 1.0, dist - r

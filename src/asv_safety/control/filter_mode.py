@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..model import wrap_angle
 from ..traffic import TrafficForecast, TrafficModel
 from .backup import StopPlanner
 from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_array
@@ -35,7 +36,7 @@ certifies nothing for a state it was not made for, and the fallback is then brak
 def _jumped(x: np.ndarray, expected: np.ndarray) -> bool:
     """The estimate ``x`` is more than :data:`JUMP` from the expected state (position, heading)."""
     e = np.asarray(x, dtype=float) - expected
-    return bool(np.hypot(e[0], e[1]) > JUMP[0] or abs(np.angle(np.exp(1j * e[2]))) > JUMP[1])
+    return bool(np.hypot(e[0], e[1]) > JUMP[0] or abs(wrap_angle(e[2])) > JUMP[1])
 
 
 class FilterController(PredictiveController):

@@ -16,6 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..barriers import BarrierSet
+from ..margins import largest_position_sigma
 from ..model import CyberShipII
 from ..traffic import TrafficForecast, TrafficModel
 from .base import FallbackCause, Plan, PredictiveController
@@ -87,7 +88,7 @@ class MpcController(PredictiveController):
         traffic's rows keep ``kappa`` standard deviations of the position estimate (its largest axis)
         on top of the forecast's margins.
         """
-        extra = 0.0 if cov is None else self.kappa * float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
+        extra = 0.0 if forecast is None else self.kappa * largest_position_sigma(cov)
         solve = functools.partial(self.problem.solve, forecast=forecast, traffic_margin=extra)
         w = w if self.flow_model == "estimate" else np.zeros_like(w)
         ref = self.reference(x, forecast) if getattr(self.reference, "gives_way", False) else self.reference(x)

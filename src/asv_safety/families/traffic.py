@@ -27,8 +27,9 @@ import math
 
 import numpy as np
 
+from .._ops import NUMPY
 from ..scenario import Scenario
-from ..traffic import TrafficVessel
+from ..traffic import TrafficVessel, segment_residual
 from .episode import MAX_TRIES, build, new_simulation, offset_flow, search
 from .paper import draw_slots
 from .straight import band
@@ -48,11 +49,9 @@ OBSTACLE_GAP = 0.1
 def _course_clear(points: np.ndarray, radius: float, obstacles: tuple) -> bool:
     """Whether the straight course through ``points`` (2, 2) keeps ``radius + OBSTACLE_GAP`` from every obstacle."""
     a, b = points
-    d = b - a
     for o in obstacles:
-        c = np.asarray(o.center)
-        s = float(np.clip((c - a) @ d / max(d @ d, 1e-12), 0.0, 1.0))
-        if np.linalg.norm(c - a - s * d) < o.radius + radius + OBSTACLE_GAP:
+        if math.hypot(*segment_residual(np.asarray(o.center, dtype=float), a, b - a, NUMPY)) < \
+                o.radius + radius + OBSTACLE_GAP:
             return False
     return True
 
