@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 
 import casadi as ca
@@ -12,9 +13,12 @@ import pytest
 from asv_safety import ConfigError, load_scenario, simulate
 from asv_safety.control import make_controller
 from asv_safety.control.factory import make_reference
+from asv_safety.control.filter_mode import RECHECK_TOL
+from asv_safety.control.rows import nonlinear_clearance
 from asv_safety.control.traffic_ocp import TrafficParameters
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
-from asv_safety.traffic import TrafficModel, TrafficVessel, observe_traffic
+from asv_safety.traffic import TrafficObservation, TrafficVessel, observe_traffic
+from asv_safety.traffic_forecast import REST_SPEED, TrafficModel
 
 from .conftest import CONFIGS
 
@@ -81,6 +85,42 @@ def test_forecast_gradient_matches_finite_differences_and_covers_a_slower_vessel
         assert np.allclose(d_on + 0.644 + tv[0].radius, 0.0, atol=1e-9)
 
 
+def test_a_vessel_at_rest_is_forecast_to_leave_along_its_heading():
+    """The departure allowance covers a waiting ferry that leaves at any moment, and fades out continuously."""
+    ferry = TrafficVessel(waypoints=((10.0, -1.0), (10.0, 6.0)), speed=0.3, start_time=20.0)
+    obs = observe_traffic([ferry], 0.0)
+    assert math.isclose(float(obs.heading[0]), math.pi / 2)
+    stays = TrafficModel(1, 0.644, margin=0.0, rate=0.0, departure=0.0).forecast(obs)
+    leaves = TrafficModel(1, 0.644, margin=0.0, rate=0.0, departure=0.4).forecast(obs)
+    # wherever it is tau s later, leaving at any time at up to 0.4 m/s, it is inside the forecast
+    for t_dep in (0.0, 3.0, 9.0):
+        for tau in (2.0, 10.0, 15.0):
+            c = np.array([10.0, -1.0 + 0.3 * max(0.0, tau - t_dep)])
+            d, _ = leaves.distances(c[None, :], np.array([tau]))
+            assert d[0, 0] + 0.644 + ferry.radius <= 1e-9
+    ahead = np.array([[10.0, 2.0]])
+    assert stays.distances(ahead, np.array([10.0]))[0][0, 0] > 0.0 > leaves.distances(ahead, np.array([10.0]))[0][0, 0]
+    # the OCP's parameters carry the same swept velocity as the NumPy forecast
+    assert np.allclose(leaves.parameters()[0, 2:4], [0.0, 0.4], atol=1e-12)
+    # moving at REST_SPEED or faster: its own velocity; slower: the allowance is continuous in the speed
+    cases = ((REST_SPEED, REST_SPEED), (2 * REST_SPEED, 2 * REST_SPEED), (REST_SPEED / 2, 0.2 + REST_SPEED / 2))
+    for speed, expected in cases:
+        moving = TrafficVessel(waypoints=((10.0, -1.0), (10.0, 6.0)), speed=speed)
+        fc = TrafficModel(1, 0.644, departure=0.4).forecast(observe_traffic([moving], 1.0))
+        assert math.isclose(float(np.hypot(*fc.sweep_velocity()[0])), expected, rel_tol=1e-9)
+    # velocity noise does not hide a vessel at rest: its speed is read less three sigmas
+    noisy = dataclasses.replace(obs, velocity=np.array([[0.06, 0.0]]), sigma=np.array([[0.0, 0.02]]))
+    assert np.hypot(*TrafficModel(1, 0.644, departure=0.4).forecast(noisy).sweep_velocity()[0]) > 0.3
+    # moored (a single waypoint, or past its last one) or a NaN heading (a fleet member): no allowance
+    moored = [TrafficVessel(waypoints=((10.0, 1.0),)), dataclasses.replace(ferry, start_time=0.0)]
+    assert all(np.isnan(observe_traffic(moored, 40.0).heading))
+    for bare in (dataclasses.replace(obs, heading=None), dataclasses.replace(obs, heading=np.array([np.nan]))):
+        assert np.allclose(TrafficModel(1, 0.644, departure=0.4).forecast(bare).sweep_velocity(), 0.0)
+    for bad in (np.array([np.inf]), np.array([0.0, 1.0]), np.array(["north"])):
+        with pytest.raises(ConfigError, match="heading"):
+            TrafficModel(1, 0.644).forecast(dataclasses.replace(obs, heading=bad))
+
+
 def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differences():
     tv = [TrafficVessel(waypoints=((12.0, 3.0), (0.0, 3.5)), speed=0.4, position_sigma=0.02)]
     fc = TrafficModel(1, 0.644).forecast(observe_traffic(tv, 3.0))
@@ -127,6 +167,44 @@ def test_the_filter_gives_way_to_a_vessel_cutting_in_front():
     fc = ctl.traffic.forecast(obs)
     d, _ = fc.distances(fr.x[1:, :2], 0.2 * np.arange(1, len(fr.x)))
     assert fr.rung == "hard" and d.min() >= -1e-2  # the certified plan keeps the forecast (linearization error)
+
+
+def test_the_fallback_drops_a_stored_plan_that_new_traffic_runs_into():
+    """A vessel appears at rest on the certified plan's path: the next fallback is no longer that plan."""
+    sc = with_traffic(CONFIGS / "paper.toml", {"waypoints": [[4.0, 5.5], [4.0, 9.0]], "speed": 0.2}, mode="filter")
+    ctl = make_controller(sc)
+    x, w = np.array([0.5, 2.0, 0.0, 0.3, 0.0, 0.0]), np.zeros(2)
+    far = observe_traffic(sc.traffic, 0.0)
+    ctl.step(x, w, traffic=far)
+    fr = ctl.last_result
+    assert fr.rung == "hard"
+    x1 = ctl.model.step(x, fr.u[0], w, ctl.dt)
+    f = ctl.filter
+
+    def clearance(plan, fc):
+        V, tail = plan
+        return nonlinear_clearance(f.rollouts, f.barriers, f.disturbance, x1, V, tail, fc)
+
+    candidate = ctl._candidate(x1, w)
+    assert ctl._safest(x1, w, candidate, fr, ctl.traffic.forecast(far))[1] == "backup", "it still keeps clear"
+    # a vessel now at rest, moored, where the plan goes; the step cannot certify a plan there
+    p_hit = fr.x[len(fr.x) // 3, :2]
+    sitting = TrafficObservation(p_hit[None, :], np.zeros((1, 2)), far.radius, far.sigma, far.names,
+                                 np.full(1, np.nan))
+    fc = ctl.traffic.forecast(sitting)
+    assert clearance(candidate, fc) < -RECHECK_TOL
+    certify = ctl.filter.certify
+    ctl.filter.certify = lambda *a, **k: dataclasses.replace(certify(*a, **k), rung="relaxed")  # nothing certified
+    F, info = ctl.step(x1, w, traffic=sitting)
+    assert info.fallback is not None and info.fallback.rung in ("relaxed-plan", "stop-here"), info.fallback
+    assert "no longer keeps clear" in info.fallback.detail
+    stored = ctl._stored
+    assert np.allclose(F, stored[0][0]) and clearance(stored, fc) > clearance(candidate, fc)
+    # the replacement is not called a certified backup in the steps that continue it
+    F2, info2 = ctl.step(ctl.model.step(x1, F, w, ctl.dt), w, traffic=sitting)
+    assert info2.fallback is not None and info2.fallback.rung != "backup"
+    ctl.reset()
+    assert ctl._stored is None and ctl._backup is None and ctl._provenance == "backup"
 
 
 def test_traffic_csv_holds_the_motion_and_safe_includes_traffic(tmp_path):

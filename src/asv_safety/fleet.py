@@ -47,28 +47,35 @@ if TYPE_CHECKING:
 __all__ = ["FleetResult", "broadcast", "simulate_fleet"]
 
 
-def broadcast(x_hat: np.ndarray, cov: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
-    """A member's broadcast: position (2,), earth-frame velocity (2,) and position standard deviation (m)."""
+def broadcast(x_hat: np.ndarray, cov: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """A member's broadcast: position (2,), earth-frame velocity (2,), position standard deviation (m) and
+    heading (NaN: see :class:`~asv_safety.traffic.TrafficObservation`).
+    """
     c, s = math.cos(x_hat[2]), math.sin(x_hat[2])
     vel = np.array([c * x_hat[3] - s * x_hat[4], s * x_hat[3] + c * x_hat[4]])
-    return np.asarray(x_hat[:2], dtype=float).copy(), vel, largest_position_sigma(cov)
+    # no heading: a member at rest is not forecast to leave at any moment, as scripted traffic is; when it
+    # leaves, its own certificate keeps it clear of the others' courses (the obligation is the mover's)
+    return np.asarray(x_hat[:2], dtype=float).copy(), vel, largest_position_sigma(cov), math.nan
 
 
-def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndarray, np.ndarray, float]],
+def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndarray, np.ndarray, float, float]],
                  names: list[str], radius: float) -> TrafficObservation:
     """The scripted traffic's observation followed by the other members' broadcasts."""
     pos = [o[0] for o in others]
     vel = [o[1] for o in others]
     sig = [(o[2], 0.0) for o in others]
+    heading = [o[3] for o in others]
     if scripted is not None:
         pos, vel = list(scripted.position) + pos, list(scripted.velocity) + vel
+        heading = list(scripted.heading if scripted.heading is not None else np.full(len(scripted), np.nan)) + heading
         sig = [tuple(s) for s in scripted.sigma] + sig
         names = list(scripted.names) + names
         radii = list(scripted.radius) + [radius] * len(others)
     else:
         radii = [radius] * len(others)
     return TrafficObservation(np.array(pos, dtype=float).reshape(-1, 2), np.array(vel, dtype=float).reshape(-1, 2),
-                              np.array(radii, dtype=float), np.array(sig, dtype=float).reshape(-1, 2), tuple(names))
+                              np.array(radii, dtype=float), np.array(sig, dtype=float).reshape(-1, 2), tuple(names),
+                              np.array(heading, dtype=float))
 
 
 @dataclass
@@ -199,10 +206,10 @@ class _Member:
             self.done, self.t_goal = True, t
             self.rec.last_instant()
 
-    def said(self) -> tuple[np.ndarray, np.ndarray, float]:
+    def said(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         """The broadcast: at rest where it stopped once finished."""
         if self.done:
-            return self.x[:2].copy(), np.zeros(2), 0.0
+            return self.x[:2].copy(), np.zeros(2), 0.0, math.nan
         return broadcast(self.x_hat, self.cov)
 
     def act(self, t: float, k: int, horizon_t: float, traffic: TrafficObservation) -> None:

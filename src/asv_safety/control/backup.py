@@ -29,7 +29,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..model import NU
 from ..planning import Route
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 from .hold import HoldLaw
 from .rollout import Tail
 

@@ -33,7 +33,7 @@ from ..barriers import BarrierSet
 from ..errors import FallbackWarning
 from ..margins import position_margins
 from ..model import CyberShipII
-from ..traffic import TrafficForecast, TrafficModel
+from ..traffic_forecast import TrafficForecast, TrafficModel
 from .fallback import FallbackLadder, braking_action
 from .inputs import check_step_inputs, implausibility, real_array
 
@@ -96,7 +96,9 @@ class Fallback:
     Attributes
     ----------
     rung : str
-        ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``.
+        ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``; ``filter``:
+        ``"backup"`` (the stored certified plan, continued), or ``"relaxed-plan"`` / ``"stop-here"``
+        when that plan no longer keeps clear.
     cause : FallbackCause
     detail : str
         What the optimizer said (native status, exception text, the late time).

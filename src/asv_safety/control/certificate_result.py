@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 from .base import SolveStatus
 from .qp import QpProblem, QpSolution
 from .rollout import Linearization, Tail

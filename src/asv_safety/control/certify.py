@@ -31,7 +31,7 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..errors import SolverError
 from ..model import NU, CyberShipII
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 from .backup import hold_tail, stop_here
 from .base import SolveStatus
 from .certificate_qp import CertificateQp

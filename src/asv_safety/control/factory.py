@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, plan_route
-from ..traffic import TrafficModel
+from ..traffic_forecast import TrafficModel
 from .backup import StopPlanner
 from .base import Controller
 from .certify import RobustCbfFilter
@@ -52,7 +52,7 @@ def traffic_model(scenario: Scenario) -> TrafficModel:
     """What the scenario's controllers assume of its traffic (``controller.traffic_*``)."""
     c = scenario.controller
     return TrafficModel(len(scenario.traffic), scenario.vessel.hull_radius, c.traffic_margin, c.traffic_rate,
-                        c.traffic_hold)
+                        c.traffic_hold, c.traffic_departure)
 
 
 def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nominal: bool = False) -> MpcController:

@@ -6,8 +6,10 @@ free inputs shifted by one step), certifies the sequence with
 shifted previous certified plan and its hold point (the candidate that the
 certificate keeps feasible), and applies its first input. When no certified
 answer exists, the fallback is the certified backup itself: the hold policy
-towards the last certified hold point, in feedback at the current state; braking
-only before any plan was certified.
+towards the last certified hold point, in feedback at the current state, once
+checked again against the present estimate and traffic (when it no longer keeps
+clear, the relaxed answer or stopping here, whichever keeps more); braking only
+before any plan was certified.
 """
 
 from __future__ import annotations
@@ -18,14 +20,19 @@ from typing import Any
 import numpy as np
 
 from ..model import wrap_angle
-from ..traffic import TrafficForecast, TrafficModel
+from ..traffic_forecast import TrafficForecast, TrafficModel
 from .backup import StopPlanner
 from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
+from .rows import nonlinear_clearance
 
-__all__ = ["JUMP", "FilterController", "Shield"]
+__all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
+
+RECHECK_TOL = 1e-2
+"""A stored plan re-checked when no new one is certified is kept while it violates no hull clearance by more
+than this (m), on the nonlinear model: the linearization error a certified plan's later rows may carry."""
 
 JUMP = (0.5, 0.5)
 """A stored certified plan is dropped when the estimate lands farther than this (m, rad) from where the
@@ -67,8 +74,9 @@ class FilterController(PredictiveController):
         self.last_result: FilterResult | None = None
         """The certificate's full result of the latest step (QP, rows, slack), for diagnostics."""
         self._desired: np.ndarray | None = None  # set only during a shield() step
-        self._certified: tuple[np.ndarray, np.ndarray, Tail] | None = None  # (V, tail inputs, reference) certified
-        self._backup: np.ndarray | None = None  # the certified plan's next input, when this step has no new one
+        self._stored: tuple[np.ndarray, Tail] | None = None  # (V, reference): the plan the fallback continues
+        self._provenance = "backup"  # where it comes from: "backup" (certified), "relaxed-plan", "stop-here"
+        self._backup: np.ndarray | None = None  # the stored plan's next input, when this step has no new one
         self._expected: np.ndarray | None = None  # where the stored plan puts the vessel at the next step
         self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
 
@@ -77,8 +85,9 @@ class FilterController(PredictiveController):
         super().reset()
         self.nominal.reset()
         self.last_result = None
-        self._certified = None
+        self._stored = None
         self._backup = None
+        self._provenance = "backup"
         self._expected = None
 
     def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
@@ -86,9 +95,9 @@ class FilterController(PredictiveController):
         return np.full(len(self.barriers), self.filter.settings.min_margin)
 
     def fallback(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, str]:
-        """The last certified plan continued from here (its stopping policy in feedback), else braking."""
+        """The stored plan's next input (see :meth:`_safest`), else braking."""
         if self._backup is not None:
-            F, rung, self._backup = self._backup, "backup", None
+            F, rung, self._backup = self._backup, self._provenance, None
         else:
             F, rung = self.ladder.fallback(x, w)
         if "nominal_u" in self._extras:  # what was applied, not the uncertified answer
@@ -102,8 +111,8 @@ class FilterController(PredictiveController):
         (so the flow met since is answered the way the certificate assumed): the plan the
         certificate keeps feasible.
         """
-        if self._certified is not None:
-            V, _, tail = self._certified
+        if self._stored is not None:
+            V, tail = self._stored
             xk = x.copy()
             for v in V[1:]:
                 xk = self.model.step(xk, v, w, self.dt)
@@ -158,7 +167,7 @@ class FilterController(PredictiveController):
              forecast: TrafficForecast | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         if self._expected is not None and _jumped(x, self._expected):
-            self._certified = self._backup = None  # a plan made for another state certifies nothing here
+            self._stored = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast)
         candidate = self._candidate(x, w)
         stop = self.stops.tail if forecast is None else functools.partial(
@@ -167,21 +176,64 @@ class FilterController(PredictiveController):
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
-        found = fr.rung == "hard" or (fr.found and self._certified is None)
+        found = fr.rung == "hard" or (fr.found and self._stored is None)
         self._expected = None
+        detail = fr.detail or f"no certified plan ({fr.rung} rung)"
         if fr.rung == "hard":
-            self._certified = (fr.u.copy(), fr.u_tail.copy(), fr.tail)
-            self._expected = fr.x[1].copy()
-        elif self._certified is not None:  # the stored plan ages by one step; its next input is the fallback
-            self._backup = candidate[0][0].copy()
-            V, u_tail, tail = self._certified
-            self._certified = (candidate[0], np.vstack([u_tail[1:], u_tail[-1:]]), tail.shifted())
-            self._expected = self.model.step(x, self._backup, w, self.dt)
+            self._store(x, w, (fr.u.copy(), fr.tail), "backup")
+        elif self._stored is not None:
+            plan, rung, why = self._safest(x, w, candidate, fr, forecast)
+            self._store(x, w, plan, rung, fallback=True)
+            detail = why or detail
         cause = None if found else (FallbackCause.INFEASIBLE if fr.found else FallbackCause.of(fr.status))
         self._extras = extras = self._report(fr, U_nom, source, nom)
-        return Plan(u=np.vstack([fr.u, fr.u_tail]), x=fr.x, status=fr.status, found=found,
-                    cause=cause, detail=fr.detail or f"no certified plan ({fr.rung} rung)",
-                    binding=fr.binding, binding_value=fr.binding_residual, slack_max=fr.slack, extras=extras)
+        return Plan(u=np.vstack([fr.u, fr.u_tail]), x=fr.x, status=fr.status, found=found, cause=cause,
+                    detail=detail, binding=fr.binding, binding_value=fr.binding_residual, slack_max=fr.slack,
+                    extras=extras)
+
+    def _store(self, x: np.ndarray, w: np.ndarray, plan: tuple[np.ndarray, Tail], rung: str,
+               fallback: bool = False) -> None:
+        """Keep ``plan`` (free inputs from now, its stopping reference) as the next step's candidate.
+
+        ``rung`` says where it comes from (``"backup"``: a certified plan, continued); with
+        ``fallback``, its first input is also this step's fallback.
+        """
+        self._stored, self._provenance = plan, rung
+        self._backup = plan[0][0].copy() if fallback else None
+        self._expected = self.model.step(x, plan[0][0], w, self.dt)
+
+    def _safest(self, x: np.ndarray, w: np.ndarray, candidate: tuple[np.ndarray, Tail], fr: FilterResult,
+                forecast: TrafficForecast | None) -> tuple[tuple[np.ndarray, Tail], str, str | None]:
+        """The fallback plan of a step with no certified answer, its rung, and why it replaced the stored one.
+
+        The stored plan continued while it keeps every hull clearance, to within :data:`RECHECK_TOL`,
+        on the nonlinear model under every corner of the box, from the present estimate and against
+        the present traffic forecast (its hold too, for the forecast's hold time). New information
+        can break it (a vessel at rest that leaves, an estimate that moved more than its covariance
+        said): then, of that plan, the relaxed answer (``"relaxed-plan"``) and stopping here
+        (``"stop-here"``), the one whose least clearance is largest.
+        """
+        f = self.filter
+        tau = self.dt * (f.N + f.M)
+
+        def clearance(plan: tuple[np.ndarray, Tail]) -> float:
+            V, tail = plan
+            least = nonlinear_clearance(f.rollouts, f.barriers, f.disturbance, x, V, tail, forecast)
+            if forecast is not None and len(forecast):
+                least = min(least, float(forecast.hold_distances(tail.p_star[None, :], tau)[0].min()))
+            return least
+
+        kept = clearance(candidate)
+        if kept >= -RECHECK_TOL:
+            return candidate, self._provenance, None
+        options = [(kept, 2, candidate, self._provenance)]
+        if fr.found:
+            options.append((clearance((fr.u, fr.tail)), 1, (fr.u.copy(), fr.tail), "relaxed-plan"))
+        V_here, tail_here = f.stop_here(x, w)
+        here = (V_here, tail_here.with_feedforward(w))
+        options.append((clearance(here), 0, here, "stop-here"))
+        best, _, plan, rung = max(options, key=lambda o: (o[0], o[1]))
+        return plan, rung, f"the stored plan no longer keeps clear ({kept:.3f} m); {rung} keeps {best:.3f} m"
 
     @staticmethod
     def _report(fr: FilterResult, U_nom: np.ndarray, source: str, nom: Any) -> dict[str, Any]:
@@ -204,7 +256,8 @@ class Shield:
 
     Built by :func:`asv_safety.shield`; it runs the ``filter`` mode's certificate on the
     desired input instead of the nominal MPC's plan. Between calls it keeps the last certified
-    plan, whose next input is the fallback when no new plan is certified. A state more than
+    plan, whose next input is the fallback when no new plan is certified (once checked again against
+    the present state and traffic, see :meth:`FilterController._safest`). A state more than
     :data:`JUMP` from where that plan put the vessel drops it (the fallback is then braking); call
     :meth:`reset` at the start of each episode all the same.
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..barriers import BarrierSet
 from ..planning import Route
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 
 __all__ = ["GiveWay"]
 

@@ -18,7 +18,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..margins import largest_position_sigma
 from ..model import CyberShipII
-from ..traffic import TrafficForecast, TrafficModel
+from ..traffic_forecast import TrafficForecast, TrafficModel
 from .base import FallbackCause, Plan, PredictiveController
 from .nlp import MpcResult, NlpProblem
 from .ocp import BarrierKind, ControllerConfig, OcpBuilder

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from ..model import NU, NX, CyberShipII
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 from .banks import BankPlanes
 from .base import SOLUTION_PRESENT, SolveStatus
 from .traffic_ocp import TrafficParameters

@@ -117,6 +117,10 @@ class ControllerConfig:
     between a stop and the present one does not cover (a turn, an acceleration)."""
     traffic_hold: float = 30.0
     """``filter``: how long (s) a certified plan's hold point must stay clear of the traffic's course."""
+    traffic_departure: float = 0.4
+    """Speed (m/s) at which a traffic vessel observed at rest may leave along its heading at any moment
+    (its forecast then covers that departure); set it to the fastest traffic of the waterway, 0 to assume
+    that a vessel at rest stays."""
     passing: str = "any"
     """With traffic, the side the route reference gives way on: ``"any"`` (the nearest clear offset) or
     ``"starboard"`` (an oncoming vessel is passed port to port, keeping to the right)."""
@@ -154,7 +158,8 @@ class ControllerConfig:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
         check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
-        for name, top in (("traffic_margin", 10.0), ("traffic_rate", 10.0), ("traffic_hold", 3600.0)):
+        for name, top in (("traffic_margin", 10.0), ("traffic_rate", 10.0), ("traffic_hold", 3600.0),
+                          ("traffic_departure", 10.0)):
             check.set_field(self, name, check.nonnegative(f"controller.{name}", getattr(self, name), maximum=top))
         check.set_field(self, "flow_model",
                         check.choice("controller.flow_model", self.flow_model, ("estimate", "none")))

@@ -44,7 +44,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..model import NU
-from ..traffic import TrafficForecast
+from ..traffic_forecast import TrafficForecast
 from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from .._ops import CASADI
 from ..barriers import dcbf_residual
-from ..traffic import TrafficForecast, segment_residual
+from ..traffic_forecast import TrafficForecast, segment_residual
 
 __all__ = ["PARAMETERS_PER_VESSEL", "TrafficParameters"]
 

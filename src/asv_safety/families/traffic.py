@@ -29,7 +29,8 @@ import numpy as np
 
 from .._ops import NUMPY
 from ..scenario import Scenario
-from ..traffic import TrafficVessel, segment_residual
+from ..traffic import TrafficVessel
+from ..traffic_forecast import segment_residual
 from .episode import MAX_TRIES, build, new_simulation, offset_flow, search
 from .paper import draw_slots
 from .straight import band

@@ -1,0 +1,239 @@
+r"""What a controller assumes of the traffic: where each vessel can be :math:`\tau` seconds ahead.
+
+From an observation (:class:`~asv_safety.traffic.TrafficObservation`: position :math:`c_0`,
+velocity :math:`v_0`, heading :math:`\psi_0`), a :class:`TrafficForecast` bounds where the
+vessel can be after :math:`\tau` seconds:
+
+.. math::
+
+    c(\tau) \in \mathcal{C}(\tau) = \{c_0 + s\,\bar v_0 \tau : s \in [0, 1]\}
+      \oplus \mathcal{B}\big(\rho_0 + \dot\rho\,\tau\big),
+    \qquad
+    \bar v_0 = v_0 + v_{dep}\,\max\!\big(0,\ 1 - (\lVert v_0\rVert - 3\sigma_v)^+ / v_{rest}\big)
+               \begin{pmatrix}\cos\psi_0\\ \sin\psi_0\end{pmatrix},
+
+the segment it sweeps when it keeps its heading at any speed between a stop and its present
+one (exact for a vessel that goes straight, slows down or stops), inflated by a base margin
+:math:`\rho_0` (observation noise, three standard deviations) and a margin that grows at the
+rate :math:`\dot\rho` (m/s) for what the segment does not cover: a turn at a waypoint, a speed
+increase. A vessel at rest (slower than :data:`REST_SPEED`) may leave at any moment: its
+segment is the one it sweeps leaving along its heading at up to the departure speed
+:math:`v_{dep}` (``controller.traffic_departure``), blended continuously into the moving
+vessel's segment as its observed speed (less three standard deviations of its noise) grows
+to :data:`REST_SPEED`. A vessel observed without a heading (moored, or a member of our fleet)
+stays. The clearance of our hull to it,
+
+.. math::
+
+    d_t(p, \tau) = \operatorname{dist}\big(p, [c_0, c_0 + \bar v_0 \tau]\big) - r_t - r_a
+                   - \rho_0 - \dot\rho\,\tau ,
+
+is convex in :math:`p` (the distance to a convex set), so a tangent bounds it from below, and
+its square is continuously differentiable, so the DCBF condition of the OCP modes,
+:math:`h(x_{k+1}, t_{k+1}) - (1-\gamma) h(x_k, t_k) \ge 0` with
+:math:`h = (d_t + r_t + r_a + \rho)^2 / (r_t + r_a + \rho)^2 - 1`, is smooth enough for IPOPT.
+``docs/traffic.md`` states what this covers and what it does not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._ops import NUMPY, Ops
+from .errors import ConfigError
+from .limits import MAX_HEADING
+from .traffic import TrafficObservation
+
+__all__ = ["REST_SPEED", "TrafficForecast", "TrafficModel", "segment_residual"]
+
+REST_SPEED = 0.05
+"""A vessel observed slower than this (m/s) may leave along its heading at the departure speed (the
+allowance fades linearly to 0 at this speed, so the forecast is continuous in the observation)."""
+
+
+def segment_residual(p: Any, a: Any, d: Any, ops: Ops) -> tuple[Any, Any]:
+    r"""``p`` less its nearest point on the segment ``[a, a + d]``, written once for NumPy and CasADi.
+
+    :math:`p - a - s^\star d` with :math:`s^\star = \mathrm{clip}((p-a)^\top d /
+    (\lVert d\rVert^2 + \epsilon), 0, 1)` (with :math:`d = 0`: :math:`p - a`). Its squared norm,
+    the squared distance to the segment, is continuously differentiable in ``p``.
+
+    Returns
+    -------
+    (rx, ry)
+        Its two components (NumPy: broadcast over leading axes).
+    """
+    ex, ey = ops.get(p, 0) - ops.get(a, 0), ops.get(p, 1) - ops.get(a, 1)
+    dx, dy = ops.get(d, 0), ops.get(d, 1)
+    s = ops.fmin(ops.fmax((ex * dx + ey * dy) / (dx * dx + dy * dy + 1e-12), 0.0), 1.0)
+    return ex - s * dx, ey - s * dy
+
+
+@dataclass(frozen=True)
+class TrafficForecast:
+    r"""The sets :math:`\mathcal{C}(\tau)` of the module docstring, for one observation.
+
+    Parameters
+    ----------
+    observation : TrafficObservation
+    hull_radius : float
+        Our hull's ``r_a`` (m).
+    margin : float
+        A base margin added to every traffic vessel (m).
+    rate : float
+        :math:`\dot\rho`, the margin's growth with the prediction time (m/s).
+    hold_time : float
+        How far ahead (s) the hold of a certified plan must stay clear of each vessel's forecast.
+    departure : float
+        :math:`v_{dep}` (m/s): the speed at which a vessel at rest may leave along its heading (0: it
+        stays; so is a vessel whose heading is NaN, or an observation without headings).
+    """
+
+    observation: TrafficObservation
+    hull_radius: float
+    margin: float = 0.05
+    rate: float = 0.05
+    hold_time: float = 30.0
+    departure: float = 0.4
+
+    def __len__(self) -> int:
+        return len(self.observation)
+
+    @property
+    def names(self) -> list[str]:
+        """``traffic[i]`` names (or the scenario's labels)."""
+        return list(self.observation.names)
+
+    def growth(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_0, R_dot)``, shape (n,) each: the inflated radius is ``R_0 + R_dot * tau`` (m), with
+        ``R_0 = r_t + r_a + rho_0 + 3 sigma_p`` and ``R_dot = rate + 3 sigma_v``.
+        """
+        obs = self.observation
+        return (obs.radius + self.hull_radius + self.margin + 3.0 * obs.sigma[:, 0],
+                self.rate + 3.0 * obs.sigma[:, 1])
+
+    def sweep_velocity(self) -> np.ndarray:
+        r""":math:`\bar v_0` of every vessel, shape (n, 2) (m/s): the observed velocity plus the departure
+        allowance of a vessel at rest (see the module docstring).
+        """
+        obs = self.observation
+        v = np.asarray(obs.velocity, dtype=float)
+        if self.departure <= 0.0 or obs.heading is None:
+            return v
+        h = np.asarray(obs.heading, dtype=float)
+        # the observed speed less its noise (3 sigma): a vessel at rest read as creeping is still at rest
+        speed = np.maximum(0.0, np.linalg.norm(v, axis=1) - 3.0 * obs.sigma[:, 1])
+        still = np.where(np.isnan(h), 0.0, np.maximum(0.0, 1.0 - speed / REST_SPEED))
+        h = np.nan_to_num(h)
+        return v + (self.departure * still)[:, None] * np.column_stack([np.cos(h), np.sin(h)])
+
+    def inflation(self, tau: Any) -> np.ndarray:
+        """``R_0 + R_dot * tau``, shape (..., n) for ``tau`` of shape (...)."""
+        r0, rdot = self.growth()
+        return r0 + rdot * np.asarray(tau, dtype=float)[..., None]
+
+    def parameters(self, extra: float = 0.0) -> np.ndarray:
+        """The OCP parameters of every vessel, shape (n, 7): ``(c0x, c0y, vx, vy, R_0 + extra, R_dot, 1)``,
+        with ``(vx, vy)`` the swept velocity :meth:`sweep_velocity` (the last entry switches its rows on;
+        ``extra``: a further margin, m).
+        """
+        r0, rdot = self.growth()
+        obs = self.observation
+        return np.column_stack([obs.position, self.sweep_velocity(), r0 + extra, rdot, np.ones(len(self))])
+
+    def distances(self, points: Any, tau: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Clearances (m) and their gradients at ``points`` (K, 2), predicted ``tau`` (K,) seconds ahead.
+
+        Returns
+        -------
+        d : ndarray, shape (K, n)
+        grad : ndarray, shape (K, n, 2)
+            Unit vectors from the nearest point of each swept segment.
+        """
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        tau = np.broadcast_to(np.asarray(tau, dtype=float), (len(p),))
+        c0, v0 = self.observation.position, self.sweep_velocity()
+        rx, ry = segment_residual(p[:, None, :], c0[None, :, :], v0[None, :, :] * tau[:, None, None], NUMPY)
+        r = np.stack([rx, ry], axis=-1)  # (K, n, 2)
+        dist = np.sqrt(rx * rx + ry * ry + 1e-24)
+        g = r / dist[..., None]
+        on = dist < 1e-9  # on the swept segment: any normal of it (the direction is arbitrary there)
+        if np.any(on):
+            side = np.stack([-v0[:, 1], v0[:, 0]], axis=-1) + np.array([1e-12, 0.0])
+            side /= np.linalg.norm(side, axis=-1, keepdims=True)
+            g = np.where(on[..., None], np.broadcast_to(side[None], g.shape), g)
+        return dist - self.inflation(tau), g
+
+    def hold_distances(self, points: Any, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """Clearances and gradients of hold points (M, 2) reached ``tau`` s ahead and held from then on.
+
+        The segment is the one swept until ``tau + hold_time`` (a vessel that keeps its course
+        must not run into the held vessel for that long); the margin is the one at ``tau``: the
+        turn allowance covers the plan's horizon, beyond it only a straight course is covered.
+        """
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        far = np.full(len(p), tau + self.hold_time)
+        d, g = self.distances(p, far)
+        return d + self.inflation(far) - self.inflation(np.full(len(p), tau)), g
+
+
+@dataclass(frozen=True)
+class TrafficModel:
+    """What a controller assumes of the traffic: how many vessels, and its forecast's margins.
+
+    Parameters
+    ----------
+    count : int
+        Traffic vessels the controller was built for (its OCP parameters are sized by it).
+    hull_radius : float
+        Our hull's ``r_a`` (m).
+    margin, rate, hold_time, departure : float
+        See :class:`TrafficForecast` (``controller.traffic_margin``, ``traffic_rate``, ``traffic_hold``,
+        ``traffic_departure``).
+    """
+
+    count: int
+    hull_radius: float
+    margin: float = 0.05
+    rate: float = 0.05
+    hold_time: float = 30.0
+    departure: float = 0.4
+
+    def forecast(self, observation: Any) -> TrafficForecast | None:
+        """The forecast of an observation (``None`` for a controller without traffic and no observation).
+
+        Raises
+        ------
+        ConfigError
+            When ``observation`` is not a :class:`TrafficObservation` of :attr:`count` vessels.
+        """
+        if observation is None:
+            if self.count:
+                raise ConfigError(f"this controller was built for {self.count} traffic vessels: pass "
+                                  "traffic=observe_traffic(scenario.traffic, t) to step()", field="traffic")
+            return None
+        if not isinstance(observation, TrafficObservation):
+            raise ConfigError(f"traffic must be a TrafficObservation, got {type(observation).__name__}",
+                              field="traffic")
+        if len(observation) != self.count:
+            raise ConfigError(f"traffic observes {len(observation)} vessels, the controller was built for "
+                              f"{self.count}", field="traffic")
+        for name in ("position", "velocity"):
+            a = getattr(observation, name)
+            if np.shape(a) != (self.count, 2) or not np.all(np.isfinite(a)):
+                raise ConfigError(f"traffic.{name} must be finite, shape ({self.count}, 2)", field=f"traffic.{name}")
+        if observation.heading is not None:
+            try:
+                heading = np.asarray(observation.heading, dtype=float)
+            except (TypeError, ValueError):
+                heading = np.full(self.count, np.inf)
+            if np.shape(heading) != (self.count,) or np.any(np.abs(heading) > MAX_HEADING):
+                raise ConfigError(f"traffic.heading must be NaN or within +-{MAX_HEADING:g} rad, shape "
+                                  f"({self.count},)", field="traffic.heading")
+        if not self.count:
+            return None
+        return TrafficForecast(observation, self.hull_radius, self.margin, self.rate, self.hold_time, self.departure)
+
