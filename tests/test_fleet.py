@@ -10,9 +10,8 @@ import pytest
 
 from asv_safety import ConfigError, simulate
 from asv_safety.control import make_controller
-from asv_safety.fleet import broadcast, simulate_fleet
+from asv_safety.fleet import _observation, broadcast, simulate_fleet
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
-from asv_safety.traffic import TrafficObservation
 from asv_safety.traffic_forecast import TrafficModel
 
 from .conftest import CONFIGS
@@ -57,9 +56,10 @@ def test_broadcast_velocity_is_the_body_velocity_in_the_earth_frame():
     p, v, sigma, heading = broadcast(x, np.diag([0.04, 0.01, 0, 0, 0, 0]))
     c, s = math.cos(0.7), math.sin(0.7)
     assert np.allclose(p, [1.0, 2.0]) and np.allclose(v, [c * 0.4 + s * 0.1, s * 0.4 - c * 0.1]) and sigma == 0.2
-    # no heading: a member at rest is not forecast to leave (it keeps clear itself when it does)
-    assert math.isnan(heading)
-    obs = TrafficObservation(p[None, :], np.zeros((1, 2)), np.ones(1), np.zeros((1, 2)), ("m",), np.array([heading]))
+    assert heading == 0.7
+    # in the others' observation a member at rest is not forecast to leave (it keeps clear itself when it does)
+    obs = _observation(None, [(p, np.zeros(2), sigma, heading)], ["m"], 0.644)
+    assert not obs.may_leave.any() and obs.heading[0] == 0.7
     assert np.allclose(TrafficModel(1, 0.644, departure=0.4).forecast(obs).sweep_velocity(), 0.0)
 
 

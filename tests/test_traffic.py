@@ -111,14 +111,15 @@ def test_a_vessel_at_rest_is_forecast_to_leave_along_its_heading():
     # velocity noise does not hide a vessel at rest: its speed is read less three sigmas
     noisy = dataclasses.replace(obs, velocity=np.array([[0.06, 0.0]]), sigma=np.array([[0.0, 0.02]]))
     assert np.hypot(*TrafficModel(1, 0.644, departure=0.4).forecast(noisy).sweep_velocity()[0]) > 0.3
-    # moored (a single waypoint, or past its last one) or a NaN heading (a fleet member): no allowance
+    # moored (a single waypoint, or past its last one), or told it may not leave (a fleet member): no allowance
     moored = [TrafficVessel(waypoints=((10.0, 1.0),)), dataclasses.replace(ferry, start_time=0.0)]
-    assert all(np.isnan(observe_traffic(moored, 40.0).heading))
-    for bare in (dataclasses.replace(obs, heading=None), dataclasses.replace(obs, heading=np.array([np.nan]))):
+    assert not observe_traffic(moored, 40.0).may_leave.any() and observe_traffic(moored, 0.0).may_leave[1]
+    for bare in (dataclasses.replace(obs, heading=None), dataclasses.replace(obs, may_leave=np.zeros(1, bool))):
         assert np.allclose(TrafficModel(1, 0.644, departure=0.4).forecast(bare).sweep_velocity(), 0.0)
-    for bad in (np.array([np.inf]), np.array([0.0, 1.0]), np.array(["north"])):
-        with pytest.raises(ConfigError, match="heading"):
-            TrafficModel(1, 0.644).forecast(dataclasses.replace(obs, heading=bad))
+    for key, bad in (("heading", np.array([np.inf])), ("heading", np.array([0.0, 1.0])),
+                     ("heading", np.array(["north"])), ("heading", np.array([np.nan])), ("may_leave", np.ones(1))):
+        with pytest.raises(ConfigError, match=key):
+            TrafficModel(1, 0.644).forecast(dataclasses.replace(obs, **{key: bad}))
 
 
 def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differences():
@@ -190,7 +191,7 @@ def test_the_fallback_drops_a_stored_plan_that_new_traffic_runs_into():
     # a vessel now at rest, moored, where the plan goes; the step cannot certify a plan there
     p_hit = fr.x[len(fr.x) // 3, :2]
     sitting = TrafficObservation(p_hit[None, :], np.zeros((1, 2)), far.radius, far.sigma, far.names,
-                                 np.full(1, np.nan))
+                                 np.zeros(1), np.zeros(1, bool))
     fc = ctl.traffic.forecast(sitting)
     assert clearance(candidate, fc) < -RECHECK_TOL
     certify = ctl.filter.certify

@@ -49,13 +49,11 @@ __all__ = ["FleetResult", "broadcast", "simulate_fleet"]
 
 def broadcast(x_hat: np.ndarray, cov: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float, float]:
     """A member's broadcast: position (2,), earth-frame velocity (2,), position standard deviation (m) and
-    heading (NaN: see :class:`~asv_safety.traffic.TrafficObservation`).
+    heading (rad).
     """
     c, s = math.cos(x_hat[2]), math.sin(x_hat[2])
     vel = np.array([c * x_hat[3] - s * x_hat[4], s * x_hat[3] + c * x_hat[4]])
-    # no heading: a member at rest is not forecast to leave at any moment, as scripted traffic is; when it
-    # leaves, its own certificate keeps it clear of the others' courses (the obligation is the mover's)
-    return np.asarray(x_hat[:2], dtype=float).copy(), vel, largest_position_sigma(cov), math.nan
+    return np.asarray(x_hat[:2], dtype=float).copy(), vel, largest_position_sigma(cov), float(x_hat[2])
 
 
 def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndarray, np.ndarray, float, float]],
@@ -65,9 +63,13 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
     vel = [o[1] for o in others]
     sig = [(o[2], 0.0) for o in others]
     heading = [o[3] for o in others]
+    # a member at rest is not forecast to leave at any moment, as scripted traffic is: when it leaves,
+    # its own certificate keeps it clear of the others' courses (the obligation is the mover's)
+    leave = [False] * len(others)
     if scripted is not None:
         pos, vel = list(scripted.position) + pos, list(scripted.velocity) + vel
-        heading = list(scripted.heading if scripted.heading is not None else np.full(len(scripted), np.nan)) + heading
+        heading = list(scripted.heading) + heading
+        leave = list(scripted.may_leave) + leave
         sig = [tuple(s) for s in scripted.sigma] + sig
         names = list(scripted.names) + names
         radii = list(scripted.radius) + [radius] * len(others)
@@ -75,7 +77,7 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
         radii = [radius] * len(others)
     return TrafficObservation(np.array(pos, dtype=float).reshape(-1, 2), np.array(vel, dtype=float).reshape(-1, 2),
                               np.array(radii, dtype=float), np.array(sig, dtype=float).reshape(-1, 2), tuple(names),
-                              np.array(heading, dtype=float))
+                              np.array(heading, dtype=float), np.array(leave, dtype=bool))
 
 
 @dataclass
@@ -209,7 +211,7 @@ class _Member:
     def said(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         """The broadcast: at rest where it stopped once finished."""
         if self.done:
-            return self.x[:2].copy(), np.zeros(2), 0.0, math.nan
+            return self.x[:2].copy(), np.zeros(2), 0.0, float(self.x[2])
         return broadcast(self.x_hat, self.cov)
 
     def act(self, t: float, k: int, horizon_t: float, traffic: TrafficObservation) -> None:

@@ -144,9 +144,11 @@ class TrafficObservation:
         The observation noise's standard deviations (position m, velocity m/s).
     names : tuple of str
     heading : ndarray, shape (n,), optional
-        Observed headings (rad). A vessel at rest is forecast to leave along its heading at the
-        controller's departure speed; without a heading (NaN, or no array) it is forecast to stay: a
-        moored vessel, or one that keeps clear of us itself when it leaves (a member of our fleet).
+        Observed headings (rad). A vessel at rest that may leave is forecast to leave along its
+        heading at the controller's departure speed; without headings, every vessel at rest stays.
+    may_leave : ndarray of bool, shape (n,), optional
+        Whether a vessel at rest may leave at any moment (by default all): false for a moored vessel
+        and for a member of our fleet, which keeps clear of us itself when it leaves.
     """
 
     position: np.ndarray
@@ -155,6 +157,7 @@ class TrafficObservation:
     sigma: np.ndarray
     names: tuple[str, ...]
     heading: np.ndarray | None = None
+    may_leave: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -166,7 +169,8 @@ class TrafficObservation:
 def observe_traffic(traffic: Sequence[TrafficVessel], t: float, rng: np.random.Generator | None = None
                     ) -> TrafficObservation:
     """The observation at ``t``: true position and velocity plus each vessel's noise (drawn from ``rng``),
-    and the heading, exact, of each vessel under way (NaN for one moored: see :meth:`TrafficVessel.moored`).
+    and the heading, exact; a moored vessel (:meth:`TrafficVessel.moored`) may not leave, as its navigational
+    status says.
     """
     poses = traffic_poses(traffic, t)
     sigma = np.array([(tv.position_sigma, tv.velocity_sigma) for tv in traffic], dtype=float).reshape(-1, 2)
@@ -174,9 +178,9 @@ def observe_traffic(traffic: Sequence[TrafficVessel], t: float, rng: np.random.G
     if rng is not None and np.any(sigma > 0.0):
         pos += rng.normal(0.0, 1.0, pos.shape) * sigma[:, 0:1]
         vel += rng.normal(0.0, 1.0, vel.shape) * sigma[:, 1:2]
-    heading = np.where([tv.moored(t) for tv in traffic], np.nan, poses[:, 2]).astype(float).reshape(-1)
+    may_leave = np.array([not tv.moored(t) for tv in traffic], dtype=bool)
     return TrafficObservation(pos, vel, np.array([tv.radius for tv in traffic], dtype=float), sigma,
-                              tuple(tv.name for tv in traffic), heading)
+                              tuple(tv.name for tv in traffic), poses[:, 2].copy(), may_leave)
 
 
 def name_traffic(traffic: Sequence[TrafficVessel]) -> tuple[TrafficVessel, ...]:

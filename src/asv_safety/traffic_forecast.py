@@ -20,8 +20,8 @@ increase. A vessel at rest (slower than :data:`REST_SPEED`) may leave at any mom
 segment is the one it sweeps leaving along its heading at up to the departure speed
 :math:`v_{dep}` (``controller.traffic_departure``), blended continuously into the moving
 vessel's segment as its observed speed (less three standard deviations of its noise) grows
-to :data:`REST_SPEED`. A vessel observed without a heading (moored, or a member of our fleet)
-stays. The clearance of our hull to it,
+to :data:`REST_SPEED`. A vessel that may not leave (moored, or a member of our fleet) stays.
+The clearance of our hull to it,
 
 .. math::
 
@@ -89,7 +89,7 @@ class TrafficForecast:
         How far ahead (s) the hold of a certified plan must stay clear of each vessel's forecast.
     departure : float
         :math:`v_{dep}` (m/s): the speed at which a vessel at rest may leave along its heading (0: it
-        stays; so is a vessel whose heading is NaN, or an observation without headings).
+        stays; so does a vessel that may not leave, and every vessel of an observation without headings).
     """
 
     observation: TrafficObservation
@@ -126,8 +126,9 @@ class TrafficForecast:
         h = np.asarray(obs.heading, dtype=float)
         # the observed speed less its noise (3 sigma): a vessel at rest read as creeping is still at rest
         speed = np.maximum(0.0, np.linalg.norm(v, axis=1) - 3.0 * obs.sigma[:, 1])
-        still = np.where(np.isnan(h), 0.0, np.maximum(0.0, 1.0 - speed / REST_SPEED))
-        h = np.nan_to_num(h)
+        still = np.maximum(0.0, 1.0 - speed / REST_SPEED)
+        if obs.may_leave is not None:
+            still = np.where(np.asarray(obs.may_leave, dtype=bool), still, 0.0)
         return v + (self.departure * still)[:, None] * np.column_stack([np.cos(h), np.sin(h)])
 
     def inflation(self, tau: Any) -> np.ndarray:
@@ -229,10 +230,13 @@ class TrafficModel:
             try:
                 heading = np.asarray(observation.heading, dtype=float)
             except (TypeError, ValueError):
-                heading = np.full(self.count, np.inf)
-            if np.shape(heading) != (self.count,) or np.any(np.abs(heading) > MAX_HEADING):
-                raise ConfigError(f"traffic.heading must be NaN or within +-{MAX_HEADING:g} rad, shape "
+                heading = np.full(self.count, np.nan)
+            if np.shape(heading) != (self.count,) or not np.all(np.abs(heading) <= MAX_HEADING):
+                raise ConfigError(f"traffic.heading must be finite, within +-{MAX_HEADING:g} rad, shape "
                                   f"({self.count},)", field="traffic.heading")
+        if observation.may_leave is not None and (np.shape(observation.may_leave) != (self.count,)
+                                                  or np.asarray(observation.may_leave).dtype != bool):
+            raise ConfigError(f"traffic.may_leave must be booleans, shape ({self.count},)", field="traffic.may_leave")
         if not self.count:
             return None
         return TrafficForecast(observation, self.hull_radius, self.margin, self.rate, self.hold_time, self.departure)

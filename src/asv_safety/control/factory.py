@@ -89,7 +89,6 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
     route = getattr(reference, "route", None)
     if route is None:  # regulation to the goal: the straight line there is where a plan may stop
         route = Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
-    # a hold point needs its hold disk, the margin it has at the end of a plan and room for the tube
     # a hold point needs its hold disk (the tube at rest, with room for a plan that has not quite
     # settled) and the margin it has at the end of a plan
     need = 1.5 * float(flt.terminal.radius(0.0).max()) + scenario.filter.min_margin + \

@@ -6,7 +6,7 @@ route point :math:`\gamma(s)` shifted by :math:`\delta` along the route's left n
 :math:`n(s)` is *clear* when it keeps
 
 - ``clearance`` (m) beyond every traffic vessel's forecast course
-  (:meth:`~asv_safety.traffic.TrafficForecast.hold_distances`: where a stopped vessel would not
+  (:meth:`~asv_safety.traffic_forecast.TrafficForecast.hold_distances`: where a stopped vessel would not
   be run into by one that keeps its course), and
 - ``margin`` (m) from every scenario barrier (hull-inflated obstacles, banks), or as much as the
   route itself keeps there (the route is planned around them; an offset must not make it worse).

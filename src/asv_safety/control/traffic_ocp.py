@@ -1,16 +1,17 @@
 r"""Traffic in the optimal control problems: each vessel's forecast as parameters, its DCBF rows.
 
-For traffic vessel :math:`j` the parameters are its observed position :math:`c_j` and velocity
-:math:`v_j`, the inflated radius :math:`R_j(\tau) = R_{0j} + \dot R_j \tau` and a switch
-:math:`a_j \in \{0, 1\}` (:meth:`~asv_safety.traffic.TrafficForecast.parameters`). At
+For traffic vessel :math:`j` the parameters are its observed position :math:`c_j`, its swept
+velocity :math:`v_j` (the observed one, plus the departure allowance of a vessel at rest), the
+inflated radius :math:`R_j(\tau) = R_{0j} + \dot R_j \tau` and a switch
+:math:`a_j \in \{0, 1\}` (:meth:`~asv_safety.traffic_forecast.TrafficForecast.parameters`). At
 prediction step :math:`k` (time :math:`\tau_k = k\,\Delta t` ahead) its barrier is
 
 .. math::
 
     h_j(p, \tau) = \frac{\operatorname{dist}\big(p, [c_j, c_j + v_j \tau]\big)^2}{R_j(\tau)^2} - 1 ,
 
-the distance to the segment the vessel sweeps at any speed up to its present one
-(:mod:`asv_safety.traffic`), and the row of step :math:`k = 0..N-1` is the DCBF condition of a
+the distance to the segment the vessel sweeps at any speed up to that one
+(:mod:`asv_safety.traffic_forecast`), and the row of step :math:`k = 0..N-1` is the DCBF condition of a
 moving obstacle, :math:`h_j(p_{k+1}, \tau_{k+1}) - (1-\gamma)\,h_j(p_k, \tau_k) \ge 0`, or
 :math:`h_j(p_{k+1}, \tau_{k+1}) \ge 0` for the hard constraint; with :math:`a_j = 0` the row is the
 constant 1. The rate :math:`\gamma` is the obstacles' rate. The NLP is built once for the
