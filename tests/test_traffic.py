@@ -9,6 +9,8 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
+from shapely import affinity
+from shapely.geometry import Point, box
 
 from asv_safety import ConfigError, load_scenario, simulate
 from asv_safety.control import make_controller
@@ -17,8 +19,8 @@ from asv_safety.control.filter_mode import RECHECK_TOL
 from asv_safety.control.rows import nonlinear_clearance
 from asv_safety.control.traffic_ocp import TrafficParameters
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
-from asv_safety.traffic import TrafficObservation, TrafficVessel, observe_traffic
-from asv_safety.traffic_forecast import REST_SPEED, TrafficModel
+from asv_safety.traffic import TrafficObservation, TrafficVessel, observe_traffic, traffic_clearances, traffic_poses
+from asv_safety.traffic_forecast import REST_SPEED, TrafficModel, cover
 
 from .conftest import CONFIGS
 
@@ -120,6 +122,49 @@ def test_a_vessel_at_rest_is_forecast_to_leave_along_its_heading():
                      ("heading", np.array(["north"])), ("heading", np.array([np.nan])), ("may_leave", np.ones(1))):
         with pytest.raises(ConfigError, match=key):
             TrafficModel(1, 0.644).forecast(dataclasses.replace(obs, **{key: bad}))
+
+
+def test_three_circles_cover_the_hull_rectangle_and_are_narrower_across_it():
+    """Every point of the rectangle lies in one of the cover's circles; across the hull they reach less far."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        L, B, psi = rng.uniform(0.5, 3.0), rng.uniform(0.2, 0.8), rng.uniform(-math.pi, math.pi)
+        tv = TrafficVessel(waypoints=((5.0, 2.0), (5.0 + 10 * math.cos(psi), 2.0 + 10 * math.sin(psi))),
+                           speed=0.2, length=L, beam=B)
+        obs = observe_traffic([tv], 1.0)
+        cov = cover(obs, 3)
+        assert len(cov) == 3 and cov.names == (tv.name,) * 3 and np.allclose(cov.velocity, obs.velocity)
+        u, v = rng.uniform(-0.5, 0.5, (2, 400))
+        axis, side = np.array([math.cos(psi), math.sin(psi)]), np.array([-math.sin(psi), math.cos(psi)])
+        pts = obs.position[0] + np.outer(u * L, axis) + np.outer(v * B, side)
+        inside = np.linalg.norm(pts[:, None, :] - cov.position[None], axis=-1) <= cov.radius[None] + 1e-12
+        assert inside.any(axis=1).all()
+        assert cov.radius[0] < tv.radius and math.isclose(cov.radius[0], math.hypot(L / 6, B / 2))
+    # unknown size (a fleet member): its one circle, repeated; one circle per vessel: unchanged
+    bare = dataclasses.replace(obs, size=np.full((1, 2), np.nan))
+    assert np.allclose(cover(bare, 3).position, obs.position) and np.allclose(cover(bare, 3).radius, tv.radius)
+    assert cover(obs, 1) is obs
+    with pytest.raises(ConfigError, match="size"):
+        TrafficModel(1, 0.644).forecast(dataclasses.replace(obs, size=np.array([[-1.0, 0.3]])))
+
+
+def test_the_traffic_verdict_is_the_distance_to_the_hull_rectangle():
+    """Against shapely's distance from our centre to the rotated rectangle, less our hull radius."""
+    tv = [TrafficVessel(waypoints=((5.0, 2.0), (9.0, 5.0)), speed=0.3, length=1.6, beam=0.4),
+          TrafficVessel(waypoints=((1.0, 1.0),), heading=0.4, length=1.0, beam=0.3)]
+    rng = np.random.default_rng(2)
+    t = rng.uniform(0.0, 20.0, 40)
+    poses = np.array([traffic_poses(tv, tk) for tk in t])
+    ours = rng.uniform([-1.0, -1.0], [10.0, 6.0], (40, 2))
+    h, clearance = traffic_clearances(tv, poses, ours, 0.644)
+    for k in range(40):
+        for j, v in enumerate(tv):
+            x, y, psi = poses[k, j, :3]
+            rect = affinity.rotate(box(x - v.length / 2, y - v.beam / 2, x + v.length / 2, y + v.beam / 2),
+                                   psi, origin=(x, y), use_radians=True)
+            d = rect.distance(Point(*ours[k]))
+            assert math.isclose(clearance[k, j], d - 0.644, abs_tol=1e-9)
+            assert (h[k, j] >= 0.0) == (d >= 0.644)
 
 
 def test_ocp_rows_agree_with_the_forecast_and_their_jacobian_with_finite_differences():

@@ -66,10 +66,13 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
     # a member at rest is not forecast to leave at any moment, as scripted traffic is: when it leaves,
     # its own certificate keeps it clear of the others' courses (the obligation is the mover's)
     leave = [False] * len(others)
+    # a member is one hull circle (the pair separations are measured so): no size for a cover
+    size = [(math.nan, math.nan)] * len(others)
     if scripted is not None:
         pos, vel = list(scripted.position) + pos, list(scripted.velocity) + vel
         heading = list(scripted.heading) + heading
         leave = list(scripted.may_leave) + leave
+        size = [tuple(s) for s in scripted.size] + size
         sig = [tuple(s) for s in scripted.sigma] + sig
         names = list(scripted.names) + names
         radii = list(scripted.radius) + [radius] * len(others)
@@ -77,7 +80,8 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
         radii = [radius] * len(others)
     return TrafficObservation(np.array(pos, dtype=float).reshape(-1, 2), np.array(vel, dtype=float).reshape(-1, 2),
                               np.array(radii, dtype=float), np.array(sig, dtype=float).reshape(-1, 2), tuple(names),
-                              np.array(heading, dtype=float), np.array(leave, dtype=bool))
+                              np.array(heading, dtype=float), np.array(leave, dtype=bool),
+                              np.array(size, dtype=float).reshape(-1, 2))
 
 
 @dataclass

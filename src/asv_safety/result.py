@@ -132,7 +132,7 @@ class Result:
 
     @cached_property
     def _traffic(self) -> tuple[np.ndarray, np.ndarray]:
-        return traffic_clearances(self.scenario.traffic, self._poses[:, :, 0:2], self.x[:, :2],
+        return traffic_clearances(self.scenario.traffic, self._poses, self.x[:, :2],
                                   self.scenario.vessel.hull_radius)
 
     @property
@@ -142,7 +142,7 @@ class Result:
 
     @property
     def traffic_clearance(self) -> np.ndarray:
-        """Hull circle to each traffic vessel's hull circle (m), shape (K+1, n_traffic)."""
+        """Hull circle to each traffic vessel's hull rectangle (m), shape (K+1, n_traffic)."""
         return self._traffic[1]
 
     def traffic_poses(self) -> np.ndarray:

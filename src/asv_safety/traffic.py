@@ -149,6 +149,9 @@ class TrafficObservation:
     may_leave : ndarray of bool, shape (n,), optional
         Whether a vessel at rest may leave at any moment (by default all): false for a moored vessel
         and for a member of our fleet, which keeps clear of us itself when it leaves.
+    size : ndarray, shape (n, 2), optional
+        Each vessel's length and beam (m; NaN where unknown): with them and the heading a controller
+        may cover the hull by several circles (``controller.traffic_hull``) instead of ``radius``.
     """
 
     position: np.ndarray
@@ -158,6 +161,7 @@ class TrafficObservation:
     names: tuple[str, ...]
     heading: np.ndarray | None = None
     may_leave: np.ndarray | None = None
+    size: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -179,8 +183,9 @@ def observe_traffic(traffic: Sequence[TrafficVessel], t: float, rng: np.random.G
         pos += rng.normal(0.0, 1.0, pos.shape) * sigma[:, 0:1]
         vel += rng.normal(0.0, 1.0, vel.shape) * sigma[:, 1:2]
     may_leave = np.array([not tv.moored(t) for tv in traffic], dtype=bool)
+    size = np.array([(tv.length, tv.beam) for tv in traffic], dtype=float).reshape(-1, 2)
     return TrafficObservation(pos, vel, np.array([tv.radius for tv in traffic], dtype=float), sigma,
-                              tuple(tv.name for tv in traffic), poses[:, 2].copy(), may_leave)
+                              tuple(tv.name for tv in traffic), poses[:, 2].copy(), may_leave, size)
 
 
 def name_traffic(traffic: Sequence[TrafficVessel]) -> tuple[TrafficVessel, ...]:
@@ -209,15 +214,19 @@ def check_clear_start(traffic: Sequence[TrafficVessel], position: Sequence[float
                               f"(hull circles of {tv.radius:.3f} m and {hull_radius:.3f} m)", field=f"traffic[{i}]")
 
 
-def traffic_clearances(traffic: Sequence[TrafficVessel], centres: Any, positions: Any, hull_radius: float
+def traffic_clearances(traffic: Sequence[TrafficVessel], poses: Any, positions: Any, hull_radius: float
                        ) -> tuple[np.ndarray, np.ndarray]:
-    r"""Our hull circle against every traffic vessel's along a trajectory.
+    r"""Our hull circle against every traffic vessel's hull rectangle along a trajectory.
+
+    The measure of the truth, whatever a controller assumed of the hulls: the distance
+    :math:`d_j` from our centre :math:`p` to vessel :math:`j`'s rectangle (``length`` by
+    ``beam``, centred at :math:`c_j(t)`, along its heading).
 
     Parameters
     ----------
     traffic : sequence of TrafficVessel
-    centres : array_like, shape (K, n, 2)
-        The vessels' positions at each instant (:func:`traffic_poses`).
+    poses : array_like, shape (K, n, 3) or more columns
+        The vessels' ``(x, y, psi, ...)`` at each instant (:func:`traffic_poses`).
     positions : array_like, shape (K, 2)
         Our positions (m).
     hull_radius : float
@@ -226,12 +235,17 @@ def traffic_clearances(traffic: Sequence[TrafficVessel], centres: Any, positions
     Returns
     -------
     h : ndarray, shape (K, n)
-        :math:`\lVert p - c_j(t)\rVert^2 / (r_j + r_a)^2 - 1`, the moving obstacle's barrier.
+        :math:`d_j^2 / r_a^2 - 1`, the moving obstacle's barrier (non-negative when clear).
     clearance : ndarray, shape (K, n)
-        :math:`\lVert p - c_j(t)\rVert - r_j - r_a` (m): hull circle to hull circle.
+        :math:`d_j - r_a` (m): our hull circle to its rectangle.
     """
     p = np.asarray(positions, dtype=float).reshape(-1, 2)
-    c = np.asarray(centres, dtype=float).reshape(len(p), len(traffic), 2)
-    r = np.array([tv.radius for tv in traffic]) + hull_radius
-    dist = np.linalg.norm(p[:, None, :] - c, axis=-1)
-    return dist**2 / r**2 - 1.0, dist - r
+    if not len(traffic):
+        return np.zeros((len(p), 0)), np.zeros((len(p), 0))
+    q = np.asarray(poses, dtype=float).reshape(len(p), len(traffic), -1)
+    half = np.array([(tv.length / 2.0, tv.beam / 2.0) for tv in traffic], dtype=float).reshape(-1, 2)
+    e = p[:, None, :] - q[..., 0:2]
+    c, s = np.cos(q[..., 2]), np.sin(q[..., 2])
+    body = np.stack([c * e[..., 0] + s * e[..., 1], -s * e[..., 0] + c * e[..., 1]], axis=-1)
+    dist = np.linalg.norm(np.maximum(np.abs(body) - half[None, :, :], 0.0), axis=-1)
+    return dist**2 / hull_radius**2 - 1.0, dist - hull_radius

@@ -47,7 +47,7 @@ from .errors import ConfigError
 from .limits import MAX_HEADING
 from .traffic import TrafficObservation
 
-__all__ = ["REST_SPEED", "TrafficForecast", "TrafficModel", "segment_residual"]
+__all__ = ["REST_SPEED", "TrafficForecast", "TrafficModel", "cover", "segment_residual"]
 
 REST_SPEED = 0.05
 """A vessel observed slower than this (m/s) may leave along its heading at the departure speed (the
@@ -181,6 +181,43 @@ class TrafficForecast:
         return d + self.inflation(far) - self.inflation(np.full(len(p), tau)), g
 
 
+def cover(observation: TrafficObservation, circles: int) -> TrafficObservation:
+    r"""Each vessel of ``observation`` as ``circles`` hull circles (an observation of ``n * circles`` entries).
+
+    With 3 circles, a vessel of known length :math:`L`, beam :math:`B` and heading :math:`\psi`
+    becomes the circles of radius :math:`\sqrt{(L/6)^2 + (B/2)^2}` centred at
+    :math:`c + s (\cos\psi, \sin\psi)`, :math:`s \in \{-L/3, 0, L/3\}`: each covers a third of
+    the rectangle, so together they cover it, and across the vessel they reach
+    :math:`\sqrt{(L/6)^2 + (B/2)^2}` instead of the half-diagonal. A vessel of unknown size or
+    heading keeps its one circle, repeated. Each circle moves with its vessel's velocity (a turn is
+    the growing margin's).
+    """
+    n = len(observation)
+    if circles == 1 or observation.heading is None or observation.size is None or not n:
+        return observation if circles == 1 else _repeat(observation, circles, np.zeros((n, circles)),
+                                                         np.asarray(observation.radius, dtype=float))
+    size = np.asarray(observation.size, dtype=float)
+    known = np.all(np.isfinite(size), axis=1)
+    L, B = np.where(known, size[:, 0], 0.0), np.where(known, size[:, 1], 0.0)
+    offsets = np.outer(L / 3.0, np.linspace(-1.0, 1.0, circles)) if circles > 1 else np.zeros((n, 1))
+    radius = np.where(known, np.hypot(L / (2.0 * circles), B / 2.0), observation.radius)
+    return _repeat(observation, circles, offsets, radius)
+
+
+def _repeat(obs: TrafficObservation, k: int, offsets: np.ndarray, radius: np.ndarray) -> TrafficObservation:
+    """``obs`` with each vessel repeated ``k`` times, moved by ``offsets`` (n, k) along its heading."""
+    h = np.zeros(len(obs)) if obs.heading is None else np.asarray(obs.heading, dtype=float)
+    axis = np.column_stack([np.cos(h), np.sin(h)])
+    pos = (np.asarray(obs.position, dtype=float)[:, None, :] + offsets[..., None] * axis[:, None, :]).reshape(-1, 2)
+
+    def rep(a: Any) -> Any:
+        return None if a is None else np.repeat(np.asarray(a), k, axis=0)
+
+    return TrafficObservation(pos, rep(obs.velocity), np.repeat(radius, k), rep(obs.sigma),
+                              tuple(name for name in obs.names for _ in range(k)), rep(obs.heading),
+                              rep(obs.may_leave), rep(obs.size))
+
+
 @dataclass(frozen=True)
 class TrafficModel:
     """What a controller assumes of the traffic: how many vessels, and its forecast's margins.
@@ -194,6 +231,8 @@ class TrafficModel:
     margin, rate, hold_time, departure : float
         See :class:`TrafficForecast` (``controller.traffic_margin``, ``traffic_rate``, ``traffic_hold``,
         ``traffic_departure``).
+    circles : int
+        Hull circles per vessel (:func:`cover`; ``controller.traffic_hull``): 1 (the half-diagonal's) or 3.
     """
 
     count: int
@@ -202,6 +241,12 @@ class TrafficModel:
     rate: float = 0.05
     hold_time: float = 30.0
     departure: float = 0.4
+    circles: int = 1
+
+    @property
+    def slots(self) -> int:
+        """Circles the controller keeps clear of (its OCP parameters are sized by it): ``count * circles``."""
+        return self.count * self.circles
 
     def forecast(self, observation: Any) -> TrafficForecast | None:
         """The forecast of an observation (``None`` for a controller without traffic and no observation).
@@ -222,22 +267,31 @@ class TrafficModel:
         if len(observation) != self.count:
             raise ConfigError(f"traffic observes {len(observation)} vessels, the controller was built for "
                               f"{self.count}", field="traffic")
-        for name in ("position", "velocity"):
-            a = getattr(observation, name)
-            if np.shape(a) != (self.count, 2) or not np.all(np.isfinite(a)):
-                raise ConfigError(f"traffic.{name} must be finite, shape ({self.count}, 2)", field=f"traffic.{name}")
-        if observation.heading is not None:
-            try:
-                heading = np.asarray(observation.heading, dtype=float)
-            except (TypeError, ValueError):
-                heading = np.full(self.count, np.nan)
-            if np.shape(heading) != (self.count,) or not np.all(np.abs(heading) <= MAX_HEADING):
-                raise ConfigError(f"traffic.heading must be finite, within +-{MAX_HEADING:g} rad, shape "
-                                  f"({self.count},)", field="traffic.heading")
-        if observation.may_leave is not None and (np.shape(observation.may_leave) != (self.count,)
-                                                  or np.asarray(observation.may_leave).dtype != bool):
-            raise ConfigError(f"traffic.may_leave must be booleans, shape ({self.count},)", field="traffic.may_leave")
+        _check(observation, self.count)
         if not self.count:
             return None
-        return TrafficForecast(observation, self.hull_radius, self.margin, self.rate, self.hold_time, self.departure)
+        return TrafficForecast(cover(observation, self.circles), self.hull_radius, self.margin, self.rate,
+                               self.hold_time, self.departure)
+
+
+def _check(observation: TrafficObservation, count: int) -> None:
+    """A ``ConfigError`` for arrays of the wrong shape or with non-finite entries."""
+    for name in ("position", "velocity"):
+        a = getattr(observation, name)
+        if np.shape(a) != (count, 2) or not np.all(np.isfinite(a)):
+            raise ConfigError(f"traffic.{name} must be finite, shape ({count}, 2)", field=f"traffic.{name}")
+    if observation.heading is not None:
+        try:
+            heading = np.asarray(observation.heading, dtype=float)
+        except (TypeError, ValueError):
+            heading = np.full(count, np.nan)
+        if np.shape(heading) != (count,) or not np.all(np.abs(heading) <= MAX_HEADING):
+            raise ConfigError(f"traffic.heading must be finite, within +-{MAX_HEADING:g} rad, shape ({count},)",
+                              field="traffic.heading")
+    if observation.may_leave is not None and (np.shape(observation.may_leave) != (count,)
+                                              or np.asarray(observation.may_leave).dtype != bool):
+        raise ConfigError(f"traffic.may_leave must be booleans, shape ({count},)", field="traffic.may_leave")
+    if observation.size is not None and (np.shape(observation.size) != (count, 2)
+                                         or np.any(np.asarray(observation.size, dtype=float) <= 0.0)):
+        raise ConfigError(f"traffic.size must be positive or NaN, shape ({count}, 2)", field="traffic.size")
 

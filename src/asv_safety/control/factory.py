@@ -52,7 +52,7 @@ def traffic_model(scenario: Scenario) -> TrafficModel:
     """What the scenario's controllers assume of its traffic (``controller.traffic_*``)."""
     c = scenario.controller
     return TrafficModel(len(scenario.traffic), scenario.vessel.hull_radius, c.traffic_margin, c.traffic_rate,
-                        c.traffic_hold, c.traffic_departure)
+                        c.traffic_hold, c.traffic_departure, 3 if c.traffic_hull == "circles" else 1)
 
 
 def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nominal: bool = False) -> MpcController:
@@ -66,7 +66,7 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     barriers = scenario.barrier_set()
     traffic = traffic_model(scenario)
     problem = build_tracking_problem(model, barriers, c, kind, mode,
-                                     max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.count)
+                                     max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
                          realtime=c.realtime, traffic=traffic)
 
@@ -76,7 +76,7 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
     barriers = scenario.barrier_set()
     traffic = traffic_model(scenario)
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
-                                 max_wall_time=c.wall_time_limit, n_traffic=traffic.count)
+                                 max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
                          deadline=c.deadline, realtime=c.realtime, traffic=traffic)
 

@@ -121,6 +121,10 @@ class ControllerConfig:
     """Speed (m/s) at which a traffic vessel observed at rest may leave along its heading at any moment
     (its forecast then covers that departure); set it to the fastest traffic of the waterway, 0 to assume
     that a vessel at rest stays."""
+    traffic_hull: str = "circle"
+    """How the controllers cover a traffic vessel's hull rectangle: ``"circle"`` (the circle of its
+    half-diagonal) or ``"circles"`` (three circles along it, from its observed length, beam and heading:
+    narrower across it)."""
     passing: str = "any"
     """With traffic, the side the route reference gives way on: ``"any"`` (the nearest clear offset) or
     ``"starboard"`` (an oncoming vessel is passed port to port, keeping to the right)."""
@@ -158,6 +162,8 @@ class ControllerConfig:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
         check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
+        check.set_field(self, "traffic_hull",
+                        check.choice("controller.traffic_hull", self.traffic_hull, ("circle", "circles")))
         for name, top in (("traffic_margin", 10.0), ("traffic_rate", 10.0), ("traffic_hold", 3600.0),
                           ("traffic_departure", 10.0)):
             check.set_field(self, name, check.nonnegative(f"controller.{name}", getattr(self, name), maximum=top))
