@@ -24,7 +24,8 @@ def _no_timing(agg):
 
 
 def _no_timing_records(recs):
-    drop = {"solve_ms", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "build_s"}
+    # deadline misses are counted on the wall clock (the run itself does not depend on them): timing too
+    drop = {"solve_ms", "solve_ms_median", "solve_ms_p95", "solve_ms_max", "build_s", "deadline_misses"}
     return sorted(({k: v for k, v in r.items() if k not in drop} for r in recs), key=lambda r: r["episode"])
 
 
