@@ -94,10 +94,10 @@ class TrafficForecast:
 
     observation: TrafficObservation
     hull_radius: float
-    margin: float = 0.05
-    rate: float = 0.05
-    hold_time: float = 30.0
-    departure: float = 0.4
+    margin: float  # no defaults: a forecast is made by TrafficModel.forecast, which holds them
+    rate: float
+    hold_time: float
+    departure: float
 
     def __len__(self) -> int:
         return len(self.observation)
