@@ -138,7 +138,9 @@ def _files(tmp_path):
                                   "device"])
 def test_a_file_that_is_not_utf8_toml_is_one_line(kind, tmp_path, capsys):
     path, needle = _files(tmp_path)[kind]
-    _one_line_exit_2(["run", str(path), "--no-plot", "--out", str(tmp_path / "out")], capsys, needle)
+    err = _one_line_exit_2(["run", str(path), "--no-plot", "--out", str(tmp_path / "out")], capsys, needle)
+    assert str(path) in err, "the line names the file"
+    assert not (tmp_path / "out").exists(), "refused before any output is written"
 
 
 def test_a_fifo_never_hangs_and_there_is_no_traceback(tmp_path):

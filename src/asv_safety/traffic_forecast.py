@@ -38,6 +38,7 @@ its square is continuously differentiable, so the DCBF condition of the OCP mode
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -119,6 +120,11 @@ class TrafficForecast:
         r""":math:`\bar v_0` of every vessel, shape (n, 2) (m/s): the observed velocity plus the departure
         allowance of a vessel at rest (see the module docstring).
         """
+        return self._sweep.copy()
+
+    @cached_property
+    def _sweep(self) -> np.ndarray:
+        # once per forecast: every row, rollout and give-way test of a step asks for it
         obs = self.observation
         v = np.asarray(obs.velocity, dtype=float)
         if self.departure <= 0.0 or obs.heading is None:
@@ -143,7 +149,7 @@ class TrafficForecast:
         """
         r0, rdot = self.growth()
         obs = self.observation
-        return np.column_stack([obs.position, self.sweep_velocity(), r0 + extra, rdot, np.ones(len(self))])
+        return np.column_stack([obs.position, self._sweep, r0 + extra, rdot, np.ones(len(self))])
 
     def distances(self, points: Any, tau: Any) -> tuple[np.ndarray, np.ndarray]:
         """Clearances (m) and their gradients at ``points`` (K, 2), predicted ``tau`` (K,) seconds ahead.
@@ -156,7 +162,7 @@ class TrafficForecast:
         """
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         tau = np.broadcast_to(np.asarray(tau, dtype=float), (len(p),))
-        c0, v0 = self.observation.position, self.sweep_velocity()
+        c0, v0 = self.observation.position, self._sweep
         rx, ry = segment_residual(p[:, None, :], c0[None, :, :], v0[None, :, :] * tau[:, None, None], NUMPY)
         r = np.stack([rx, ry], axis=-1)  # (K, n, 2)
         dist = np.sqrt(rx * rx + ry * ry + 1e-24)

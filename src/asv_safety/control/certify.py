@@ -240,9 +240,11 @@ class RobustCbfFilter:
         """
         n = NU * self.N
         tail = t.tail.moved(t.z[n:]).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
-        V = t.z[:n].reshape(self.N, NU)
-        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, ctx.x, V, tail,
-                                   ctx.forecast) >= 0.0
+        return self.clearance(ctx.x, t.z[:n].reshape(self.N, NU), tail, ctx.forecast) >= 0.0
+
+    def clearance(self, x: np.ndarray, V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None) -> float:
+        """The plan's least hull clearance (m) on the nonlinear model (:func:`~.rows.nonlinear_clearance`)."""
+        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, x, V, tail, forecast)
 
     def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
         """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""

@@ -26,7 +26,6 @@ from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_arra
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
-from .rows import nonlinear_clearance
 
 __all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
 
@@ -218,7 +217,7 @@ class FilterController(PredictiveController):
 
         def clearance(plan: tuple[np.ndarray, Tail]) -> float:
             V, tail = plan
-            least = nonlinear_clearance(f.rollouts, f.barriers, f.disturbance, x, V, tail, forecast)
+            least = f.clearance(x, V, tail, forecast)
             if forecast is not None and len(forecast):
                 least = min(least, float(forecast.hold_distances(tail.p_star[None, :], tau)[0].min()))
             return least
