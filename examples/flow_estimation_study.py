@@ -7,9 +7,7 @@ position. The RMSE is taken
 - on a uniform cross-flow (``configs/narrows.toml``, ``[0.3, -0.8]`` N) after 10 s;
 - on the paper's field (``configs/paper.toml``) after 10 s, while the vessel moves (speed over
   0.1 m/s);
-- on the river current of ``configs/bend.toml`` after 10 s. The filter does not yet take the
-  polygon banks as a constraint, so these runs use it without the bank barrier: they measure
-  the estimate, not safety.
+- on the river current of ``configs/bend.toml`` after 10 s.
 
 "2 s ahead" is the error of the prediction made at ``k`` for the position reached at
 ``k + 10`` (the controllers' horizon): ``|flow_prediction_k(p_{k+10}) - w(p_{k+10})|``.
@@ -18,7 +16,7 @@ position. The RMSE is taken
 ``configs/narrows.toml`` ships for its steady flow).
 
 Run: ``python examples/flow_estimation_study.py [--seeds 3] [--t-max T] [--fields uniform,paper,river]
-[--options random-walk,random-walk-slow,multi-rate,linear-field]``
+[--options random-walk,random-walk-slow,multi-rate,linear-field,path-field]``
 """
 
 from __future__ import annotations
@@ -31,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from asv_safety import load_scenario, make_controller, plan_route, simulate
+from asv_safety import load_scenario, simulate
 from asv_safety.estimation import make_estimator
 from asv_safety.flow_estimation import MultiRateEstimator
 
@@ -42,6 +40,7 @@ OPTIONS = {
     "random-walk-slow": {"flow_model": "random-walk", "sigma_flow_rate": 0.05},
     "multi-rate": {"flow_model": "multi-rate"},
     "linear-field": {"flow_model": "linear-field"},
+    "path-field": {"flow_model": "path-field"},
 }
 """Estimator settings compared (every other ``[estimator]`` key at its default)."""
 FIELDS = {"uniform": "narrows", "paper": "paper", "river": "bend"}
@@ -60,12 +59,11 @@ class Recording:
 
     def step(self, t, F_prev, z):
         out = self.inner.step(t, F_prev, z)
-        if isinstance(self.inner, MultiRateEstimator):
-            w = out[1].copy()
-            self.predictions.append(lambda q, w=w: np.tile(w, (len(q), 1)))
-        else:
-            xa, model = self.inner.ekf.x.ravel().copy(), self.inner.ekf.flow
-            self.predictions.append(lambda q, xa=xa, model=model: model.at(xa, q))
+        members = self.inner.members if isinstance(self.inner, MultiRateEstimator) else [self.inner]
+        weights = self.inner.probabilities.copy() if len(members) > 1 else np.ones(1)
+        snapshot = [(f.ekf.x.ravel().copy(), f.ekf.flow) for f in members]
+        self.predictions.append(lambda q, weights=weights, snapshot=snapshot:
+                                sum(p * flow.at(xa, q) for p, (xa, flow) in zip(weights, snapshot, strict=True)))
         return out
 
     @property
@@ -82,21 +80,11 @@ def _scenario(name: str, overrides: dict) -> object:
     return sc.replace(estimator=dataclasses.replace(defaults, **overrides))
 
 
-def _controller(sc):
-    """The filter mode; on a waterway, without the bank barrier (not a constraint of the filter yet)."""
-    if sc.waterway is None:
-        return None
-    flow = dataclasses.replace(sc.flow, field="none", bound_frame="earth", bound=max(sc.flow.half_widths),
-                               centerline=None)
-    twin = sc.replace(waterway=None, flow=flow)
-    return make_controller(twin, "filter", route=plan_route(sc))
-
-
 def run(name: str, overrides: dict, seed: int, t_max: float | None) -> dict:
     sc = _scenario(name, overrides)
     rng_prior = np.random.default_rng(seed).spawn(3)[2]  # the stream simulate gives the estimator
     est = Recording(make_estimator(sc, rng_prior))
-    r = simulate(sc, mode="filter", seed=seed, controller=_controller(sc), estimator=est, t_max=t_max)
+    r = simulate(sc, mode="filter", seed=seed, estimator=est, t_max=t_max)
     err = np.linalg.norm(r.w_hat - r.w, axis=1)
     keep = r.t >= 10.0
     if name == "paper":
@@ -125,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict[tuple[str, str], dict]:
             runs = [run(FIELDS[field], OPTIONS[option], seed, args.t_max) for seed in range(args.seeds)]
             rmse = np.array([x["rmse"] for x in runs])
             ahead = np.array([x["ahead"] for x in runs])
-            ok = "—" if field == "river" else f"{sum(x['safe'] and x['reached'] for x in runs)}/{len(runs)}"
+            ok = f"{sum(x['safe'] and x['reached'] for x in runs)}/{len(runs)}"
             table[option, field] = {"rmse": float(rmse.mean()), "ahead": float(ahead.mean()), "runs": runs}
             print(f"| {option} | {field} | {rmse.mean():.3f} ({rmse.min():.3f}–{rmse.max():.3f}) | "
                   f"{ahead.mean():.3f} | {len(runs)} | {ok} |", flush=True)

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from asv_safety import ConfigError, CyberShipII, load_scenario, scenario_from_dict, simulate
-from asv_safety.estimation import EkfEstimator, EstimatorConfig, PerfectEstimator, make_estimator
-from asv_safety.flow_estimation import LinearFieldFlow, MultiRateEstimator, RandomWalkFlow
+from asv_safety.estimation import EkfEstimator, EstimatorConfig, PerfectEstimator, Sensors, make_estimator
+from asv_safety.flow_estimation import LinearFieldFlow, MultiRateEstimator, PathFieldFlow, RandomWalkFlow, flow_bank
+from asv_safety.model import NX
 
 from .conftest import CONFIGS
 
@@ -58,15 +59,15 @@ def test_linear_field_carries_the_flow_with_the_vessel(paper):
 
 def test_every_estimator_predicts_the_flow_anywhere(paper):
     q = np.array([[1.0, 2.0], [5.0, 3.0]])
-    for model in ("random-walk", "multi-rate", "linear-field"):
+    for model in ("random-walk", "multi-rate", "linear-field", "path-field"):
         sc = paper.replace(estimator=dataclasses.replace(paper.estimator, flow_model=model))
         est = make_estimator(sc, np.random.default_rng(0))
-        assert isinstance(est, MultiRateEstimator) == (model == "multi-rate")
+        assert isinstance(est, MultiRateEstimator) == (model in ("multi-rate", "path-field"))
         est.reset(0.0, sc.x0)
         _, w = est.step(0.0, None, {"position": sc.x0[:2]})
         pred = est.flow_prediction(q)
         assert pred.shape == (2, 2)
-        if model != "linear-field":
+        if model in ("random-walk", "multi-rate"):
             np.testing.assert_allclose(pred, np.tile(w, (2, 1)))
         assert est.covariance.shape == (8, 8)
     perfect = PerfectEstimator()
@@ -103,6 +104,10 @@ def test_multi_rate_follows_the_river(paper):
     ("flow_rates", [0.1, -0.2], r"estimator.flow_rates\[1\] must be positive"),
     ("flow_switch", 1.0, r"estimator.flow_switch must lie in \[0, 1\)"),
     ("sigma_flow_gradient", 0.0, "estimator.sigma_flow_gradient must be positive"),
+    ("flow_wavenumbers", [], "estimator.flow_wavenumbers must be a list of 1 to 8 numbers"),
+    ("flow_wavenumbers", [1.0, 0.0], r"estimator.flow_wavenumbers\[1\] must be positive"),
+    ("flow_field_sigma", -0.1, "estimator.flow_field_sigma must be positive"),
+    ("flow_quality", 0.0, "estimator.flow_quality must be positive"),
 ])
 def test_flow_model_settings_are_checked(key, value, match):
     with pytest.raises(ConfigError, match=match):
@@ -117,5 +122,94 @@ def test_flow_models_noise_and_priors():
     xa = np.zeros(12)
     xa[3:5] = [0.3, 0.4]  # 0.5 m/s: 0.1 m per period
     np.testing.assert_allclose(np.diag(lf.noise(xa, 0.2)), [0.002, 0.002] + [0.3**2 * 0.1] * 4)
-    assert lf.prior_std() == [0.2] * 4
+    np.testing.assert_allclose(lf.prior(1.0), np.diag([1.0, 1.0] + [0.04] * 4))
+    np.testing.assert_allclose(rw.prior(0.5), 0.25 * np.eye(2))
     assert EstimatorConfig().flow_model == "multi-rate"
+    assert EstimatorConfig().switch_probability == 0.01
+    assert dataclasses.replace(EstimatorConfig(), flow_model="path-field").switch_probability == 0.0005
+    assert EstimatorConfig(flow_model="path-field", flow_switch=0.05).switch_probability == 0.05
+
+
+def test_path_field_oscillator_is_the_stated_gaussian_process():
+    from scipy.linalg import solve_continuous_lyapunov
+
+    pf = PathFieldFlow(0.03, 0.7, 1.2, 3.0)
+    k, q, s2 = 1.2, 3.0, 0.49
+    # the stated P_inf is the stationary law of f'' + (k/Q) f' + k^2 f = xi with intensity 2 s2 k^3 / Q
+    L = np.array([[0.0], [1.0]])
+    P = solve_continuous_lyapunov(pf.A, -(2 * s2 * k**3 / q) * (L @ L.T))
+    np.testing.assert_allclose(P, pf.P_inf, atol=1e-12)
+    xa = np.zeros(NX + 6)
+    xa[3:5] = [0.3, 0.4]  # 0.1 m per period of 0.2 s
+    Q = pf.noise(xa, 0.2)
+    Phi = pf.propagator(0.1)
+    field = pf.P_inf - Phi @ pf.P_inf @ Phi.T
+    np.testing.assert_allclose(Q[np.ix_([0, 2], [0, 2])], field + np.diag([0.03**2 * 0.2, 0]))
+    np.testing.assert_allclose(Q[4, 4], 0.03**2 * 0.2)
+    assert np.all(np.linalg.eigvalsh(Q) > -1e-15) and np.all(np.linalg.eigvalsh(pf.prior(1.0)) > 0.0)
+
+
+def test_path_field_moves_the_field_over_the_distance_travelled(paper):
+    cfg = EstimatorConfig(flow_model="path-field")
+    est = EkfEstimator(CyberShipII(paper.vessel), cfg, 0.2, 4, flow=PathFieldFlow(0.03, 0.7, 1.0, 3.0))
+    x = np.array([1.0, 2.0, 0.3, 0.6, 0.8, 0.05])  # 1 m/s: 0.2 m per period
+    w, g, m = np.array([0.5, -0.3]), np.array([0.4, 0.2]), np.array([0.1, 0.1])
+    xa = np.concatenate([x, w, g, m])
+    nxt = est.ekf._step(xa, np.array([1.0, 2.0, 3.0]))[0].full().ravel()
+    Phi = est.ekf.flow.propagator(0.2)  # the CasADi series against scipy's expm
+    for i in range(2):
+        f_next = Phi @ np.array([w[i] - m[i], g[i]])
+        np.testing.assert_allclose([nxt[NX + i] - m[i], nxt[NX + 2 + i]], f_next, atol=1e-10)
+    np.testing.assert_allclose(nxt[NX + 4:], m)
+    J = est.ekf._step(xa, np.array([1.0, 2.0, 3.0]))[1].full()
+    f = lambda v: est.ekf._step(v, np.array([1.0, 2.0, 3.0]))[0].full().ravel()
+    fd = np.array([(f(xa + 1e-6 * e) - f(xa - 1e-6 * e)) / 2e-6 for e in np.eye(len(xa))]).T
+    np.testing.assert_allclose(J, fd, atol=1e-6)
+    # the prediction ahead is the field's conditional mean: the flow at the vessel at distance 0
+    est.ekf.x = xa.reshape(-1, 1)
+    pred = est.flow_prediction(np.array([x[:2], x[:2] + [0.0, 2.0]]))
+    np.testing.assert_allclose(pred[0], w)
+    np.testing.assert_allclose(pred[1], m + est.ekf.flow.propagator(2.0)[0] @ np.stack([w - m, g]))
+
+
+def test_path_field_without_field_members_is_the_multi_rate_bank(paper):
+    # every field sigma 0 would be a random walk; the bank of random-walk members must match multi-rate
+    members = flow_bank(EstimatorConfig(flow_model="path-field"))
+    assert [m.field_sigma for m in members] == [0.0, 0.0, 0.0, 0.7, 0.7, 0.7]
+    assert [m.wavenumber for m in members[3:]] == [0.6, 1.0, 1.6]
+    sc = _uniform(paper, flow_model="path-field", flow_wavenumbers=[1.0])
+    ref = _uniform(paper, flow_model="multi-rate", flow_switch=0.0005)
+    r = simulate(ref, mode="mpc", t_max=8.0, seed=0)
+    sensors = Sensors(ref.estimator, np.random.default_rng(3))
+    zs = [sensors.measure(t, x, w) for t, x, w in zip(r.t, r.x, r.w, strict=True)]
+    estimates = []
+    for s in (sc, ref):
+        est = make_estimator(s, None)  # no prior draw: the two layouts would draw differently
+        est.members = est.members[:3]  # drop the field member: random walks only
+        est.transition = np.full((3, 3), 0.00025) + 0.99925 * np.eye(3)
+        est.probabilities = np.full(3, 1 / 3)
+        est.reset(0.0, s.x0)
+        steps = enumerate(zip(r.t, zs, strict=True))
+        estimates.append([est.step(t, None if k == 0 else r.F[k - 1], z)[1] for k, (t, z) in steps])
+    np.testing.assert_allclose(estimates[0], estimates[1], atol=1e-6)
+
+
+def test_path_field_follows_the_paper_field_better_than_the_random_walks(paper):
+    # the paper's field seen from a moving hull: the random walks lag it; the field members do not
+    sc = paper.replace(estimator=dataclasses.replace(paper.estimator, enabled=True))
+    errs = {}
+    for model in ("multi-rate", "path-field"):
+        s = sc.replace(estimator=dataclasses.replace(sc.estimator, flow_model=model))
+        r = simulate(s, mode="filter", t_max=30.0, seed=0)
+        keep = (r.t >= 10.0) & (np.hypot(r.x[:, 3], r.x[:, 4]) > 0.1)
+        errs[model] = float(np.sqrt(np.mean(np.linalg.norm(r.w_hat - r.w, axis=1)[keep] ** 2)))
+    assert errs["path-field"] < 0.85 * errs["multi-rate"], errs
+
+
+def test_path_field_identifies_a_uniform_flow_to_a_tenth_of_a_newton(paper):
+    sc = _uniform(paper, flow_model="path-field")
+    for seed in range(2):
+        est = make_estimator(sc, np.random.default_rng(seed).spawn(3)[2])
+        r = simulate(sc, mode="mpc", t_max=25.0, seed=seed, estimator=est)
+        assert _rmse(r) < 0.1, _rmse(r)
+        assert est.probabilities[:3].sum() > 0.9  # the random walks carry a steady flow

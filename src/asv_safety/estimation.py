@@ -5,12 +5,8 @@ over the previous period and the measurements available at ``t_k``. It
 returns the estimate ``(x_hat, w_hat)`` that the controller will see, and its
 covariance.
 
-**Sensors** (:class:`Sensors`): GNSS position, compass heading, DVL surge and
-sway speeds, and a gyro yaw rate. Each has its own standard deviation and rate,
-and GNSS has an optional dropout window. Noise is drawn from the run's seeded
-generator. A sensor of rate ``f`` reports at the control instants where
-``floor(t f)`` advances, so rates above the control rate report at every
-instant.
+**Sensors** (:class:`Sensors`, in :mod:`~asv_safety.sensors`): GNSS position, compass
+heading, DVL surge and sway speeds, and a gyro yaw rate, each with its own noise and rate.
 
 **EKF** (:class:`VesselEKF`, a :class:`filterpy.kalman.ExtendedKalmanFilter`)
 on the augmented state :math:`\xi = [x, y, \psi, u, v, r, w_x, w_y]`:
@@ -30,7 +26,8 @@ Measurements are linear selections of the state. The heading residual is
 wrapped to :math:`(-\pi, \pi]`, and filterpy's update is the Joseph form.
 
 The flow models are in :mod:`~asv_safety.flow_estimation`: the default runs a
-bank of random walks of several rates as an IMM (``"multi-rate"``), and
+bank of random walks of several rates as an IMM (``"multi-rate"``), ``"path-field"``
+adds to that bank members for a field that varies along the path, and
 ``"linear-field"`` extends the state with the gradient of a local linear
 field. Every estimator predicts the flow at any position
 (``flow_prediction``), for the controllers' horizon.
@@ -38,7 +35,6 @@ field. Every estimator predicts the flow at any position
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -49,8 +45,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from . import _checks as check
 from .errors import ConfigError
-from .flow_estimation import FLOW_MODELS, FlowModel, LinearFieldFlow, MultiRateEstimator, RandomWalkFlow
+from .flow_estimation import FLOW_MODELS, FlowModel, LinearFieldFlow, MultiRateEstimator, RandomWalkFlow, flow_bank
 from .model import NU, NW, NX, CyberShipII, wrap_angle
+from .sensors import PerfectSensors, Sensors, make_sensors
 
 __all__ = ["EstimatorConfig", "Estimator", "PerfectEstimator", "Sensors", "PerfectSensors", "VesselEKF",
            "EkfEstimator", "MultiRateEstimator", "make_estimator", "make_sensors"]
@@ -90,11 +87,20 @@ class EstimatorConfig:
     ``linear-field``, of the flow at the vessel on top of the field's own change."""
     flow_model: str = "multi-rate"
     """How the EKF models the flow: ``"multi-rate"`` (a bank of random walks, ``flow_rates``),
-    ``"random-walk"`` (one, ``sigma_flow_rate``) or ``"linear-field"``."""
+    ``"path-field"`` (that bank and field members, ``flow_wavenumbers``), ``"random-walk"`` (one,
+    ``sigma_flow_rate``) or ``"linear-field"``."""
     flow_rates: tuple[float, ...] = (0.03, 0.15, 0.5)
-    """``multi-rate``: the random-walk intensities of the bank's filters (N / sqrt(s))."""
-    flow_switch: float = 0.01
-    """``multi-rate``: probability per control period of switching between the bank's filters."""
+    """``multi-rate``, ``path-field``: the random-walk intensities of the bank's filters (N / sqrt(s))."""
+    flow_switch: float | None = None
+    """Probability per control period of switching between the bank's filters; by default 0.01
+    for ``multi-rate`` and 0.0005 for ``path-field``, whose field members must not take weight
+    from a steady flow (``docs/estimation.md``)."""
+    flow_wavenumbers: tuple[float, ...] = (0.6, 1.0, 1.6)
+    """``path-field``: the wavenumbers (rad/m) of the field members, one filter each."""
+    flow_field_sigma: float = 0.7
+    """``path-field``: standard deviation of each component of the field along the path (N)."""
+    flow_quality: float = 3.0
+    """``path-field``: the field's quality factor, how many oscillations its correlation lasts."""
     sigma_flow_gradient: float = 0.3
     """``linear-field``: random walk of each entry of the field's gradient, per metre travelled
     (N/m / sqrt(m))."""
@@ -130,19 +136,33 @@ class EstimatorConfig:
                               field="estimator.flow_rates")
         check.set_field(self, "flow_rates", tuple(check.positive(f"estimator.flow_rates[{i}]", r)
                                                   for i, r in enumerate(rates)))
-        switch = check.number("estimator.flow_switch", self.flow_switch)
-        if not 0.0 <= switch < 1.0:
-            raise ConfigError(f"estimator.flow_switch must lie in [0, 1), got {switch!r}",
-                              field="estimator.flow_switch")
-        check.set_field(self, "flow_switch", switch)
-        for name in ("sigma_flow_gradient", "p0_flow_gradient"):
+        if self.flow_switch is not None:
+            switch = check.number("estimator.flow_switch", self.flow_switch)
+            if not 0.0 <= switch < 1.0:
+                raise ConfigError(f"estimator.flow_switch must lie in [0, 1), got {switch!r}",
+                                  field="estimator.flow_switch")
+            check.set_field(self, "flow_switch", switch)
+        for name in ("sigma_flow_gradient", "p0_flow_gradient", "flow_field_sigma", "flow_quality"):
             check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
+        k = self.flow_wavenumbers
+        if not isinstance(k, (list, tuple)) or not 1 <= len(k) <= 8:
+            raise ConfigError(f"estimator.flow_wavenumbers must be a list of 1 to 8 numbers, got {k!r}",
+                              field="estimator.flow_wavenumbers")
+        check.set_field(self, "flow_wavenumbers", tuple(check.positive(f"estimator.flow_wavenumbers[{i}]", v)
+                                                        for i, v in enumerate(k)))
         if self.gnss_dropout is not None:
             a, b = check.vector("estimator.gnss_dropout", self.gnss_dropout, 2)
             if not 0.0 <= a < b:
                 raise ConfigError(f"estimator.gnss_dropout must be [start, end) with 0 <= start < end, got {[a, b]}",
                                   field="estimator.gnss_dropout")
             check.set_field(self, "gnss_dropout", (a, b))
+
+    @property
+    def switch_probability(self) -> float:
+        """``flow_switch``, or the default of ``flow_model`` when it is not set."""
+        if self.flow_switch is not None:
+            return self.flow_switch
+        return 0.0005 if self.flow_model == "path-field" else 0.01
 
     @property
     def tightening_kappa(self) -> float:
@@ -169,14 +189,6 @@ class Estimator(Protocol):
         """The estimated flow at ``positions`` (K, 2), shape (K, 2) (``w_hat`` at the vessel's estimate)."""
 
 
-class PerfectSensors:
-    """No sensor model: the truth itself (``z = {"state": x, "flow": w}``)."""
-
-    def measure(self, t: float, x: np.ndarray, w: np.ndarray) -> dict[str, Any]:
-        """The true state and the true flow at the vessel."""
-        return {"state": np.array(x, dtype=float), "flow": np.array(w, dtype=float)}
-
-
 class PerfectEstimator:
     """Estimator switched off: the controller sees the true state and the true
     flow force at the vessel's position (``z["state"]``, ``z["flow"]``).
@@ -199,46 +211,6 @@ class PerfectEstimator:
     def flow_prediction(self, positions: Any) -> np.ndarray:
         """The true flow at the vessel, at every position (the field elsewhere is not sensed)."""
         return np.tile(self._w, (len(np.atleast_2d(positions)), 1))
-
-
-class Sensors:
-    """GNSS, compass, DVL and gyro with their own noise, rates and a GNSS dropout window.
-
-    Parameters
-    ----------
-    config : EstimatorConfig
-    rng : numpy.random.Generator
-        The run's seeded generator.
-    """
-
-    CHANNELS = ("position", "heading", "velocity", "yaw_rate")
-
-    def __init__(self, config: EstimatorConfig, rng: np.random.Generator) -> None:
-        self.config = config
-        self.rng = rng
-        self._last_tick = {c: -1 for c in self.CHANNELS}
-
-    def _due(self, channel: str, t: float) -> bool:
-        rate = getattr(self.config, f"rate_{channel}")
-        tick = math.floor(t * rate + 1e-9)
-        if tick > self._last_tick[channel]:
-            self._last_tick[channel] = tick
-            return True
-        return False
-
-    def measure(self, t: float, x: np.ndarray, w: np.ndarray) -> dict[str, Any]:
-        """Measurements available at ``t`` from the true state ``x`` (the flow is not measured)."""
-        c, z = self.config, {}
-        dropout = c.gnss_dropout
-        if self._due("position", t) and not (dropout is not None and dropout[0] <= t < dropout[1]):
-            z["position"] = x[0:2] + c.sigma_position * self.rng.standard_normal(2)
-        if self._due("heading", t):
-            z["heading"] = float(wrap_angle(x[2] + c.sigma_heading * self.rng.standard_normal()))
-        if self._due("velocity", t):
-            z["velocity"] = x[3:5] + c.sigma_velocity * self.rng.standard_normal(2)
-        if self._due("yaw_rate", t):
-            z["yaw_rate"] = float(x[5] + c.sigma_yaw_rate * self.rng.standard_normal())
-        return z
 
 
 class VesselEKF(ExtendedKalmanFilter):
@@ -327,8 +299,10 @@ class EkfEstimator:
         c = config
         self._sigma = {"position": c.sigma_position, "heading": c.sigma_heading, "velocity": c.sigma_velocity,
                        "yaw_rate": c.sigma_yaw_rate}
-        self.P0 = np.diag(np.array([c.p0_position] * 2 + [c.p0_heading] + [c.p0_velocity] * 2 + [c.p0_yaw_rate]
-                                   + [c.p0_flow] * 2 + self.ekf.flow.prior_std()) ** 2)
+        self.P0 = np.zeros((self.ekf.dim_x, self.ekf.dim_x))
+        self.P0[:NX, :NX] = np.diag(np.array([c.p0_position] * 2 + [c.p0_heading] + [c.p0_velocity] * 2
+                                             + [c.p0_yaw_rate]) ** 2)
+        self.P0[NX:, NX:] = self.ekf.flow.prior(c.p0_flow)
         self.log_likelihood = 0.0
         """Log-likelihood of the last update's innovation (0 when nothing was measured)."""
 
@@ -376,11 +350,6 @@ class EkfEstimator:
         return xa[:NX].copy(), xa[NX:NA].copy()
 
 
-def make_sensors(scenario: Any, rng: np.random.Generator) -> Sensors | PerfectSensors:
-    """The sensors of a scenario (perfect when the estimator is off)."""
-    return Sensors(scenario.estimator, rng) if scenario.estimator.enabled else PerfectSensors()
-
-
 def make_estimator(scenario: Any, rng: np.random.Generator) -> Estimator:
     """The estimator of a scenario: the EKF of its ``flow_model``, the multi-rate bank, or perfect
     information when disabled.
@@ -389,8 +358,8 @@ def make_estimator(scenario: Any, rng: np.random.Generator) -> Estimator:
     if not c.enabled:
         return PerfectEstimator()
     args = (c, scenario.controller.dt, scenario.simulation.substeps)
-    if c.flow_model == "multi-rate":
-        members = [EkfEstimator(CyberShipII(scenario.vessel), *args, rng=rng if i == 0 else None,
-                                flow=RandomWalkFlow(rate)) for i, rate in enumerate(c.flow_rates)]
-        return MultiRateEstimator(members, c.flow_switch)
+    if c.flow_model in ("multi-rate", "path-field"):
+        members = [EkfEstimator(CyberShipII(scenario.vessel), *args, rng=rng if i == 0 else None, flow=flow)
+                   for i, flow in enumerate(flow_bank(c))]
+        return MultiRateEstimator(members, c.switch_probability)
     return EkfEstimator(CyberShipII(scenario.vessel), *args, rng)

@@ -13,12 +13,20 @@ flow it predicts at other positions (:meth:`FlowModel.at`, the controllers' hori
   :math:`w + G (p(t) - p_k)` along its path, :math:`w` is carried to the new position
   (:math:`w_{k+1} = w_k + G (p_{k+1} - p_k)`), and :math:`G` is a random walk in space: its
   variance grows by :math:`\sigma_G^2` per metre travelled.
-- :class:`MultiRateEstimator` (``"multi-rate"``): an interacting multiple-model (IMM) bank
-  of random-walk EKFs with different intensities. Each period the filters' estimates are
-  mixed with the switching probabilities, each filter predicts and updates, and its
-  probability is reweighted by the likelihood of its innovation. The output is the
-  probability-weighted mixture. A steady flow is tracked by the slow members and a field
-  that changes along the path by the fast ones, without choosing the rate by hand.
+- :class:`PathFieldFlow`: the flow at the vessel as a slow mean plus a field that varies
+  along the path, :math:`w = m + f`. :math:`m` is a random walk in time; each component of
+  :math:`f` is a stationary Gauss-Markov process in the distance travelled :math:`s`, the
+  stochastic damped oscillator :math:`f'' + (k/Q) f' + k^2 f = \xi(s)` of wavenumber
+  :math:`k` (rad/m), quality :math:`Q` and variance :math:`\sigma_f^2` (the state-space form of
+  a Gaussian-process prior on the field seen along the path). :math:`\theta = [w, f', m]`.
+- :class:`MultiRateEstimator` (``"multi-rate"`` and ``"path-field"``): an interacting
+  multiple-model (IMM) bank of EKFs with different flow priors: random walks of different
+  intensities, and for ``"path-field"`` field members of several wavenumbers besides. Each
+  period the filters' estimates are mixed with the switching probabilities, each filter
+  predicts and updates, and its probability is reweighted by the likelihood of its
+  innovation. The output is the probability-weighted mixture. A steady flow is tracked by
+  the slow members and a field that changes along the path by the fast ones (or by the
+  field member whose wavenumber fits), without choosing the rate or the scale by hand.
 """
 
 from __future__ import annotations
@@ -28,13 +36,15 @@ from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import expm
 
 from ._ops import CASADI
 from .model import NX, VesselParams, rk4, vessel_rhs, wrap_angle
 
-__all__ = ["FlowModel", "RandomWalkFlow", "LinearFieldFlow", "MultiRateEstimator", "FLOW_MODELS"]
+__all__ = ["FlowModel", "RandomWalkFlow", "LinearFieldFlow", "PathFieldFlow", "MultiRateEstimator", "FLOW_MODELS",
+           "flow_bank"]
 
-FLOW_MODELS = ("random-walk", "multi-rate", "linear-field")
+FLOW_MODELS = ("random-walk", "multi-rate", "linear-field", "path-field")
 """Names of ``[estimator] flow_model``."""
 
 
@@ -50,8 +60,8 @@ class FlowModel(Protocol):
     def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
         """Process noise of the parameters over one period, shape (n, n)."""
 
-    def prior_std(self) -> list[float]:
-        """Prior standard deviations of the parameters after ``w`` (``n - 2`` values)."""
+    def prior(self, p0_flow: float) -> np.ndarray:
+        """Prior covariance of the parameters, shape (n, n); ``p0_flow`` is that of each component of ``w``."""
 
     def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Predicted flow at ``positions`` (K, 2) from the EKF state ``xa``, shape (K, 2)."""
@@ -81,9 +91,9 @@ class RandomWalkFlow:
         """``sigma_rate^2 dt I``."""
         return self.sigma_rate**2 * dt * np.eye(2)
 
-    def prior_std(self) -> list[float]:
-        """No parameter beyond ``w``."""
-        return []
+    def prior(self, p0_flow: float) -> np.ndarray:
+        """``p0_flow^2 I``."""
+        return p0_flow**2 * np.eye(2)
 
     def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """The flow at the vessel, everywhere."""
@@ -126,14 +136,118 @@ class LinearFieldFlow:
         travelled = float(np.hypot(xa[3], xa[4])) * dt
         return np.diag([self.sigma_rate**2 * dt] * 2 + [self.sigma_gradient**2 * travelled] * 4)
 
-    def prior_std(self) -> list[float]:
-        """``p0_gradient`` for each entry of ``G``."""
-        return [self.p0_gradient] * 4
+    def prior(self, p0_flow: float) -> np.ndarray:
+        """``p0_flow`` for ``w``, ``p0_gradient`` for each entry of ``G``, independent."""
+        return np.diag([p0_flow**2] * 2 + [self.p0_gradient**2] * 4)
 
     def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """``w + G (q - p)`` at each position ``q``."""
         w, G = xa[NX:NX + 2], xa[NX + 2:NX + 6].reshape(2, 2)
         return w + (np.asarray(positions, dtype=float) - xa[0:2]) @ G.T
+
+
+class PathFieldFlow:
+    r"""The flow at the vessel as a slow mean plus a field seen along the path, ``w = m + f``.
+
+    Each component of :math:`f` is the stochastic damped oscillator in the distance travelled
+    :math:`s`, :math:`f'' + (k/Q) f' + k^2 f = \xi(s)`, with the white noise's intensity set so
+    that the stationary variance of :math:`f` is :math:`\sigma_f^2` (then that of :math:`f'` is
+    :math:`k^2 \sigma_f^2`). Over a period the vessel travels :math:`d = |(u, v)|\, \Delta t`,
+    and :math:`(f, f')` moves by the exact discretization :math:`\Phi(d) = e^{A d}`,
+    :math:`A = [[0, 1], [-k^2, -k/Q]]`, with the noise
+    :math:`P_\infty - \Phi P_\infty \Phi^\top`, :math:`P_\infty = \operatorname{diag}(\sigma_f^2,
+    k^2 \sigma_f^2)`. :math:`m` is a random walk in time of intensity ``sigma_rate``. The plant model
+    feels the period's mean flow to first order, :math:`w + f' d / 2`. With ``field_sigma = 0``
+    the member is the random walk :math:`w = m` (its :math:`f` decays from whatever the bank's
+    mixing gave it).
+
+    Parameters
+    ----------
+    sigma_rate : float
+        Random walk in time of the mean ``m`` (N / sqrt(s)).
+    field_sigma : float
+        Standard deviation of each component of the field ``f`` (N); 0 for a random walk.
+    wavenumber : float
+        ``k`` (rad/m): the field repeats about every ``2 pi / k`` metres along the path.
+    quality : float
+        ``Q``: how many oscillations the field's correlation lasts (0.5 is critical damping).
+
+    Notes
+    -----
+    :math:`\theta = [w_x, w_y, f'_x, f'_y, m_x, m_y]`. In CasADi, :math:`\Phi(d)` is the
+    exponential's series to ``SERIES_TERMS`` terms: over one period :math:`|A d| < 1` at any
+    speed the thrusters reach, so its error is below 1e-12; the prediction ahead
+    (:meth:`at`) uses :func:`scipy.linalg.expm`.
+    """
+
+    n = 6
+    SERIES_TERMS = 14
+
+    def __init__(self, sigma_rate: float, field_sigma: float, wavenumber: float, quality: float) -> None:
+        self.sigma_rate, self.field_sigma, self.wavenumber, self.quality = sigma_rate, field_sigma, wavenumber, quality
+        k = wavenumber
+        self.A = np.array([[0.0, 1.0], [-k**2, -k / quality]])
+        self.P_inf = field_sigma**2 * np.diag([1.0, k**2])
+
+    def transition(self, x: Any, theta: Any, F: Any, params: VesselParams, dt: float, substeps: int
+                   ) -> tuple[Any, Any, Any]:
+        """The field moves by ``Phi(d)`` over the distance of the period; ``m`` is held."""
+        w, g, m = theta[0:2], theta[2:4], theta[4:6]
+        d = dt * ca.sqrt(x[3] ** 2 + x[4] ** 2 + 1e-12)  # smooth at rest: |dd/du| <= dt
+        x_next = rk4(lambda s: vessel_rhs(s, F, w + 0.5 * d * g, params, CASADI), x, dt, substeps)
+        Ad, term, Phi = ca.SX(self.A) * d, ca.SX.eye(2), ca.SX.eye(2)
+        for j in range(1, self.SERIES_TERMS + 1):
+            term = ca.mtimes(term, Ad) / j
+            Phi = Phi + term
+        f = [ca.mtimes(Phi, ca.vertcat(w[i] - m[i], g[i])) for i in range(2)]
+        theta_next = ca.vertcat(m[0] + f[0][0], m[1] + f[1][0], f[0][1], f[1][1], m)
+        return x_next, theta_next, ca.jacobian(x_next, theta[0:2])
+
+    def propagator(self, d: float) -> np.ndarray:
+        """``Phi(d) = exp(A d)``, shape (2, 2)."""
+        return expm(self.A * d)
+
+    def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
+        """The field's exact noise over the period's distance plus ``sigma_rate^2 dt`` on the mean."""
+        Phi = self.propagator(dt * float(np.hypot(xa[3], xa[4])))
+        return self._embed(self.P_inf - Phi @ self.P_inf @ Phi.T, self.sigma_rate**2 * dt)
+
+    def prior(self, p0_flow: float) -> np.ndarray:
+        """``m ~ N(0, p0_flow^2)`` and the field at its stationary law, independent."""
+        return self._embed(self.P_inf, p0_flow**2)
+
+    @staticmethod
+    def _embed(field: np.ndarray, mean: float) -> np.ndarray:
+        """The covariance of ``[w, f', m]`` per component from that of ``(f, f')`` and of ``m``."""
+        Q = np.zeros((6, 6))
+        for i in range(2):
+            w, g, m = i, 2 + i, 4 + i
+            Q[w, w], Q[w, g], Q[g, g] = field[0, 0] + mean, field[0, 1], field[1, 1]
+            Q[g, w] = Q[w, g]
+            Q[w, m] = Q[m, w] = Q[m, m] = mean
+        return Q
+
+    def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """``m + [Phi(d) (f, f')]_0`` at the distance ``d = |q - p|`` of each position ``q``."""
+        w, g, m = xa[NX:NX + 2], xa[NX + 2:NX + 4], xa[NX + 4:NX + 6]
+        d = np.linalg.norm(np.asarray(positions, dtype=float) - xa[0:2], axis=1)
+        head = np.array([self.propagator(di)[0] for di in d])  # (K, 2): the first row of Phi(d)
+        return m + head[:, :1] * (w - m) + head[:, 1:] * g
+
+
+def flow_bank(config: Any) -> list[Any]:
+    """The members of the IMM bank that ``config.flow_model`` names (``EstimatorConfig``).
+
+    ``"multi-rate"``: a :class:`RandomWalkFlow` per ``flow_rates``. ``"path-field"``: a
+    :class:`PathFieldFlow` random walk (``field_sigma = 0``) per ``flow_rates``, then a field
+    member per ``flow_wavenumbers`` (``flow_field_sigma``, ``flow_quality``, its mean on the
+    slowest rate). Every member of a bank has the same state layout, as the mixing requires.
+    """
+    if config.flow_model == "multi-rate":
+        return [RandomWalkFlow(rate) for rate in config.flow_rates]
+    k0, q = config.flow_wavenumbers[0], config.flow_quality
+    return ([PathFieldFlow(rate, 0.0, k0, q) for rate in config.flow_rates]
+            + [PathFieldFlow(min(config.flow_rates), config.flow_field_sigma, k, q) for k in config.flow_wavenumbers])
 
 
 class MultiRateEstimator:
@@ -157,11 +271,13 @@ class MultiRateEstimator:
         self._P = np.eye(self.members[0].ekf.dim_x)
 
     def reset(self, t: float, x0: np.ndarray) -> None:
-        """One prior draw (the first member's), shared by every member; equal probabilities."""
+        """One prior draw (the first member's), shared by every member, each with its own prior
+        covariance; equal probabilities.
+        """
         lead = self.members[0]
         lead.reset(t, x0)
         for f in self.members[1:]:
-            f.ekf.x, f.ekf.P = lead.ekf.x.copy(), lead.ekf.P.copy()
+            f.ekf.x, f.ekf.P = lead.ekf.x.copy(), f.P0.copy()
         self.probabilities = np.full(len(self.members), 1.0 / len(self.members))
         self._x, self._P = lead.ekf.x.ravel().copy(), lead.ekf.P.copy()
 
@@ -195,8 +311,12 @@ class MultiRateEstimator:
         return self._P[:NX + 2, :NX + 2].copy()
 
     def flow_prediction(self, positions: Any) -> np.ndarray:
-        """The mixture's flow at the vessel, at every position; ``(K, 2) -> (K, 2)``."""
-        return np.tile(self._x[NX:NX + 2], (len(np.atleast_2d(positions)), 1))
+        """The members' predictions weighted by their probabilities; ``(K, 2) -> (K, 2)``.
+
+        For random-walk members it is the mixture's flow at the vessel, at every position.
+        """
+        preds = np.array([f.flow_prediction(positions) for f in self.members])
+        return np.einsum("j,jkd->kd", self.probabilities, preds)
 
 
 def _moments(weights: np.ndarray, X: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
