@@ -110,6 +110,38 @@ def test_flow_model_none_predicts_without_the_flow(paper):
     assert make_controller(_with_flow_model(paper, "none"), "rmpc-cbf").flow_model == "none"
 
 
+def test_flow_model_prediction_predicts_with_the_flow_along_the_horizon(paper):
+    x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])
+    w = np.array([0.2, -0.1])
+    ahead = make_controller(_with_flow_model(no_budget(paper), "prediction"), "mpc-cbf")
+    held = make_controller(no_budget(paper), "mpc-cbf")
+    asked = []
+
+    def flow(q):  # a field that grows with x: the horizon's flow differs from w at every stage
+        asked.append(np.array(q))
+        return np.stack([0.2 + 0.3 * (q[:, 0] - 3.0), np.full(len(q), -0.1)], axis=1)
+
+    _, info = ahead.step(x, w, flow=flow)
+    assert asked and asked[0].shape == (ahead.N, 2)
+    np.testing.assert_allclose(asked[0][0], x[:2])  # stage 0 starts at the estimate
+    W = flow(asked[0])
+    for k in range(ahead.N):  # the plan's dynamics are the model's under the predicted flow of each stage
+        np.testing.assert_allclose(info.plan_x[k + 1], ahead.model.step(info.plan_x[k], info.plan_u[k], W[k], 0.2),
+                                   atol=1e-6)
+    # a flow prediction equal to w everywhere is the held estimate, exactly; without one, w is held
+    _, same = held.step(x, w)
+    ahead.reset()
+    _, flat = ahead.step(x, w, flow=lambda q: np.tile(w, (len(q), 1)))
+    np.testing.assert_allclose(flat.plan_u, same.plan_u, atol=1e-9)
+    ahead.reset()
+    _, none_given = ahead.step(x, w)
+    np.testing.assert_allclose(none_given.plan_u, same.plan_u, atol=1e-9)
+    assert np.max(np.abs(info.plan_u - same.plan_u)) > 1e-3
+    with pytest.raises(DimensionError, match="flow prediction"):
+        ahead.step(x, w, flow=lambda q: np.zeros((3, 2)))
+
+
 def test_flow_model_is_checked(paper):
-    with pytest.raises(ConfigError, match=r"controller.flow_model must be one of 'estimate', 'none'.*'none'\?"):
+    match = r"controller.flow_model must be one of 'estimate', 'prediction', 'none'.*'none'\?"
+    with pytest.raises(ConfigError, match=match):
         _with_flow_model(paper, "nine")

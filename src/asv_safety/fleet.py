@@ -225,7 +225,8 @@ class _Member:
             self.rec.last_instant()
             return
         cov = None if self.cov is None else self.cov[:6, :6]
-        F, info = self.controller.step(self.x_hat, self.w_hat, state_cov=cov, traffic=traffic)
+        flow = {"flow": self.estimator.flow_prediction} if self.sc.controller.flow_model == "prediction" else {}
+        F, info = self.controller.step(self.x_hat, self.w_hat, state_cov=cov, traffic=traffic, **flow)
         sigma = self.sc.flow.gust_sigma
         gust = self.r_gusts.normal(0.0, sigma, 2) if sigma > 0.0 else np.zeros(2)
         self.rec.step(F, gust, info)

@@ -214,6 +214,8 @@ def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sens
             rec.last_instant()
             break
         seen = {"traffic": observe_traffic(scenario.traffic, t, rng_traffic)} if scenario.traffic else {}
+        if scenario.controller.flow_model == "prediction":
+            seen["flow"] = estimator.flow_prediction
         F, info = controller.step(x_hat, w_hat, state_cov=None if cov is None else cov[:6, :6], **seen)
         gust = rng_gusts.normal(0.0, gust_sigma, 2) if gust_sigma > 0.0 else np.zeros(2)
         rec.step(F, gust, info)

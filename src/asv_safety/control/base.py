@@ -23,6 +23,7 @@ import logging
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -37,6 +38,9 @@ from ..traffic_forecast import TrafficForecast, TrafficModel
 from .fallback import FallbackLadder, braking_action
 from .inputs import check_step_inputs, implausibility, real_array
 
+FlowPrediction = Callable[[np.ndarray], np.ndarray]
+"""The estimated flow at positions: ``(K, 2) -> (K, 2)`` (an estimator's ``flow_prediction``)."""
+
 __all__ = [
     "SolveStatus",
     "SOLUTION_PRESENT",
@@ -46,6 +50,7 @@ __all__ = [
     "StepInfo",
     "Controller",
     "PredictiveController",
+    "FlowPrediction",
     "check_step_inputs",
     "implausibility",
     "real_array",
@@ -212,6 +217,8 @@ class Controller(Protocol):
         ``position_cov`` (2, 2) or ``state_cov`` (6, 6), optional: covariance of the estimate,
         used by the controllers that tighten their barriers. ``traffic``: a
         :class:`~asv_safety.traffic.TrafficObservation` (required when the scenario has traffic).
+        The package's controllers also take ``flow``, the estimated flow at any positions; the
+        loop passes it only with ``controller.flow_model = "prediction"``.
         """
 
     def reset(self) -> None:
@@ -269,9 +276,9 @@ class PredictiveController(abc.ABC):
 
     @abc.abstractmethod
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None,
-             forecast: TrafficForecast | None = None) -> Plan:
-        """The mode's optimizer: a :class:`Plan` for the checked estimate, the margins, the state covariance
-        and the traffic's forecast.
+             forecast: TrafficForecast | None = None, flow: FlowPrediction | None = None) -> Plan:
+        """The mode's optimizer: a :class:`Plan` for the checked estimate, the margins, the state covariance,
+        the traffic's forecast and the estimated flow along the horizon.
         """
 
     @abc.abstractmethod
@@ -290,8 +297,8 @@ class PredictiveController(abc.ABC):
         """Forget the fallback ladder's plan (modes extend this)."""
         self.ladder.reset()
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None
-             ) -> tuple[np.ndarray, StepInfo]:
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
+             flow: FlowPrediction | None = None) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period, shape (3,), and a :class:`StepInfo`.
 
         Parameters
@@ -301,21 +308,21 @@ class PredictiveController(abc.ABC):
         w_hat : array_like, shape (2,)
             Earth-frame flow force estimate (N).
         position_cov : array_like, shape (2, 2), optional
-            Covariance of the position estimate; with ``kappa > 0`` every barrier is
-            tightened by ``kappa`` standard deviations along its gradient.
+            Covariance of the position estimate; with ``kappa > 0`` every barrier is tightened
+            by ``kappa`` standard deviations along its gradient.
         state_cov : array_like, shape (6, 6), optional
-            Covariance of the whole state estimate (used instead of ``position_cov``; the
-            filter propagates it along its prediction).
+            Instead of ``position_cov``: the whole state's (the filter propagates it).
         traffic : TrafficObservation, optional
             The traffic now (:func:`~asv_safety.traffic.observe_traffic`); required if built for traffic.
+        flow : callable, optional
+            ``positions (K, 2) -> flows (K, 2)`` (``flow_prediction``), for ``flow_model = "prediction"``.
 
         Raises
         ------
         DimensionError, ConfigError
-            On a wrong shape, an entry that is not a real finite number, or a covariance that
-            is not symmetric positive semi-definite. A finite estimate beyond the plausibility
-            bounds (:func:`implausibility`) is not an error: the step brakes and reports
-            ``FallbackCause.IMPLAUSIBLE_INPUT``.
+            On a wrong shape, an entry that is not a real finite number, or a covariance that is
+            not symmetric positive semi-definite. A finite estimate beyond the plausibility bounds
+            (:func:`implausibility`) is not an error: the step brakes (``IMPLAUSIBLE_INPUT``).
         """
         t0 = time.perf_counter()
         x, w, cov = check_step_inputs(x_hat, w_hat, position_cov, state_cov)
@@ -324,7 +331,7 @@ class PredictiveController(abc.ABC):
         if (why := implausibility(x, w, thrust, self.model.params, self.dt)) is not None:
             return self._brake(x, w, thrust, why, t0)
         margin = self.margins(x, cov)
-        plan = self.plan(x, w, margin, cov, forecast)
+        plan = self.plan(x, w, margin, cov, forecast, flow)
         elapsed = time.perf_counter() - t0
         late = self.deadline is not None and elapsed > self.deadline
         fallback = None

@@ -22,7 +22,7 @@ import numpy as np
 from ..model import wrap_angle
 from ..traffic_forecast import TrafficForecast, TrafficModel
 from .backup import StopPlanner
-from .base import FallbackCause, Plan, PredictiveController, StepInfo, real_array
+from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
@@ -151,23 +151,23 @@ class FilterController(PredictiveController):
         finally:
             self._desired = None
 
-    def _nominal(self, x: np.ndarray, w: np.ndarray, forecast: TrafficForecast | None
-                 ) -> tuple[np.ndarray, str, Any]:
+    def _nominal(self, x: np.ndarray, w: np.ndarray, forecast: TrafficForecast | None,
+                 flow: FlowPrediction | None = None) -> tuple[np.ndarray, str, Any]:
         N = self.filter.N
         if self._desired is not None:
             return np.tile(self._desired, (N, 1)), "desired", None
-        nom = self.nominal.optimize(x, w, forecast=forecast)
+        nom = self.nominal.optimize(x, w, forecast=forecast, flow=flow)
         if nom.found:
             U = nom.u[:N] if len(nom.u) >= N else np.vstack([nom.u, np.repeat(nom.u[-1:], N - len(nom.u), axis=0)])
             return U, "mpc", nom
         return self._candidate(x, w)[0], "shifted-plan", nom
 
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
-             forecast: TrafficForecast | None = None) -> Plan:
+             forecast: TrafficForecast | None = None, flow: FlowPrediction | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         if self._expected is not None and _jumped(x, self._expected):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
-        U_nom, source, nom = self._nominal(x, w, forecast)
+        U_nom, source, nom = self._nominal(x, w, forecast, flow)
         candidate = self._candidate(x, w)
         stop = self.stops.tail if forecast is None else functools.partial(
             self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M))

@@ -19,7 +19,7 @@ from ..barriers import BarrierSet
 from ..margins import largest_position_sigma
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .base import FallbackCause, Plan, PredictiveController
+from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, real_array
 from .nlp import MpcResult, NlpProblem
 from .ocp import BarrierKind, ControllerConfig, OcpBuilder
 
@@ -81,16 +81,21 @@ class MpcController(PredictiveController):
             self.reference.reset()
 
     def optimize(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray | None = None,
-                 forecast: TrafficForecast | None = None, cov: np.ndarray | None = None) -> MpcResult:
+                 forecast: TrafficForecast | None = None, cov: np.ndarray | None = None,
+                 flow: FlowPrediction | None = None) -> MpcResult:
         """Reference, warm start and solve for the current estimate (no fallback).
 
-        With ``flow_model = "none"`` the problem predicts with zero flow whatever the estimate. The
-        traffic's rows keep ``kappa`` standard deviations of the position estimate (its largest axis)
-        on top of the forecast's margins.
+        With ``flow_model = "none"`` the problem predicts with zero flow whatever the estimate; with
+        ``"prediction"`` and a ``flow`` (``positions (K, 2) -> flows (K, 2)``), with that flow at the
+        positions of the warm start. The traffic's rows keep ``kappa`` standard deviations of the
+        position estimate (its largest axis) on top of the forecast's margins.
         """
         extra = 0.0 if forecast is None else self.kappa * largest_position_sigma(cov)
-        solve = functools.partial(self.problem.solve, forecast=forecast, traffic_margin=extra)
-        w = w if self.flow_model == "estimate" else np.zeros_like(w)
+        w = w if self.flow_model != "none" else np.zeros_like(w)
+        ahead = None
+        if self.flow_model == "prediction" and flow is not None:
+            ahead = real_array("flow prediction", flow(self.problem.predicted_positions(x, w)), (self.N, 2))
+        solve = functools.partial(self.problem.solve, forecast=forecast, traffic_margin=extra, flow_ahead=ahead)
         ref = self.reference(x, forecast) if getattr(self.reference, "gives_way", False) else self.reference(x)
         # at start-up the thrusters are taken to hold the previous "net" input u~ = 0 against the flow
         F_prev, psi_prev = self._prev if self._prev is not None else (self.model.thrust_equivalent(x[2], w), x[2])
@@ -104,9 +109,9 @@ class MpcController(PredictiveController):
         return res
 
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
-             forecast: TrafficForecast | None = None) -> Plan:
+             forecast: TrafficForecast | None = None, flow: FlowPrediction | None = None) -> Plan:
         """One NLP solve as a :class:`Plan`, with its tightest barrier constraint."""
-        res = self.optimize(x, w, margin, forecast, cov)
+        res = self.optimize(x, w, margin, forecast, cov, flow)
         names = self.barriers.names + ([] if forecast is None else forecast.names)
         binding, value = _binding(names, res.constraint_values)
         return Plan(u=res.u, x=res.x, status=res.status, found=res.found,

@@ -268,7 +268,7 @@ class NlpProblem:
 
     def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
               margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
-              traffic_margin: float = 0.0) -> MpcResult:
+              traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None) -> MpcResult:
         """Solve the OCP once.
 
         Parameters
@@ -277,10 +277,8 @@ class NlpProblem:
         w : ndarray, shape (2,)
             Flow estimate, held constant over the horizon.
         ref : ndarray, shape (N+1, 6)
-        F_prev : ndarray, shape (3,)
-            Input applied over the previous period (``F_{-1}``).
-        psi_prev : float
-            Heading at which it was applied (``u~_{-1} = F_{-1} - w_F(psi_prev, w)``).
+        F_prev, psi_prev : ndarray, shape (3,), and float
+            Input applied over the previous period and the heading then (``u~_{-1} = F_{-1} - w_F(psi_prev, w)``).
         margin : ndarray, shape (n_barriers,), optional
             Tightening subtracted from every barrier.
         warm : bool
@@ -289,6 +287,8 @@ class NlpProblem:
             The traffic now (its rows are off without one).
         traffic_margin : float
             A further clearance from every traffic vessel (m): the estimate's uncertainty.
+        flow_ahead : ndarray, shape (N, 2), optional
+            The flow over each stage of the nominal prediction (``w`` held when omitted).
 
         Returns
         -------
@@ -300,7 +300,8 @@ class NlpProblem:
         planes = self.planes_at(z0)
         p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin,
                             planes.ravel() if planes is not None else [],
-                            self.traffic.values(forecast, traffic_margin) if self.traffic is not None else []])
+                            self.traffic.values(forecast, traffic_margin) if self.traffic is not None else [],
+                            np.zeros(2 * L.N) if flow_ahead is None else (flow_ahead - w).ravel()])
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self.lbz, ubx=self.ubz, lbg=self.lbg, ubg=self.ubg)
         if warm and self._lam_g is not None:
             args["lam_g0"] = self._lam_g
@@ -324,6 +325,11 @@ class NlpProblem:
                          native_status=str(stats.get("return_status", "")),
                          iterations=int(stats.get("iter_count", -1)), solve_time=elapsed, constraint_values=cbf,
                          half_planes=planes, plane_values=plane_rows)
+
+    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` at the start of each stage of the next solve's initial guess."""
+        X = self.layout.split(self.initial_guess(x0, w))[0]
+        return X[:-1, :2]
 
     def planes_at(self, z: np.ndarray) -> np.ndarray | None:
         """The waterway's half-planes (n_predictions, N, K, 3) at the positions of the variables ``z``."""

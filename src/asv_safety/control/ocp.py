@@ -108,8 +108,10 @@ class ControllerConfig:
     longer is counted as a deadline miss; only with ``realtime`` is its answer discarded."""
     flow_model: str = "estimate"
     """The flow the predictions of the MPC modes (and the filter's nominal) use: ``"estimate"`` (the
-    flow estimate, held over the horizon) or ``"none"`` (zero flow: the paper's conventional MPC that
-    does not know the flow). The filter's certificate and the rmpc disturbance set are unaffected."""
+    flow estimate, held over the horizon), ``"prediction"`` (the estimator's flow along the horizon,
+    ``flow_prediction`` at the warm start's positions; held when none is given) or ``"none"`` (zero
+    flow: the paper's conventional MPC that does not know the flow). The filter's certificate and
+    the rmpc disturbance set are unaffected."""
     traffic_margin: float = 0.05
     """Clearance (m) kept from every traffic vessel's hull circle, beyond the observation noise."""
     traffic_rate: float = 0.05
@@ -168,7 +170,7 @@ class ControllerConfig:
                           ("traffic_departure", 10.0)):
             check.set_field(self, name, check.nonnegative(f"controller.{name}", getattr(self, name), maximum=top))
         check.set_field(self, "flow_model",
-                        check.choice("controller.flow_model", self.flow_model, ("estimate", "none")))
+                        check.choice("controller.flow_model", self.flow_model, ("estimate", "prediction", "none")))
 
     @property
     def deadline(self) -> float:
@@ -222,13 +224,14 @@ class OcpBuilder:
         self.U = ca.SX.sym("U", NU, N)
         self.x0 = ca.SX.sym("x0", NX)
         self.w = ca.SX.sym("w", NW)
+        self.dw = ca.SX.sym("dw", NW, N)  # the flow over stage k is w + dw_k in the nominal prediction
         self.ref = ca.SX.sym("ref", NX, N + 1)
         self.F_prev = ca.SX.sym("F_prev", NU)  # input applied over the previous period
         self.psi_prev = ca.SX.sym("psi_prev")  # heading when it was applied
         self.margin = ca.SX.sym("margin", nb)  # barrier tightening, 0 by default
         self.Q, self.QT, self.R = (ca.DM(np.diag(np.asarray(v, dtype=float))) for v in (config.Q, config.QT, config.R))
         self.blocks: list[Any] = [ca.vec(self.X), ca.vec(self.U)]
-        self.equalities: list[Any] = self.shooting(self.X, self.w)
+        self.equalities: list[Any] = self.shooting(self.X, self.w, self.dw)
         self.inequalities: list[Any] = []  # g >= 0, before the barrier rows (the epigraph)
         self.predictions: list[Any] = [self.X]
         self.prediction_flows: list[np.ndarray] = []  # the constant flow of each extra prediction
@@ -236,9 +239,12 @@ class OcpBuilder:
         self.n_t = 0  # epigraph variables, placed right after U
 
     # -- terms ---------------------------------------------------------------------------
-    def shooting(self, X: Any, w: Any) -> list[Any]:
-        """Initial-state and dynamics equalities of a prediction ``X`` under the constant flow ``w``."""
-        return [X[:, 0] - self.x0] + [self.fd(X[:, k], self.U[:, k], w) - X[:, k + 1] for k in range(self.N)]
+    def shooting(self, X: Any, w: Any, dw: Any = None) -> list[Any]:
+        """Initial-state and dynamics equalities of a prediction ``X`` under the flow ``w`` (plus ``dw_k``
+        over stage ``k`` when given).
+        """
+        flow = (lambda k: w) if dw is None else (lambda k: w + dw[:, k])
+        return [X[:, 0] - self.x0] + [self.fd(X[:, k], self.U[:, k], flow(k)) - X[:, k + 1] for k in range(self.N)]
 
     def tracking(self, k: int) -> Any:
         """``(x_k - r_k)' Q (x_k - r_k)``."""
@@ -333,7 +339,8 @@ class OcpBuilder:
         z = ca.vertcat(*self.blocks)
         planes = banks.symbol if banks is not None else ca.SX(0, 1)
         traffic = self.traffic.symbol if self.traffic is not None else ca.SX(0, 1)
-        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes, traffic)
+        p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes, traffic,
+                       ca.vec(self.dw))
         nlp = ca.nlpsol(name, solver, {"x": z, "p": p, "f": cost, "g": g_all},
                         nlp_options(solver, max_wall_time=max_wall_time))
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
