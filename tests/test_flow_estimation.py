@@ -172,6 +172,19 @@ def test_path_field_moves_the_field_over_the_distance_travelled(paper):
     np.testing.assert_allclose(pred[1], m + est.ekf.flow.propagator(2.0)[0] @ np.stack([w - m, g]))
 
 
+@pytest.mark.parametrize("k, quality, speed", [(1.0, 3.0, 0.5), (4.0, 0.8, 3.0), (8.0, 0.5, 5.0)])
+def test_path_field_propagator_is_the_exponential_at_any_scale(paper, k, quality, speed):
+    # scaling and squaring keeps the CasADi propagator exact for short fields and fast hulls
+    cfg = EstimatorConfig(flow_model="path-field")
+    est = EkfEstimator(CyberShipII(paper.vessel), cfg, 0.2, 4, flow=PathFieldFlow(0.03, 0.7, k, quality))
+    xa = np.concatenate([[0.0, 0.0, 0.0, speed, 0.0, 0.0], [0.5, -0.3], [0.4, 0.2], [0.1, 0.1]])
+    nxt = est.ekf._step(xa, np.zeros(3))[0].full().ravel()
+    Phi = est.ekf.flow.propagator(0.2 * speed)
+    for i in range(2):
+        np.testing.assert_allclose([nxt[NX + i] - 0.1, nxt[NX + 2 + i]], Phi @ [xa[NX + i] - 0.1, xa[NX + 2 + i]],
+                                   rtol=1e-10, atol=1e-12)
+
+
 def test_path_field_without_field_members_is_the_multi_rate_bank(paper):
     # every field sigma 0 would be a random walk; the bank of random-walk members must match multi-rate
     members = flow_bank(EstimatorConfig(flow_model="path-field"))

@@ -31,6 +31,7 @@ flow it predicts at other positions (:meth:`FlowModel.at`, the controllers' hori
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
@@ -174,14 +175,17 @@ class PathFieldFlow:
 
     Notes
     -----
-    :math:`\theta = [w_x, w_y, f'_x, f'_y, m_x, m_y]`. In CasADi, :math:`\Phi(d)` is the
-    exponential's series to ``SERIES_TERMS`` terms: over one period :math:`|A d| < 1` at any
-    speed the thrusters reach, so its error is below 1e-12; the prediction ahead
-    (:meth:`at`) uses :func:`scipy.linalg.expm`.
+    :math:`\theta = [w_x, w_y, f'_x, f'_y, m_x, m_y]`. In CasADi, :math:`\Phi(d)` is computed
+    by scaling and squaring: the exponential's series (``SERIES_TERMS`` terms) of
+    :math:`A d / 2^s`, squared :math:`s` times, with :math:`s` chosen so that
+    :math:`|A d| / 2^s \le 1/2` up to ``MAX_SPEED``; its error is then below 1e-12 (tested against
+    :func:`scipy.linalg.expm`, which :meth:`noise` and :meth:`at` use).
     """
 
     n = 6
     SERIES_TERMS = 14
+    MAX_SPEED = 5.0
+    """Speed (m/s) up to which the CasADi propagator keeps its accuracy; the hull's top speed is below 2."""
 
     def __init__(self, sigma_rate: float, field_sigma: float, wavenumber: float, quality: float) -> None:
         self.sigma_rate, self.field_sigma, self.wavenumber, self.quality = sigma_rate, field_sigma, wavenumber, quality
@@ -195,10 +199,13 @@ class PathFieldFlow:
         w, g, m = theta[0:2], theta[2:4], theta[4:6]
         d = dt * ca.sqrt(x[3] ** 2 + x[4] ** 2 + 1e-12)  # smooth at rest: |dd/du| <= dt
         x_next = rk4(lambda s: vessel_rhs(s, F, w + 0.5 * d * g, params, CASADI), x, dt, substeps)
-        Ad, term, Phi = ca.SX(self.A) * d, ca.SX.eye(2), ca.SX.eye(2)
+        squarings = max(0, math.ceil(math.log2(2.0 * np.linalg.norm(self.A, 2) * dt * self.MAX_SPEED)))
+        Ad, term, Phi = ca.SX(self.A) * d / 2**squarings, ca.SX.eye(2), ca.SX.eye(2)
         for j in range(1, self.SERIES_TERMS + 1):
             term = ca.mtimes(term, Ad) / j
             Phi = Phi + term
+        for _ in range(squarings):
+            Phi = ca.mtimes(Phi, Phi)
         f = [ca.mtimes(Phi, ca.vertcat(w[i] - m[i], g[i])) for i in range(2)]
         theta_next = ca.vertcat(m[0] + f[0][0], m[1] + f[1][0], f[0][1], f[1][1], m)
         return x_next, theta_next, ca.jacobian(x_next, theta[0:2])
