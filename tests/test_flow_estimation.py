@@ -9,7 +9,14 @@ import pytest
 
 from asv_safety import ConfigError, CyberShipII, load_scenario, scenario_from_dict, simulate
 from asv_safety.estimation import EkfEstimator, EstimatorConfig, PerfectEstimator, Sensors, make_estimator
-from asv_safety.flow_estimation import LinearFieldFlow, MultiRateEstimator, PathFieldFlow, RandomWalkFlow, flow_bank
+from asv_safety.flow_estimation import (
+    LinearFieldFlow,
+    MultiRateEstimator,
+    PathFieldFlow,
+    RandomWalkFlow,
+    expm2,
+    flow_bank,
+)
 from asv_safety.model import NX
 
 from .conftest import CONFIGS
@@ -172,6 +179,18 @@ def test_path_field_moves_the_field_over_the_distance_travelled(paper):
     np.testing.assert_allclose(pred[1], m + est.ekf.flow.propagator(2.0)[0] @ np.stack([w - m, g]))
 
 
+def test_closed_form_exponential_matches_scipy():
+    from scipy.linalg import expm
+
+    rng = np.random.default_rng(0)
+    for k, q in [(1.0, 3.0), (1.6, 0.5), (0.6, 0.3), (8.0, 10.0)]:  # under-, critically and over-damped
+        A = PathFieldFlow(0.03, 0.7, k, q).A
+        for d in [0.0, 1e-9, 0.1, 2.0, 7.0]:
+            np.testing.assert_allclose(expm2(A * d), expm(A * d), rtol=1e-9, atol=1e-12)
+    M = rng.normal(size=(50, 2, 2))
+    np.testing.assert_allclose(expm2(M), [expm(m) for m in M], rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("k, quality, speed", [(1.0, 3.0, 0.5), (4.0, 0.8, 3.0), (8.0, 0.5, 5.0)])
 def test_path_field_propagator_is_the_exponential_at_any_scale(paper, k, quality, speed):
     # scaling and squaring keeps the CasADi propagator exact for short fields and fast hulls
@@ -179,7 +198,9 @@ def test_path_field_propagator_is_the_exponential_at_any_scale(paper, k, quality
     est = EkfEstimator(CyberShipII(paper.vessel), cfg, 0.2, 4, flow=PathFieldFlow(0.03, 0.7, k, quality))
     xa = np.concatenate([[0.0, 0.0, 0.0, speed, 0.0, 0.0], [0.5, -0.3], [0.4, 0.2], [0.1, 0.1]])
     nxt = est.ekf._step(xa, np.zeros(3))[0].full().ravel()
-    Phi = est.ekf.flow.propagator(0.2 * speed)
+    from scipy.linalg import expm
+
+    Phi = expm(est.ekf.flow.A * 0.2 * speed)
     for i in range(2):
         np.testing.assert_allclose([nxt[NX + i] - 0.1, nxt[NX + 2 + i]], Phi @ [xa[NX + i] - 0.1, xa[NX + 2 + i]],
                                    rtol=1e-10, atol=1e-12)

@@ -37,13 +37,12 @@ from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import expm
 
 from ._ops import CASADI
 from .model import NX, VesselParams, rk4, vessel_rhs, wrap_angle
 
 __all__ = ["FlowModel", "RandomWalkFlow", "LinearFieldFlow", "PathFieldFlow", "MultiRateEstimator", "FLOW_MODELS",
-           "flow_bank"]
+           "flow_bank", "expm2"]
 
 FLOW_MODELS = ("random-walk", "multi-rate", "linear-field", "path-field")
 """Names of ``[estimator] flow_model``."""
@@ -178,8 +177,9 @@ class PathFieldFlow:
     :math:`\theta = [w_x, w_y, f'_x, f'_y, m_x, m_y]`. In CasADi, :math:`\Phi(d)` is computed
     by scaling and squaring: the exponential's series (``SERIES_TERMS`` terms) of
     :math:`A d / 2^s`, squared :math:`s` times, with :math:`s` chosen so that
-    :math:`|A d| / 2^s \le 1/2` up to ``MAX_SPEED``; its error is then below 1e-12 (tested against
-    :func:`scipy.linalg.expm`, which :meth:`noise` and :meth:`at` use).
+    :math:`|A d| / 2^s \le 1/2` up to ``MAX_SPEED``; its error is then below 1e-12. In NumPy
+    (:meth:`noise`, :meth:`at`) it is the closed form :func:`expm2`; both are tested against
+    :func:`scipy.linalg.expm`.
     """
 
     n = 6
@@ -210,9 +210,9 @@ class PathFieldFlow:
         theta_next = ca.vertcat(m[0] + f[0][0], m[1] + f[1][0], f[0][1], f[1][1], m)
         return x_next, theta_next, ca.jacobian(x_next, theta[0:2])
 
-    def propagator(self, d: float) -> np.ndarray:
-        """``Phi(d) = exp(A d)``, shape (2, 2)."""
-        return expm(self.A * d)
+    def propagator(self, d: Any) -> np.ndarray:
+        """``Phi(d) = exp(A d)``: shape (2, 2) for a scalar ``d``, (K, 2, 2) for ``K`` distances."""
+        return expm2(self.A * np.asarray(d, dtype=float)[..., None, None])
 
     def noise(self, xa: np.ndarray, dt: float) -> np.ndarray:
         """The field's exact noise over the period's distance plus ``sigma_rate^2 dt`` on the mean."""
@@ -238,8 +238,26 @@ class PathFieldFlow:
         """``m + [Phi(d) (f, f')]_0`` at the distance ``d = |q - p|`` of each position ``q``."""
         w, g, m = xa[NX:NX + 2], xa[NX + 2:NX + 4], xa[NX + 4:NX + 6]
         d = np.linalg.norm(np.asarray(positions, dtype=float) - xa[0:2], axis=1)
-        head = np.array([self.propagator(di)[0] for di in d])  # (K, 2): the first row of Phi(d)
+        head = self.propagator(d)[:, 0, :]  # (K, 2): the first row of Phi(d)
         return m + head[:, :1] * (w - m) + head[:, 1:] * g
+
+
+def expm2(M: np.ndarray) -> np.ndarray:
+    r"""The exponential of real 2x2 matrices, shape (..., 2, 2), in closed form.
+
+    With :math:`t = \operatorname{tr} M / 2`, :math:`N = M - t I` and :math:`q = -\det N`
+    (:math:`N^2 = q I`): :math:`e^M = e^t (\cosh\sqrt q\, I + \frac{\sinh \sqrt q}{\sqrt q} N)`,
+    with :math:`\cos` and :math:`\sin` for :math:`q < 0` and the series near :math:`q = 0`.
+    """
+    t = 0.5 * (M[..., 0, 0] + M[..., 1, 1])
+    N = M - t[..., None, None] * np.eye(2)
+    q = N[..., 0, 0] ** 2 + N[..., 0, 1] * N[..., 1, 0]
+    r = np.sqrt(np.abs(q))
+    small = r < 1e-6
+    rs = np.where(small, 1.0, r)
+    c = np.where(small, 1.0 + 0.5 * q, np.where(q >= 0.0, np.cosh(rs), np.cos(rs)))
+    sc = np.where(small, 1.0 + q / 6.0, np.where(q >= 0.0, np.sinh(rs), np.sin(rs)) / rs)
+    return np.exp(t)[..., None, None] * (c[..., None, None] * np.eye(2) + sc[..., None, None] * N)
 
 
 def flow_bank(config: Any) -> list[Any]:
