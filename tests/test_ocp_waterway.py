@@ -192,7 +192,8 @@ def test_the_planes_are_parameters_of_one_nlp(mpc_cbf):
     sc, ctrl = mpc_cbf
     ctrl.reset()
     solver, N, nb = ctrl.problem.solver, sc.controller.horizon, 1
-    assert solver.size_in("p") == (6 + 2 + 6 * (N + 1) + 3 + 1 + nb + N * 2 * 3, 1)
+    # x0, w, ref, F_prev, psi_prev, margins, the planes, then the flow along the horizon (dw, 2 per stage)
+    assert solver.size_in("p") == (6 + 2 + 6 * (N + 1) + 3 + 1 + nb + N * 2 * 3 + 2 * N, 1)
     w, x = np.array([0.2, 0.1]), np.array([7.6, 0.6, 0.6, 0.5, 0.0, 0.0])  # rounding the inner corner
     seen = []
     for _ in range(4):

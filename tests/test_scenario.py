@@ -48,7 +48,10 @@ def test_every_shipped_config_loads(path):
 
 
 @pytest.mark.parametrize("data, match", [
-    (_with(flow={"feld": "paper"}), r"\[flow\] unknown key 'feld'"),
+    (_with(flow={"feld": "paper"}), r"\[flow\] unknown key 'feld'.*\(allowed: bound, bound_frame,"),
+    # a long table gives the count and where the keys are listed: the message stays one short line
+    (_with(estimator={"sigma_flw_rate": 0.1}), r"\[estimator\] unknown key 'sigma_flw_rate' \(did you mean "
+     r"'sigma_flow_rate'\?\) \(allowed: 27 keys, listed in docs/scenarios.md\)$"),
     (_with(extra={"a": 1}), "unknown table or key 'extra'"),
     (_with(controller={"gamma_obstacle": 0.0}), r"gamma_obstacle must lie in \(0, 1\]"),
     (_with(controller={"gamma_border": 1.5}), r"gamma_border must lie in \(0, 1\]"),

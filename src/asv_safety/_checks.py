@@ -159,6 +159,10 @@ def _did_you_mean(value: Any, choices: Sequence[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+ALLOWED_LISTING = 240
+"""Longest list of allowed keys (characters) an unknown-key message spells out."""
+
+
 def unknown_keys(prefix: str, given: Sequence[str], allowed: Sequence[str], *, noun: str = "key",
                  table: str = "") -> None:
     """Refuse keys that are not fields, suggesting the closest one.
@@ -169,5 +173,8 @@ def unknown_keys(prefix: str, given: Sequence[str], allowed: Sequence[str], *, n
     if unknown:
         key = unknown[0] if len(unknown[0]) <= 60 else unknown[0][:57] + "..."
         hint = _did_you_mean(key, allowed)
-        raise ConfigError(f"{prefix} unknown {noun} {key!r}{hint} (allowed: {', '.join(sorted(allowed))})",
+        listing = ", ".join(sorted(allowed))
+        if len(listing) > ALLOWED_LISTING:  # the message stays one readable line: the count, not the list
+            listing = f"{len(allowed)} {noun}s, listed in docs/scenarios.md"
+        raise ConfigError(f"{prefix} unknown {noun} {key!r}{hint} (allowed: {listing})",
                           field=f"{table}.{key}" if table else key)
