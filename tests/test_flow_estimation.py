@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -153,6 +154,9 @@ def test_path_field_oscillator_is_the_stated_gaussian_process():
     field = pf.P_inf - Phi @ pf.P_inf @ Phi.T
     np.testing.assert_allclose(Q[np.ix_([0, 2], [0, 2])], field + np.diag([0.03**2 * 0.2, 0]))
     np.testing.assert_allclose(Q[4, 4], 0.03**2 * 0.2)
+    # the mean's increment is added to w as well: w = m + f moves with m
+    np.testing.assert_allclose([Q[0, 4], Q[4, 0], Q[1, 5]], 0.03**2 * 0.2)
+    np.testing.assert_allclose([Q[0, 1], Q[0, 5], Q[2, 4]], 0.0)
     assert np.all(np.linalg.eigvalsh(Q) > -1e-15) and np.all(np.linalg.eigvalsh(pf.prior(1.0)) > 0.0)
 
 
@@ -163,7 +167,7 @@ def test_path_field_moves_the_field_over_the_distance_travelled(paper):
     w, g, m = np.array([0.5, -0.3]), np.array([0.4, 0.2]), np.array([0.1, 0.1])
     xa = np.concatenate([x, w, g, m])
     nxt = est.ekf._step(xa, np.array([1.0, 2.0, 3.0]))[0].full().ravel()
-    Phi = est.ekf.flow.propagator(0.2)  # the CasADi series against scipy's expm
+    Phi = est.ekf.flow.propagator(0.2)  # the CasADi series against the closed form (itself tested against scipy)
     for i in range(2):
         f_next = Phi @ np.array([w[i] - m[i], g[i]])
         np.testing.assert_allclose([nxt[NX + i] - m[i], nxt[NX + 2 + i]], f_next, atol=1e-10)
@@ -189,6 +193,11 @@ def test_closed_form_exponential_matches_scipy():
             np.testing.assert_allclose(expm2(A * d), expm(A * d), rtol=1e-9, atol=1e-12)
     M = rng.normal(size=(50, 2, 2))
     np.testing.assert_allclose(expm2(M), [expm(m) for m in M], rtol=1e-9, atol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow in either branch, no 0 * inf when overdamped
+        far = PathFieldFlow(0.03, 0.7, 1.0, 0.3).propagator(np.array([600.0, 5000.0]))
+        long = PathFieldFlow(0.03, 0.7, 1.6, 3.0).propagator(np.array([500.0, 5000.0]))
+    assert np.all(np.isfinite(far)) and np.all(np.abs(far) < 1e-6) and np.all(np.isfinite(long))
 
 
 @pytest.mark.parametrize("k, quality, speed", [(1.0, 3.0, 0.5), (4.0, 0.8, 3.0), (8.0, 0.5, 5.0)])

@@ -139,6 +139,8 @@ def test_flow_model_prediction_predicts_with_the_flow_along_the_horizon(paper):
     assert np.max(np.abs(info.plan_u - same.plan_u)) > 1e-3
     with pytest.raises(DimensionError, match="flow prediction"):
         ahead.step(x, w, flow=lambda q: np.zeros((3, 2)))
+    with pytest.raises(ConfigError, match="flow must be None or a callable"):
+        ahead.step(x, w, flow=np.zeros((10, 2)))
 
 
 def test_flow_model_is_checked(paper):

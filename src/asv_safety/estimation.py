@@ -100,7 +100,8 @@ class EstimatorConfig:
     flow_field_sigma: float = 0.7
     """``path-field``: standard deviation of each component of the field along the path (N)."""
     flow_quality: float = 3.0
-    """``path-field``: the field's quality factor, how many oscillations its correlation lasts."""
+    """``path-field``: the field's quality factor (its correlation fades over about that many
+    oscillations; 0.5 is critical damping)."""
     sigma_flow_gradient: float = 0.3
     """``linear-field``: random walk of each entry of the field's gradient, per metre travelled
     (N/m / sqrt(m))."""
@@ -284,7 +285,8 @@ class EkfEstimator:
         Draws the initial estimate error from the prior (consistency from the start).
     flow : FlowModel, optional
         The flow part of the state; by default the one ``config.flow_model`` names
-        (a random walk for ``"multi-rate"``, whose bank :func:`make_estimator` builds).
+        (a random walk of ``sigma_flow_rate`` for the banks ``"multi-rate"`` and ``"path-field"``:
+        one EKF is one member, and :func:`make_estimator` builds the bank).
     """
 
     _ROWS = {"position": [0, 1], "heading": [2], "velocity": [3, 4], "yaw_rate": [5]}

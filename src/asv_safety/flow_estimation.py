@@ -158,8 +158,9 @@ class PathFieldFlow:
     :math:`P_\infty - \Phi P_\infty \Phi^\top`, :math:`P_\infty = \operatorname{diag}(\sigma_f^2,
     k^2 \sigma_f^2)`. :math:`m` is a random walk in time of intensity ``sigma_rate``. The plant model
     feels the period's mean flow to first order, :math:`w + f' d / 2`. With ``field_sigma = 0``
-    the member is the random walk :math:`w = m` (its :math:`f` decays from whatever the bank's
-    mixing gave it).
+    the member has no field of its own: its :math:`w` is the random walk :math:`m`, plus whatever
+    :math:`f` the bank's mixing gave it, which then follows the oscillator of ``wavenumber``
+    without noise and fades with ``quality``.
 
     Parameters
     ----------
@@ -170,7 +171,8 @@ class PathFieldFlow:
     wavenumber : float
         ``k`` (rad/m): the field repeats about every ``2 pi / k`` metres along the path.
     quality : float
-        ``Q``: how many oscillations the field's correlation lasts (0.5 is critical damping).
+        ``Q``, the quality factor: the correlation's envelope falls by ``e^-pi`` over about ``Q``
+        oscillations; 0.5 is critical damping (no oscillation), below it overdamped.
 
     Notes
     -----
@@ -235,7 +237,12 @@ class PathFieldFlow:
         return Q
 
     def at(self, xa: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """``m + [Phi(d) (f, f')]_0`` at the distance ``d = |q - p|`` of each position ``q``."""
+        """``m + [Phi(d) (f, f')]_0`` at the distance ``d = |q - p|`` of each position ``q``.
+
+        ``d`` is the straight distance: for the positions of a horizon ahead it is the chord of
+        the path (shorter than the arc on a bend), and a position behind the vessel is treated as
+        one ahead at the same distance.
+        """
         w, g, m = xa[NX:NX + 2], xa[NX + 2:NX + 4], xa[NX + 4:NX + 6]
         d = np.linalg.norm(np.asarray(positions, dtype=float) - xa[0:2], axis=1)
         head = self.propagator(d)[:, 0, :]  # (K, 2): the first row of Phi(d)
@@ -255,9 +262,11 @@ def expm2(M: np.ndarray) -> np.ndarray:
     r = np.sqrt(np.abs(q))
     small = r < 1e-6
     rs = np.where(small, 1.0, r)
-    c = np.where(small, 1.0 + 0.5 * q, np.where(q >= 0.0, np.cosh(rs), np.cos(rs)))
-    sc = np.where(small, 1.0 + q / 6.0, np.where(q >= 0.0, np.sinh(rs), np.sin(rs)) / rs)
-    return np.exp(t)[..., None, None] * (c[..., None, None] * np.eye(2) + sc[..., None, None] * N)
+    rh = np.where(q > 0.0, r, 0.0)  # e^t cosh r as (e^(t+r) + e^(t-r)) / 2: no 0 * inf when overdamped
+    up, down, et = np.exp(t + rh), np.exp(t - rh), np.exp(t)
+    c = np.where(small, et * (1.0 + 0.5 * q), np.where(q > 0.0, 0.5 * (up + down), et * np.cos(rs)))
+    sc = np.where(small, et * (1.0 + q / 6.0), np.where(q > 0.0, 0.5 * (up - down), et * np.sin(rs)) / rs)
+    return c[..., None, None] * np.eye(2) + sc[..., None, None] * N
 
 
 def flow_bank(config: Any) -> list[Any]:
@@ -276,7 +285,7 @@ def flow_bank(config: Any) -> list[Any]:
 
 
 class MultiRateEstimator:
-    """An IMM bank of EKF estimators that differ in their flow random walk.
+    """An IMM bank of EKF estimators that differ in their flow model (random walks, fields).
 
     Parameters
     ----------
@@ -304,7 +313,8 @@ class MultiRateEstimator:
         for f in self.members[1:]:
             f.ekf.x, f.ekf.P = lead.ekf.x.copy(), f.P0.copy()
         self.probabilities = np.full(len(self.members), 1.0 / len(self.members))
-        self._x, self._P = lead.ekf.x.ravel().copy(), lead.ekf.P.copy()
+        self._x, self._P = _moments(self.probabilities, np.array([f.ekf.x.ravel() for f in self.members]),
+                                    np.array([f.ekf.P for f in self.members]))
 
     def _mix(self) -> None:
         X = np.array([f.ekf.x.ravel() for f in self.members])
@@ -338,7 +348,8 @@ class MultiRateEstimator:
     def flow_prediction(self, positions: Any) -> np.ndarray:
         """The members' predictions weighted by their probabilities; ``(K, 2) -> (K, 2)``.
 
-        For random-walk members it is the mixture's flow at the vessel, at every position.
+        For a bank of :class:`RandomWalkFlow` members it is the mixture's flow at the vessel, at
+        every position.
         """
         preds = np.array([f.flow_prediction(positions) for f in self.members])
         return np.einsum("j,jkd->kd", self.probabilities, preds)

@@ -36,7 +36,7 @@ from ..margins import position_margins
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
 from .fallback import FallbackLadder, braking_action
-from .inputs import check_step_inputs, implausibility, real_array
+from .inputs import check_flow, check_step_inputs, implausibility, real_array
 
 FlowPrediction = Callable[[np.ndarray], np.ndarray]
 """The estimated flow at positions: ``(K, 2) -> (K, 2)`` (an estimator's ``flow_prediction``)."""
@@ -210,15 +210,16 @@ class Controller(Protocol):
     mode: str
     dt: float
 
-    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None
-             ) -> tuple[np.ndarray, StepInfo]:
+    def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
+             flow: Any = None) -> tuple[np.ndarray, StepInfo]:
         """Thrust to apply over the next control period, shape (3,), and a report.
 
         ``position_cov`` (2, 2) or ``state_cov`` (6, 6), optional: covariance of the estimate,
         used by the controllers that tighten their barriers. ``traffic``: a
         :class:`~asv_safety.traffic.TrafficObservation` (required when the scenario has traffic).
-        The package's controllers also take ``flow``, the estimated flow at any positions; the
-        loop passes it only with ``controller.flow_model = "prediction"``.
+        ``flow``: the estimated flow at any positions, ``(K, 2) -> (K, 2)``; the loop passes it
+        only with ``controller.flow_model = "prediction"``, so a controller that ignores the flow
+        along the horizon may leave it out.
         """
 
     def reset(self) -> None:
@@ -326,6 +327,7 @@ class PredictiveController(abc.ABC):
         """
         t0 = time.perf_counter()
         x, w, cov = check_step_inputs(x_hat, w_hat, position_cov, state_cov)
+        check_flow(flow)
         forecast = self.traffic.forecast(traffic)
         thrust = float(np.max(np.abs(np.concatenate([self.u_min, self.u_max]))))
         if (why := implausibility(x, w, thrust, self.model.params, self.dt)) is not None:
@@ -334,10 +336,8 @@ class PredictiveController(abc.ABC):
         plan = self.plan(x, w, margin, cov, forecast, flow)
         elapsed = time.perf_counter() - t0
         late = self.deadline is not None and elapsed > self.deadline
-        fallback = None
-        if not plan.found:
-            fallback = (plan.cause or FallbackCause.SOLVER_ERROR, plan.detail)
-        elif late and self.realtime:
+        fallback = None if plan.found else (plan.cause or FallbackCause.SOLVER_ERROR, plan.detail)
+        if fallback is None and late and self.realtime:
             fallback = (FallbackCause.DEADLINE,
                         f"deadline missed ({1e3 * elapsed:.1f} ms > {1e3 * (self.deadline or 0.0):.1f} ms)")
         if fallback is None and plan.u is not None:

@@ -18,7 +18,7 @@ from .. import limits
 from ..errors import ConfigError, DimensionError
 from ..model import NW, NX, VesselParams
 
-__all__ = ["check_step_inputs", "implausibility", "real_array"]
+__all__ = ["check_flow", "check_step_inputs", "implausibility", "real_array"]
 
 
 def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None
@@ -46,6 +46,19 @@ def check_step_inputs(x_hat: Any, w_hat: Any, position_cov: Any = None, state_co
     cov = np.zeros((NX, NX))
     cov[:2, :2] = _covariance("position_cov", position_cov, 2)
     return x, w, cov
+
+
+def check_flow(flow: Any) -> None:
+    """Refuse a ``flow`` for ``step`` that is neither ``None`` nor a callable ``positions -> flows``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the type that was given.
+    """
+    if flow is not None and not callable(flow):
+        raise ConfigError(f"flow must be None or a callable positions (K, 2) -> flows (K, 2), got "
+                          f"{type(flow).__name__}", field="flow")
 
 
 def _covariance(name: str, value: Any, n: int) -> np.ndarray:

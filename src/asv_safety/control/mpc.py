@@ -92,7 +92,7 @@ class MpcController(PredictiveController):
         """
         extra = 0.0 if forecast is None else self.kappa * largest_position_sigma(cov)
         w = w if self.flow_model != "none" else np.zeros_like(w)
-        ahead = None
+        ahead = None  # also on the cold retry below: the flow at the warm start's positions is the best guess
         if self.flow_model == "prediction" and flow is not None:
             ahead = real_array("flow prediction", flow(self.problem.predicted_positions(x, w)), (self.N, 2))
         solve = functools.partial(self.problem.solve, forecast=forecast, traffic_margin=extra, flow_ahead=ahead)

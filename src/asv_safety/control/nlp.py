@@ -275,7 +275,7 @@ class NlpProblem:
         ----------
         x0 : ndarray, shape (6,)
         w : ndarray, shape (2,)
-            Flow estimate, held constant over the horizon.
+            Flow estimate (held over the horizon unless ``flow_ahead`` is given).
         ref : ndarray, shape (N+1, 6)
         F_prev, psi_prev : ndarray, shape (3,), and float
             Input applied over the previous period and the heading then (``u~_{-1} = F_{-1} - w_F(psi_prev, w)``).

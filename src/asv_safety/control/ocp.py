@@ -1,7 +1,8 @@
 r"""The optimal control problem of the predictive modes, built once as a CasADi NLP.
 
 The tracking problem of every MPC mode, with the flow estimate :math:`\hat w`
-held constant over the horizon,
+held over the horizon (or, with ``flow_model = "prediction"``, :math:`\hat w + \delta w_k`
+over stage :math:`k` in the dynamics; ``dw`` is a parameter, zero by default),
 
 .. math::
 
