@@ -83,14 +83,18 @@ def test_every_estimator_predicts_the_flow_anywhere(paper):
     np.testing.assert_allclose(perfect.flow_prediction(q), [[0.3, 0.1], [0.3, 0.1]])
 
 
-def test_multi_rate_identifies_a_uniform_flow_to_a_tenth_of_a_newton(paper):
-    # the default random walk (0.5 N/sqrt(s)) stays at 0.3 N here; the bank needs no tuning
-    sc = _uniform(paper, flow_model="multi-rate")
+@pytest.mark.parametrize("model, carriers, share", [
+    ("multi-rate", slice(0, 1), 0.5),  # the slowest member carries the steady flow
+    ("path-field", slice(0, 3), 0.9),  # the random walks do, not the field members
+])
+def test_the_banks_identify_a_uniform_flow_to_a_tenth_of_a_newton(paper, model, carriers, share):
+    # the default random walk (0.5 N/sqrt(s)) stays at 0.3 N here; the banks need no tuning
+    sc = _uniform(paper, flow_model=model)
     for seed in range(2):
         est = make_estimator(sc, np.random.default_rng(seed).spawn(3)[2])
         r = simulate(sc, mode="mpc", t_max=25.0, seed=seed, estimator=est)
         assert _rmse(r) < 0.1, _rmse(r)
-        assert est.probabilities[0] > 0.5  # the slowest member carries the steady flow
+        assert est.probabilities[carriers].sum() > share
         np.testing.assert_allclose(est.probabilities.sum(), 1.0)
         assert np.all(np.linalg.eigvalsh(r.P[-1]) > 0.0)
         err = r.x_hat[:, :2] - r.x[:, :2]
@@ -248,11 +252,3 @@ def test_path_field_follows_the_paper_field_better_than_the_random_walks(paper):
         errs[model] = float(np.sqrt(np.mean(np.linalg.norm(r.w_hat - r.w, axis=1)[keep] ** 2)))
     assert errs["path-field"] < 0.85 * errs["multi-rate"], errs
 
-
-def test_path_field_identifies_a_uniform_flow_to_a_tenth_of_a_newton(paper):
-    sc = _uniform(paper, flow_model="path-field")
-    for seed in range(2):
-        est = make_estimator(sc, np.random.default_rng(seed).spawn(3)[2])
-        r = simulate(sc, mode="mpc", t_max=25.0, seed=seed, estimator=est)
-        assert _rmse(r) < 0.1, _rmse(r)
-        assert est.probabilities[:3].sum() > 0.9  # the random walks carry a steady flow

@@ -131,12 +131,8 @@ class EstimatorConfig:
             check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
         check.set_field(self, "kappa", check.nonnegative("estimator.kappa", self.kappa))
         check.set_field(self, "flow_model", check.choice("estimator.flow_model", self.flow_model, FLOW_MODELS))
-        rates = self.flow_rates
-        if not isinstance(rates, (list, tuple)) or not 1 <= len(rates) <= 8:
-            raise ConfigError(f"estimator.flow_rates must be a list of 1 to 8 numbers, got {rates!r}",
-                              field="estimator.flow_rates")
-        check.set_field(self, "flow_rates", tuple(check.positive(f"estimator.flow_rates[{i}]", r)
-                                                  for i, r in enumerate(rates)))
+        for name in ("flow_rates", "flow_wavenumbers"):
+            check.set_field(self, name, _positive_list(f"estimator.{name}", getattr(self, name)))
         if self.flow_switch is not None:
             switch = check.number("estimator.flow_switch", self.flow_switch)
             if not 0.0 <= switch < 1.0:
@@ -145,12 +141,6 @@ class EstimatorConfig:
             check.set_field(self, "flow_switch", switch)
         for name in ("sigma_flow_gradient", "p0_flow_gradient", "flow_field_sigma", "flow_quality"):
             check.set_field(self, name, check.positive(f"estimator.{name}", getattr(self, name)))
-        k = self.flow_wavenumbers
-        if not isinstance(k, (list, tuple)) or not 1 <= len(k) <= 8:
-            raise ConfigError(f"estimator.flow_wavenumbers must be a list of 1 to 8 numbers, got {k!r}",
-                              field="estimator.flow_wavenumbers")
-        check.set_field(self, "flow_wavenumbers", tuple(check.positive(f"estimator.flow_wavenumbers[{i}]", v)
-                                                        for i, v in enumerate(k)))
         if self.gnss_dropout is not None:
             a, b = check.vector("estimator.gnss_dropout", self.gnss_dropout, 2)
             if not 0.0 <= a < b:
@@ -169,6 +159,13 @@ class EstimatorConfig:
     def tightening_kappa(self) -> float:
         """The ``kappa`` the robust controllers use: 0 when the estimator or the tightening is off."""
         return self.kappa if (self.enabled and self.tighten) else 0.0
+
+
+def _positive_list(where: str, value: Any) -> tuple[float, ...]:
+    """A list of 1 to 8 positive numbers (a bank's members), or a :class:`ConfigError` naming ``where``."""
+    if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= 8:
+        raise ConfigError(f"{where} must be a list of 1 to 8 numbers, got {value!r}", field=where)
+    return tuple(check.positive(f"{where}[{i}]", v) for i, v in enumerate(value))
 
 
 class Estimator(Protocol):
