@@ -72,12 +72,13 @@ def _safe_state(rng, paper, bs):
                              rng.uniform(-0.03, 0.03), rng.uniform(-0.05, 0.05)])
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_recursive_feasibility_with_an_exact_state(paper, seed):
+@pytest.mark.parametrize("seed, hull", [(0, "circle"), (1, "circle"), (0, "circles")])
+def test_recursive_feasibility_with_an_exact_state(paper, seed, hull):
     """From random safe states: certify, apply the first input under a random flow of the box on the
     nonlinear model, certify again from the exact next state (with the same flow estimate: the state is
     known, the flow is not). Every certified step must leave a certified plan (the hard rung: the
     nominal, a QP answer or the shifted plan) for the next."""
+    paper = paper.replace(vessel=paper.vessel.replace(hull=hull))
     ctrl = make_controller(paper, "filter")
     bs, box = paper.barrier_set(), paper.disturbance_set()
     rng = np.random.default_rng(seed)

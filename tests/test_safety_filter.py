@@ -243,10 +243,10 @@ def test_vertex_rollouts_match_the_numpy_model_and_catch_a_crossing(paper):
         xk = x.copy()
         for k, v in enumerate(V):
             xk = flt.model.step(xk, v, fl, flt.dt)
-            np.testing.assert_allclose(P[i, k], xk[:2], atol=1e-9)
+            np.testing.assert_allclose(P[i, k], xk[:3], atol=1e-9)
         for j, r in enumerate(tail.ref):
             xk = flt.model.step(xk, flt.law.track(xk, r, w_ff=w), fl, flt.dt)
-            np.testing.assert_allclose(P[i, len(V) + j], xk[:2], atol=1e-9)
+            np.testing.assert_allclose(P[i, len(V) + j], xk[:3], atol=1e-9)
     # full ahead at obstacle 0 crosses it on the nonlinear model: never certified as it is
     fast = np.tile([0.0, 8.0, 8.0], (flt.N, 1))
     c = nonlinear_clearance(flt.rollouts, flt.barriers, flt.disturbance, x, fast, tail)

@@ -42,55 +42,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import AsvSafetyError, ConfigError
-from .limits import MAX_COORDINATE
+from .hull import Hull
+from .shapes import Border, CircleObstacle
 from .waterway import Waterway
 
 __all__ = ["CircleObstacle", "Border", "Barrier", "BarrierSet", "dcbf_residual"]
-
-
-@dataclass(frozen=True)
-class CircleObstacle:
-    """A circular obstacle.
-
-    Parameters
-    ----------
-    center : tuple of float, length 2
-        Centre ``(o_x, o_y)`` (m).
-    radius : float
-        Radius ``r_i > 0`` (m).
-    """
-
-    center: tuple[float, float]
-    radius: float
-
-    def __post_init__(self) -> None:
-        check.set_field(self, "center", check.vector("obstacle.center", self.center, 2, maximum=MAX_COORDINATE))
-        check.set_field(self, "radius", check.positive("obstacle.radius", self.radius, maximum=MAX_COORDINATE))
-
-
-@dataclass(frozen=True)
-class Border:
-    """A straight channel border ``a x + b y + c = 0``; the safe side is ``>= 0``."""
-
-    a: float
-    b: float
-    c: float
-
-    def __post_init__(self) -> None:
-        for name in ("a", "b", "c"):
-            check.set_field(self, name, check.number(f"border.{name}", getattr(self, name)))
-        norm = math.hypot(self.a, self.b)
-        if self.a == 0.0 and self.b == 0.0:
-            raise ConfigError("border needs (a, b) != (0, 0)", field="border.a")
-        if norm < 1e-9:
-            raise ConfigError(f"border.a and b must have a norm of at least 1e-9 (scale the line), got {norm:g}",
-                              field="border.a")
-        if abs(self.c) / norm > MAX_COORDINATE:
-            raise ConfigError(f"border.c puts the line {abs(self.c) / norm:g} m from the origin (|c| / |(a, b)|), "
-                              f"beyond the limit of {MAX_COORDINATE:g} m", field="border.c")
 
 
 @dataclass(frozen=True)
@@ -214,26 +172,32 @@ class BarrierSet:
         waterway, a bank, has the borders' rate.
     waterway : Waterway, optional
         The water area.
+    hull : Hull, optional
+        The hull as circles (:mod:`~asv_safety.hull`); by default the one circle of ``hull_radius``.
+        With several circles, :meth:`values` and :meth:`clearances` given the headings are the
+        least over the circles, and ``circles=True`` in :meth:`distances` and
+        :meth:`waterway_planes` gives one circle's; without headings (and in :attr:`casadi`) every
+        barrier keeps the enclosing circle ``hull_radius``, which is never less safe.
     """
 
-    def __init__(
-        self,
-        obstacles: Sequence[CircleObstacle],
-        borders: Sequence[Border],
-        hull_radius: float,
-        gamma_obstacle: float = 0.15,
-        gamma_border: float = 0.9,
-        waterway: Waterway | None = None,
-    ) -> None:
+    def __init__(self, obstacles: Sequence[CircleObstacle], borders: Sequence[Border], hull_radius: float,
+                 gamma_obstacle: float = 0.15, gamma_border: float = 0.9, waterway: Waterway | None = None,
+                 hull: Hull | None = None) -> None:
         self.obstacles = tuple(obstacles)
         self.borders = tuple(borders)
         self.waterway = waterway
         self.hull_radius = float(hull_radius)
-        self.barriers: tuple[Barrier, ...] = tuple(
-            [Barrier(f"obstacle[{i}]", "obstacle", gamma_obstacle, o, hull_radius) for i, o in enumerate(obstacles)]
-            + [Barrier(f"border[{j}]", "border", gamma_border, b, hull_radius) for j, b in enumerate(borders)]
-            + ([Barrier("waterway", "waterway", gamma_border, waterway, hull_radius)] if waterway is not None else [])
-        )
+        self.hull = Hull((0.0,), self.hull_radius, self.hull_radius) if hull is None else hull
+        if abs(self.hull.enclosing - self.hull_radius) > 1e-12:
+            raise ConfigError(f"hull.enclosing {self.hull.enclosing!r} differs from hull_radius {hull_radius!r}")
+        self.barriers = self._make(gamma_obstacle, gamma_border, self.hull_radius)
+        self._circle = self._make(gamma_obstacle, gamma_border, self.hull.radius)  # one of the hull's circles
+
+    def _make(self, gamma_obstacle: float, gamma_border: float, inflation: float) -> tuple[Barrier, ...]:
+        water, o_, b_ = self.waterway, self.obstacles, self.borders
+        return tuple([Barrier(f"obstacle[{i}]", "obstacle", gamma_obstacle, o, inflation) for i, o in enumerate(o_)]
+                     + [Barrier(f"border[{j}]", "border", gamma_border, b, inflation) for j, b in enumerate(b_)]
+                     + ([Barrier("waterway", "waterway", gamma_border, water, inflation)] if water is not None else []))
 
     def __len__(self) -> int:
         return len(self.barriers)
@@ -270,12 +234,15 @@ class BarrierSet:
         """``h`` of every barrier (NumPy), or of the symbolic ones (any other namespace), as a list."""
         return [b.expr(position, ops) for b in self.barriers if ops is NUMPY or b.symbolic]
 
-    def values(self, position: Any) -> np.ndarray:
-        """NumPy values; ``position`` shape (..., 2) -> shape (..., n)."""
+    def values(self, position: Any, headings: Any = None) -> np.ndarray:
+        """NumPy values; ``position`` shape (..., 2) -> shape (..., n); with ``headings`` (...), the hull's circles'."""
         p = np.asarray(position, dtype=float)
         if not self.barriers:
             return np.zeros(p.shape[:-1] + (0,))
-        return np.stack(np.broadcast_arrays(*self.expr(p, NUMPY)), axis=-1)
+        if headings is None or self.hull.rotation_invariant:
+            return np.stack(np.broadcast_arrays(*self.expr(p, NUMPY)), axis=-1)
+        q = self.hull.centres(p, headings)  # (..., n_c, 2)
+        return np.stack([np.min(b.value(q), axis=-1) for b in self._circle], axis=-1)
 
     def clearances(self, positions: Any, headings: Any = None) -> np.ndarray:
         """Hull-to-barrier distances in metres (negative: overlap), barrier by barrier.
@@ -291,21 +258,33 @@ class BarrierSet:
         -------
         ndarray, shape (..., n)
             Obstacle ``i``: hull to the obstacle's edge; border ``j``: hull to the bank; the
-            waterway (last): hull to the nearest bank, island or pier.
+            waterway (last): hull to the nearest bank, island or pier. With several circles and
+            the headings, the least over the circles.
         """
         p = np.asarray(positions, dtype=float)
         if not self.barriers:
             return np.zeros(p.shape[:-1] + (0,))
-        return np.stack([b.clearance(p, headings) for b in self.barriers], axis=-1)
+        if headings is None or self.hull.rotation_invariant:
+            return np.stack([b.clearance(p, headings) for b in self.barriers], axis=-1)
+        q = self.hull.centres(p, headings)
+        return np.stack([np.min(b.clearance(q), axis=-1) for b in self._circle], axis=-1)
 
     def gradients(self, position: Any) -> np.ndarray:
         """NumPy gradients, ``position`` shape (2,) -> shape (n, 2)."""
         return np.array([b.gradient(position) for b in self.barriers]).reshape(len(self), 2)
 
+    def circle_gradients(self, position: Any, heading: float) -> np.ndarray:
+        """Gradients of each hull circle's barriers at its centre, by the position: shape (n_c, n, 2)."""
+        q = self.hull.centres(np.asarray(position, dtype=float), heading)
+        return np.array([[b.gradient(qc) for b in self._circle] for qc in q]).reshape(self.hull.n, len(self), 2)
+
     @cached_property
-    def _geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _geometries(self) -> dict[bool, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`_geometry` of the enclosing circle (``False``) and of one of the hull's circles (``True``)."""
+        return {False: self._geometry(self.hull_radius), True: self._geometry(self.hull.radius)}
+
+    def _geometry(self, r_a: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Obstacle centres (n_o, 2) and inflated radii (n_o,), border unit normals (n_j, 2) and offsets (n_j,)."""
-        r_a = self.hull_radius
         centres = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
         radii = np.array([o.radius + r_a for o in self.obstacles], dtype=float)
         ab = np.array([(b.a, b.b) for b in self.borders], dtype=float).reshape(-1, 2)
@@ -313,7 +292,7 @@ class BarrierSet:
         offsets = np.array([b.c for b in self.borders], dtype=float) / np.where(norm > 0, norm, 1.0) - r_a
         return centres, radii, ab / np.where(norm > 0, norm, 1.0)[:, None], offsets
 
-    def distances(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
+    def distances(self, points: Any, circles: bool = False) -> tuple[np.ndarray, np.ndarray]:
         r"""Clearances of the hull circle (m) and their gradients, every barrier at every point.
 
         Obstacle :math:`i`: :math:`d = \lVert p - o_i\rVert - (r_i + r_a)`; border :math:`j`: the
@@ -325,6 +304,9 @@ class BarrierSet:
         Parameters
         ----------
         points : array_like, shape (K, 2)
+        circles : bool
+            Circles of the hull's circle radius at the points (:attr:`hull`), instead of the
+            enclosing circle :math:`r_a`.
 
         Returns
         -------
@@ -333,7 +315,8 @@ class BarrierSet:
             Unit vectors (the gradient of a distance).
         """
         p = np.asarray(points, dtype=float).reshape(-1, 2)
-        centres, radii, normals, offsets = self._geometry
+        centres, radii, normals, offsets = self._geometries[circles]
+        r_a = self.hull.radius if circles else self.hull_radius
         rel = p[:, None, :] - centres[None, :, :]
         dist = np.sqrt(np.maximum(np.einsum("kij,kij->ki", rel, rel), 1e-24))
         d_obs = dist - radii[None, :]
@@ -342,11 +325,11 @@ class BarrierSet:
         g_bor = np.broadcast_to(normals[None, :, :], (len(p), len(self.borders), 2))
         d, g = [d_obs, d_bor], [g_obs, g_bor]
         if self.waterway is not None:
-            d.append((self.waterway.signed_distance(p) - self.hull_radius)[:, None])
+            d.append((self.waterway.signed_distance(p) - r_a)[:, None])
             g.append(self.waterway.gradient(p)[:, None, :])
         return np.concatenate(d, axis=1), np.concatenate(g, axis=1)
 
-    def waterway_planes(self, points: Any, k: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def waterway_planes(self, points: Any, k: int = 2, circles: bool = False) -> tuple[np.ndarray, np.ndarray]:
         r"""The waterway's ``k`` nearest separating half-planes at each point, as clearances.
 
         Each is affine and below the hull's clearance to its segment
@@ -366,7 +349,7 @@ class BarrierSet:
         k = min(k, self.waterway.n_segments)
         planes = self.waterway.nearest_half_planes(p, k, kind="separating")
         g = planes[..., :2]
-        return np.einsum("kij,kj->ki", g, p) + planes[..., 2] - self.hull_radius, g
+        return np.einsum("kij,kj->ki", g, p) + planes[..., 2] - (self.hull.radius if circles else self.hull_radius), g
 
     @cached_property
     def casadi(self) -> ca.Function:
@@ -375,3 +358,18 @@ class BarrierSet:
         rows = self.expr(p, CASADI)
         out = ca.vertcat(*rows) if rows else ca.SX(0, 1)
         return ca.Function("h", [p], [out], ["p"], ["h"])
+
+    @cached_property
+    def casadi_hull(self) -> ca.Function:
+        r"""CasADi Function ``h(pose[3]) -> h[n_c n_symbolic]``: every symbolic barrier of each hull circle.
+
+        Circle-major (circle 0's barriers, then circle 1's, ...), each at its centre
+        :math:`p + o_c e(\psi)` with the circle's radius. For the one circle it is :attr:`casadi` at
+        ``pose[0:2]``.
+        """
+        x = ca.SX.sym("pose", 3)
+        if self.hull.rotation_invariant:
+            return ca.Function("h_hull", [x], [self.casadi(x[0:2])], ["pose"], ["h"])
+        e = ca.vertcat(ca.cos(x[2]), ca.sin(x[2]))
+        rows = [b.expr(x[0:2] + o * e, CASADI) for o in self.hull.offsets for b in self._circle if b.symbolic]
+        return ca.Function("h_hull", [x], [ca.vertcat(*rows) if rows else ca.SX(0, 1)], ["pose"], ["h"])

@@ -379,7 +379,7 @@ def read_run(directory: str | Path) -> dict[str, Any]:
     barriers = scenario.barrier_set()
     x = arrays["x"]
     return {**arrays, "scenario": scenario, "mode": summary["mode"], "seed": int(summary["seed"]),
-            "dt": scenario.controller.dt, "infos": infos, "route": route, "h": barriers.values(x[:, :2]),
+            "dt": scenario.controller.dt, "infos": infos, "route": route, "h": barriers.values(x[:, :2], x[:, 2]),
             "barrier_names": barriers.names, "is_obstacle": barriers.is_obstacle,
             "reached_goal": bool(summary["reached_goal"]), "time_to_goal": summary["time_to_goal"],
             "build_s": float(summary["build_s"]), "P": P, "clearance": barriers.clearances(x[:, :2], x[:, 2]),

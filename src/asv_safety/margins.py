@@ -10,7 +10,7 @@ __all__ = ["distance_margins", "largest_position_sigma", "position_margins"]
 
 
 def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: np.ndarray | None,
-                     kappa: float) -> np.ndarray:
+                     kappa: float, heading: float | None = None) -> np.ndarray:
     r"""Barrier tightening from position uncertainty: :math:`\mu_i = \kappa \sqrt{\nabla h_i^\top \Sigma_p \nabla h_i}`.
 
     Parameters
@@ -22,6 +22,9 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
         Its covariance; ``None`` (exact knowledge) gives zero margins.
     kappa : float
         Number of standard deviations.
+    heading : float, optional
+        Estimated heading (rad): with a hull of several circles, the largest margin of a barrier's
+        circles (each at its centre, by the position's uncertainty alone).
 
     Returns
     -------
@@ -29,8 +32,11 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
     """
     if cov_position is None or kappa == 0.0 or len(barriers) == 0:
         return np.zeros(len(barriers))
-    G = barriers.gradients(position)
-    return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))
+    if heading is None or barriers.hull.rotation_invariant:
+        G = barriers.gradients(position)
+        return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))
+    G = barriers.circle_gradients(position, heading)
+    return kappa * np.sqrt(np.maximum(np.einsum("cij,jk,cik->ci", G, cov_position, G), 0.0)).max(axis=0)
 
 
 def distance_margins(barriers: BarrierSet, position: np.ndarray, distance: float) -> np.ndarray:

@@ -35,20 +35,8 @@ from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError, DimensionError
 
-__all__ = [
-    "NX",
-    "NU",
-    "NW",
-    "THRUST_MATRICES",
-    "VesselParams",
-    "CyberShipII",
-    "vessel_rhs",
-    "coriolis_force",
-    "damping_force",
-    "flow_in_body",
-    "rk4",
-    "wrap_angle",
-]
+__all__ = ["NX", "NU", "NW", "THRUST_MATRICES", "VesselParams", "CyberShipII", "vessel_rhs", "coriolis_force",
+           "damping_force", "flow_in_body", "rk4", "wrap_angle"]
 
 NX, NU, NW = 6, 3, 2
 """Sizes of the state, thrust and flow-force vectors."""
@@ -130,6 +118,9 @@ class VesselParams:
     """Hull length l (m)."""
     beam: float = 0.29
     """Hull beam w (m)."""
+    hull: str = "circle"
+    """How the barriers see the hull: ``"circle"`` (one around it, the paper's) or ``"circles"`` (three along its
+    centre line); :mod:`asv_safety.hull`."""
     lx: float = 0.5
     """Longitudinal thruster offset (m); not given in the paper."""
     ly: float = 0.1
@@ -141,6 +132,8 @@ class VesselParams:
         for f in dataclasses.fields(self):
             if f.name in ("m", "Iz", "length", "beam"):
                 check.set_field(self, f.name, check.positive(f"vessel.{f.name}", getattr(self, f.name)))
+            elif f.name == "hull":
+                check.choice("vessel.hull", self.hull, ["circle", "circles"])
             elif f.name != "thrust_matrix":
                 check.set_field(self, f.name, check.number(f"vessel.{f.name}", getattr(self, f.name)))
         tm = self.thrust_matrix

@@ -10,7 +10,8 @@ space lies inside the true one. The route is the shortest path of the
 visibility graph (start, goal, the obstacle polygons' corners and the shrunk
 water's concave corners; an edge wherever the segment stays in free space),
 found with networkx. When no route exists with the requested clearance, the
-clearance is halved, then dropped; without any route the scenario is refused.
+route is the widest one (the largest clearance below it that leaves a route, by
+bisection); without any route the scenario is refused.
 
 :class:`PathReference` turns the route into the tracking MPC's reference: it
 projects the vessel onto the route, walks ahead at the cruise speed (slowing
@@ -32,6 +33,7 @@ from shapely.geometry.polygon import orient
 
 from . import _checks as check
 from .errors import ConfigError
+from .hull import vessel_hull
 from .model import wrap_angle
 
 if TYPE_CHECKING:
@@ -113,6 +115,15 @@ def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Pol
     return Polygon([p0 - size * d, p0 + size * d, p0 + size * d + size * n, p0 - size * d + size * n])
 
 
+def lateral_radius(scenario: Scenario) -> float:
+    """How far the hull reaches across the route (m): its circle, or one of its circles (``vessel.hull``).
+
+    The circles lie along the heading; on a route along a convex obstacle or a straight bank, with
+    the heading along the route, the end circles are no closer than the middle one.
+    """
+    return vessel_hull(scenario.vessel).radius
+
+
 def shrunk_water(scenario: Scenario, clearance: float, corner_points: int = 16) -> Polygon | None:
     """The scenario's water polygon shrunk by ``r_a + clearance`` (``None`` without a waterway).
 
@@ -123,7 +134,7 @@ def shrunk_water(scenario: Scenario, clearance: float, corner_points: int = 16) 
     if water is None:
         return None
     quad = max(2, corner_points // 4)
-    distance = (scenario.vessel.hull_radius + clearance) / math.cos(math.pi / (4 * quad))
+    distance = (lateral_radius(scenario) + clearance) / math.cos(math.pi / (4 * quad))
     shrunk = water.polygon.buffer(-distance, quad_segs=quad)
     return shrunk if isinstance(shrunk, Polygon) else max(shapely.get_parts(shrunk), key=lambda g: g.area,
                                                           default=Polygon())
@@ -146,7 +157,7 @@ def concave_corners(free: Polygon) -> list[tuple[float, float]]:
 
 def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) -> tuple[Polygon, list[Polygon]]:
     """The polygonal navigable water and the inflated obstacle polygons."""
-    r_a = scenario.vessel.hull_radius
+    r_a = lateral_radius(scenario)
     pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
     arr = np.array(pts)
     pad = 10.0 + max([o.radius for o in scenario.obstacles], default=0.0)
@@ -209,10 +220,17 @@ def route_with_clearance(scenario: Scenario, clearance: float) -> Route | None:
     return None if path is None else Route(waypoints=path)
 
 
+ROUTE_BISECTIONS = 5
+"""Halvings of the clearance interval when ``route.clearance`` leaves no route (to 1/32 of it)."""
+
+
 def plan_route(scenario: Scenario) -> Route:
     """Plan the collision-free route of a scenario (visibility graph).
 
-    The clearance is ``route.clearance``, then half of it, then none.
+    The clearance is ``route.clearance`` if a route keeps it; otherwise the widest route: the
+    shortest one at the largest clearance below it that leaves a route (found by bisection, to
+    1/32 of ``route.clearance``). Of two passages the narrower is taken only when it is wide enough
+    and the wider is not: a controller that must hold or turn inside a passage needs its width.
 
     Raises
     ------
@@ -220,11 +238,18 @@ def plan_route(scenario: Scenario) -> Route:
         When no route exists even without clearance.
     """
     c0 = scenario.route.clearance
-    for clearance in dict.fromkeys([c0, 0.5 * c0, 0.0]):
-        route = route_with_clearance(scenario, clearance)
-        if route is not None:
-            return route
-    raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
+    route = route_with_clearance(scenario, c0)
+    if route is not None:
+        return route
+    best = route_with_clearance(scenario, 0.0) if c0 > 0.0 else None
+    if best is None:
+        raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
+    lo, hi = 0.0, c0
+    for _ in range(ROUTE_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        found = route_with_clearance(scenario, mid)
+        lo, hi, best = (mid, hi, found) if found is not None else (lo, mid, best)
+    return best
 
 
 class GoalReference:

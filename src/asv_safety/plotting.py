@@ -21,6 +21,7 @@ from matplotlib.patches import Circle, PathPatch, Polygon
 from matplotlib.path import Path as MplPath
 
 from ._files import publish
+from .hull import vessel_hull
 
 if TYPE_CHECKING:
     from .result import Result
@@ -84,7 +85,7 @@ def draw_channel(ax: Axes, scenario: Scenario, extent: tuple[float, float, float
         The flow arrows (``None`` without them).
     """
     x0, x1, y0, y1 = extent if extent is not None else channel_extent(scenario)
-    r_a = scenario.vessel.hull_radius
+    r_a = vessel_hull(scenario.vessel).radius  # the hull's reach across its heading (its circle, or one of its circles)
     draw_waterway(ax, scenario)
     xs = np.linspace(x0, x1, 200)
     for j, b in enumerate(scenario.borders):
@@ -159,7 +160,7 @@ def draw_waterway(ax: Axes, scenario: Scenario) -> None:
                             for r in rings])
     ax.add_patch(PathPatch(MplPath(verts, codes), facecolor="#e8f2fb", edgecolor="saddlebrown", lw=2.0, zorder=0,
                            label="water (banks, piers)"))
-    margin = water.polygon.buffer(-scenario.vessel.hull_radius)
+    margin = water.polygon.buffer(-vessel_hull(scenario.vessel).radius)
     margin_rings = [r for part in getattr(margin, "geoms", [margin]) for r in [part.exterior, *part.interiors]]
     for k, ring in enumerate(margin_rings):
         xy = np.asarray(ring.coords)

@@ -38,6 +38,7 @@ from .control.ocp import MODES, ControllerConfig
 from .disturbance import DisturbanceSet, FlowConfig, FlowField
 from .errors import ConfigError
 from .estimation import EstimatorConfig
+from .hull import vessel_hull
 from .model import VesselParams
 from .planning import RouteConfig
 from .scenario_fleet import check_fleet, fleet_member, member_view
@@ -102,7 +103,7 @@ class Scenario:
         limits.check_scenario(self)
         barriers = self.barrier_set()
         for label, pose in (("start", self.start.pose), ("goal", self.goal.pose)):
-            h = barriers.values(np.array(pose[:2]))
+            h = barriers.values(np.array(pose[:2]), pose[2])
             for b, hv in zip(barriers, h, strict=True):
                 if hv < 0.0:
                     where = {"obstacle": "inside", "border": "outside the channel at"}.get(b.kind, "not inside the")
@@ -146,7 +147,8 @@ class Scenario:
     def barrier_set(self) -> BarrierSet:
         """The scenario's barriers with the controller's DCBF rates (the waterway last)."""
         return BarrierSet(self.obstacles, self.borders, self.vessel.hull_radius, self.controller.gamma_obstacle,
-                          self.controller.gamma_border, waterway=self._water)
+                          self.controller.gamma_border, waterway=self._water,
+                          hull=vessel_hull(self.vessel))
 
     def flow_field(self) -> FlowField:
         """The true flow field of the plant."""

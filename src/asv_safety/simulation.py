@@ -117,7 +117,7 @@ class Recorder:
             scenario=scenario, mode=mode, seed=seed, dt=scenario.controller.dt, t=np.array(self.t), x=X,
             x_hat=np.array(self.x_hat), w_hat=np.array(self.w_hat), w=np.array(self.w), gust=np.array(self.gust),
             F=np.array(self.F).reshape(-1, 3), solve_ms=np.array(self.solve_ms), infos=self.infos, route=route,
-            h=barriers.values(X[:, :2]), barrier_names=barriers.names, is_obstacle=barriers.is_obstacle,
+            h=barriers.values(X[:, :2], X[:, 2]), barrier_names=barriers.names, is_obstacle=barriers.is_obstacle,
             reached_goal=reached, time_to_goal=t_goal, build_s=build_s,
             P=None if any(p is None for p in self.P) else np.array(self.P),
             clearance=barriers.clearances(X[:, :2], X[:, 2]), t_max=t_max,

@@ -15,7 +15,8 @@ builds the reference that cruises there and stops:
 with :math:`\gamma` the route, :math:`s_N` the projection of the plan's last free
 state and :math:`v_N` its speed along the route; the speed profile accelerates (or
 keeps its speed) at most to the cruise speed and brakes at :math:`a` to rest at
-:math:`s^\star`, early enough to settle before the plan ends. A goal too close to a bank
+:math:`s^\star`, early enough to settle before the plan ends (when it cannot get there in time,
+the same profile at the brisker ``escape_decel``). A goal too close to a bank
 for a hold disk gets its own hold point, moved away from the bank just enough.
 """
 
@@ -61,12 +62,19 @@ class StopPlanner:
         The heading (rad) to come to rest at, given the route's heading there.
     lateral_decel : float
         Braking rate (m/s^2) of the velocity across the route.
+    escape_decel : float
+        The rate (m/s^2) of a reference to a hold point that ``decel`` does not reach in time: a
+        narrow passage with no room for a hold inside it must be crossed in one plan. The
+        reference is only a proposal: the policy tracks it within the thrust bounds, and the
+        certificate checks the states it gives (the nonlinear check included), not the reference.
     """
 
     def __init__(self, route: Route, barriers: BarrierSet, clearance: float, dt: float, steps: int,
                  cruise_speed: float, decel: float = 0.2, settle: float = 1.6, spacing: float = 0.05,
-                 hold_heading: Callable[[float], float] | None = None, lateral_decel: float = 0.03) -> None:
+                 hold_heading: Callable[[float], float] | None = None, lateral_decel: float = 0.03,
+                 escape_decel: float = 0.4) -> None:
         self.dt, self.steps, self.cruise, self.decel, self.settle = dt, steps, cruise_speed, decel, settle
+        self.escape_decel = max(float(escape_decel), float(decel))
         self.lateral_decel = lateral_decel
         self.hold_heading = (lambda psi: psi) if hold_heading is None else hold_heading
         goal_hold = self._clear_point(route.waypoints[-1], barriers, clearance)
@@ -79,10 +87,22 @@ class StopPlanner:
         self.points = self.route.point(self.s)
         ahead = self.route.point(np.minimum(self.s + spacing, L)) - self.route.point(np.maximum(self.s - spacing, 0.0))
         self.heading = np.arctan2(ahead[:, 1], ahead[:, 0])
-        d, _ = barriers.distances(self.points) if len(barriers) else (np.full((len(self.s), 1), np.inf), None)
-        self.ok = d.min(axis=1) >= clearance
+        self.ok = self._clear(barriers, clearance)
         self.ok[-1] = True  # the goal's own hold point is clear by construction (or as clear as it gets)
         self.barriers, self.clearance = barriers, clearance
+
+    def _clear(self, barriers: BarrierSet, clearance: float) -> np.ndarray:
+        """Which route points a hold may be at: every barrier ``clearance`` (m) away, from the one hull circle,
+        or from each circle of the hull at rest along the route (at the holdable heading nearest it).
+        """
+        if not len(barriers):
+            return np.ones(len(self.s), dtype=bool)
+        hull = barriers.hull
+        if hull.rotation_invariant:
+            return barriers.distances(self.points)[0].min(axis=1) >= clearance
+        psi = np.array([self.hold_heading(float(h)) for h in self.heading])
+        q = hull.centres(self.points, psi).reshape(-1, 2)
+        return barriers.distances(q, circles=True)[0].reshape(len(self.s), -1).min(axis=1) >= clearance
 
     @staticmethod
     def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20,
@@ -104,9 +124,11 @@ class StopPlanner:
             q += 0.5 * (g[0] * np.maximum(lack, 0.0)[:, None]).sum(axis=0)
         return q
 
-    def _profile(self, distance: float, v0: float) -> np.ndarray | None:
-        """Arc length covered at the end of each tail step: to rest at ``distance``, or None if too far."""
-        a, vmax = self.decel, max(self.cruise, v0)
+    def _profile(self, distance: float, v0: float, a: float) -> np.ndarray | None:
+        """Arc length covered at the end of each tail step, at rate ``a``: to rest at ``distance``, or None if too
+        far.
+        """
+        vmax = max(self.cruise, v0)
         t = self.dt * np.arange(1, self.steps + 1)
         t_avail = self.steps * self.dt - self.settle
         if distance <= v0 * v0 / (2.0 * a) + 1e-9:  # brake at once, a little harder if needed
@@ -166,7 +188,10 @@ class StopPlanner:
         if not len(cand):
             return None
         s_star = self.s[cand[0]]
-        prof = self._profile(s_star - s0, v0)
+        for a in (self.decel, self.escape_decel):  # the gentle profile; if it cannot get there in time, the brisk one
+            prof = self._profile(s_star - s0, v0, a)
+            if prof is not None:
+                break
         if prof is None:
             return None
         s_k = s0 + prof

@@ -85,7 +85,8 @@ class RobustCbfFilter:
         self.backend = make_backend(settings.backend) if backend is None else backend
         self.law = HoldLaw(model, self.u_min, self.u_max, STOP_GAINS)
         """The stopping policy of the plan's last steps (it holds the hold point for ever after them)."""
-        self.terminal = TerminalSet(self.law, disturbance, self.dt) if terminal is None else terminal
+        self.terminal = TerminalSet(self.law, disturbance, self.dt, offsets=barriers.hull.offsets) \
+            if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
         self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1)

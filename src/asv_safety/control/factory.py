@@ -91,7 +91,8 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
         route = Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
     # a hold point needs its hold disk (the tube at rest, with room for a plan that has not quite
     # settled) and the margin it has at the end of a plan
-    need = 1.5 * float(flt.terminal.radius(0.0).max()) + scenario.filter.min_margin + \
+    reach = max(float(flt.terminal.radius(0.0, offset=o).max()) for o in flt.barriers.hull.offsets)
+    need = 1.5 * reach + scenario.filter.min_margin + \
         scenario.filter.margin_growth * (flt.N + flt.M)
     stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed,
                         hold_heading=flt.terminal.nearest_heading)

@@ -152,8 +152,9 @@ class NlpLayout:
 
     ``z = [vec(X), vec(U), t (n_t), vec(X_v) per extra prediction]``;
     ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``; the barrier
-    rows are, per prediction and step, the symbolic barriers' then ``n_planes`` half-plane rows
-    of the waterway (the last of the ``n_barriers``), then ``n_traffic`` rows, one per traffic vessel.
+    rows are, per prediction and step, the symbolic barriers' (``n_circles`` times, once per hull
+    circle) then ``n_planes`` half-plane rows of the waterway (the last of the ``n_barriers``), then
+    ``n_traffic`` rows, one per traffic vessel.
     """
 
     N: int
@@ -166,6 +167,7 @@ class NlpLayout:
     n_predictions: int
     n_planes: int = 0
     n_traffic: int = 0
+    n_circles: int = 1
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``z`` -> X (N+1, 6), U (N, 3), t (n_t,), extra predictions (n_v, N+1, 6)."""
@@ -185,10 +187,12 @@ class NlpLayout:
         if not self.n_cbf:
             return np.zeros((self.N, 0)), np.zeros((0, 0))
         n_sym = self.n_barriers - (1 if self.n_planes else 0)
-        g = rows.reshape(self.n_predictions * self.N, n_sym + self.n_planes + self.n_traffic)
-        planes = g[:, n_sym:n_sym + self.n_planes]
+        w = n_sym * self.n_circles  # each symbolic barrier once per hull circle, circle-major
+        g = rows.reshape(self.n_predictions * self.N, w + self.n_planes + self.n_traffic)
+        planes = g[:, w:w + self.n_planes]
         water = [planes.min(axis=1)] if self.n_planes else []
-        return np.column_stack([g[:, :n_sym], *water, g[:, n_sym + self.n_planes:]]), planes
+        sym = g[:, :w].reshape(len(g), self.n_circles, n_sym).min(axis=1)  # a barrier's least circle
+        return np.column_stack([sym, *water, g[:, w + self.n_planes:]]), planes
 
 
 class NlpProblem:

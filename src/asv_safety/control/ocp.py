@@ -286,29 +286,36 @@ class OcpBuilder:
             return None
         return BankPlanes(water, self.barriers.hull_radius, self.N, len(self.predictions))
 
+    @property
+    def n_circles(self) -> int:
+        """Circles of the hull the symbolic barriers are kept for (1 for the one circle)."""
+        return 1 if self.barriers.hull.rotation_invariant else self.barriers.hull.n
+
     def barrier_rows(self, banks: BankPlanes | None = None) -> list[Any]:
         """The barrier constraints (``>= 0``) on every prediction, nominal first.
 
-        One column per prediction and step: the symbolic barriers' rows, then the ``K`` rows of
-        ``banks`` (the waterway's half-planes, with the waterway's margin and rate), then one row per
-        traffic vessel.
+        One column per prediction and step: the symbolic barriers' rows (one per barrier and hull
+        circle, circle-major, :attr:`~asv_safety.barriers.BarrierSet.casadi_hull`), then the ``K``
+        rows of ``banks`` (the waterway's half-planes, with the waterway's margin and rate, for the
+        enclosing circle), then one row per traffic vessel.
         """
         if self.barrier is BarrierKind.NONE or not (len(self.barriers) or self.traffic is not None):
             return []
         hard = self.barrier is BarrierKind.HARD
         sym = self.barriers.symbolic
-        n_sym = int(np.sum(sym))
-        hfun = self.barriers.casadi
-        gamma = ca.DM(self.barriers.gammas[sym])
-        margin = self.margin[0:n_sym]
+        n_sym, n_c = int(np.sum(sym)), self.n_circles
+        one = n_c == 1  # the one circle at the reference point: h of the position
+        hfun = self.barriers.casadi if one else self.barriers.casadi_hull
+        gamma = ca.repmat(ca.DM(self.barriers.gammas[sym]), n_c, 1)
+        margin = ca.repmat(self.margin[0:n_sym], n_c, 1)  # a barrier's margin holds for each of its circles
         i_w = self.barriers.names.index("waterway") if banks is not None else -1
         rows = []
         for index, Xp in enumerate(self.predictions):
             for k in range(self.N):
                 col = []
                 if n_sym:
-                    h0 = hfun(Xp[0:2, k]) - margin
-                    h1 = hfun(Xp[0:2, k + 1]) - margin
+                    h0 = hfun(Xp[0:2 if one else 3, k]) - margin
+                    h1 = hfun(Xp[0:2 if one else 3, k + 1]) - margin
                     col.append(h1 if hard else dcbf_residual(h1, h0, gamma))
                 if banks is not None:
                     col.append(banks.rows(index, k, Xp, self.margin[i_w], float(self.barriers.gammas[i_w]), hard))
@@ -347,6 +354,6 @@ class OcpBuilder:
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
                            n_planes=banks.per_step if banks is not None else 0,
-                           n_traffic=self.traffic.count if self.traffic is not None else 0)
+                           n_traffic=self.traffic.count if self.traffic is not None else 0, n_circles=self.n_circles)
         return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
                           self.prediction_flows, banks, self.traffic)

@@ -269,7 +269,7 @@ class Prediction:
 
 
 class VertexRollouts:
-    """A plan's positions on the nonlinear, saturating model, one rollout per constant flow (compiled).
+    """A plan's poses on the nonlinear, saturating model, one rollout per constant flow (compiled).
 
     The free inputs ``V`` (N, 3), then the stopping policy tracking the tail's reference with its
     feedforward, from ``x0`` under each of ``n_flows`` flows held constant. Built once per filter.
@@ -295,15 +295,15 @@ class VertexRollouts:
         R, Wff = ca.MX.sym("R", 7, M), ca.MX.sym("wff", NW)
         Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
         Xh = hold.mapaccum("hold_roll", M)(Xf[:, N - 1], ca.repmat(Wv, 1, M), R, ca.repmat(Wff, 1, M))
-        one = ca.Function("vertex_rollout", [X0, Vs, Wv, R, Wff], [ca.horzcat(Xf[0:2, :], Xh[0:2, :])])
+        one = ca.Function("vertex_rollout", [X0, Vs, Wv, R, Wff], [ca.horzcat(Xf[0:3, :], Xh[0:3, :])])
         self.N, self.M, self.n_flows, self.dt = N, M, n_flows, float(dt)
         self._fn = FastFunction(compiled(one.map(n_flows)))
 
     def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray) -> np.ndarray:
-        """Positions, shape (n_flows, N + M, 2)."""
+        """Poses ``(x, y, psi)``, shape (n_flows, N + M, 3)."""
         n = self.n_flows
         (P,) = self._fn(np.tile(np.asarray(x0, dtype=float)[:, None], (1, n)),
                         np.tile(np.asarray(V, dtype=float).reshape(self.N, NU).T, (1, n)),
                         np.asarray(flows, dtype=float).T, np.tile(tail.ref.T, (1, n)),
                         np.tile(np.asarray(w_ff, dtype=float)[:, None], (1, n)))
-        return P.reshape(2, self.n_flows, self.N + self.M).transpose(1, 2, 0)
+        return P.reshape(3, self.n_flows, self.N + self.M).transpose(1, 2, 0)

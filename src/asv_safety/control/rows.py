@@ -177,47 +177,76 @@ def _barrier_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, mar
     """Barrier rows ``J dz >= b0`` (before the flow's worst case) that could bind, their barriers and steps.
 
     A row is left out when its clearance exceeds what every decision in the box, every flow and
-    the estimate's spread could take away (first order).
+    the estimate's spread could take away (first order). One row per hull circle (and step) for
+    the fixed barriers, at the circle's centre; the traffic's at the reference point.
     """
     K, cv, cp, cw, c0 = lin.K, lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
-    d, g, owner = _clearances(barriers, lin.X[1:, :2], moving.at(lin.X[1:, :2], np.arange(1, K + 1)))
-    mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
-    Sp = np.abs(lin.S[1:, 0:2, :])  # (K, 2, n_s): |d p_k / d .|, so |g . dp| <= the sum over both rows
-    reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
-    flow = Sp[:, :, cw].sum(axis=1) @ np.tile(flow_spread, K)  # |W - W_hat| over the box
-    spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", lin.S[1:, 0:2, c0], cov,
-                                                               lin.S[1:, 0:2, c0]))
-    k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
-    J = g[k_i, b_i, 0, None] * lin.S[1 + k_i, 0, :] + g[k_i, b_i, 1, None] * lin.S[1 + k_i, 1, :]
-    return J, mu[k_i, b_i] - d[k_i, b_i], owner[b_i], k_i + 1
+    Js, b0s, owners, steps = [], [], [], []
+    for d, g, owner, Sq in _column_groups(lin, barriers, moving):
+        mu = margin[owner][None, :] + growth * np.arange(1, K + 1)[:, None]
+        Sp = np.abs(Sq)  # (K, 2, n_s): |d q_k / d .|, so |g . dq| <= the sum over both rows
+        reach = Sp[:, :, cv.start:cp.stop].sum(axis=1) @ (hi - lo)
+        flow = Sp[:, :, cw].sum(axis=1) @ np.tile(flow_spread, K)  # |W - W_hat| over the box
+        spread = 0.0 if cov is None else kappa * np.sqrt(np.einsum("kij,jl,kil->k", Sq[:, :, c0], cov, Sq[:, :, c0]))
+        k_i, b_i = np.nonzero(d - mu <= (reach + flow + spread)[:, None])
+        Js.append(g[k_i, b_i, 0, None] * Sq[k_i, 0, :] + g[k_i, b_i, 1, None] * Sq[k_i, 1, :])
+        b0s.append(mu[k_i, b_i] - d[k_i, b_i])
+        owners.append(owner[b_i])
+        steps.append(k_i + 1)
+    return np.concatenate(Js), np.concatenate(b0s), np.concatenate(owners), np.concatenate(steps)
+
+
+def _column_groups(lin: Linearization, barriers: BarrierSet, moving: _Moving
+                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Clearances (K, n), gradients (K, n, 2), barriers (n,) and the sensitivities (K, 2, n_s) of the points
+    they are measured at, along the plan: at the reference point for a one-circle hull, else one group per
+    circle of the hull (:meth:`~asv_safety.hull.Hull.centre_sensitivities`) and the traffic's at the reference.
+    """
+    X, K = lin.X[1:], lin.K
+    traffic = moving.at(X[:, :2], np.arange(1, K + 1))
+    hull = barriers.hull
+    if hull.rotation_invariant:
+        return [(*_clearances(barriers, X[:, :2], traffic), lin.S[1:, 0:2, :])]
+    groups = []
+    if len(barriers):
+        q, Sq = hull.centres(X[:, :2], X[:, 2]), hull.centre_sensitivities(lin.S[1:], X[:, 2])
+        groups = [(*_clearances(barriers, q[:, c], circles=True), Sq[:, c]) for c in range(hull.n)]
+    if traffic is not None:
+        groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), lin.S[1:, 0:2, :]))
+    return groups
 
 
 def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
-                kappa: float, directions: np.ndarray | None = None) -> np.ndarray:
+                kappa: float, directions: np.ndarray | None = None, offset: float = 0.0) -> np.ndarray:
     """The hold's reach against each direction after the plan ``lin`` (:meth:`TerminalSet.radius`): from
-    where its last state is, for every flow of the box and initial error, to rest at its hold point for ever.
+    where its last state is, for every flow of the box and initial error, to rest at its hold point for ever;
+    ``offset``: of the hull circle that far ahead on the centre line.
     """
-    K = lin.K
-    psi = float(lin.tail.ref[-1, 4]) if lin.tail is not None else float(lin.X[K, 2])
+    K, psi = lin.K, _rest_heading(lin)
     e = lin.X[K] - terminal.rest(lin.p_star, psi)
     e[2] = np.angle(np.exp(1j * e[2]))
     w_ff = w_hat if lin.tail is None or lin.tail.w_ff is None else lin.tail.w_ff  # what the hold cancels
     return terminal.radius(psi, e, lin.S[K][:, lin.cols_w], w_ff, lin.S[K][:, lin.cols_x0], cov, kappa,
-                           directions, w_plan=w_hat)
+                           directions, w_plan=w_hat, offset=offset)
 
 
-def _clearances(barriers: BarrierSet, points: np.ndarray, traffic: tuple[np.ndarray, np.ndarray] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rest_heading(lin: Linearization) -> float:
+    """The heading the plan comes to rest at (rad): its stopping reference's last."""
+    return float(lin.tail.ref[-1, 4]) if lin.tail is not None else float(lin.X[lin.K, 2])
+
+
+def _clearances(barriers: BarrierSet, points: np.ndarray, traffic: tuple[np.ndarray, np.ndarray] | None = None,
+                circles: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Clearances (K, n_c) and gradients (K, n_c, 2) of every barrier, and each column's barrier (n_c,).
 
     The waterway gives two columns: the separating half-planes of its two nearest boundary segments.
     ``traffic``: the traffic's clearances and gradients at the points, appended (barriers
-    ``len(barriers) + j``).
+    ``len(barriers) + j``). ``circles``: of one of the hull's circles at the points, not the enclosing one.
     """
-    d, g = barriers.distances(points)
+    d, g = barriers.distances(points, circles)
     owner = np.arange(d.shape[1])
     if barriers.waterway is not None:  # its signed distance is replaced by affine bounds that hold at corners
-        dw, gw = barriers.waterway_planes(points)
+        dw, gw = barriers.waterway_planes(points, circles=circles)
         iw = d.shape[1] - 1
         d, g = np.concatenate([d[:, :iw], dw], axis=1), np.concatenate([g[:, :iw], gw], axis=1)
         owner = np.concatenate([owner[:iw], np.full(dw.shape[1], iw)])
@@ -230,18 +259,34 @@ def _clearances(barriers: BarrierSet, points: np.ndarray, traffic: tuple[np.ndar
 def _hold_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, margin: np.ndarray, terminal: TerminalSet,
                w_hat: np.ndarray, cov: np.ndarray | None, kappa: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``d_i(p*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``), and
+    r"""``d_i(q*) >= margin_i + R_i`` for every barrier, linear in the hold point (rows over ``z``), and
     the barrier of each row.
 
     ``R_i`` is the hold's reach along the barrier's gradient at the hold point: by the convexity of
-    the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin.
+    the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin. With a
+    hull of several circles there is one row per circle, at its place at rest
+    :math:`q^\star_c = p^\star + o_c e(\psi^\star)` (which moves with the hold point, the heading at
+    rest fixed), with that circle's reach; the traffic's rows stay at the reference point.
     """
-    d, g, owner = _clearances(barriers, lin.p_star[None, :], moving.held(lin.p_star, lin.K))
-    R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0])
+    hull = barriers.hull
+    if hull.rotation_invariant:
+        groups = [(*_clearances(barriers, lin.p_star[None, :], moving.held(lin.p_star, lin.K)), 0.0)]
+    else:
+        q = hull.centres(lin.p_star, _rest_heading(lin))  # (n_c, 2)
+        groups = [(*_clearances(barriers, q[c][None, :], circles=True), o) for c, o in enumerate(hull.offsets)]
+        traffic = moving.held(lin.p_star, lin.K)
+        if traffic is not None:
+            groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), 0.0))
     n = NU * lin.N
-    A = np.zeros((len(owner), n + 2))
-    A[:, n:] = g[0]
-    return A, margin[owner] + R - d[0] + g[0] @ lin.p_star, owner
+    As, bs, owners = [], [], []
+    for d, g, owner, offset in groups:
+        R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0], offset=offset)
+        A = np.zeros((len(owner), n + 2))
+        A[:, n:] = g[0]
+        As.append(A)
+        bs.append(margin[owner] + R - d[0] + g[0] @ lin.p_star)
+        owners.append(owner)
+    return np.vstack(As), np.concatenate(bs), np.concatenate(owners)
 
 
 @dataclass(frozen=True)
@@ -278,9 +323,13 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
     if not len(barriers) and forecast is None:
         return float("inf")
     flows = np.vstack([box.vertices(), box.center[None, :]])
-    P = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
-    d, _ = barriers.distances(P.reshape(-1, 2))
-    least = float(d.min(initial=np.inf))
+    X = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
+    P = X[..., :2]
+    least = float("inf")
+    if len(barriers):  # the hull's circles at each pose (the one circle at the reference point by default)
+        circles = not barriers.hull.rotation_invariant
+        q = barriers.hull.centres(P, X[..., 2]) if circles else P
+        least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
     if forecast is not None:  # each rollout's step k against the traffic k dt ahead
         tau = np.tile(rollouts.dt * np.arange(1, P.shape[1] + 1), P.shape[0])
         least = min(least, float(forecast.distances(P.reshape(-1, 2), tau)[0].min(initial=np.inf)))

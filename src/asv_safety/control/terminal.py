@@ -82,8 +82,10 @@ class TerminalSet:
         Thrust (N per thruster) kept free of the holding force for the feedback.
     """
 
-    def __init__(self, law: HoldLaw, box: DisturbanceSet, dt: float, headroom: float = 0.3) -> None:
+    def __init__(self, law: HoldLaw, box: DisturbanceSet, dt: float, headroom: float = 0.3,
+                 offsets: tuple[float, ...] = (0.0,)) -> None:
         self.law, self.box, self.dt, self.headroom = law, box, float(dt), float(headroom)
+        self.offsets = tuple(float(o) for o in offsets)
         psi = np.linspace(0.0, 2.0 * math.pi, _HEADINGS, endpoint=False)
         self.headings = psi
         self.holdable = self._holdable(psi)
@@ -94,7 +96,7 @@ class TerminalSet:
         self._jac = self._jacobian()
         g = np.linspace(0.0, 2.0 * math.pi, _DIRECTIONS, endpoint=False)
         self.directions = np.column_stack([np.cos(g), np.sin(g)])
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per whole degree of heading
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per whole degree of heading: (x, y, psi) rows
         self.factor = 1.0
         self.factor = self._calibrate()
 
@@ -129,17 +131,29 @@ class TerminalSet:
         xn = rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, self.dt, 1)
         return ca.Function("hold_closed_loop", [x, w, ref, wff], [ca.jacobian(xn, x), ca.jacobian(xn, w)])
 
-    def gains(self, psi: float) -> tuple[np.ndarray, np.ndarray]:
-        r"""The closed loop at rest at heading ``psi``.
+    def gains(self, psi: float, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        r"""The closed loop at rest at heading ``psi``, seen at a point ``offset`` (m) ahead on the centre line.
+
+        That point (a hull circle's centre) moves as :math:`C_o \delta x` with
+        :math:`C_o = [\,I_2 \;|\; o\, e'(\psi) \;|\; 0\,]`, :math:`e'(\psi) = (-\sin\psi, \cos\psi)`: the
+        position and the heading's lever, linearized.
 
         Returns
         -------
         CA : ndarray, shape (n, 2, 6)
-            :math:`C A^n` for ``n = 0 .. n-1``, until :math:`A^n` has decayed below :data:`_DECAY`.
+            :math:`C_o A^n` for ``n = 0 .. n-1``, until :math:`A^n` has decayed below :data:`_DECAY`.
         CAE : ndarray, shape (n, 2, 2)
-            :math:`C A^n E`.
+            :math:`C_o A^n E`.
         """
         key = int(round(math.degrees(psi))) % 360
+        CA3, CAE3 = self._gains(key)
+        if offset == 0.0:
+            return CA3[:, :2], CAE3[:, :2]
+        lever = offset * np.array([-math.sin(math.radians(key)), math.cos(math.radians(key))])[:, None]
+        return CA3[:, :2] + lever * CA3[:, 2:3], CAE3[:, :2] + lever * CAE3[:, 2:3]
+
+    def _gains(self, key: int) -> tuple[np.ndarray, np.ndarray]:
+        """``A^n`` and ``A^n E``, rows ``x, y, psi``, at rest at heading ``key`` (whole degrees), cached."""
         if key not in self._cache:
             psi_k = math.radians(key)
             x = np.array([0.0, 0.0, psi_k, 0.0, 0.0, 0.0])
@@ -150,7 +164,7 @@ class TerminalSet:
                                   field="filter")
             CA, An = [], np.eye(NX)
             while np.max(np.abs(An)) >= _DECAY and len(CA) < 10000:
-                CA.append(An[:2].copy())
+                CA.append(An[:3].copy())
                 An = A @ An
             CA_arr = np.array(CA)
             self._cache[key] = (CA_arr, CA_arr @ E)
@@ -184,16 +198,21 @@ class TerminalSet:
         ref = np.zeros((n, 7))
         ref[:, 4] = psi
         kinds = np.array([k[2] for k in cases])
-        far = np.full((n, len(self.directions)), -np.inf)
+        offs = np.asarray(self.offsets)
+        far = np.full((n, len(offs), len(self.directions)), -np.inf)  # every circle of the hull, every direction
         for _ in range(int(round(seconds / self.dt))):
             w = np.where((kinds < len(flows))[:, None], flows[np.minimum(kinds, len(flows) - 1)],
                          c + r * rng.uniform(-1.0, 1.0, (n, 2)))
             x = self.law.model.step(x, self.law.track(x, ref, w_ff=w_ff), w, self.dt)
-            far = np.maximum(far, -(x[:, :2] @ self.directions.T))
-        parts = [self._parts(float(psi[i]), e0[i], None, w_ff[i], None, None, 0.0, None, None) for i in range(n)]
+            lever = np.column_stack([np.cos(x[:, 2]) - np.cos(psi), np.sin(x[:, 2]) - np.sin(psi)])
+            q = x[:, None, :2] + offs[None, :, None] * lever[:, None, :]
+            far = np.maximum(far, -(q @ self.directions.T))
+        parts = [[self._parts(float(psi[i]), e0[i], None, w_ff[i], None, None, 0.0, None, None, o) for o in offs]
+                 for i in range(n)]
 
         def holds(f: float) -> bool:
-            return all(np.all(far[i] <= np.max(m + f * s, axis=0) + _SLACK) for i, (m, s) in enumerate(parts))
+            return all(np.all(far[i, j] <= np.max(m + f * s, axis=0) + _SLACK)
+                       for i, circles in enumerate(parts) for j, (m, s) in enumerate(circles))
 
         lo, hi = 1.0, 1.0
         while not holds(hi):
@@ -213,8 +232,8 @@ class TerminalSet:
 
     def radius(self, psi: float, e: np.ndarray | None = None, S_w: np.ndarray | None = None,
                w_hat: np.ndarray | None = None, S_0: np.ndarray | None = None, cov: np.ndarray | None = None,
-               kappa: float = 0.0, directions: np.ndarray | None = None, w_plan: np.ndarray | None = None
-               ) -> np.ndarray:
+               kappa: float = 0.0, directions: np.ndarray | None = None, w_plan: np.ndarray | None = None,
+               offset: float = 0.0) -> np.ndarray:
         r"""How far, against each direction, the held vessel may stray from the hold point (m), for ever
         after the plan.
 
@@ -254,19 +273,22 @@ class TerminalSet:
             Unit directions (the barriers' gradients); by default a full fan of them.
         w_plan : ndarray, shape (2,), optional
             The flow the plan was predicted with; ``w_hat`` by default.
+        offset : float
+            Where on the centre line the excursion is measured (m ahead of the reference point: a
+            hull circle's centre, whose rest point is :math:`p^\star + o\, e(\psi)`; :meth:`gains`).
 
         Returns
         -------
         ndarray, shape (n_g,)
         """
-        mean, spread = self._parts(psi, e, S_w, w_hat, S_0, cov, kappa, directions, w_plan)
+        mean, spread = self._parts(psi, e, S_w, w_hat, S_0, cov, kappa, directions, w_plan, offset)
         return np.max(mean + self.factor * spread, axis=0)
 
     def _parts(self, psi: float, e: np.ndarray | None, S_w: np.ndarray | None, w_ff: np.ndarray | None,
                S_0: np.ndarray | None, cov: np.ndarray | None, kappa: float, directions: np.ndarray | None,
-               w_plan: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+               w_plan: np.ndarray | None, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """``-g^T m_n`` and ``sigma_{g,n}`` of :meth:`radius`, each (n, n_g)."""
-        CA, CAE = self.gains(psi)
+        CA, CAE = self.gains(psi, offset)
         G = self.directions if directions is None else np.asarray(directions, dtype=float)
         c, r = self.box.center, self.box.half_width
         w_ff = c if w_ff is None else np.asarray(w_ff, dtype=float)

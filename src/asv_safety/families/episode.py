@@ -7,8 +7,9 @@ draw, at most ``max_tries`` times. The episode is therefore a deterministic func
 base scenario, the campaign seed and the episode index.
 
 "A route for the hull" is what :func:`~asv_safety.planning.plan_route` accepts, the planner
-every run uses: a route keeping ``route.clearance`` beyond the hull margins, else half of it,
-else none. That is the acceptance test the campaign has always applied (so the ``paper``
+every run uses: a route keeping ``route.clearance`` beyond the hull margins, else the widest
+route there is. A route exists at all exactly when one exists without clearance, so this is the
+acceptance test the campaign has always applied (so the ``paper``
 family draws the episodes of before), and it lets the narrow families put a gap narrower than
 the full clearance needs on the only way through.
 """

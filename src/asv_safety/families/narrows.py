@@ -15,7 +15,7 @@ the start and the goal, a clear gap :math:`g \sim U[1.5, 3.0]` m (free water bet
 The structure must stand in the way: the straight segment from start to goal crosses at least
 one obstacle inflated by the hull radius. The route planner then has to find a route for the
 hull (:func:`~.episode.feasible`): the full ``route.clearance`` needs roughly :math:`2 (r_a +
-clearance)` (1.9 m) of gap, so through a narrower gate the route keeps half of it or none (the
+clearance)` (1.9 m) of gap, so through a narrower gate the route keeps what the gap leaves (the
 hull circle alone needs :math:`2 r_a`, 1.29 m); a ``bank`` obstacle's gap is the smaller of its
 two, so the route may pass on either side. The base's obstacles are dropped; the flow is the
 base's (the paper field for ``configs/paper.toml``), plus the optional uniform offset.

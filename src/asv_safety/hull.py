@@ -1,0 +1,112 @@
+r"""The own vessel's hull as seen by the barriers: one circle, or a chain of circles.
+
+A hull of length :math:`l` and beam :math:`w` is covered by circles of radius
+:math:`\rho` centred on its centre line, at body offsets :math:`o_c` ahead of the
+reference point:
+
+- ``"circle"`` (the paper's): one circle, :math:`o = 0`,
+  :math:`\rho = \sqrt{l^2 + w^2} / 2`, which does not depend on the heading;
+- ``"circles"``: :math:`n = 3` circles, :math:`o_c = (c - 1)\, l / 3`, each around a third of
+  the hull, :math:`\rho = \sqrt{(l / 6)^2 + (w / 2)^2}`, the least radius whose circles
+  cover the rectangle (each covers its third exactly at the corners).
+
+A circle's centre is :math:`q_c = p + o_c\, e(\psi)`, :math:`e(\psi) = (\cos\psi, \sin\psi)`,
+so it moves with the heading: :math:`\partial q_c / \partial \psi = o_c\, e'(\psi)`. For
+CyberShip II (1.255 m by 0.29 m) the circle is 0.644 m and the circles are 0.254 m: a
+1.5 m passage leaves 0.21 m for the circle and 0.99 m for the circles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import _checks as check
+from .errors import ConfigError
+
+__all__ = ["HULLS", "Hull", "vessel_hull"]
+
+HULLS = ("circle", "circles")
+"""The hull models a scenario may name (``vessel.hull``)."""
+
+
+@dataclass(frozen=True)
+class Hull:
+    """Circles along the centre line that cover the hull.
+
+    Parameters
+    ----------
+    offsets : tuple of float
+        Body-frame offsets of the centres ahead of the reference point (m), at least one.
+    radius : float
+        Radius of every circle (m), > 0.
+    enclosing : float
+        Radius of one circle around the reference point that covers the whole hull (m): what a
+        rotation-invariant use (a hold disk) keeps. Each model covers the hull on its own; the
+        circles' union and this circle need not contain each other.
+    """
+
+    offsets: tuple[float, ...]
+    radius: float
+    enclosing: float
+
+    def __post_init__(self) -> None:
+        offsets = tuple(check.number(f"hull.offsets[{i}]", o) for i, o in enumerate(self.offsets))
+        if not offsets:
+            raise ConfigError("hull.offsets needs at least one circle", field="hull.offsets")
+        object.__setattr__(self, "offsets", offsets)
+        check.set_field(self, "radius", check.positive("hull.radius", self.radius))
+        check.set_field(self, "enclosing", check.positive("hull.enclosing", self.enclosing))
+
+    @classmethod
+    def of(cls, kind: str, length: float, beam: float) -> Hull:
+        """The hull model ``kind`` (one of :data:`HULLS`) of a ``length`` by ``beam`` hull (m)."""
+        check.choice("vessel.hull", kind, list(HULLS))
+        enclosing = 0.5 * math.hypot(length, beam)
+        if kind == "circle":
+            return cls((0.0,), enclosing, enclosing)
+        third = length / 3.0
+        return cls((-third, 0.0, third), math.hypot(third / 2.0, beam / 2.0), enclosing)
+
+    @property
+    def n(self) -> int:
+        """Number of circles."""
+        return len(self.offsets)
+
+    @property
+    def rotation_invariant(self) -> bool:
+        """Whether the hull is one circle at the reference point (its clearances ignore the heading)."""
+        return self.n == 1 and self.offsets[0] == 0.0
+
+    def centres(self, positions: Any, headings: Any) -> np.ndarray:
+        r"""Circle centres :math:`q_c = p + o_c e(\psi)`; ``positions`` (..., 2), ``headings`` (...) -> (..., n, 2)."""
+        p = np.asarray(positions, dtype=float)
+        psi = np.asarray(headings, dtype=float)[..., None]
+        e = np.stack(np.broadcast_arrays(np.cos(psi), np.sin(psi)), axis=-1)  # (..., 1, 2)
+        return p[..., None, :] + np.asarray(self.offsets)[:, None] * e
+
+    def centre_sensitivities(self, S: np.ndarray, headings: Any) -> np.ndarray:
+        r"""Sensitivities of the centres, from a state's: :math:`S_{q_c} = S_p + o_c\, e'(\psi) S_\psi`.
+
+        Parameters
+        ----------
+        S : ndarray, shape (K, n_x, n_s)
+            Sensitivities of the states (rows ``x, y, psi`` first).
+        headings : array_like, shape (K,)
+
+        Returns
+        -------
+        ndarray, shape (K, n, 2, n_s)
+        """
+        psi = np.asarray(headings, dtype=float)
+        de = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)  # (K, 2)
+        o = np.asarray(self.offsets)
+        return S[:, None, 0:2, :] + o[None, :, None, None] * de[:, None, :, None] * S[:, None, 2:3, :]
+
+
+def vessel_hull(vessel: Any) -> Hull:
+    """The hull model of a vessel's parameters (``hull``, ``length``, ``beam``: a ``VesselParams``)."""
+    return Hull.of(vessel.hull, vessel.length, vessel.beam)
