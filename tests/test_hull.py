@@ -1,5 +1,5 @@
 """The hull as a chain of circles (``vessel.hull = "circles"``): the cover, its sensitivities, the clearances it
-reports, the certificate's rows and holds with it, and the modes that refuse it."""
+reports, the certificate's rows and holds with it, the CasADi modes' rows and margins, and passages it opens."""
 
 from __future__ import annotations
 
@@ -145,6 +145,32 @@ def test_the_casadi_circles_agree_with_numpy(circles_ctrl):
         one = sc.replace(vessel=sc.vessel.replace(hull="circle")).barrier_set()
         np.testing.assert_allclose(h.min(axis=0), bs.values(pose[:2], pose[2])[:n_sym], atol=1e-12)
         assert one.casadi_hull(pose).shape == (n_sym, 1)
+
+
+def test_the_margins_of_the_circles_cover_the_heading_error(circles_ctrl):
+    """kappa sqrt(J P J^T) with J the finite-difference Jacobian of each circle's h in (x, y, psi), the largest
+    over the circles: the margins the MPC modes tighten each barrier by."""
+    from asv_safety.margins import position_margins
+
+    sc, _ = circles_ctrl
+    bs = sc.barrier_set()
+    n_sym, n_c = int(bs.symbolic.sum()), bs.hull.n
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        pose = np.array([rng.uniform(0.0, 25.0), rng.uniform(0.5, 4.5), rng.uniform(-np.pi, np.pi)])
+        L = rng.normal(size=(3, 3)) * [0.05, 0.05, 0.03]
+        P = L @ L.T
+        J = np.zeros((n_c * n_sym, 3))
+        for j in range(3):
+            dz = np.zeros(3)
+            dz[j] = 1e-6
+            J[:, j] = (np.asarray(bs.casadi_hull(pose + dz)) - np.asarray(bs.casadi_hull(pose - dz))).ravel() / 2e-6
+        expected = 3.0 * np.sqrt(np.einsum("ij,jk,ik->i", J, P, J)).reshape(n_c, n_sym).max(axis=0)
+        got = position_margins(bs, pose[:2], P, 3.0, heading=pose[2])[:n_sym]
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
+        P[2, :2] = P[:2, 2] = 0.0  # uncorrelated, the heading's error only adds to the position's
+        without = position_margins(bs, pose[:2], P[:2, :2], 3.0, heading=pose[2])[:n_sym]
+        assert np.all(without <= position_margins(bs, pose[:2], P, 3.0, heading=pose[2])[:n_sym] + 1e-12)
 
 
 def test_rmpc_hard_keeps_every_circle_on_its_prediction_and_reports_the_least(circles_ctrl):

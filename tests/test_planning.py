@@ -36,6 +36,28 @@ def test_blocked_channel_is_refused():
         plan_route(scenario_from_dict(data))
 
 
+@pytest.mark.parametrize("hull", ["circle", "circles"])
+def test_the_route_takes_the_wider_of_two_passages_when_the_clearance_does_not_fit(hull):
+    """A 1.5 m passage above an obstacle (on the straight line) and a 1.7 m one below it: with either hull
+    the full clearance fits neither, and the route goes through the wider one, keeping the most clearance
+    that leaves a route (to 1/32 of ``route.clearance``)."""
+    from asv_safety.planning import ROUTE_BISECTIONS, route_with_clearance
+
+    data = {"start": {"pose": [0.0, 4.0, 0.0]}, "goal": {"pose": [16.0, 4.0, 0.0]},
+            "border": [{"a": 0.0, "b": 1.0, "c": 0.0}, {"a": 0.0, "b": -1.0, "c": 5.2}],
+            "obstacle": [{"center": [8.0, 2.7], "radius": 1.0}], "vessel": {"hull": hull}}
+    sc = scenario_from_dict(data)
+    assert route_with_clearance(sc, sc.route.clearance) is None
+    route = plan_route(sc)
+    pts = _densify(route)
+    assert np.interp(8.0, pts[:, 0], pts[:, 1]) < 1.7  # below the obstacle, through the 1.7 m passage
+    above = route_with_clearance(sc, 0.0)  # the shortest route without clearance goes above it
+    assert np.interp(8.0, _densify(above)[:, 0], _densify(above)[:, 1]) > 3.7
+    d = sc.barrier_set().distances(pts, circles=hull == "circles")[0].min()  # the clearance it keeps
+    step = sc.route.clearance / 2**ROUTE_BISECTIONS
+    assert route_with_clearance(sc, d + step + 1e-3) is None  # no route keeps much more
+
+
 def test_path_reference_walks_ahead_and_stops_at_goal(paper):
     route = plan_route(paper)
     ref = PathReference(route, paper.x_goal, cruise_speed=0.5, dt=0.2, horizon=10)

@@ -26,6 +26,11 @@ metres like a border. It is evaluated with NumPy only; its gradient is the unit 
 the nearest boundary segment (the direction from the nearest vertex where a vertex is the
 nearest boundary point).
 
+With a hull of several circles (:class:`~asv_safety.hull.Hull`, ``vessel.hull = "circles"``),
+each of these is written for every circle, at its centre :math:`p + o_c e(\psi)` and with its
+radius :math:`\rho` in place of :math:`r_a` and :math:`d_a`; a barrier's value is the least over
+the circles.
+
 The discrete-time CBF condition along a prediction is
 :math:`h(x_{k+1}) - (1 - \gamma) h(x_k) \ge 0`, :math:`0 < \gamma \le 1`.
 Obstacle and border expressions are written once and evaluated with NumPy or CasADi.
@@ -120,7 +125,8 @@ class Barrier:
         :math:`\lVert p - o\rVert - r - r_a` for an obstacle, the signed distance to the
         line minus :math:`r_a` for a border and the signed distance to the water's boundary
         minus :math:`r_a` for the waterway (the waterway's ``h``). ``heading`` (rad, shape
-        (...)) is accepted for hull models that are not rotation-invariant; the circle ignores it.
+        (...)) is accepted and ignored: one barrier is one circle (:meth:`BarrierSet.clearances`
+        places the hull's circles).
 
         Parameters
         ----------
@@ -189,7 +195,8 @@ class BarrierSet:
         self.hull_radius = float(hull_radius)
         self.hull = Hull((0.0,), self.hull_radius, self.hull_radius) if hull is None else hull
         if abs(self.hull.enclosing - self.hull_radius) > 1e-12:
-            raise ConfigError(f"hull.enclosing {self.hull.enclosing!r} differs from hull_radius {hull_radius!r}")
+            raise ConfigError(f"hull.enclosing {self.hull.enclosing!r} differs from hull_radius {hull_radius!r}",
+                              field="vessel.hull")
         self.barriers = self._make(gamma_obstacle, gamma_border, self.hull_radius)
         self._circle = self._make(gamma_obstacle, gamma_border, self.hull.radius)  # one of the hull's circles
 

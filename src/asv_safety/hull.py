@@ -8,11 +8,11 @@ reference point:
   :math:`\rho = \sqrt{l^2 + w^2} / 2`, which does not depend on the heading;
 - ``"circles"``: :math:`n = 3` circles, :math:`o_c = (c - 1)\, l / 3`, each around a third of
   the hull, :math:`\rho = \sqrt{(l / 6)^2 + (w / 2)^2}`, the least radius whose circles
-  cover the rectangle (each covers its third exactly at the corners).
+  cover the rectangle (each covers its third exactly at its corners).
 
 A circle's centre is :math:`q_c = p + o_c\, e(\psi)`, :math:`e(\psi) = (\cos\psi, \sin\psi)`,
 so it moves with the heading: :math:`\partial q_c / \partial \psi = o_c\, e'(\psi)`. For
-CyberShip II (1.255 m by 0.29 m) the circle is 0.644 m and the circles are 0.254 m: a
+CyberShip II (1.255 m by 0.29 m) the circle is 0.644 m and the circles are 0.255 m: a
 1.5 m passage leaves 0.21 m for the circle and 0.99 m for the circles.
 """
 
@@ -42,11 +42,12 @@ class Hull:
     offsets : tuple of float
         Body-frame offsets of the centres ahead of the reference point (m), at least one.
     radius : float
-        Radius of every circle (m), > 0.
+        Radius of every circle (m), >= 0 (0: a point).
     enclosing : float
-        Radius of one circle around the reference point that covers the whole hull (m): what a
-        rotation-invariant use (a hold disk) keeps. Each model covers the hull on its own; the
-        circles' union and this circle need not contain each other.
+        Radius of one circle around the reference point that covers the whole hull (m): what the
+        uses that do not follow the heading keep (the traffic's rows, the waterway's half-planes in
+        the CasADi modes, the goal's hold point, a call without headings). Each model covers the
+        hull on its own; the circles' union and this circle need not contain each other.
     """
 
     offsets: tuple[float, ...]
@@ -58,8 +59,8 @@ class Hull:
         if not offsets:
             raise ConfigError("hull.offsets needs at least one circle", field="hull.offsets")
         object.__setattr__(self, "offsets", offsets)
-        check.set_field(self, "radius", check.positive("hull.radius", self.radius))
-        check.set_field(self, "enclosing", check.positive("hull.enclosing", self.enclosing))
+        check.set_field(self, "radius", check.nonnegative("hull.radius", self.radius))
+        check.set_field(self, "enclosing", check.nonnegative("hull.enclosing", self.enclosing))
 
     @classmethod
     def of(cls, kind: str, length: float, beam: float) -> Hull:

@@ -18,13 +18,15 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
     barriers : BarrierSet
     position : ndarray, shape (2,)
         Estimated position.
-    cov_position : ndarray, shape (2, 2) or None
-        Its covariance; ``None`` (exact knowledge) gives zero margins.
+    cov_position : ndarray, shape (2, 2) or (3, 3), or None
+        Its covariance (with the heading's, for (3, 3)); ``None`` (exact knowledge) gives zero margins.
     kappa : float
         Number of standard deviations.
     heading : float, optional
         Estimated heading (rad): with a hull of several circles, the largest margin of a barrier's
-        circles (each at its centre, by the position's uncertainty alone).
+        circles, each at its centre :math:`q_c = p + o_c e(\psi)`. With a (3, 3) ``cov_position``
+        (position and heading) the gradient is :math:`(\nabla h, \nabla h^\top o_c e'(\psi))`: the
+        heading's error moves an end circle too.
 
     Returns
     -------
@@ -33,10 +35,14 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
     if cov_position is None or kappa == 0.0 or len(barriers) == 0:
         return np.zeros(len(barriers))
     if heading is None or barriers.hull.rotation_invariant:
-        G = barriers.gradients(position)
-        return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, cov_position, G), 0.0))
-    G = barriers.circle_gradients(position, heading)
-    return kappa * np.sqrt(np.maximum(np.einsum("cij,jk,cik->ci", G, cov_position, G), 0.0)).max(axis=0)
+        G, P2 = barriers.gradients(position), np.asarray(cov_position, dtype=float)[:2, :2]
+        return kappa * np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, P2, G), 0.0))
+    G = barriers.circle_gradients(position, heading)  # (n_c, n, 2)
+    P = np.asarray(cov_position, dtype=float)
+    if P.shape == (3, 3):
+        lever = np.asarray(barriers.hull.offsets)[:, None] * (G @ np.array([-np.sin(heading), np.cos(heading)]))
+        G = np.concatenate([G, lever[..., None]], axis=-1)
+    return kappa * np.sqrt(np.maximum(np.einsum("cij,jk,cik->ci", G, P, G), 0.0)).max(axis=0)
 
 
 def distance_margins(barriers: BarrierSet, position: np.ndarray, distance: float) -> np.ndarray:

@@ -34,6 +34,7 @@ import numpy as np
 from . import _checks as check
 from ._ops import CASADI, NUMPY, Ops
 from .errors import ConfigError, DimensionError
+from .hull import HULLS
 
 __all__ = ["NX", "NU", "NW", "THRUST_MATRICES", "VesselParams", "CyberShipII", "vessel_rhs", "coriolis_force",
            "damping_force", "flow_in_body", "rk4", "wrap_angle"]
@@ -133,7 +134,7 @@ class VesselParams:
             if f.name in ("m", "Iz", "length", "beam"):
                 check.set_field(self, f.name, check.positive(f"vessel.{f.name}", getattr(self, f.name)))
             elif f.name == "hull":
-                check.choice("vessel.hull", self.hull, ["circle", "circles"])
+                check.choice("vessel.hull", self.hull, HULLS)
             elif f.name != "thrust_matrix":
                 check.set_field(self, f.name, check.number(f"vessel.{f.name}", getattr(self, f.name)))
         tm = self.thrust_matrix

@@ -48,8 +48,8 @@ class RouteConfig:
     """``[route]``: the collision-free route planned once per scenario."""
 
     clearance: float = 0.6
-    """Extra distance (m) kept from every inflated obstacle and border when possible (halved, then
-    dropped, where the water is narrower): room for the filter to stop and hold on the route."""
+    """Extra distance (m) kept from every inflated obstacle and border when possible (where the water
+    is narrower, the widest route: :func:`plan_route`): room for the filter to stop and hold on the route."""
     corner_points: int = 16
     """Vertices of the polygon approximating each inflated obstacle circle."""
 

@@ -66,8 +66,8 @@ class Scenario:
     """A complete, validated scenario.
 
     Cross-field checks: the resource limits of :mod:`~asv_safety.limits`; start and goal must
-    lie inside the channel (inside the water with ``vessel.hull_radius`` of clearance) and
-    outside every hull-inflated obstacle (all barriers ``h >= 0``), and the goal must be
+    lie inside the channel (inside the water with the hull's clearance, ``vessel.hull``, at their
+    heading) and outside every hull-inflated obstacle (all barriers ``h >= 0``), and the goal must be
     farther from the start than its tolerance; a ``river`` flow needs a ``[waterway]``; a
     channel-frame flow box needs a centre line.
     """
@@ -108,7 +108,7 @@ class Scenario:
                 if hv < 0.0:
                     where = {"obstacle": "inside", "border": "outside the channel at"}.get(b.kind, "not inside the")
                     raise ConfigError(
-                        f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 with the hull radius)",
+                        f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 for the hull, vessel.hull)",
                         field=f"{label}.pose",
                     )
         check_clear_start(self.traffic, self.start.pose, self.vessel.hull_radius)

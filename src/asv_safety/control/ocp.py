@@ -304,7 +304,7 @@ class OcpBuilder:
         hard = self.barrier is BarrierKind.HARD
         sym = self.barriers.symbolic
         n_sym, n_c = int(np.sum(sym)), self.n_circles
-        one = n_c == 1  # the one circle at the reference point: h of the position
+        one = self.barriers.hull.rotation_invariant  # the one circle at the reference point: h of the position
         hfun = self.barriers.casadi if one else self.barriers.casadi_hull
         gamma = ca.repmat(ca.DM(self.barriers.gammas[sym]), n_c, 1)
         margin = ca.repmat(self.margin[0:n_sym], n_c, 1)  # a barrier's margin holds for each of its circles

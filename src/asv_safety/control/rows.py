@@ -10,9 +10,13 @@ the initial state:
   :math:`d_i(p_k) \ge \mu_i + \delta k`, with :math:`d_i` the hull's clearance (m),
   linearized along the prediction (:math:`d_i` is convex in the position, so its
   tangent bounds it from below; a border's is exact; the waterway's is replaced by the
-  separating half-planes of its two nearest boundary segments, affine and exact);
-- **hold rows** (kind ``TERMINAL``), one per barrier: the disk the held vessel stays in
-  after the plan clears it, :math:`d_i(p^\star) \ge \mu_i + \delta K + R_i`, with
+  separating half-planes of its two nearest boundary segments, affine and exact). With a
+  hull of several circles (:mod:`~asv_safety.hull`) there is one row per circle, at its
+  centre :math:`q_{c,k} = p_k + o_c e(\psi_k)`, which is not linear in the heading: the
+  tangent misses at most :math:`|o_c| \Delta\psi^2 / 2`, which the nonlinear check of the plan
+  covers;
+- **hold rows** (kind ``TERMINAL``), one per barrier (and circle): the disk the held vessel
+  stays in after the plan clears it, :math:`d_i(p^\star) \ge \mu_i + \delta K + R_i`, with
   :math:`R_i` the hold radius of :meth:`TerminalSet.radius` against the barrier's
   gradient (:func:`hold_radius`).
 

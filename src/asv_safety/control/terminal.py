@@ -97,6 +97,7 @@ class TerminalSet:
         g = np.linspace(0.0, 2.0 * math.pi, _DIRECTIONS, endpoint=False)
         self.directions = np.column_stack([np.cos(g), np.sin(g)])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per whole degree of heading: (x, y, psi) rows
+        self._lever_cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}  # seen at a circle's offset
         self.factor = 1.0
         self.factor = self._calibrate()
 
@@ -149,8 +150,10 @@ class TerminalSet:
         CA3, CAE3 = self._gains(key)
         if offset == 0.0:
             return CA3[:, :2], CAE3[:, :2]
-        lever = offset * np.array([-math.sin(math.radians(key)), math.cos(math.radians(key))])[:, None]
-        return CA3[:, :2] + lever * CA3[:, 2:3], CAE3[:, :2] + lever * CAE3[:, 2:3]
+        if (key, offset) not in self._lever_cache:
+            lever = offset * np.array([-math.sin(math.radians(key)), math.cos(math.radians(key))])[:, None]
+            self._lever_cache[(key, offset)] = (CA3[:, :2] + lever * CA3[:, 2:3], CAE3[:, :2] + lever * CAE3[:, 2:3])
+        return self._lever_cache[(key, offset)]
 
     def _gains(self, key: int) -> tuple[np.ndarray, np.ndarray]:
         """``A^n`` and ``A^n E``, rows ``x, y, psi``, at rest at heading ``key`` (whole degrees), cached."""
