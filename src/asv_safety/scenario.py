@@ -108,7 +108,7 @@ class Scenario:
                 if hv < 0.0:
                     where = {"obstacle": "inside", "border": "outside the channel at"}.get(b.kind, "not inside the")
                     raise ConfigError(
-                        f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 for the hull, vessel.hull)",
+                        f"{label}.pose {list(pose[:2])} is {where} {b.name} (h = {hv:.3f} < 0 for the hull)",
                         field=f"{label}.pose",
                     )
         check_clear_start(self.traffic, self.start.pose, self.vessel.hull_radius)
