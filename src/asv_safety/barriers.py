@@ -288,7 +288,11 @@ class BarrierSet:
     @cached_property
     def _geometries(self) -> dict[bool, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """:meth:`_geometry` of the enclosing circle (``False``) and of one of the hull's circles (``True``)."""
-        return {False: self._geometry(self.hull_radius), True: self._geometry(self.hull.radius)}
+        return {c: self._geometry(self._inflation(c)) for c in (False, True)}
+
+    def _inflation(self, circles: bool) -> float:
+        """The radius a barrier is inflated by: one of the hull's circles', or the enclosing circle's."""
+        return self.hull.radius if circles else self.hull_radius
 
     def _geometry(self, r_a: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Obstacle centres (n_o, 2) and inflated radii (n_o,), border unit normals (n_j, 2) and offsets (n_j,)."""
@@ -323,7 +327,7 @@ class BarrierSet:
         """
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         centres, radii, normals, offsets = self._geometries[circles]
-        r_a = self.hull.radius if circles else self.hull_radius
+        r_a = self._inflation(circles)
         rel = p[:, None, :] - centres[None, :, :]
         dist = np.sqrt(np.maximum(np.einsum("kij,kij->ki", rel, rel), 1e-24))
         d_obs = dist - radii[None, :]
@@ -356,7 +360,7 @@ class BarrierSet:
         k = min(k, self.waterway.n_segments)
         planes = self.waterway.nearest_half_planes(p, k, kind="separating")
         g = planes[..., :2]
-        return np.einsum("kij,kj->ki", g, p) + planes[..., 2] - (self.hull.radius if circles else self.hull_radius), g
+        return np.einsum("kij,kj->ki", g, p) + planes[..., 2] - self._inflation(circles), g
 
     @cached_property
     def casadi(self) -> ca.Function:

@@ -89,6 +89,13 @@ class Hull:
         e = np.stack(np.broadcast_arrays(np.cos(psi), np.sin(psi)), axis=-1)  # (..., 1, 2)
         return p[..., None, :] + np.asarray(self.offsets)[:, None] * e
 
+    def levers(self, headings: Any) -> np.ndarray:
+        r"""How each centre moves with the heading, :math:`\partial q_c / \partial \psi = o_c e'(\psi)`:
+        ``headings`` (...) -> (..., n, 2).
+        """
+        psi = np.asarray(headings, dtype=float)[..., None]
+        return np.asarray(self.offsets)[:, None] * np.stack(np.broadcast_arrays(-np.sin(psi), np.cos(psi)), axis=-1)
+
     def centre_sensitivities(self, S: np.ndarray, headings: Any) -> np.ndarray:
         r"""Sensitivities of the centres, from a state's: :math:`S_{q_c} = S_p + o_c\, e'(\psi) S_\psi`.
 
@@ -102,10 +109,7 @@ class Hull:
         -------
         ndarray, shape (K, n, 2, n_s)
         """
-        psi = np.asarray(headings, dtype=float)
-        de = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)  # (K, 2)
-        o = np.asarray(self.offsets)
-        return S[:, None, 0:2, :] + o[None, :, None, None] * de[:, None, :, None] * S[:, None, 2:3, :]
+        return S[:, None, 0:2, :] + self.levers(headings)[..., None] * S[:, None, 2:3, :]
 
 
 def vessel_hull(vessel: Any) -> Hull:

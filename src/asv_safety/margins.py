@@ -40,7 +40,7 @@ def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: n
     G = barriers.circle_gradients(position, heading)  # (n_c, n, 2)
     P = np.asarray(cov_position, dtype=float)
     if P.shape == (3, 3):
-        lever = np.asarray(barriers.hull.offsets)[:, None] * (G @ np.array([-np.sin(heading), np.cos(heading)]))
+        lever = np.einsum("cij,cj->ci", G, barriers.hull.levers(heading))  # d h / d psi of each circle
         G = np.concatenate([G, lever[..., None]], axis=-1)
     return kappa * np.sqrt(np.maximum(np.einsum("cij,jk,cik->ci", G, P, G), 0.0)).max(axis=0)
 

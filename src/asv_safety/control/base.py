@@ -230,8 +230,7 @@ def tightening(barriers: BarrierSet, x: np.ndarray, cov: np.ndarray | None, kapp
     """Barrier margins from the position block of the state covariance (zero without one or with ``kappa = 0``)."""
     if cov is None or kappa == 0.0:
         return np.zeros(len(barriers))
-    return position_margins(barriers, x[:2], cov[:3, :3] if barriers.hull.n > 1 else cov[:2, :2], kappa,
-                            heading=float(x[2]))
+    return position_margins(barriers, x[:2], cov[:3, :3], kappa, heading=float(x[2]))
 
 
 class PredictiveController(abc.ABC):

@@ -206,17 +206,28 @@ def _column_groups(lin: Linearization, barriers: BarrierSet, moving: _Moving
     they are measured at, along the plan: at the reference point for a one-circle hull, else one group per
     circle of the hull (:meth:`~asv_safety.hull.Hull.centre_sensitivities`) and the traffic's at the reference.
     """
-    X, K = lin.X[1:], lin.K
-    traffic = moving.at(X[:, :2], np.arange(1, K + 1))
+    X = lin.X[1:]
+    groups = _circle_groups(barriers, X[:, :2], X[:, 2], moving.at(X[:, :2], np.arange(1, lin.K + 1)))
+    Sq = None if barriers.hull.rotation_invariant else barriers.hull.centre_sensitivities(lin.S[1:], X[:, 2])
+    return [(d, g, owner, lin.S[1:, 0:2, :] if c is None else Sq[:, c]) for d, g, owner, c in groups]
+
+
+def _circle_groups(barriers: BarrierSet, points: np.ndarray, headings: np.ndarray,
+                   traffic: tuple[np.ndarray, np.ndarray] | None
+                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, int | None]]:
+    """Clearances (K, n), gradients (K, n, 2) and barriers (n,) at poses ``points`` (K, 2), ``headings`` (K,),
+    with the hull circle they are measured for: ``None`` for the reference point (the one circle, and the
+    traffic's columns), else the circle's index, at its centre.
+    """
     hull = barriers.hull
     if hull.rotation_invariant:
-        return [(*_clearances(barriers, X[:, :2], traffic), lin.S[1:, 0:2, :])]
-    groups = []
+        return [(*_clearances(barriers, points, traffic), None)]
+    groups: list[tuple[np.ndarray, np.ndarray, np.ndarray, int | None]] = []
     if len(barriers):
-        q, Sq = hull.centres(X[:, :2], X[:, 2]), hull.centre_sensitivities(lin.S[1:], X[:, 2])
-        groups = [(*_clearances(barriers, q[:, c], circles=True), Sq[:, c]) for c in range(hull.n)]
+        q = hull.centres(points, headings)
+        groups = [(*_clearances(barriers, q[:, c], circles=True), c) for c in range(hull.n)]
     if traffic is not None:
-        groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), lin.S[1:, 0:2, :]))
+        groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), None))
     return groups
 
 
@@ -272,18 +283,12 @@ def _hold_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, margin
     :math:`q^\star_c = p^\star + o_c e(\psi^\star)` (which moves with the hold point, the heading at
     rest fixed), with that circle's reach; the traffic's rows stay at the reference point.
     """
-    hull = barriers.hull
-    if hull.rotation_invariant:
-        groups = [(*_clearances(barriers, lin.p_star[None, :], moving.held(lin.p_star, lin.K)), 0.0)]
-    else:
-        q = hull.centres(lin.p_star, _rest_heading(lin))  # (n_c, 2)
-        groups = [(*_clearances(barriers, q[c][None, :], circles=True), o) for c, o in enumerate(hull.offsets)]
-        traffic = moving.held(lin.p_star, lin.K)
-        if traffic is not None:
-            groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), 0.0))
+    groups = _circle_groups(barriers, lin.p_star[None, :], np.array([_rest_heading(lin)]),
+                            moving.held(lin.p_star, lin.K))
     n = NU * lin.N
     As, bs, owners = [], [], []
-    for d, g, owner, offset in groups:
+    for d, g, owner, c in groups:
+        offset = 0.0 if c is None else barriers.hull.offsets[c]
         R = hold_radius(lin, terminal, w_hat, cov, kappa, directions=g[0], offset=offset)
         A = np.zeros((len(owner), n + 2))
         A[:, n:] = g[0]
