@@ -16,7 +16,8 @@ from shapely.geometry import Polygon
 from asv_safety import ConfigError, load_scenario
 from asv_safety.campaign import generate_episode
 from asv_safety.families import FAMILIES, family_lines, generate
-from asv_safety.planning import plan_route, route_with_clearance
+from asv_safety.hull import vessel_hull
+from asv_safety.planning import lateral_radius, plan_route, route_with_clearance
 
 from .conftest import CONFIGS
 
@@ -38,12 +39,11 @@ def episodes(paper, bend):
     return out
 
 
-def _hull_clearance(sc, points):
-    """Least distance from the hull circle at any of ``points`` (shape (2,) or (n, 2)) to any obstacle, bank or hole."""
+def _hull_clearance(sc, points, r_a):
+    """Least distance of a circle of radius ``r_a`` at any of ``points`` ((2,) or (n, 2)) to an obstacle or bank."""
     import shapely
 
     p = np.atleast_2d(np.asarray(points, dtype=float))
-    r_a = sc.vessel.hull_radius
     least = math.inf
     for o in sc.obstacles:
         least = min(least, float(np.min(np.linalg.norm(p - o.center, axis=1))) - o.radius - r_a)
@@ -60,14 +60,16 @@ def _hull_clearance(sc, points):
 def test_every_episode_is_valid_and_has_a_route_for_the_hull(family, episodes):
     for i, sc in enumerate(episodes[family]):
         # start and goal: the hull clear of every obstacle, bank and hole
-        assert _hull_clearance(sc, sc.start.pose[:2]) >= 0.0
-        assert _hull_clearance(sc, sc.goal.pose[:2]) >= 0.0
-        # the route every run plans exists and keeps the hull clear all along (bend: the full clearance)
+        hull = vessel_hull(sc.vessel)  # its circles at the start's and the goal's headings
+        for pose in (sc.start.pose, sc.goal.pose):
+            assert _hull_clearance(sc, hull.centres(pose[:2], pose[2]), hull.radius) >= 0.0
+        # the route every run plans exists and keeps clear all along how far the hull reaches across it
+        # (bend: with the full clearance)
         c = sc.route.clearance if family == "bend" else 0.0
         route = route_with_clearance(sc, c) if family == "bend" else plan_route(sc)
         assert route is not None
         pts = route.point(np.arange(0.0, route.length, 0.1))
-        assert _hull_clearance(sc, pts) >= c - 1e-6
+        assert _hull_clearance(sc, pts, lateral_radius(sc)) >= c - 1e-6
         assert np.allclose(pts[0], sc.start.pose[:2]) and np.allclose(route.point(route.length), sc.goal.pose[:2])
         assert sc.name.endswith(f"-ep{i}")
     seeds = {sc.simulation.seed for sc in episodes[family]}
@@ -223,7 +225,7 @@ def test_start_state_heading_surge_sway_and_yaw_rate(paper, episodes):
         # one second at the start velocity keeps the hull clear
         ahead = np.array(sc.start.pose[:2]) + np.array([u * math.cos(psi) - v * math.sin(psi),
                                                         u * math.sin(psi) + v * math.cos(psi)])
-        assert _hull_clearance(sc, ahead) >= 0.0
+        assert _hull_clearance(sc, ahead, sc.vessel.hull_radius) >= 0.0  # the enclosing circle, as the family
         assert len(sc.obstacles) == len(paper.obstacles)
     assert max(headings) > 0.5 and min(headings) < -0.5 and max(surges) > 0.35 and min(surges) < 0.15
 

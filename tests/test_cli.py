@@ -76,7 +76,7 @@ def test_run_paper_mpc_cbf_reaches_goal_and_writes_files(tmp_path):
     cols = read_trajectory_csv(out / "trajectory.csv")
     from asv_safety import load_scenario
 
-    h = load_scenario(CONFIGS / "paper.toml").barrier_set().values(np.column_stack([cols["x"], cols["y"]]))
+    h = load_scenario(CONFIGS / "paper.toml").barrier_set().values(np.column_stack([cols["x"], cols["y"]]), cols["psi"])
     assert s["min_h_obstacle"] == pytest.approx(h[:, :4].min(), abs=1e-12)
     assert s["min_h_border"] == pytest.approx(h[:, 4:].min(), abs=1e-12)
 

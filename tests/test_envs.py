@@ -35,8 +35,8 @@ def test_registered_and_info(paper):
     bs = paper.barrier_set()
     obs, reward, terminated, truncated, info = env.step(np.array([8.0, 0.0, 0.0]))
     true = env.unwrapped._x
-    np.testing.assert_allclose(info["clearances"], bs.clearances(true[:2]))
-    assert info["clearance"] == pytest.approx(bs.clearances(true[:2]).min())
+    np.testing.assert_allclose(info["clearances"], bs.clearances(true[:2], true[2]))  # the hull at its heading
+    assert info["clearance"] == pytest.approx(bs.clearances(true[:2], true[2]).min())
     assert info["constraint_violation"] == 0.0 and not terminated
     np.testing.assert_array_equal(info["applied_action"], [8.0, 0.0, 0.0])
     # the reward: progress along the route minus 1e-3 |F|^2 dt

@@ -60,7 +60,7 @@ def test_centre_sensitivities_match_finite_differences():
 
 def test_circle_clearances_never_exceed_the_hulls_and_the_one_circle_ignores_the_heading(paper):
     circles = paper.replace(vessel=paper.vessel.replace(hull="circles")).barrier_set()
-    one = paper.barrier_set()
+    one = paper.replace(vessel=paper.vessel.replace(hull="circle")).barrier_set()
     rng = np.random.default_rng(1)
     P = np.column_stack([rng.uniform(0.0, 25.0, 300), rng.uniform(0.5, 4.5, 300)])
     psi = rng.uniform(-np.pi, np.pi, 300)

@@ -8,6 +8,7 @@ import shapely
 
 from asv_safety import SolveStatus, load_scenario, make_controller, scenario_from_dict, simulate
 from asv_safety.control.banks import DISABLED_PLANE, BankPlanes
+from asv_safety.hull import Hull, vessel_hull
 from asv_safety.model import VesselParams
 from asv_safety.waterway import Waterway
 
@@ -19,55 +20,68 @@ L_REACH = [[0, -2], [12, -2], [12, 10], [8, 10], [8, 2], [0, 2], [0, -2]]
 R_A = VesselParams().hull_radius
 
 
-def _scenario(mode: str, **tables):
+def _scenario(mode: str, hull: str = "circles", **tables):
     return scenario_from_dict({
         "start": {"pose": [2.0, 0.0, 0.0]}, "goal": {"pose": [10.0, 8.0, 1.5708]},
         "waterway": {"polygon": L_REACH}, "flow": {"field": "uniform", "value": [0.2, 0.1], "bound": 0.4},
-        "estimator": {"enabled": False}, "controller": {"mode": mode, "reference": "goal"}, **tables})
+        "estimator": {"enabled": False}, "controller": {"mode": mode, "reference": "goal"},
+        "vessel": {"hull": hull}, **tables})
 
 
-def _numpy_planes(water, positions):
-    """The planes an independent caller gets: two separating planes per point, a twin disabled."""
-    P = water.nearest_half_planes(positions, 2, kind="separating")
+def _centres(hull, X):
+    """The hull's circle centres (M, n, 2) of the states X (M, 6)."""
+    return hull.centres(X[:, :2], X[:, 2])
+
+
+def _numpy_planes(water, hull, X):
+    """The planes an independent caller gets for the states X (N, 6): two separating planes per circle
+    centre, circle-major, a twin disabled -> (N, 2 n, 3)."""
+    P = water.nearest_half_planes(_centres(hull, X).reshape(-1, 2), 2, kind="separating")
     twin = np.all(np.abs(P[:, 1] - P[:, 0]) <= 1e-12, axis=-1)
     P[twin, 1] = DISABLED_PLANE
-    return P
+    return P.reshape(len(X), -1, 3)
 
 
-def _plane_rows(planes, X, r_a, gamma=None):
-    """Rows h(p_{k+1}) [- (1 - gamma) h(p_k)] of planes (N, K, 3) on the states X (N+1, 6), in NumPy."""
-    def h(p):
-        return np.einsum("kjc,kc->kj", planes[..., :2], p) + planes[..., 2] - r_a
+def _plane_rows(planes, X, hull, gamma=None):
+    """Rows h(x_{k+1}) [- (1 - gamma) h(x_k)] of planes (N, 2 n, 3) on the states X (N+1, 6), in NumPy."""
+    def h(Xs):
+        q = np.repeat(_centres(hull, Xs), 2, axis=1)  # each circle's centre for its two planes
+        return np.einsum("kjc,kjc->kj", planes[..., :2], q) + planes[..., 2] - hull.radius
 
-    h1 = h(X[1:, :2])
-    return h1 if gamma is None else h1 - (1.0 - gamma) * h(X[:-1, :2])
+    h1 = h(X[1:])
+    return h1 if gamma is None else h1 - (1.0 - gamma) * h(X[:-1])
 
 
-@pytest.fixture(scope="module")
-def mpc_cbf():
-    sc = _scenario("mpc-cbf")
+def _hull_sd(polygon, hull, X):
+    """The least over the hull's circles of the true signed distance of the centre less the radius, per state."""
+    return _true_sd(polygon, _centres(hull, X).reshape(-1, 2)).reshape(len(X), -1).min(axis=1) - hull.radius
+
+
+@pytest.fixture(scope="module", params=["circle", "circles"])
+def mpc_cbf(request):
+    sc = _scenario("mpc-cbf", request.param)
     return sc, make_controller(sc, "mpc-cbf")
 
 
 def test_half_planes_are_the_numpy_planes_at_the_shifted_previous_plan(mpc_cbf):
     sc, ctrl = mpc_cbf
     ctrl.reset()
-    water, N = sc.water(), sc.controller.horizon
+    water, N, hull = sc.water(), sc.controller.horizon, vessel_hull(sc.vessel)
     x, w = np.array([5.0, 0.6, 0.5, 0.5, 0.0, 0.0]), np.array([0.2, 0.1])
     first = ctrl.optimize(x, w)
-    assert first.found and first.half_planes.shape == (1, N, 2, 3)
+    assert first.found and first.half_planes.shape == (1, N, 2 * hull.n, 3)
     # the first solve has no previous plan: its zero-input rollout from x
     rollout = [x]
     for _ in range(N):
         rollout.append(ctrl.model.step(rollout[-1], np.zeros(3), w, sc.controller.dt))
-    np.testing.assert_allclose(first.half_planes[0], _numpy_planes(water, np.array(rollout)[1:, :2]), atol=1e-12)
+    np.testing.assert_allclose(first.half_planes[0], _numpy_planes(water, hull, np.array(rollout)[1:]), atol=1e-12)
     ctrl.commit(x, first.u[0])
     x1 = first.x[1]
     second = ctrl.optimize(x1, w)
-    shifted = np.concatenate([first.x[2:], first.x[-1:]])[:, :2]  # positions 1..N of the shifted plan
-    np.testing.assert_allclose(second.half_planes[0], _numpy_planes(water, shifted), atol=1e-12)
+    shifted = np.concatenate([first.x[2:], first.x[-1:]])  # states 1..N of the shifted plan
+    np.testing.assert_allclose(second.half_planes[0], _numpy_planes(water, hull, shifted), atol=1e-12)
     # the rows the NLP reports are the NumPy rows of those planes on its plan
-    rows = _plane_rows(second.half_planes[0], second.x, sc.vessel.hull_radius, sc.controller.gamma_border)
+    rows = _plane_rows(second.half_planes[0], second.x, hull, sc.controller.gamma_border)
     np.testing.assert_allclose(second.plane_values, rows, atol=1e-7)
     np.testing.assert_allclose(second.constraint_values[:, -1], rows.min(axis=1), atol=1e-7)
 
@@ -75,25 +89,28 @@ def test_half_planes_are_the_numpy_planes_at_the_shifted_previous_plan(mpc_cbf):
 def test_a_twin_plane_is_disabled():
     sc = _scenario("mpc-cbf")
     ctrl = make_controller(sc, "mpc-cbf")
-    corner = np.array([[9.0, 1.0]])  # nearest boundary point: the vertex (8, 2) of two segments
-    planes = ctrl.problem.banks.values(np.repeat(corner[None], sc.controller.horizon, axis=1))
-    np.testing.assert_allclose(planes[0, 0, 0, :2], np.array([1.0, -1.0]) / np.sqrt(2.0))  # the tangent
-    np.testing.assert_array_equal(planes[0, 0, 1], DISABLED_PLANE)
+    corner = np.array([9.0, 1.0])  # nearest boundary point: the vertex (8, 2) of two segments
+    n = vessel_hull(sc.vessel).n
+    planes = ctrl.problem.banks.values(np.broadcast_to(corner, (1, sc.controller.horizon, n, 2)))
+    for c in range(n):  # every circle centred there: its own tangent, its twin disabled
+        np.testing.assert_allclose(planes[0, 0, 2 * c, :2], np.array([1.0, -1.0]) / np.sqrt(2.0))
+        np.testing.assert_array_equal(planes[0, 0, 2 * c + 1], DISABLED_PLANE)
 
 
 def test_closed_loop_stays_in_the_water_where_the_goal_is_behind_the_bend():
     mpc = simulate(_scenario("mpc"), mode="mpc", t_max=5.0)
     assert mpc.h[:, -1].min() < -0.5  # without the banks the vessel heads straight over the land
-    r = simulate(_scenario("mpc-cbf"), mode="mpc-cbf", t_max=5.0)
+    sc = _scenario("mpc-cbf")
+    r = simulate(sc, mode="mpc-cbf", t_max=5.0)
     assert r.barrier_names == ["waterway"]
-    sd = _scenario("mpc").water().signed_distance(r.x[:, :2]) - _scenario("mpc").vessel.hull_radius
-    np.testing.assert_allclose(sd, r.h[:, -1])
+    sd = _hull_sd(sc.water().polygon, vessel_hull(sc.vessel), r.x)
+    np.testing.assert_allclose(sd, r.h[:, -1], atol=1e-9)
     assert sd.min() >= -1e-6
     assert r.x[-1, 0] > r.x[0, 0] + 2.0  # under way along the bank
 
 
 def test_obstacles_and_borders_beside_the_waterway_keep_their_own_rows():
-    sc = _scenario("mpc-cbf", obstacle=[{"center": [4.5, -0.8], "radius": 0.3}],
+    sc = _scenario("mpc-cbf", "circle", obstacle=[{"center": [4.5, -0.8], "radius": 0.3}],
                    border=[{"a": -1.0, "b": 0.0, "c": 11.9}])
     ctrl = make_controller(sc, "mpc-cbf")
     x = np.array([2.5, 0.0, -0.3, 0.5, 0.0, 0.0])
@@ -149,7 +166,7 @@ def test_bank_planes_at_their_point_are_the_two_nearest_segment_distances(name):
     rng = np.random.default_rng(14)
     p = np.concatenate([_near_the_banks(water, rng, 300, 0.0, 2.0), water.a + [[0.3, 0.2]]])  # also beside vertices
     p = p[_true_sd(water.polygon, p) > 1e-3]
-    planes = BankPlanes(water, 0.5, len(p), 1).values(p[None])[0]  # (M, 2, 3): step k holds point k
+    planes = BankPlanes(water, Hull((0.0,), 0.5, 0.5), len(p), 1).values(p[None])[0]  # (M, 2, 3): step k holds point k
     own = np.einsum("mkc,mc->mk", planes[..., :2], p) + planes[..., 2]
     d = np.sort(_segment_distances(water.polygon, p), axis=1)
     np.testing.assert_allclose(own[:, 0], d[:, 0], atol=1e-9)
@@ -171,7 +188,7 @@ def test_bank_planes_bound_the_true_clearance_near_their_point(name, r):
     rng = np.random.default_rng(7)
     p = _near_the_banks(water, rng, 400, r, r + 1.5)
     d = np.sort(_segment_distances(water.polygon, p), axis=1)
-    planes = BankPlanes(water, 0.5, len(p), 1).values(p[None])[0]
+    planes = BankPlanes(water, Hull((0.0,), 0.5, 0.5), len(p), 1).values(p[None])[0]
     step = rng.normal(size=(len(p), 60, 2))
     step *= rng.uniform(0.0, 1.0, (len(p), 60, 1)) / np.linalg.norm(step, axis=-1, keepdims=True)
     x = p[:, None] + step * (d[:, 2] - r)[:, None, None]
@@ -193,7 +210,8 @@ def test_the_planes_are_parameters_of_one_nlp(mpc_cbf):
     ctrl.reset()
     solver, N, nb = ctrl.problem.solver, sc.controller.horizon, 1
     # x0, w, ref, F_prev, psi_prev, margins, the planes, then the flow along the horizon (dw, 2 per stage)
-    assert solver.size_in("p") == (6 + 2 + 6 * (N + 1) + 3 + 1 + nb + N * 2 * 3 + 2 * N, 1)
+    n_c = vessel_hull(sc.vessel).n  # two planes per hull circle and step
+    assert solver.size_in("p") == (6 + 2 + 6 * (N + 1) + 3 + 1 + nb + N * 2 * n_c * 3 + 2 * N, 1)
     w, x = np.array([0.2, 0.1]), np.array([7.6, 0.6, 0.6, 0.5, 0.0, 0.0])  # rounding the inner corner
     seen = []
     for _ in range(4):
@@ -223,25 +241,31 @@ def ocp_modes():
 def test_a_plan_from_near_a_bank_or_a_corner_is_in_the_water(ocp_modes, mode, where):
     sc, ctrl = _scenario(mode), ocp_modes[mode]
     ctrl.reset()
-    r_a, gamma = sc.vessel.hull_radius, sc.controller.gamma_border
+    hull, gamma = vessel_hull(sc.vessel), sc.controller.gamma_border
     res = ctrl.optimize(CORNERS[where], np.array([0.2, 0.1]))
     assert res.status is SolveStatus.OPTIMAL
     X, _, _, Xv = ctrl.problem.layout.split(ctrl.problem._z0)
     np.testing.assert_allclose(X, res.x)
     assert res.half_planes.shape[0] == 1 + len(Xv) == (1 if mode == "mpc-cbf" else 5)
     for planes, Xp in zip(res.half_planes, [X, *Xv], strict=True):
-        assert _plane_rows(planes, Xp, r_a, None if mode == "rmpc-hard" else gamma).min() >= -1e-6
-        assert _true_sd(sc.water().polygon, Xp[:, :2]).min() - r_a >= -1e-6  # the hull is in the water
+        assert _plane_rows(planes, Xp, hull, None if mode == "rmpc-hard" else gamma).min() >= -1e-6
+        assert _hull_sd(sc.water().polygon, hull, Xp).min() >= -1e-6  # every circle, so the hull, in the water
 
 
 def test_mpc_cbf_closed_loop_goes_round_the_harbour_jetty():
-    """From north-west of the jetty tip with the berth behind it, the goal reference points over the jetty."""
-    tables = ["start.pose=[31.0, 3.0, -0.6]", "estimator.enabled=false", 'controller.reference="goal"']
+    """From north-west of the jetty tip with the berth behind it, the goal reference points over the jetty.
+
+    With the one circle. With the circles the plan turns hard along the jetty, the stern circle swings
+    toward it, and ``mpc-cbf`` (no terminal set) becomes infeasible and drifts 8 cm onto it after its
+    fallbacks: ``docs/reliability.md`` reports it.
+    """
+    tables = ["start.pose=[31.0, 3.0, -0.6]", "estimator.enabled=false", 'controller.reference="goal"',
+              'vessel.hull="circle"']
     sc = load_scenario(CONFIGS / "harbour.toml", tables)
-    r_a, poly = sc.vessel.hull_radius, sc.water().polygon
+    hull, poly = vessel_hull(sc.vessel), sc.water().polygon
     plain = simulate(sc, mode="mpc", t_max=8.0)
-    assert _true_sd(poly, plain.x[:, :2]).min() - r_a < -0.5  # without the banks: onto the jetty
+    assert _hull_sd(poly, hull, plain.x).min() < -0.5  # without the banks: onto the jetty
     r = simulate(sc, mode="mpc-cbf", t_max=8.0)
-    sd = _true_sd(poly, r.x[:, :2]) - r_a
+    sd = _hull_sd(poly, hull, r.x)
     assert sd.min() >= -1e-6
     assert np.abs(plain.x[:, :2] - r.x[:, :2]).max() > 0.5

@@ -90,10 +90,10 @@ def test_summary_and_csv_carry_clearances_beside_the_barrier_values(filter_run, 
     assert header[23:23 + len(STEP_COLUMNS)] == STEP_COLUMNS
     assert header[23 + len(STEP_COLUMNS):] == [f"h_{n}" for n in paper.barrier_set().names]
     P = np.column_stack([cols["x"], cols["y"]])
-    c = paper.barrier_set().clearances(P)
+    c = paper.barrier_set().clearances(P, cols["psi"])  # the hull at its heading
     np.testing.assert_allclose(cols["clearance_obstacle"], c[:, :4].min(axis=1), atol=1e-12)
     np.testing.assert_allclose(cols["clearance_border"], c[:, 4:].min(axis=1), atol=1e-12)
-    np.testing.assert_allclose(cols["h_obstacle[2]"], paper.barrier_set().values(P)[:, 2], atol=1e-12)
+    np.testing.assert_allclose(cols["h_obstacle[2]"], paper.barrier_set().values(P, cols["psi"])[:, 2], atol=1e-12)
     assert s["min_clearance_obstacle"] == pytest.approx(c[:, :4].min())
     assert s["min_clearance_border"] == pytest.approx(c[:, 4:].min())
     assert np.isfinite(cols["modified"][:-1]).all() and np.isnan(cols["modified"][-1])  # the filter has a nominal

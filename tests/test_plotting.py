@@ -22,7 +22,8 @@ from asv_safety.plotting import MODE_COLORS, hull_polygon, plot_comparison, plot
 def runs(paper):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FallbackWarning)
-        return [simulate(paper, mode="filter", t_max=11.0), simulate(paper, mode="mpc-cbf", t_max=11.0)]
+        # the filter first changes the nominal's input at 17 s
+        return [simulate(paper, mode="filter", t_max=21.0), simulate(paper, mode="mpc-cbf", t_max=11.0)]
 
 
 def _lines(ax, needle):
@@ -39,12 +40,12 @@ def test_trajectory_figure_has_everything(runs):
     assert to_rgba(true[0].get_color()) == to_rgba(MODE_COLORS["filter"])
     keys = [a for a in ax.get_children() if isinstance(a, QuiverKey)]
     assert len(keys) == 1 and keys[0].text.get_text() == "flow 1 N"
-    # a hull rectangle (length x beam) at 0, 5 and 10 s, and a time label beside each
+    # a hull rectangle (length x beam) every 5 s, and a time label beside each
     hulls = [p for p in ax.patches if isinstance(p, Polygon) and len(p.get_xy()) == 5]
-    assert len(hulls) == 3
+    assert len(hulls) == 5
     v = r.scenario.vessel
     np.testing.assert_allclose(hulls[1].get_xy()[:4], hull_polygon(*r.x[25, :3], v.length, v.beam))
-    assert {t.get_text() for t in ax.texts} >= {"0 s", "5 s", "10 s"}
+    assert {t.get_text() for t in ax.texts} >= {"0 s", "5 s", "10 s", "15 s", "20 s"}
     modified = _lines(ax, "filter modified the input")
     assert len(modified) == 1 and len(modified[0].get_xdata()) == int(r.step_flags()["modified"].sum()) > 0
     assert axc.get_ylabel() == "least clearance (m)"

@@ -49,9 +49,11 @@ def test_registry_lists_and_refuses(paper):
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 10_000), relaxed=st.booleans())
 def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, paper):
-    # First-order (OSQP-based) solvers cannot certify a nearly infeasible hard-first-step problem the way an
-    # active-set method does; the filter then moves on to the relaxed rung, which is always feasible.
-    if "osqp" in backend or backend == "cvxpy":
+    # First-order (OSQP-based) and proximal (ProxQP's augmented Lagrangian) solvers cannot certify a nearly
+    # infeasible hard-first-step problem the way an active-set method does; the filter then moves on to the
+    # relaxed rung, which is always feasible.
+    iterative = "osqp" in backend or "proxqp" in backend or backend == "cvxpy"
+    if iterative:
         relaxed = True
     qp = _instance(flt, paper, seed, relaxed=relaxed)
     ref = exact_reference_backend().solve(qp)
@@ -61,8 +63,8 @@ def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, pa
     sol = make_backend(backend).solve(qp)
     assert ref.found
     first_order = "osqp" in backend or backend == "cvxpy"
-    if first_order and not sol.found:
-        # the certificate QP is badly scaled for a first-order method (slack prices up to 1e7 beside a
+    if iterative and not sol.found:
+        # the certificate QP is badly scaled for an iterative method (slack prices up to 1e7 beside a
         # hold-point weight of 1e-3): it may stop without an answer; that must be a status, with NaNs
         assert np.all(np.isnan(sol.x)) and sol.status.value != "optimal"
         return

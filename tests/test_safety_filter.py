@@ -134,6 +134,16 @@ def test_grid_and_vertices_give_the_same_rows(paper, ctrl):
     np.testing.assert_allclose(rv.b, rg.b, atol=1e-12)  # a linear row's worst constant flow is a corner
 
 
+def _occurrences(barrier, step):
+    """``(barrier, step, n)`` per row, ``n`` counting the earlier rows of its barrier and step (one per circle)."""
+    seen: dict = {}
+    keys = []
+    for key in zip(barrier.tolist(), step.tolist(), strict=True):
+        keys.append((*key, seen.get(key, 0)))
+        seen[key] = seen.get(key, 0) + 1
+    return keys
+
+
 def test_tube_is_at_least_as_conservative_as_constant_flows(paper, ctrl):
     tube, vert = _filter(paper, "tube"), _filter(paper, "vertices")
     rng = np.random.default_rng(0)
@@ -144,9 +154,10 @@ def test_tube_is_at_least_as_conservative_as_constant_flows(paper, ctrl):
         lin = tube.linearize(x, rng.uniform(-8, 8, (tube.N, 3)), tail.p_star, W_HAT, tail)
         rt, rv = tube.rows(lin, W_HAT, margin, None), vert.rows(lin, W_HAT, margin, None)
         barrier_t, barrier_v = rt.kind == BARRIER, rv.kind == BARRIER
-        keys_v = {(b, k): i for i, (b, k) in enumerate(zip(rv.barrier[barrier_v], rv.step[barrier_v], strict=True))}
-        for i in np.flatnonzero(barrier_t):
-            j = keys_v.get((rt.barrier[i], rt.step[i]))
+        keys_v = {key: i for i, key in enumerate(_occurrences(rv.barrier[barrier_v], rv.step[barrier_v]))}
+        for i, key in zip(np.flatnonzero(barrier_t), _occurrences(rt.barrier[barrier_t], rt.step[barrier_t]),
+                          strict=True):
+            j = keys_v.get(key)
             if j is not None:  # same row, a larger right-hand side: a smaller feasible set
                 np.testing.assert_allclose(rt.A[i], rv.A[np.flatnonzero(barrier_v)[j]])
                 assert rt.b[i] >= rv.b[np.flatnonzero(barrier_v)[j]] - 1e-12

@@ -35,7 +35,7 @@ def test_summary_matches_trajectory(short_run, tmp_path, paper):
     write_run(short_run, tmp_path, plot=False)
     s = json.loads((tmp_path / "summary.json").read_text())
     cols = read_trajectory_csv(tmp_path / "trajectory.csv")
-    h = paper.barrier_set().values(np.column_stack([cols["x"], cols["y"]]))
+    h = paper.barrier_set().values(np.column_stack([cols["x"], cols["y"]]), cols["psi"])  # the hull at its heading
     assert s["min_h_obstacle"] == pytest.approx(h[:, :4].min(), abs=1e-12)
     assert s["min_h_border"] == pytest.approx(h[:, 4:].min(), abs=1e-12)
     assert s["safe"] == bool(h.min() >= 0)

@@ -10,6 +10,7 @@ import shapely
 from shapely.geometry import Point
 
 from asv_safety import ConfigError, limits, load_scenario, scenario_from_dict
+from asv_safety.hull import vessel_hull
 from asv_safety.scenario import scenario_to_dict
 from asv_safety.waterway import WaterwayConfig
 
@@ -27,13 +28,13 @@ def _data(**tables):
 
 def test_clearances_include_the_waterway_as_the_distance_to_the_nearest_bank():
     sc = load_scenario(CONFIGS / "bend.toml")
-    bs, water, r_a = sc.barrier_set(), sc.water(), sc.vessel.hull_radius
+    bs, water, hull = sc.barrier_set(), sc.water(), vessel_hull(sc.vessel)
     p = np.array([[10.0, 2.0], [30.0, 1.0], [60.0, -8.0], [60.0, 5.0]])
     got = bs.clearances(p, np.zeros(len(p)))
     assert got.shape == (len(p), len(bs)) and bs.names[-1] == "waterway"
-    # reference: shapely's distance to the boundary, negative off the water
-    ref = [(1.0 if water.polygon.contains(Point(q)) else -1.0) * water.polygon.boundary.distance(Point(q)) - r_a
-           for q in p]
+    # reference: shapely's distance to the boundary, negative off the water, the least over the hull's circles
+    ref = [min((1.0 if water.polygon.contains(Point(q)) else -1.0) * water.polygon.boundary.distance(Point(q))
+               for q in hull.centres(c, 0.0)) - hull.radius for c in p]
     np.testing.assert_allclose(got[:, -1], ref, atol=1e-9)
     assert got[3, -1] < 0.0 < got[0, -1]  # (60, 5) is on land
 

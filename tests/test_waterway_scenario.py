@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from asv_safety import AsvSafetyError, ConfigError, load_scenario, plan_route, scenario_from_dict, simulate
+from asv_safety.hull import vessel_hull
 from asv_safety.margins import position_margins
-from asv_safety.planning import shrunk_water
+from asv_safety.planning import lateral_radius, shrunk_water
 
 from .conftest import CONFIGS
 
@@ -59,13 +60,15 @@ def test_result_h_and_metrics_include_the_waterway():
     sc = _scenario(controller={"mode": "mpc"}, estimator={"enabled": False})
     r = simulate(sc, mode="mpc", t_max=2.0)
     assert r.barrier_names == ["waterway"] and r.h.shape == (11, 1)
-    np.testing.assert_allclose(r.h[:, 0], sc.water().signed_distance(r.x[:, :2]) - sc.vessel.hull_radius)
+    hull = vessel_hull(sc.vessel)  # the least over the hull's circles, each at its centre
+    sd = sc.water().signed_distance(hull.centres(r.x[:, :2], r.x[:, 2]).reshape(-1, 2)).reshape(-1, hull.n)
+    np.testing.assert_allclose(r.h[:, 0], sd.min(axis=1) - hull.radius)
     assert r.summary()["min_h_border"] == pytest.approx(r.h.min())
 
 
 @pytest.mark.parametrize("start, match", [
     ([-1.0, 0.0, 0.0], r"start.pose \[-1.0, 0.0\] is not inside the waterway"),
-    ([5.0, 3.6, 0.0], r"start.pose \[5.0, 3.6\] is not inside the waterway \(h = -0.2"),  # within r_a of the bank
+    ([5.0, 3.85, 0.0], r"start.pose \[5.0, 3.85\] is not inside the waterway \(h = -0.1"),  # a circle on the bank
     ([14.0, 0.0, 0.0], "is not inside the waterway"),  # on the island
 ])
 def test_start_must_be_in_the_water_with_the_hull_radius(start, match):
@@ -126,7 +129,7 @@ def test_route_around_an_island_stays_inside_the_shrunk_water():
     sc = _scenario()
     route = plan_route(sc)
     pts = route.point(np.arange(0.0, route.length, 0.01))
-    keep = sc.vessel.hull_radius + sc.route.clearance
+    keep = lateral_radius(sc) + sc.route.clearance  # how far the hull reaches across the route
     assert sc.water().signed_distance(pts).min() >= keep - 1e-6
     assert shrunk_water(sc, sc.route.clearance).buffer(1e-7).covers(route_line(route))
     at_island = pts[(pts[:, 0] > 12) & (pts[:, 0] < 16)]
@@ -145,7 +148,7 @@ def test_routes_of_the_shipped_waterways_keep_the_clearance():
         sc = load_scenario(CONFIGS / f"{name}.toml")
         route = plan_route(sc)
         pts = route.point(np.arange(0.0, route.length, 0.02))
-        assert sc.water().signed_distance(pts).min() >= sc.vessel.hull_radius + sc.route.clearance - 1e-6, name
+        assert sc.water().signed_distance(pts).min() >= lateral_radius(sc) + sc.route.clearance - 1e-6, name
         np.testing.assert_allclose(route.waypoints[[0, -1]], [sc.start.pose[:2], sc.goal.pose[:2]])
 
 

@@ -119,7 +119,7 @@ class VesselParams:
     """Hull length l (m)."""
     beam: float = 0.29
     """Hull beam w (m)."""
-    hull: str = "circle"
+    hull: str = "circles"
     """How the barriers see the hull: ``"circle"`` (one around it, the paper's) or ``"circles"`` (three along its
     centre line); :mod:`asv_safety.hull`."""
     lx: float = 0.5

@@ -122,7 +122,7 @@ class MpcResult:
     constraint_values : ndarray, shape (n_predictions * N, n_barriers)
         Barrier constraint residuals along the prediction(s), nominal first
         (empty when no barrier is enforced); the waterway's is the least over its half-planes.
-    half_planes : ndarray, shape (n_predictions, N, K, 3), or None
+    half_planes : ndarray, shape (n_predictions, N, n_planes, 3), or None
         The waterway's half-planes ``(n_x, n_y, c)`` the solve used, step ``k`` constraining
         position ``k+1`` (``None`` when the problem has none).
     plane_values : ndarray, shape (n_predictions * N, K)
@@ -153,8 +153,8 @@ class NlpLayout:
     ``z = [vec(X), vec(U), t (n_t), vec(X_v) per extra prediction]``;
     ``g = [equalities (n_eq), epigraph rows (n_epigraph), barrier rows (n_cbf)]``; the barrier
     rows are, per prediction and step, the symbolic barriers' (``n_circles`` times, once per hull
-    circle) then ``n_planes`` half-plane rows of the waterway (the last of the ``n_barriers``), then
-    ``n_traffic`` rows, one per traffic vessel.
+    circle) then ``n_planes`` half-plane rows of the waterway (the last of the ``n_barriers``; ``K``
+    per hull circle), then ``n_traffic`` rows, one per traffic vessel.
     """
 
     N: int
@@ -336,7 +336,7 @@ class NlpProblem:
         return X[:-1, :2]
 
     def planes_at(self, z: np.ndarray) -> np.ndarray | None:
-        """The waterway's half-planes (n_predictions, N, K, 3) at the positions of the variables ``z``."""
+        """The waterway's half-planes (n_predictions, N, n_planes, 3) at the circles of the variables ``z``."""
         if self.banks is None:
             return None
         X, _, _, Xv = self.layout.split(z)

@@ -284,7 +284,7 @@ class OcpBuilder:
         water = self.barriers.waterway
         if water is None or self.barrier is BarrierKind.NONE:
             return None
-        return BankPlanes(water, self.barriers.hull_radius, self.N, len(self.predictions))
+        return BankPlanes(water, self.barriers.hull, self.N, len(self.predictions))
 
     @property
     def n_circles(self) -> int:
@@ -295,9 +295,9 @@ class OcpBuilder:
         """The barrier constraints (``>= 0``) on every prediction, nominal first.
 
         One column per prediction and step: the symbolic barriers' rows (one per barrier and hull
-        circle, circle-major, :attr:`~asv_safety.barriers.BarrierSet.casadi_hull`), then the ``K``
-        rows of ``banks`` (the waterway's half-planes, with the waterway's margin and rate, for the
-        enclosing circle), then one row per traffic vessel.
+        circle, circle-major, :attr:`~asv_safety.barriers.BarrierSet.casadi_hull`), then the
+        rows of ``banks`` (the waterway's half-planes, ``K`` per hull circle, with the waterway's
+        margin and rate), then one row per traffic vessel.
         """
         if self.barrier is BarrierKind.NONE or not (len(self.barriers) or self.traffic is not None):
             return []
@@ -353,7 +353,7 @@ class OcpBuilder:
                         nlp_options(solver, max_wall_time=max_wall_time))
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
-                           n_planes=banks.per_step if banks is not None else 0,
+                           n_planes=banks.n_rows if banks is not None else 0,
                            n_traffic=self.traffic.count if self.traffic is not None else 0, n_circles=self.n_circles)
         return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
                           self.prediction_flows, banks, self.traffic)
