@@ -25,11 +25,16 @@ DOCS = ROOT / "docs" / "results.md"
 NO_FLOW = Variant("mpc-cbf", ("controller.flow_model=none",), label="mpc-cbf-noflow")
 """The paper's Fig. 3 baseline: a conventional MPC-DCBF whose predictions ignore the flow."""
 
+PAPER_HULL = tuple(Variant(mode, ('vessel.hull="circle"',), label=f"{mode}-circle") for mode in ("rmpc-cbf", "filter"))
+"""The paper's RMPC-CBF and the filter with the paper's hull model, one circle of half the diagonal."""
+
 LABELS = {"mpc": "nominal MPC, no barriers",
           "mpc-cbf": "non-robust MPC-DCBF predicting with the flow estimate",
           NO_FLOW.label: "non-robust MPC-DCBF that does not know the flow (paper Fig. 3)",
           "rmpc-hard": "RMPC, hard state constraints (paper Fig. 5)", "rmpc-cbf": "RMPC-CBF (paper Fig. 4)",
-          "filter": "tracking MPC + robust CBF safety filter (this library)"}
+          "filter": "tracking MPC + robust CBF safety filter (this library)",
+          PAPER_HULL[0].label: "RMPC-CBF with the paper's hull, one circle of half the diagonal",
+          PAPER_HULL[1].label: "the safety filter with the paper's one circle"}
 
 COLUMNS = [c for c in COMPARISON_COLUMNS[1:] if c not in ("slack_max",)]
 
@@ -73,6 +78,10 @@ def reading(rows: dict[str, dict]) -> list[str]:
                   if "rmpc-cbf" in rows else "")
         out.append(f"- The safety filter {_safety(r)}, {_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms "
                    f"per step{faster}.")
+    for v in PAPER_HULL:
+        if v.label in rows:
+            out.append(f"- With the paper's one circle, `{v.label}` {_safety(rows[v.label])} and "
+                       f"{_outcome(rows[v.label])}.")
     return out
 
 
@@ -99,9 +108,11 @@ def page(rows: dict[str, dict], scenario_name: str, estimator: bool, seed: int, 
     lines += [
         "",
         "Safe means every barrier satisfies `h >= 0` at every sample of the true (plant) trajectory; a run is a "
-        "`success` only when it is safe and reaches the goal. Clearances are in metres: from the hull (a circle "
-        "of radius half its diagonal) to an obstacle's edge and to a bank. `min_h_obstacle` is the obstacle "
-        "barrier `|p - c|^2 / (r + r_a)^2 - 1` (dimensionless), `min_h_border` the border barrier (m). Control "
+        "`success` only when it is safe and reaches the goal. Clearances are in metres: from the hull model the "
+        "barriers use (the default's three circles of radius 0.255 m along the centre line; for the `-circle` "
+        "runs the paper's one circle of radius `r_a`, half the diagonal) to an obstacle's edge and to a bank. "
+        "`min_h_obstacle` is the obstacle barrier `|q - c|^2 / (r + rho)^2 - 1` (dimensionless; `q` a circle's "
+        "centre, `rho` its radius, the least over the circles), `min_h_border` the border barrier (m). Control "
         "effort is `sum |F|^2 dt` (N^2 s), input roughness `sum |F_k+1 - F_k|^2` (N^2). Solve times are the "
         "wall time of the whole control step (ms).",
         "",
@@ -123,6 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scenario", default=str(ROOT / "configs" / "paper.toml"))
     default_runs = [m for mode in MODES for m in ([mode, f"{NO_FLOW.mode}:{NO_FLOW.settings[0]}"]
                                                   if mode == NO_FLOW.mode else [mode])]
+    default_runs += [f"{v.mode}:{v.settings[0]}" for v in PAPER_HULL]
     parser.add_argument("--modes", default=",".join(default_runs),
                         help="runs, each MODE or MODE:TABLE.KEY=VALUE (the no-flow baseline by default too)")
     parser.add_argument("--seed", type=int, default=0)
@@ -133,8 +145,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--update-docs", action="store_true", help=f"write the page to {DOCS.relative_to(ROOT)}")
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
-    runs = [NO_FLOW if (v.mode, v.settings) == (NO_FLOW.mode, NO_FLOW.settings) else v
-            for v in (parse_variant(m) for m in args.modes.split(","))]
+    named = {(v.mode, v.settings): v for v in (NO_FLOW, *PAPER_HULL)}
+    runs = [named.get((v.mode, v.settings), v) for v in (parse_variant(m) for m in args.modes.split(","))]
     results = compare(scenario, runs, seed=args.seed, out_dir=args.out, t_max=args.t_max, jobs=args.jobs,
                       progress=True)
     rows = {r.name: comparison_row(r) for r in results}

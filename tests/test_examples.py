@@ -44,12 +44,13 @@ def test_estimation_study_runs_reports_and_shows_progress(tmp_path, capsys):
 def test_reproduce_paper_writes_its_table_but_not_the_tracked_docs(tmp_path):
     tracked = ROOT / "docs" / "results.md"
     before = tracked.read_bytes(), tracked.stat().st_mtime_ns
-    rows = _load("reproduce_paper").main(["--modes", "mpc,mpc-cbf:controller.flow_model=none", "--t-max", "4",
-                                          "--out", str(tmp_path / "cmp")])
+    modes = 'mpc,mpc-cbf:controller.flow_model=none,mpc:vessel.hull="circle"'
+    rows = _load("reproduce_paper").main(["--modes", modes, "--t-max", "4", "--out", str(tmp_path / "cmp")])
     assert (tracked.read_bytes(), tracked.stat().st_mtime_ns) == before  # only --update-docs touches it
     text = (tmp_path / "cmp" / "results.md").read_text()
-    assert set(rows) == {"mpc", "mpc-cbf-noflow"}
+    assert set(rows) == {"mpc", "mpc-cbf-noflow", 'mpc:vessel.hull="circle"'}
     assert "| `mpc-cbf-noflow` | non-robust MPC-DCBF that does not know the flow" in text and "## Reading" in text
+    assert '| `mpc:vessel.hull="circle"` |' in text  # a run with the paper's hull, beside the default's
     assert (tmp_path / "cmp" / "trajectories.png").exists() and (tmp_path / "cmp" / "mpc-cbf-noflow").is_dir()
 
 

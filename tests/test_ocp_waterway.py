@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import shapely
 
-from asv_safety import SolveStatus, load_scenario, make_controller, scenario_from_dict, simulate
+from asv_safety import DimensionError, SolveStatus, load_scenario, make_controller, scenario_from_dict, simulate
 from asv_safety.control.banks import DISABLED_PLANE, BankPlanes
 from asv_safety.hull import Hull, vessel_hull
 from asv_safety.model import VesselParams
@@ -18,6 +18,7 @@ from .conftest import CONFIGS
 # corner (8, 2) is the inside of the bend, the straight line from start to goal crosses land
 L_REACH = [[0, -2], [12, -2], [12, 10], [8, 10], [8, 2], [0, 2], [0, -2]]
 R_A = VesselParams().hull_radius
+RHO, THIRD = vessel_hull(VesselParams()).radius, vessel_hull(VesselParams()).offsets[-1]  # the default hull's
 
 
 def _scenario(mode: str, hull: str = "circles", **tables):
@@ -86,15 +87,21 @@ def test_half_planes_are_the_numpy_planes_at_the_shifted_previous_plan(mpc_cbf):
     np.testing.assert_allclose(second.constraint_values[:, -1], rows.min(axis=1), atol=1e-7)
 
 
-def test_a_twin_plane_is_disabled():
+def test_a_twin_plane_is_disabled_for_its_own_circle():
     sc = _scenario("mpc-cbf")
     ctrl = make_controller(sc, "mpc-cbf")
-    corner = np.array([9.0, 1.0])  # nearest boundary point: the vertex (8, 2) of two segments
-    n = vessel_hull(sc.vessel).n
-    planes = ctrl.problem.banks.values(np.broadcast_to(corner, (1, sc.controller.horizon, n, 2)))
-    for c in range(n):  # every circle centred there: its own tangent, its twin disabled
-        np.testing.assert_allclose(planes[0, 0, 2 * c, :2], np.array([1.0, -1.0]) / np.sqrt(2.0))
-        np.testing.assert_array_equal(planes[0, 0, 2 * c + 1], DISABLED_PLANE)
+    assert vessel_hull(sc.vessel).n == 3
+    # circle 0 beside the vertex (8, 2) of two segments; circles 1 and 2 nearest one bank each
+    centres = np.array([[9.0, 1.0], [5.0, 0.5], [10.5, 6.0]])
+    planes = ctrl.problem.banks.values(np.broadcast_to(centres, (1, sc.controller.horizon, 3, 2)))
+    np.testing.assert_allclose(planes[0, 0, 0, :2], np.array([1.0, -1.0]) / np.sqrt(2.0))  # the vertex's tangent
+    np.testing.assert_array_equal(planes[0, 0, 1], DISABLED_PLANE)
+    np.testing.assert_allclose(planes[0, 0, 2], [0.0, -1.0, 2.0], atol=1e-12)  # y <= 2, then y >= -2
+    np.testing.assert_allclose(planes[0, 0, 3], [0.0, 1.0, 2.0], atol=1e-12)
+    np.testing.assert_allclose(planes[0, 0, 4], [-1.0, 0.0, 12.0], atol=1e-12)  # x <= 12, then x >= 8
+    np.testing.assert_allclose(planes[0, 0, 5], [1.0, 0.0, -8.0], atol=1e-12)
+    with pytest.raises(DimensionError, match="centres has shape"):
+        ctrl.problem.banks.values(np.zeros((1, sc.controller.horizon, 2)))  # positions, not the three centres
 
 
 def test_closed_loop_stays_in_the_water_where_the_goal_is_behind_the_bend():
@@ -109,17 +116,24 @@ def test_closed_loop_stays_in_the_water_where_the_goal_is_behind_the_bend():
     assert r.x[-1, 0] > r.x[0, 0] + 2.0  # under way along the bank
 
 
-def test_obstacles_and_borders_beside_the_waterway_keep_their_own_rows():
-    sc = _scenario("mpc-cbf", "circle", obstacle=[{"center": [4.5, -0.8], "radius": 0.3}],
+@pytest.mark.parametrize("hull", ["circle", "circles"])
+def test_obstacles_and_borders_beside_the_waterway_keep_their_own_rows(hull):
+    sc = _scenario("mpc-cbf", hull, obstacle=[{"center": [4.5, -0.8], "radius": 0.3}],
                    border=[{"a": -1.0, "b": 0.0, "c": 11.9}])
     ctrl = make_controller(sc, "mpc-cbf")
     x = np.array([2.5, 0.0, -0.3, 0.5, 0.0, 0.0])
     res = ctrl.optimize(x, np.array([0.2, 0.1]))
     assert res.found and res.constraint_values.shape == (sc.controller.horizon, 3)
-    bs = sc.barrier_set()
-    h = bs.values(res.x[:, :2])
-    dcbf = h[1:, :2] - (1.0 - bs.gammas[:2]) * h[:-1, :2]  # obstacle and border, in NumPy
+    # the obstacle and the border per hull circle, written out here: |q - c|^2 / (r + rho)^2 - 1 and 11.9 - q_x - rho
+    shape = vessel_hull(sc.vessel)
+    q = _centres(shape, res.x)  # (N+1, n, 2)
+    h = np.stack([np.sum((q - [4.5, -0.8]) ** 2, axis=-1) / (0.3 + shape.radius) ** 2 - 1.0,
+                  11.9 - q[..., 0] - shape.radius], axis=-1)  # (N+1, n, 2)
+    gammas = sc.barrier_set().gammas[:2]
+    dcbf = (h[1:] - (1.0 - gammas) * h[:-1]).min(axis=1)  # a barrier's least circle
     np.testing.assert_allclose(res.constraint_values[:, :2], dcbf, atol=1e-7)
+    rows = _plane_rows(res.half_planes[0], res.x, shape, sc.controller.gamma_border)
+    np.testing.assert_allclose(res.constraint_values[:, 2], rows.min(axis=1), atol=1e-7)  # then the waterway
     assert res.constraint_values.min() >= -1e-6
 
 
@@ -223,8 +237,8 @@ def test_the_planes_are_parameters_of_one_nlp(mpc_cbf):
     assert not np.allclose(seen[0], seen[-1])  # re-chosen as the plan moves, the same NLP
 
 
-CORNERS = {
-    "beside a bank": np.array([6.0, 2.0 - R_A - 0.1, 0.3, 0.5, 0.0, 0.0]),
+CORNERS = {  # "beside a bank": the bow circle 0.1 m from the bank y = 2, heading toward it
+    "beside a bank": np.array([6.0, 2.0 - RHO - 0.1 - THIRD * np.sin(0.3), 0.3, 0.5, 0.0, 0.0]),
     "into the inner corner": np.array([7.0, 0.9, 0.6, 0.5, 0.0, 0.0]),  # (8, 2): the water's angle is 270°
     "into the outer corner": np.array([10.6, -0.8, -0.6, 0.5, 0.0, 0.0]),  # (12, -2): 90°
 }

@@ -65,7 +65,8 @@ def test_backend_matches_exact_reference_and_kkt(backend, seed, relaxed, flt, pa
     first_order = "osqp" in backend or backend == "cvxpy"
     if iterative and not sol.found:
         # the certificate QP is badly scaled for an iterative method (slack prices up to 1e7 beside a
-        # hold-point weight of 1e-3): it may stop without an answer; that must be a status, with NaNs
+        # hold-point weight of 1e-3): it may stop without an answer (ProxQP does on some relaxed draws, after
+        # 10 s); that must be a status, with NaNs
         assert np.all(np.isnan(sol.x)) and sol.status.value != "optimal"
         return
     assert sol.found

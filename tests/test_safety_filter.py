@@ -148,6 +148,7 @@ def test_tube_is_at_least_as_conservative_as_constant_flows(paper, ctrl):
     tube, vert = _filter(paper, "tube"), _filter(paper, "vertices")
     rng = np.random.default_rng(0)
     margin = np.full(len(paper.barrier_set()), 0.03)
+    total = 0
     for _ in range(10):
         x = RISKY + np.concatenate([rng.normal(0, 0.3, 2), rng.normal(0, 0.1, 4)])
         tail = ctrl.stops.tail(x)
@@ -155,12 +156,17 @@ def test_tube_is_at_least_as_conservative_as_constant_flows(paper, ctrl):
         rt, rv = tube.rows(lin, W_HAT, margin, None), vert.rows(lin, W_HAT, margin, None)
         barrier_t, barrier_v = rt.kind == BARRIER, rv.kind == BARRIER
         keys_v = {key: i for i, key in enumerate(_occurrences(rv.barrier[barrier_v], rv.step[barrier_v]))}
+        matched = 0
         for i, key in zip(np.flatnonzero(barrier_t), _occurrences(rt.barrier[barrier_t], rt.step[barrier_t]),
                           strict=True):
             j = keys_v.get(key)
             if j is not None:  # same row, a larger right-hand side: a smaller feasible set
                 np.testing.assert_allclose(rt.A[i], rv.A[np.flatnonzero(barrier_v)[j]])
                 assert rt.b[i] >= rv.b[np.flatnonzero(barrier_v)[j]] - 1e-12
+                matched += 1
+        assert matched == barrier_t.sum()  # every tube row has its constant-flow twin
+        total += matched
+    assert total > 0
 
 
 @pytest.mark.parametrize("backend", ["cvxpy", "qpsolvers:osqp", "osqp", "qpsolvers:daqp"])

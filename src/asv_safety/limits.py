@@ -129,7 +129,7 @@ def route_corners(n_obstacles: int, corner_points: int) -> int:
 
 def waterway_corners(sc: Scenario) -> int:
     """Corners the waterway adds to the route planner's graph: the concave corners of the water shrunk
-    by the hull radius plus ``route.clearance`` (0 without a ``[waterway]``).
+    by the hull's lateral radius plus ``route.clearance`` (0 without a ``[waterway]``).
     """
     from .planning import concave_corners, shrunk_water  # here: the control layer imports limits, not networkx
 

@@ -1,9 +1,10 @@
 """The route through the channel, planned once, and the reference along it.
 
 The navigable water is the box spanned by the scenario (or, with a
-``[waterway]``, the water polygon with its holes, shrunk by the hull radius plus
-a clearance), cut by every border's half-plane shrunk by the hull half-diagonal
-plus a clearance, minus every obstacle inflated by ``r_i + r_a + clearance``.
+``[waterway]``, the water polygon with its holes, shrunk by the hull's lateral radius
+:math:`r` (:func:`lateral_radius`: one circle's radius) plus a clearance), cut by every
+border's half-plane shrunk by :math:`r` plus a clearance, minus every obstacle inflated
+by ``r_i + r + clearance``.
 Obstacles are approximated by *circumscribed* polygons, and the shrunk water by
 a buffer whose rounded corners are circumscribed too, so the polygonal free
 space lies inside the true one. The route is the shortest path of the
@@ -125,10 +126,11 @@ def lateral_radius(scenario: Scenario) -> float:
 
 
 def shrunk_water(scenario: Scenario, clearance: float, corner_points: int = 16) -> Polygon | None:
-    """The scenario's water polygon shrunk by ``r_a + clearance`` (``None`` without a waterway).
+    """The scenario's water polygon shrunk by ``r + clearance`` (``None`` without a waterway), with ``r``
+    the hull's :func:`lateral_radius`.
 
     Each arc of the buffer's rounded corners is drawn through points slightly beyond the
-    circle, so that its chords never come closer than ``r_a + clearance`` to the banks.
+    circle, so that its chords never come closer than ``r + clearance`` to the banks.
     """
     water = scenario.water()
     if water is None:

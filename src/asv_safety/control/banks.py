@@ -1,6 +1,6 @@
 r"""The waterway's banks in the optimal control problems: per-step half-planes as parameters.
 
-The waterway barrier :math:`h^w(p) = \mathrm{sd}(p) - r_a` has no CasADi form
+The waterway barrier :math:`h^w = \mathrm{sd}(q_c) - \rho` of each hull circle has no CasADi form
 (:attr:`~asv_safety.barriers.BarrierSet.symbolic`). The OCPs hold it through affine
 half-planes instead, re-chosen at every solve and passed as parameters, so the NLP is built
 once. They are kept for every circle of the hull (:class:`~asv_safety.hull.Hull`: the one
@@ -42,6 +42,7 @@ import casadi as ca
 import numpy as np
 
 from ..barriers import dcbf_residual
+from ..errors import DimensionError
 from ..hull import Hull
 from ..waterway import Waterway
 
@@ -100,7 +101,7 @@ class BankPlanes:
         index : int
             The prediction (0: nominal).
         k : int
-            The step, ``0 <= k < N``: the rows constrain position ``k+1``.
+            The step, ``0 <= k < N``: the rows constrain state ``k+1``.
         X : casadi.SX, shape (6, N+1)
             The prediction's states.
         margin : casadi.SX scalar
@@ -108,7 +109,7 @@ class BankPlanes:
         gamma : float
             The waterway's DCBF rate.
         hard : bool
-            :math:`h_{kj}(p_{k+1})` instead of the DCBF residual.
+            :math:`h_{kcj}(x_{k+1})` instead of the DCBF residual.
 
         Returns
         -------
@@ -133,8 +134,17 @@ class BankPlanes:
         Rows ``[i, k, c K : (c+1) K]`` hold the planes of circle ``c`` at step ``k`` of prediction
         ``i``, chosen at ``centres[i, k, c]`` (its centre at position ``k+1``); duplicates within a
         circle's ``K`` are disabled. For one circle, ``centres`` may be (n_predictions, N, 2).
+
+        Raises
+        ------
+        DimensionError
+            When ``centres`` is not of one of those shapes.
         """
-        q = np.asarray(centres, dtype=float).reshape(-1, 2)
+        q = np.asarray(centres, dtype=float)
+        lead = (self.n_predictions, self.N)
+        if q.shape not in {(*lead, self.hull.n, 2), *([(*lead, 2)] if self.hull.n == 1 else [])}:
+            raise DimensionError(f"centres has shape {q.shape}, expected {(*lead, self.hull.n, 2)}")
+        q = q.reshape(-1, 2)
         planes = self.waterway.nearest_half_planes(q, self.per_step, kind="separating")
         for j in range(1, self.per_step):
             twin = np.any(np.all(np.abs(planes[:, j:j + 1] - planes[:, :j]) <= 1e-12, axis=-1), axis=1)

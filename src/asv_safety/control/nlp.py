@@ -3,7 +3,7 @@
 :class:`NlpProblem` wraps one CasADi ``nlpsol`` built by
 :class:`~asv_safety.control.ocp.OcpBuilder`. It keeps the last solution and
 multipliers, shifts them by one step for the next warm start, chooses the waterway's
-half-planes at the positions of that warm start (:mod:`~asv_safety.control.banks`), and returns an
+half-planes at the hull circles' centres on that warm start (:mod:`~asv_safety.control.banks`), and returns an
 :class:`MpcResult` whose status is mapped from the solver's native code
 (unknown codes become ``SOLVER_ERROR``).
 """
@@ -125,7 +125,7 @@ class MpcResult:
     half_planes : ndarray, shape (n_predictions, N, n_planes, 3), or None
         The waterway's half-planes ``(n_x, n_y, c)`` the solve used, step ``k`` constraining
         position ``k+1`` (``None`` when the problem has none).
-    plane_values : ndarray, shape (n_predictions * N, K)
+    plane_values : ndarray, shape (n_predictions * N, n_planes)
         The residuals of their rows (empty without half-planes).
     """
 

@@ -335,7 +335,7 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
     X = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
     P = X[..., :2]
     least = float("inf")
-    if len(barriers):  # the hull's circles at each pose (the one circle at the reference point by default)
+    if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")
         circles = not barriers.hull.rotation_invariant
         q = barriers.hull.centres(P, X[..., 2]) if circles else P
         least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
