@@ -316,6 +316,31 @@ def test_the_reference_stops_before_a_crossing_nobody_can_clear():
     assert out[-1, 3] == 0.0 and d.min() >= 0.0, "it waits before the ferry's course"
 
 
+def test_the_reference_does_not_wait_for_a_moored_vessel_but_waits_for_one_that_may_leave():
+    """A vessel at rest in mid-channel, too wide for any offset to clear: moored (a single waypoint), the
+    wait would never end, so the reference goes on; the same vessel scripted to leave later stops it."""
+    data = read_scenario_data(CONFIGS / "paper.toml")
+    data["obstacle"] = []
+    data["start"]["pose"], data["goal"]["pose"] = [4.5, 1.5, 0.0], [25.0, 1.5, 0.0]
+    data["controller"].update(mode="mpc-cbf")
+    outs = {}
+    for kind, vessel in (("moored", {"waypoints": [[8.0, 2.5]], "heading": 0.0, "length": 3.0, "beam": 1.0}),
+                         ("leaves later", {"waypoints": [[8.0, 2.5], [20.0, 2.5]], "speed": 0.3, "start_time": 60.0,
+                                          "length": 3.0, "beam": 1.0})):
+        sc = scenario_from_dict({**data, "traffic": [vessel]})
+        ref = make_reference(sc)
+        x = sc.x0.copy()
+        x[3] = 0.5
+        obs = observe_traffic(sc.traffic, 0.0)
+        assert bool(obs.may_leave[0]) is (kind != "moored")
+        fc = TrafficModel(1, sc.vessel.hull_radius).forecast(obs)
+        beside = np.array([ref.route.project(np.array([8.0, 2.5]))])
+        assert not ref._clear(beside, fc).any(), "no offset clears the point beside the vessel"
+        outs[kind] = ref(x, fc)
+    assert outs["leaves later"][-1, 3] == 0.0 and outs["leaves later"][-1, 0] < 8.0, "it waits before the vessel"
+    assert outs["moored"][-1, 3] > 0.0 and outs["moored"][-1, 0] > outs["leaves later"][-1, 0]
+
+
 def test_traffic_family_episodes_are_valid_deterministic_and_take_the_kinds_in_turn():
     from asv_safety.families import generate
     from asv_safety.families.traffic import GIVE_WAY_ROOM, KINDS, OBSTACLE_GAP

@@ -17,7 +17,10 @@ preview window clear, preferring the current offset (no dithering between sides)
 direction) of an oncoming vessel, then the smallest :math:`|\delta|`. When no offset clears the
 whole window, the reference keeps the offset that clears the longest stretch and stops
 ``standoff`` metres before the first point that none clears: it waits there, beside the route,
-until the traffic has passed. Near the goal the offset fades out (the goal is where it is).
+until the traffic has passed. It does not stop when no vessel can move (every one at rest and
+not allowed to leave: moored, or a member of our fleet that has reached its goal): that wait
+would never end, and the certificate keeps the distance. Near the goal the offset fades out (the
+goal is where it is).
 
 The reference only guides: the safety comes from the certificate (``filter``) or the constraints
 (the OCP modes), which hold the traffic's barriers whatever the reference asks.
@@ -31,7 +34,7 @@ import numpy as np
 
 from ..barriers import BarrierSet
 from ..planning import Route
-from ..traffic_forecast import TrafficForecast
+from ..traffic_forecast import REST_SPEED, TrafficForecast
 
 __all__ = ["GiveWay"]
 
@@ -94,7 +97,7 @@ class GiveWay:
         else:  # the offset that clears the longest stretch; stop before its first conflict
             reach = np.where(clear.all(axis=0), len(s), np.argmin(clear, axis=0))
             j = int(np.argmax(reach - 1e-3 * np.abs(self.offsets)))
-            s_stop = s[min(int(reach[j]), len(s) - 1)] - self.standoff
+            s_stop = None if _none_can_move(forecast) else s[min(int(reach[j]), len(s) - 1)] - self.standoff
         self.delta = float(self.offsets[j])
         return self._shifted(ref, s0, s_stop)
 
@@ -153,3 +156,12 @@ class GiveWay:
         fade = np.clip((self.route.length - s) / max(self.window / 4.0, 1.0), 0.0, 1.0)
         out[:, 0:2] += (self.delta * fade)[:, None] * n
         return out
+
+
+def _none_can_move(forecast: TrafficForecast) -> bool:
+    """Every vessel of the forecast is at rest and may not leave (the departure allowance is for the others)."""
+    obs = forecast.observation
+    if obs.may_leave is None:
+        return False
+    at_rest = np.linalg.norm(obs.velocity, axis=1) < REST_SPEED
+    return bool(np.all(at_rest & ~np.asarray(obs.may_leave, dtype=bool)))
