@@ -381,6 +381,5 @@ class BarrierSet:
         x = ca.SX.sym("pose", 3)
         if self.hull.rotation_invariant:
             return ca.Function("h_hull", [x], [self.casadi(x[0:2])], ["pose"], ["h"])
-        e = ca.vertcat(ca.cos(x[2]), ca.sin(x[2]))
-        rows = [b.expr(x[0:2] + o * e, CASADI) for o in self.hull.offsets for b in self._circle if b.symbolic]
+        rows = [b.expr(q, CASADI) for q in self.hull.casadi_centres(x) for b in self._circle if b.symbolic]
         return ca.Function("h_hull", [x], [ca.vertcat(*rows) if rows else ca.SX(0, 1)], ["pose"], ["h"])

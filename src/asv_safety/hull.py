@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from . import _checks as check
@@ -46,8 +47,8 @@ class Hull:
     enclosing : float
         Radius of one circle around the reference point that covers the whole hull (m): what the
         uses that do not follow the heading keep (the traffic's rows, the goal's hold point, a call
-        without headings). Each model covers the
-        hull on its own; the circles' union and this circle need not contain each other.
+        without headings). Each model covers the hull on its own; the circles' union and this
+        circle need not contain each other.
     """
 
     offsets: tuple[float, ...]
@@ -88,6 +89,15 @@ class Hull:
         psi = np.asarray(headings, dtype=float)[..., None]
         e = np.stack(np.broadcast_arrays(np.cos(psi), np.sin(psi)), axis=-1)  # (..., 1, 2)
         return p[..., None, :] + np.asarray(self.offsets)[:, None] * e
+
+    def casadi_centres(self, pose: Any) -> list[Any]:
+        r"""The centres :math:`q_c = p + o_c e(\psi)` of a CasADi ``pose`` (3,): one (2, 1) expression per
+        circle; the reference point itself for a rotation-invariant hull (no heading enters).
+        """
+        if self.rotation_invariant:
+            return [pose[0:2]]
+        e = ca.vertcat(ca.cos(pose[2]), ca.sin(pose[2]))
+        return [pose[0:2] + o * e for o in self.offsets]
 
     def levers(self, headings: Any) -> np.ndarray:
         r"""How each centre moves with the heading, :math:`\partial q_c / \partial \psi = o_c e'(\psi)`:

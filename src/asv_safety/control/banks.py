@@ -121,9 +121,8 @@ class BankPlanes:
         K, rho = self.per_step, self.hull.radius
 
         def h(x: Any) -> Any:
-            e = ca.vertcat(ca.cos(x[2]), ca.sin(x[2]))
-            return ca.vertcat(*[ca.mtimes(P[c * K:(c + 1) * K, 0:2], x[0:2] + o * e) + P[c * K:(c + 1) * K, 2]
-                                for c, o in enumerate(self.hull.offsets)]) - rho - margin
+            return ca.vertcat(*[ca.mtimes(P[c * K:(c + 1) * K, 0:2], q) + P[c * K:(c + 1) * K, 2]
+                                for c, q in enumerate(self.hull.casadi_centres(x))]) - rho - margin
 
         h1 = h(X[0:3, k + 1])
         return h1 if hard else dcbf_residual(h1, h(X[0:3, k]), gamma)
