@@ -49,11 +49,8 @@ def test_unknown_mode(paper):
         make_controller(paper, "lqr")
 
 
-def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
-    ctrl = make_controller(paper, "mpc")
-    x, w = paper.x0.copy(), np.zeros(2)
-    F0, info0 = ctrl.step(x, w)
-    assert info0.fallback is None
+def _failing(ctrl, monkeypatch):
+    """Make every solve of ``ctrl`` report a solver error (its iterate is a solution otherwise)."""
     real = ctrl.problem.solve
 
     def broken(*args, **kwargs):
@@ -61,6 +58,14 @@ def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
         return type(res)(**{**res.__dict__, "status": SolveStatus.SOLVER_ERROR, "native_status": "injected"})
 
     monkeypatch.setattr(ctrl.problem, "solve", broken)
+
+
+def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
+    ctrl = make_controller(_with(paper, fallback="brake"), "mpc")
+    x, w = paper.x0.copy(), np.zeros(2)
+    F0, info0 = ctrl.step(x, w)
+    assert info0.fallback is None and ctrl.fallback_shield is None
+    _failing(ctrl, monkeypatch)
     rungs = []
     for _ in range(12):
         with pytest.warns(FallbackWarning, match="mpc: fell back"):
@@ -72,6 +77,54 @@ def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
     assert rungs[: paper.controller.horizon - 1] == ["shifted-plan"] * (paper.controller.horizon - 1)
     assert set(rungs[paper.controller.horizon - 1:]) == {"brake"}
     np.testing.assert_allclose(F, braking_action(ctrl.model, x, w, ctrl.u_min, ctrl.u_max))
+
+
+def _with(scenario, **controller):
+    import dataclasses
+
+    return scenario.replace(controller=dataclasses.replace(scenario.controller, **controller))
+
+
+@pytest.mark.parametrize("mode", ["mpc-cbf", "rmpc-cbf"])
+def test_a_failed_solve_falls_back_through_the_shield(paper, monkeypatch, mode):
+    """By default the ladder's input goes through the filter's certificate: braking is applied as it
+    is where it is safe, and changed where it is not."""
+    from asv_safety import shield as make_shield
+
+    scenario = no_budget(paper)
+    assert scenario.controller.fallback == "shield"
+    ctrl = make_controller(scenario, mode)
+    _failing(ctrl, monkeypatch)
+    reference = make_shield(scenario)
+    lo, hi = ctrl.u_min, ctrl.u_max
+    quiet = np.array([2.0, 2.0, 0.0, 0.0, 0.0, 0.0])  # at rest mid-channel: braking keeps every barrier
+    rushing = np.array([3.6, 2.0, 0.0, 0.6, 0.0, 0.0])  # too fast to brake short of obstacle 0
+    changed = []
+    for x in (quiet, rushing):
+        w = scenario.flow_field()(x[:2])
+        ctrl.reset()
+        reference.reset()
+        with pytest.warns(FallbackWarning, match=f"{mode}: fell back to shield"):
+            F, info = ctrl.step(x, w)
+        assert info.fallback.rung == "shield" and "brake through the certificate" in info.fallback.detail
+        expected, _ = reference.filter(x, w, braking_action(ctrl.model, x, w, lo, hi))
+        np.testing.assert_allclose(F, expected, atol=1e-9)
+        changed.append(float(np.abs(F - braking_action(ctrl.model, x, w, lo, hi)).max()))
+    assert changed[0] < 1e-6 < 1e-2 < changed[1], changed
+
+
+def test_a_shield_the_thrusters_cannot_hold_is_refused_with_the_way_out(root):
+    from asv_safety import load_scenario
+
+    weak = ["controller.u_min=[-0.001, -0.001, -0.001]", "controller.u_max=[0.001, 0.001, 0.001]",
+            "flow.field='none'", "flow.bound=0"]
+    with pytest.raises(ConfigError, match='set controller.fallback = "brake"') as err:
+        make_controller(load_scenario(root / "configs/paper.toml", weak), "mpc")
+    assert err.value.field == "controller.fallback"
+    ctrl = make_controller(load_scenario(root / "configs/paper.toml", [*weak, "controller.fallback='brake'"]), "mpc")
+    assert ctrl.fallback_shield is None
+    with pytest.raises(ConfigError, match="controller.fallback"):
+        load_scenario(root / "configs/paper.toml", ["controller.fallback='stop'"])
 
 
 def test_braking_action_slows_the_vessel(paper):

@@ -10,7 +10,8 @@ Every mode runs :meth:`PredictiveController.step`:
 4. the deadline: a step later than it is counted as a deadline miss, and with ``realtime``
    its answer is not applied;
 5. accept the plan's first input, or take the next rung of the :class:`FallbackLadder`
-   (a :class:`Fallback` record, a :class:`~asv_safety.errors.FallbackWarning` and a log record);
+   (a :class:`Fallback` record, a :class:`~asv_safety.errors.FallbackWarning` and a log record),
+   passed through the controller's :class:`SafetyShield` when it has one (rung ``"shield"``);
 6. ``commit`` the applied input;
 7. report a :class:`StepInfo`.
 """
@@ -35,27 +36,15 @@ from ..errors import FallbackWarning
 from ..margins import position_margins
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .fallback import FallbackLadder, braking_action
+from .fallback import FallbackLadder, SafetyShield, braking_action
 from .inputs import check_flow, check_step_inputs, implausibility, real_array
 
 FlowPrediction = Callable[[np.ndarray], np.ndarray]
 """The estimated flow at positions: ``(K, 2) -> (K, 2)`` (an estimator's ``flow_prediction``)."""
 
-__all__ = [
-    "SolveStatus",
-    "SOLUTION_PRESENT",
-    "FallbackCause",
-    "Fallback",
-    "Plan",
-    "StepInfo",
-    "Controller",
-    "PredictiveController",
-    "FlowPrediction",
-    "check_step_inputs",
-    "implausibility",
-    "real_array",
-    "tightening",
-]
+__all__ = ["SolveStatus", "SOLUTION_PRESENT", "FallbackCause", "Fallback", "Plan", "StepInfo", "Controller",
+           "PredictiveController", "SafetyShield", "FlowPrediction", "check_step_inputs", "implausibility",
+           "real_array", "tightening"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +90,9 @@ class Fallback:
     Attributes
     ----------
     rung : str
-        ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``; ``filter``:
+        ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``, or ``"shield"``
+        when that input went through the controller's shield (``detail`` says which, and what the
+        shield did); ``filter``:
         ``"backup"`` (the stored certified plan, continued), or ``"relaxed-plan"`` / ``"stop-here"``
         when that plan no longer keeps clear.
     cause : FallbackCause
@@ -254,11 +245,14 @@ class PredictiveController(abc.ABC):
         Discard an answer that misses the deadline and take the fallback ladder instead.
     traffic : TrafficModel, optional
         The traffic the controller is built for (none by default).
+    fallback_shield : SafetyShield, optional
+        What the fallback ladder's input passes through before it is applied (none by default: the
+        ladder's input as it is).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet, dt: float, u_min: Any, u_max: Any,
                  kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
-                 traffic: TrafficModel | None = None) -> None:
+                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None) -> None:
         self.mode = mode
         self.model = model
         self.barriers = barriers
@@ -270,6 +264,8 @@ class PredictiveController(abc.ABC):
         self.realtime = realtime
         self.traffic = TrafficModel(0, barriers.hull_radius) if traffic is None else traffic
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
+        self.fallback_shield = fallback_shield
+        self._shielding = False
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(mode={self.mode!r}, dt={self.dt}, barriers={len(self.barriers)}, "
@@ -295,8 +291,32 @@ class PredictiveController(abc.ABC):
         return self.ladder.fallback(x, w)
 
     def reset(self) -> None:
-        """Forget the fallback ladder's plan (modes extend this)."""
+        """Forget the fallback ladder's plan and the shield's memory (modes extend this)."""
         self.ladder.reset()
+        if self.fallback_shield is not None:
+            self.fallback_shield.reset()
+        self._shielding = False
+
+    def _fall_back(self, x: np.ndarray, w: np.ndarray, cause: FallbackCause, detail: str, cov: np.ndarray | None,
+                   traffic: Any) -> tuple[np.ndarray, Fallback]:
+        """The ladder's next rung, through the shield when there is one; warned and logged."""
+        F, rung = self.fallback(x, w)
+        if self.fallback_shield is not None:
+            F, rung, shielded = self._shielded(x, w, F, rung, cov, traffic)
+            detail = f"{detail}; {shielded}"
+        record = Fallback(rung, cause, detail)
+        message = f"{self.mode}: fell back to {rung} ({cause.value}: {detail})"
+        logger.warning(message)
+        warnings.warn(message, FallbackWarning, stacklevel=4)  # the caller of step()
+        return F, record
+
+    def _shielded(self, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str, cov: np.ndarray | None,
+                  traffic: Any) -> tuple[np.ndarray, str, str]:
+        """The ladder's input through the shield: the input applied, the rung and what the shield did."""
+        F, info = self.fallback_shield.filter(x, w, F, state_cov=cov, traffic=traffic)
+        self._shielding = True
+        own = info.extras.get("rung", "certified") if info.fallback is None else info.fallback.rung
+        return np.clip(F, self.u_min, self.u_max), "shield", f"{rung} through the certificate ({own})"
 
     def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
              flow: FlowPrediction | None = None) -> tuple[np.ndarray, StepInfo]:
@@ -343,14 +363,13 @@ class PredictiveController(abc.ABC):
         if fallback is None and plan.u is not None:
             F = np.clip(plan.u[0], self.u_min, self.u_max)
             self.ladder.accept(plan.u)
+            if self._shielding:  # the shield's stored plan was made for the states it last saw
+                self.fallback_shield.reset()
+            self._shielding = False
             record = None
         else:
             cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
-            F, rung = self.fallback(x, w)
-            record = Fallback(rung, cause, detail)
-            message = f"{self.mode}: fell back to {rung} ({record.cause.value}: {record.detail})"
-            logger.warning(message)
-            warnings.warn(message, FallbackWarning, stacklevel=2)
+            F, record = self._fall_back(x, w, cause, detail, cov, traffic)
         self.commit(x, F)
         info = StepInfo(status=plan.status, step_time=time.perf_counter() - t0, binding=plan.binding,
                         binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,

@@ -68,7 +68,8 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     problem = build_tracking_problem(model, barriers, c, kind, mode,
                                      max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
-                         realtime=c.realtime, traffic=traffic)
+                         realtime=c.realtime, traffic=traffic,
+                         fallback_shield=None if nominal else _shield(scenario, mode, model))
 
 
 def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:
@@ -78,7 +79,20 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
                                  max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
-                         deadline=c.deadline, realtime=c.realtime, traffic=traffic)
+                         deadline=c.deadline, realtime=c.realtime, traffic=traffic,
+                         fallback_shield=_shield(scenario, mode, model))
+
+
+def _shield(scenario: Scenario, mode: str, model: CyberShipII) -> Shield | None:
+    """The certificate an optimization mode's fallback passes through (``controller.fallback``)."""
+    if scenario.controller.fallback != "shield":
+        return None
+    try:
+        return make_shield(scenario, model=model)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc}; the fallback of mode {mode!r} passes through the filter's "
+                          'certificate (controller.fallback = "shield"): set controller.fallback = "brake" to '
+                          "run without it", field="controller.fallback") from exc
 
 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:

@@ -1,12 +1,26 @@
-"""The fallback ladder: the shifted previous plan, then braking."""
+"""The fallback ladder: the shifted previous plan, then braking; and what its input may pass through."""
 
 from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..model import NU, CyberShipII
 
-__all__ = ["FallbackLadder", "braking_action"]
+__all__ = ["FallbackLadder", "SafetyShield", "braking_action"]
+
+
+@runtime_checkable
+class SafetyShield(Protocol):
+    """What a controller's fallback passes through: the safe thrust nearest a desired one."""
+
+    def filter(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
+               traffic: Any = None) -> tuple[np.ndarray, Any]:
+        """The safe thrust nearest ``u_desired`` and the shield's own report (a ``StepInfo``)."""
+
+    def reset(self) -> None:
+        """Forget the shield's memory (its stored certified plan)."""
 
 
 def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,

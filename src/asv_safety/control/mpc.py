@@ -19,7 +19,7 @@ from ..barriers import BarrierSet
 from ..margins import largest_position_sigma
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, real_array
+from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, SafetyShield, real_array
 from .nlp import MpcResult, NlpProblem
 from .ocp import BarrierKind, ControllerConfig, OcpBuilder
 
@@ -58,14 +58,16 @@ class MpcController(PredictiveController):
         Enforce it (discard late answers).
     traffic : TrafficModel, optional
         The traffic its problem has rows for.
+    fallback_shield : SafetyShield, optional
+        What the fallback ladder's input passes through (``controller.fallback = "shield"``).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet,
                  reference: Callable[[np.ndarray], np.ndarray], config: ControllerConfig, problem: NlpProblem,
                  kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
-                 traffic: TrafficModel | None = None) -> None:
+                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None) -> None:
         super().__init__(mode, model, barriers, config.dt, config.u_min, config.u_max, kappa, deadline,
-                         realtime, traffic)
+                         realtime, traffic, fallback_shield)
         self.reference = reference
         self.problem = problem
         self.N = config.horizon
