@@ -205,15 +205,46 @@ POCKET = {**GATE, "name": "pocket", "start": {"pose": [0.0, 2.0, 0.0]},
 def test_a_hold_beyond_a_passage_the_gentle_profile_cannot_reach_gets_the_brisk_one():
     sc = scenario_from_dict({**POCKET, "vessel": {"hull": "circles"}})
     stops = make_controller(sc, "filter").stops
+    passage = (stops.points[:, 0] > 6.1) & (stops.points[:, 0] < 9.9)
+    assert passage.sum() > 50 and not np.any(stops.ok[passage])  # no hold in the passage, nor beside it
     inside = stops.points[~stops.ok]
-    assert inside[:, 0].min() < 6.0 and inside[:, 0].max() > 10.0  # no hold in the passage
-    x = np.array([8.0, 4.15, 0.0, 0.4, 0.0, 0.0])  # in the passage, 2.7 m before its end
+    first = stops.points[stops.ok & (stops.points[:, 0] > 9.9), 0].min()  # the first hold after the passage
+    x = np.array([first - 2.7, 4.15, 0.0, 0.4, 0.0, 0.0])  # in the passage, 2.7 m before it
     tail = stops.tail(x)
     assert tail is not None and tail.p_star[0] > inside[:, 0].max()
     speed = np.hypot(tail.ref[:, 2], tail.ref[:, 3])
     assert np.abs(np.diff(speed)).max() / stops.dt > stops.decel + 1e-6  # faster than the gentle rate
     stops.escape_decel = stops.decel
     assert stops.tail(x) is None  # the gentle profile alone does not get past the passage in time
+
+
+# two 1.7 m gaps at the lower bank with 4 m of open channel between them: the widest route keeps the gaps'
+# clearance past the open water too, too close to the bank for a hold on it
+TWO_GAPS = {**GATE, "name": "two-gaps", "start": {"pose": [0.0, 1.0, 0.0]},
+            "goal": {"pose": [20.0, 1.0, 0.0], "tolerance": 0.3},
+            "obstacle": [{"center": [7.0, 3.2], "radius": 1.5}, {"center": [13.0, 3.2], "radius": 1.5}]}
+
+
+def test_a_route_along_a_bank_past_open_water_has_holds_beside_it():
+    sc = scenario_from_dict({**TWO_GAPS, "vessel": {"hull": "circles"}})
+    stops = make_controller(sc, "filter").stops
+    beside = np.hypot(stops.shift[:, 0], stops.shift[:, 1]) > 0.0
+    between = (stops.points[:, 0] > 9.5) & (stops.points[:, 0] < 10.5)
+    assert np.all(beside[between] & stops.ok[between])  # no hold on the route there, but beside it
+    gaps = (np.abs(stops.points[:, 0] - 7.0) < 0.5) | (np.abs(stops.points[:, 0] - 13.0) < 0.5)
+    assert not np.any(stops.ok[gaps])  # between a bank and an obstacle the pushes cancel
+    ok = stops.ok.copy()
+    ok[-1] = False  # the goal's own hold point, as clear as it gets
+    held = stops.points[ok] + stops.shift[ok]
+    d = stops._hold_distances(held, stops.hold_psi[ok])[0].min(axis=1)
+    assert d.min() >= stops.clearance  # every hold, on the route or beside it, keeps the hold clearance
+    assert np.hypot(stops.shift[:, 0], stops.shift[:, 1]).max(initial=0.0) <= stops.clearance + 1e-9
+    x = np.array([6.5, 0.84, 0.0, 0.4, 0.0, 0.0])  # in the first gap, moving on
+    tail = stops.tail(x)
+    assert tail is not None and 8.5 < tail.p_star[0] < 11.5  # a hold between the gaps, not after the second
+    assert tail.p_star[1] > 0.84 + 0.05  # beside the route, away from the bank
+    k = int(np.argmin(np.abs(stops.points[:, 0] - tail.p_star[0])))
+    assert stops._hold_distances(tail.p_star[None], stops.hold_psi[k:k + 1])[0].min() >= stops.clearance - 0.02
 
 
 @pytest.mark.slow

@@ -36,6 +36,10 @@ from .rollout import Tail
 
 __all__ = ["StopPlanner", "hold_tail", "stop_here"]
 
+_AIM = 5e-3
+"""A hold point pushed off the route aims this far (m) beyond the hold clearance: the pushes halve what
+is lacking at each iteration and would reach the clearance itself only in the limit."""
+
 
 
 class StopPlanner:
@@ -87,22 +91,58 @@ class StopPlanner:
         self.points = self.route.point(self.s)
         ahead = self.route.point(np.minimum(self.s + spacing, L)) - self.route.point(np.maximum(self.s - spacing, 0.0))
         self.heading = np.arctan2(ahead[:, 1], ahead[:, 0])
-        self.ok = self._clear(barriers, clearance)
-        self.ok[-1] = True  # the goal's own hold point is clear by construction (or as clear as it gets)
         self.barriers, self.clearance = barriers, clearance
+        self.hold_psi = np.array([self.hold_heading(float(h)) for h in self.heading])
+        self.ok = self._hold_distances(self.points, self.hold_psi)[0].min(axis=1, initial=np.inf) >= clearance
+        self.ok[-1] = True  # the goal's own hold point is clear by construction (or as clear as it gets)
+        self.shift = np.zeros_like(self.points)
+        off = ~self.ok
+        if np.any(off) and len(barriers):
+            self.shift[off], self.ok[off] = self._shifted_holds(off)
 
-    def _clear(self, barriers: BarrierSet, clearance: float) -> np.ndarray:
-        """Which route points a hold may be at: every barrier ``clearance`` (m) away, from the one hull circle,
-        or from each circle of the hull at rest along the route (at the holdable heading nearest it).
+    def _hold_distances(self, points: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clearances (K, m) and gradients (K, m, 2) of the hull at rest at ``points`` (K, 2) with headings
+        ``psi`` (K,): of the one hull circle to every barrier, or of each circle to every barrier.
         """
-        if not len(barriers):
-            return np.ones(len(self.s), dtype=bool)
-        hull = barriers.hull
+        hull, K = self.barriers.hull, len(points)
+        if not len(self.barriers):
+            return np.zeros((K, 0)), np.zeros((K, 0, 2))
         if hull.rotation_invariant:
-            return barriers.distances(self.points)[0].min(axis=1) >= clearance
-        psi = np.array([self.hold_heading(float(h)) for h in self.heading])
-        q = hull.centres(self.points, psi).reshape(-1, 2)
-        return barriers.distances(q, circles=True)[0].reshape(len(self.s), -1).min(axis=1) >= clearance
+            return self.barriers.distances(points)
+        d, g = self.barriers.distances(hull.centres(points, psi).reshape(-1, 2), circles=True)
+        return d.reshape(K, -1), g.reshape(K, -1, 2)
+
+    def _shifted_holds(self, which: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
+        r"""Hold points beside the route where it passes too close to a barrier for a hold on it.
+
+        Each route point of ``which`` (a mask) is pushed across the route (along its normal :math:`n`) by
+        the gradients of the clearances it lacks, :math:`q \leftarrow q + n n^\top \tfrac12 \sum_i g_i
+        \max(0, c - d_i(q))`, so that a route that keeps
+        only a passage's clearance past a wider stretch of water still has holds there. A point
+        qualifies when the hold clearance :math:`c` is reached within a shift of :math:`c` (the pushes aim
+        :data:`_AIM` beyond it); between two
+        barriers closer than that (inside the passage) the pushes cancel and it does not.
+
+        Returns
+        -------
+        shift : ndarray, shape (K, 2)
+            The shift to the hold beside each point (zero where there is none).
+        ok : ndarray, shape (K,)
+        """
+        p0, psi = self.points[which], self.hold_psi[which]
+        normal = np.column_stack([-np.sin(self.heading[which]), np.cos(self.heading[which])])
+        q = p0.copy()
+        for _ in range(iterations):
+            d, g = self._hold_distances(q, psi)
+            lack = np.maximum(self.clearance + _AIM - d, 0.0)
+            if not np.any(lack > 0.0):
+                break
+            push = 0.5 * (g * lack[..., None]).sum(axis=1)
+            q = q + np.sum(push * normal, axis=1, keepdims=True) * normal  # across the route only
+        d = self._hold_distances(q, psi)[0].min(axis=1)
+        shift = q - p0
+        ok = (d >= self.clearance) & (np.hypot(shift[:, 0], shift[:, 1]) <= self.clearance)
+        return np.where(ok[:, None], shift, 0.0), ok
 
     @staticmethod
     def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20,
@@ -217,6 +257,9 @@ class StopPlanner:
         # the thrusters hold every flow of the box (the route's corners would ask for yaw jumps)
         psi_hold = self.hold_heading(float(x[2]))
         heading = x[2] + alpha * (psi_hold - x[2])
+        k_star = int(cand[0])
+        if np.any(self.shift[k_star]):  # a hold beside the route: the reference ends there, progressively
+            pos = pos + alpha[:, None] * (self.points[k_star] + self.shift[k_star] - pos[-1])[None, :]
         ref = np.column_stack([pos, vel, heading, acc])
         ref[-1, 2:4] = 0.0
         ref[-1, 5:7] = 0.0
