@@ -202,8 +202,28 @@ POCKET = {**GATE, "name": "pocket", "start": {"pose": [0.0, 2.0, 0.0]},
           "obstacle": [{"center": [8.0, 1.5], "radius": 2.0}], "simulation": {"t_max": 60.0}}
 
 
-def test_a_hold_beyond_a_passage_the_gentle_profile_cannot_reach_gets_the_brisk_one():
+def test_the_stop_is_lengthened_to_cross_the_longest_stretch_without_a_hold():
     sc = scenario_from_dict({**POCKET, "vessel": {"hull": "circles"}})
+    ctrl = make_controller(sc, "filter")
+    stops = ctrl.stops
+    assert ctrl.filter.M == stops.steps > sc.filter.backup_steps
+    assert stops.steps_to_cross() <= stops.steps
+    s_ok = stops.s[stops.ok]
+    k = int(np.argmax(np.diff(s_ok)))  # the passage: the longest stretch without a hold
+    s0 = s_ok[k] - stops.cruise ** 2 / (2.0 * stops.decel) + 0.01  # too late to stop before it
+    p, ahead = stops.route.point(s0), stops.route.point(s0 + 0.1)
+    x = np.array([p[0], p[1], np.arctan2(*(ahead - p)[::-1]), stops.cruise, 0.0, 0.0])
+    tail = stops.tail(x)
+    assert tail is not None and tail.p_star[0] > 10.0  # crosses it, at the cruise speed
+    fixed = scenario_from_dict({**POCKET, "vessel": {"hull": "circles"}, "filter": {"backup_steps_max": 40}})
+    short = make_controller(fixed, "filter")
+    assert short.filter.M == 40 and short.stops.tail(x) is None
+    with pytest.raises(ConfigError, match="backup_steps_max"):
+        scenario_from_dict({**POCKET, "filter": {"backup_steps": 50, "backup_steps_max": 40}})
+
+
+def test_a_hold_beyond_a_passage_the_gentle_profile_cannot_reach_gets_the_brisk_one():
+    sc = scenario_from_dict({**POCKET, "vessel": {"hull": "circles"}, "filter": {"backup_steps_max": 40}})
     stops = make_controller(sc, "filter").stops
     passage = (stops.points[:, 0] > 6.1) & (stops.points[:, 0] < 9.9)
     assert passage.sum() > 50 and not np.any(stops.ok[passage])  # no hold in the passage, nor beside it

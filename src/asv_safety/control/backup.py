@@ -100,6 +100,26 @@ class StopPlanner:
         if np.any(off) and len(barriers):
             self.shift[off], self.ok[off] = self._shifted_holds(off)
 
+    def steps_to_cross(self) -> int:
+        r"""Tail steps the stopping reference needs to cross the route's longest stretch without a hold.
+
+        A plan whose tail starts at the cruise speed :math:`v` and a braking distance
+        :math:`v^2 / (2 a)` before the last hold of a stretch of length :math:`G` (arc length between
+        consecutive hold points) must end at the first hold after it: :math:`D = G + v^2 / (2 a)`,
+        at the brisk rate :math:`a_e` (``escape_decel``) and settled,
+
+        .. math::
+
+            T = \frac{D - v^2 / (2 a_e)}{v} + \frac{v}{a_e} + t_{settle}, \qquad
+            M = \lceil T / \Delta t \rceil .
+        """
+        s_ok = self.s[self.ok]
+        gap = float(np.max(np.diff(s_ok), initial=0.0))
+        v, a = self.cruise, self.escape_decel
+        distance = gap + v * v / (2.0 * self.decel)
+        t = max(distance - v * v / (2.0 * a), 0.0) / v + v / a + self.settle
+        return int(math.ceil(t / self.dt - 1e-9))
+
     def _hold_distances(self, points: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Clearances (K, m) and gradients (K, m, 2) of the hull at rest at ``points`` (K, 2) with headings
         ``psi`` (K,): of the one hull circle to every barrier, or of each circle to every barrier.

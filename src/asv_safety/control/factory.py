@@ -98,22 +98,33 @@ def _shield(scenario: Scenario, mode: str, model: CyberShipII) -> Shield | None:
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
     c = scenario.controller
     nominal = _mpc(scenario, "mpc", model, reference, nominal=True)
-    flt = RobustCbfFilter(model, nominal.barriers, scenario.disturbance_set(), c, scenario.filter,
-                          kappa=scenario.estimator.tightening_kappa)
     route = getattr(reference, "route", None)
     if route is None:  # regulation to the goal: the straight line there is where a plan may stop
         route = Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
+    flt, stops = _certificate(scenario, model, nominal.barriers, route, scenario.filter.backup_steps)
+    longer = min(stops.steps_to_cross(), scenario.filter.backup_steps_max)
+    if longer > flt.M:  # a stretch of the route without a hold that the shortest stop cannot cross
+        flt, stops = _certificate(scenario, model, nominal.barriers, route, longer)
+    if isinstance(reference, GiveWay):  # the reference keeps room for a certified hold wherever it leads
+        reference.clearance = reference.margin = stops.clearance
+    return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime,
+                            traffic=traffic_model(scenario))
+
+
+def _certificate(scenario: Scenario, model: CyberShipII, barriers: Any, route: Route, steps: int
+                 ) -> tuple[RobustCbfFilter, StopPlanner]:
+    """The certificate with ``steps`` stopping steps, and where along ``route`` its plans may stop."""
+    c = scenario.controller
+    settings = dataclasses.replace(scenario.filter, backup_steps=steps)
+    flt = RobustCbfFilter(model, barriers, scenario.disturbance_set(), c, settings,
+                          kappa=scenario.estimator.tightening_kappa)
     # a hold point needs its hold disk (the tube at rest, with room for a plan that has not quite
     # settled) and the margin it has at the end of a plan
     reach = max(float(flt.terminal.radius(0.0, offset=o).max()) for o in flt.barriers.hull.offsets)
-    need = 1.5 * reach + scenario.filter.min_margin + \
-        scenario.filter.margin_growth * (flt.N + flt.M)
+    need = 1.5 * reach + settings.min_margin + settings.margin_growth * (flt.N + flt.M)
     stops = StopPlanner(route, flt.barriers, need, c.dt, flt.M, c.cruise_speed,
                         hold_heading=flt.terminal.nearest_heading)
-    if isinstance(reference, GiveWay):  # the reference keeps room for a certified hold wherever it leads
-        reference.clearance = reference.margin = need
-    return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime,
-                            traffic=traffic_model(scenario))
+    return flt, stops
 
 
 def make_controller(scenario: Scenario, mode: str | None = None, *, model: CyberShipII | None = None,

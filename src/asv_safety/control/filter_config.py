@@ -25,7 +25,11 @@ class FilterConfig:
     """Free steps of the certified plan (``None``: the MPC horizon), where it may steer (sway is weak:
     a lateral correction needs the bow turned, which takes seconds); then the stopping policy."""
     backup_steps: int = 40
-    """Steps of the hold policy after the free steps (the certified stop)."""
+    """Steps of the hold policy after the free steps (the certified stop), at least."""
+    backup_steps_max: int = 100
+    """The most steps of the hold policy: where the route has a stretch without a hold point (a narrow
+    passage) that ``backup_steps`` cannot cross from the cruise speed, the stop is lengthened to the
+    steps it takes, up to this (equal to ``backup_steps``: fixed)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
@@ -63,6 +67,11 @@ class FilterConfig:
         if self.horizon is not None:
             check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
         check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
+        check.set_field(self, "backup_steps_max",
+                        check.integer("filter.backup_steps_max", self.backup_steps_max, 1, 200))
+        if self.backup_steps_max < self.backup_steps:
+            raise ConfigError(f"filter.backup_steps_max = {self.backup_steps_max} is below filter.backup_steps = "
+                              f"{self.backup_steps}", field="filter.backup_steps_max")
         check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
         check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
         check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))
