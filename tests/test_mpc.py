@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -111,6 +113,31 @@ def test_a_failed_solve_falls_back_through_the_shield(paper, monkeypatch, mode):
         np.testing.assert_allclose(F, expected, atol=1e-9)
         changed.append(float(np.abs(F - braking_action(ctrl.model, x, w, lo, hi)).max()))
     assert changed[0] < 1e-6 < 1e-2 < changed[1], changed
+
+
+def test_the_shield_keeps_clear_where_braking_alone_does_not(paper, monkeypatch):
+    """A solver that fails at every step from a state at speed: braking alone hits an obstacle or a bank, the
+    shielded ladder keeps every barrier on the true trajectory (exact state and flow)."""
+    from asv_safety import CyberShipII
+
+    plant, flow, bs = CyberShipII(paper.vessel), paper.flow_field(), paper.barrier_set()
+    starts = [np.array([3.4, 2.3, -0.2, 0.7, 0.0, 0.0]),  # towards obstacle 0
+              np.array([14.0, 0.9, -0.5, 0.6, -0.1, 0.0])]  # towards the lower bank
+    least = {}
+    for fallback in ("brake", "shield"):
+        ctrl = make_controller(_with(no_budget(paper), fallback=fallback), "mpc-cbf")
+        _failing(ctrl, monkeypatch)
+        for i, x0 in enumerate(starts):
+            ctrl.reset()
+            x, low = x0.copy(), np.inf
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FallbackWarning)
+                for _ in range(40):
+                    F, _ = ctrl.step(x, flow(x[:2]))
+                    x = plant.step(x, F, flow(x[:2]), paper.controller.dt)
+                    low = min(low, float(bs.clearances(x[:2], x[2]).min()))
+            least[fallback, i] = low
+    assert all(least["brake", i] < 0.0 <= least["shield", i] for i in range(len(starts))), least
 
 
 def test_a_shield_the_thrusters_cannot_hold_is_refused_with_the_way_out(root):

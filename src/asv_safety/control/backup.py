@@ -41,7 +41,6 @@ _AIM = 5e-3
 is lacking at each iteration and would reach the clearance itself only in the limit."""
 
 
-
 class StopPlanner:
     """Stopping references along a route.
 
@@ -135,13 +134,17 @@ class StopPlanner:
     def _shifted_holds(self, which: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
         r"""Hold points beside the route where it passes too close to a barrier for a hold on it.
 
-        Each route point of ``which`` (a mask) is pushed across the route (along its normal :math:`n`) by
-        the gradients of the clearances it lacks, :math:`q \leftarrow q + n n^\top \tfrac12 \sum_i g_i
-        \max(0, c - d_i(q))`, so that a route that keeps
-        only a passage's clearance past a wider stretch of water still has holds there. A point
-        qualifies when the hold clearance :math:`c` is reached within a shift of :math:`c` (the pushes aim
-        :data:`_AIM` beyond it); between two
-        barriers closer than that (inside the passage) the pushes cancel and it does not.
+        Each route point of ``which`` (a mask) is pushed across the route (along its normal :math:`n`)
+        by the gradients of the clearances it lacks,
+
+        .. math::
+
+            q \leftarrow q + n n^\top \tfrac12 \sum_i g_i \max(0, c - d_i(q)),
+
+        so that a route that keeps only a passage's clearance past a wider stretch of water still has
+        holds there. A point qualifies when the hold clearance :math:`c` is reached within a shift of
+        :math:`c` (the pushes aim :data:`_AIM` beyond it); between two barriers closer than that
+        (inside the passage) the pushes cancel and it does not.
 
         Returns
         -------
