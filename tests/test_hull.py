@@ -10,6 +10,7 @@ import pytest
 from shapely.geometry import Point, Polygon
 
 from asv_safety import ConfigError, FallbackWarning, make_controller, scenario_from_dict, simulate
+from asv_safety.errors import RobustnessWarning
 from asv_safety.hull import Hull
 from asv_safety.model import VesselParams
 
@@ -208,16 +209,18 @@ def test_the_stop_is_lengthened_to_cross_the_longest_stretch_without_a_hold():
     stops = ctrl.stops
     assert ctrl.filter.M == stops.steps > sc.filter.backup_steps
     assert stops.steps_to_cross() <= stops.steps
-    s_ok = stops.s[stops.ok]
-    k = int(np.argmax(np.diff(s_ok)))  # the passage: the longest stretch without a hold
-    s0 = s_ok[k] - stops.cruise ** 2 / (2.0 * stops.decel) + 0.01  # too late to stop before it
-    p, ahead = stops.route.point(s0), stops.route.point(s0 + 0.1)
-    x = np.array([p[0], p[1], np.arctan2(*(ahead - p)[::-1]), stops.cruise, 0.0, 0.0])
-    tail = stops.tail(x)
-    assert tail is not None and tail.p_star[0] > 10.0  # crosses it, at the cruise speed
     fixed = scenario_from_dict({**POCKET, "vessel": {"hull": "circles"}, "filter": {"backup_steps_max": 40}})
-    short = make_controller(fixed, "filter")
-    assert short.filter.M == 40 and short.stops.tail(x) is None
+    with pytest.warns(RobustnessWarning, match="needs 6[0-9] stopping steps; filter.backup_steps_max allows 40"):
+        short = make_controller(fixed, "filter").stops
+    assert short.steps == 40
+    s_ok = short.s[short.ok]
+    k = int(np.argmax(np.diff(s_ok)))  # the passage: the longest stretch without a hold
+    s0 = s_ok[k] - short.cruise ** 2 / (2.0 * short.decel) + 0.01  # too late to stop before it
+    p, ahead = short.route.point(s0), short.route.point(s0 + 0.1)
+    x = np.array([p[0], p[1], np.arctan2(*(ahead - p)[::-1]), short.cruise, 0.0, 0.0])
+    assert short.tail(x) is None  # the shortest stop cannot cross it
+    tail = stops.tail(x)
+    assert tail is not None and tail.p_star[0] > 10.0  # the lengthened one crosses it, at the cruise speed
     with pytest.raises(ConfigError, match="backup_steps_max"):
         scenario_from_dict({**POCKET, "filter": {"backup_steps": 50, "backup_steps_max": 40}})
 
@@ -245,8 +248,9 @@ TWO_GAPS = {**GATE, "name": "two-gaps", "start": {"pose": [0.0, 1.0, 0.0]},
             "obstacle": [{"center": [7.0, 3.2], "radius": 1.5}, {"center": [13.0, 3.2], "radius": 1.5}]}
 
 
-def test_a_route_along_a_bank_past_open_water_has_holds_beside_it():
-    sc = scenario_from_dict({**TWO_GAPS, "vessel": {"hull": "circles"}})
+@pytest.mark.parametrize("hull", ["circles", "circle"])
+def test_a_route_along_a_bank_past_open_water_has_holds_beside_it(hull):
+    sc = scenario_from_dict({**TWO_GAPS, "vessel": {"hull": hull}})
     stops = make_controller(sc, "filter").stops
     beside = np.hypot(stops.shift[:, 0], stops.shift[:, 1]) > 0.0
     between = (stops.points[:, 0] > 9.5) & (stops.points[:, 0] < 10.5)
@@ -256,15 +260,17 @@ def test_a_route_along_a_bank_past_open_water_has_holds_beside_it():
     ok = stops.ok.copy()
     ok[-1] = False  # the goal's own hold point, as clear as it gets
     held = stops.points[ok] + stops.shift[ok]
-    d = stops._hold_distances(held, stops.hold_psi[ok])[0].min(axis=1)
+    bs = sc.barrier_set()
+    d = np.array([bs.clearances(p, psi).min() for p, psi in zip(held, stops.hold_psi[ok], strict=True)])
     assert d.min() >= stops.clearance  # every hold, on the route or beside it, keeps the hold clearance
     assert np.hypot(stops.shift[:, 0], stops.shift[:, 1]).max(initial=0.0) <= stops.clearance + 1e-9
     x = np.array([6.5, 0.84, 0.0, 0.4, 0.0, 0.0])  # in the first gap, moving on
     tail = stops.tail(x)
     assert tail is not None and 8.5 < tail.p_star[0] < 11.5  # a hold between the gaps, not after the second
     assert tail.p_star[1] > 0.84 + 0.05  # beside the route, away from the bank
-    k = int(np.argmin(np.abs(stops.points[:, 0] - tail.p_star[0])))
-    assert stops._hold_distances(tail.p_star[None], stops.hold_psi[k:k + 1])[0].min() >= stops.clearance - 0.02
+    at_rest = sc.barrier_set().clearances(tail.ref[-1, :2], tail.ref[-1, 4])  # where and how the tail ends
+    assert at_rest.min() >= stops.clearance - 0.02
+    assert np.allclose(tail.ref[-1, :2], tail.p_star) and np.allclose(tail.ref[-1, 2:4], 0.0)
 
 
 @pytest.mark.slow

@@ -63,7 +63,7 @@ def _failing(ctrl, monkeypatch):
 
 
 def test_solver_failure_falls_back_and_the_loop_goes_on(paper, monkeypatch):
-    ctrl = make_controller(_with(paper, fallback="brake"), "mpc")
+    ctrl = make_controller(_with(paper, fallback="ladder"), "mpc")
     x, w = paper.x0.copy(), np.zeros(2)
     F0, info0 = ctrl.step(x, w)
     assert info0.fallback is None and ctrl.fallback_shield is None
@@ -100,7 +100,7 @@ def test_a_failed_solve_falls_back_through_the_shield(paper, monkeypatch, mode):
     reference = make_shield(scenario)
     lo, hi = ctrl.u_min, ctrl.u_max
     quiet = np.array([2.0, 2.0, 0.0, 0.0, 0.0, 0.0])  # at rest mid-channel: braking keeps every barrier
-    rushing = np.array([3.6, 2.0, 0.0, 0.6, 0.0, 0.0])  # too fast to brake short of obstacle 0
+    rushing = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])  # towards the lower bank: braking is not certified
     changed = []
     for x in (quiet, rushing):
         w = scenario.flow_field()(x[:2])
@@ -112,32 +112,74 @@ def test_a_failed_solve_falls_back_through_the_shield(paper, monkeypatch, mode):
         expected, _ = reference.filter(x, w, braking_action(ctrl.model, x, w, lo, hi))
         np.testing.assert_allclose(F, expected, atol=1e-9)
         changed.append(float(np.abs(F - braking_action(ctrl.model, x, w, lo, hi)).max()))
-    assert changed[0] < 1e-6 < 1e-2 < changed[1], changed
+    assert changed[0] < 1e-6 and changed[1] > 1e-2, changed
 
 
-def test_the_shield_keeps_clear_where_braking_alone_does_not(paper, monkeypatch):
-    """A solver that fails at every step from a state at speed: braking alone hits an obstacle or a bank, the
-    shielded ladder keeps every barrier on the true trajectory (exact state and flow)."""
+class _RecordingShield:
+    """A shield that halves the desired input and records what it is asked."""
+
+    def __init__(self):
+        self.asked, self.resets = [], 0
+
+    def filter(self, x_hat, w_hat, u_desired, position_cov=None, state_cov=None, traffic=None):
+        from asv_safety.control import StepInfo
+
+        self.asked.append(np.array(u_desired, dtype=float))
+        return 0.5 * np.asarray(u_desired), StepInfo(status=SolveStatus.OPTIMAL, step_time=0.0,
+                                                     extras={"rung": "hard"})
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_the_ladder_goes_through_the_shield_and_the_shield_forgets_once_a_plan_is_back(paper, monkeypatch):
+    ctrl = make_controller(_with(no_budget(paper), fallback="ladder"), "mpc")
+    shield = ctrl.fallback_shield = _RecordingShield()
+    x, w = paper.x0.copy(), np.zeros(2)
+    ctrl.step(x, w)  # a plan: the shield is not asked
+    assert not shield.asked
+    real = ctrl.problem.solve
+    _failing(ctrl, monkeypatch)
+    for _ in range(2):
+        with pytest.warns(FallbackWarning, match="fell back to shield") as caught:
+            F, info = ctrl.step(x, w)
+        assert caught[0].filename == __file__  # the warning points at the caller of step()
+        np.testing.assert_allclose(F, 0.5 * shield.asked[-1])  # what the shield returned is applied
+        assert info.fallback.rung == "shield" and "shifted-plan through the certificate (hard)" in info.fallback.detail
+    assert len(shield.asked) == 2 and shield.resets == 0
+    monkeypatch.setattr(ctrl.problem, "solve", real)
+    ctrl.step(x, w)
+    ctrl.step(x, w)
+    assert shield.resets == 1  # forgotten once, when a plan is applied again
+
+
+def test_the_shielded_ladder_applies_only_certified_inputs_and_keeps_clear(paper, monkeypatch):
+    """A solver that fails at every step, from states at speed: once the shield certifies the ladder's input,
+    every later step applies a certified input (a new plan or the last one continued), the true trajectory
+    keeps every barrier (exact state and flow), and with more room than braking alone."""
     from asv_safety import CyberShipII
 
     plant, flow, bs = CyberShipII(paper.vessel), paper.flow_field(), paper.barrier_set()
-    starts = [np.array([3.4, 2.3, -0.2, 0.7, 0.0, 0.0]),  # towards obstacle 0
-              np.array([14.0, 0.9, -0.5, 0.6, -0.1, 0.0])]  # towards the lower bank
+    starts = [np.array([3.2, 2.2, 0.0, 0.7, 0.0, 0.0]),  # towards obstacle 0
+              np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])]  # towards the lower bank
     least = {}
-    for fallback in ("brake", "shield"):
+    for fallback in ("ladder", "shield"):
         ctrl = make_controller(_with(no_budget(paper), fallback=fallback), "mpc-cbf")
         _failing(ctrl, monkeypatch)
         for i, x0 in enumerate(starts):
             ctrl.reset()
-            x, low = x0.copy(), np.inf
+            x, low, rungs = x0.copy(), np.inf, []
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", FallbackWarning)
                 for _ in range(40):
-                    F, _ = ctrl.step(x, flow(x[:2]))
+                    F, info = ctrl.step(x, flow(x[:2]))
+                    rungs.append(info.fallback.rung)
                     x = plant.step(x, F, flow(x[:2]), paper.controller.dt)
                     low = min(low, float(bs.clearances(x[:2], x[2]).min()))
             least[fallback, i] = low
-    assert all(least["brake", i] < 0.0 <= least["shield", i] for i in range(len(starts))), least
+            if fallback == "shield":  # once certified, certified at every step: the certificate is recursive
+                assert "shield" in rungs[:3] and set(rungs[rungs.index("shield"):]) == {"shield"}, rungs
+    assert all(0.0 <= least["ladder", i] < least["shield", i] for i in range(len(starts))), least
 
 
 def test_a_shield_the_thrusters_cannot_hold_is_refused_with_the_way_out(root):
@@ -145,10 +187,10 @@ def test_a_shield_the_thrusters_cannot_hold_is_refused_with_the_way_out(root):
 
     weak = ["controller.u_min=[-0.001, -0.001, -0.001]", "controller.u_max=[0.001, 0.001, 0.001]",
             "flow.field='none'", "flow.bound=0"]
-    with pytest.raises(ConfigError, match='set controller.fallback = "brake"') as err:
+    with pytest.raises(ConfigError, match='set controller.fallback = "ladder"') as err:
         make_controller(load_scenario(root / "configs/paper.toml", weak), "mpc")
-    assert err.value.field == "controller.fallback"
-    ctrl = make_controller(load_scenario(root / "configs/paper.toml", [*weak, "controller.fallback='brake'"]), "mpc")
+    assert err.value.field == "flow.bound"  # what is wrong; the message names the way out
+    ctrl = make_controller(load_scenario(root / "configs/paper.toml", [*weak, "controller.fallback='ladder'"]), "mpc")
     assert ctrl.fallback_shield is None
     with pytest.raises(ConfigError, match="controller.fallback"):
         load_scenario(root / "configs/paper.toml", ["controller.fallback='stop'"])

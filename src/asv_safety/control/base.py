@@ -36,7 +36,7 @@ from ..errors import FallbackWarning
 from ..margins import position_margins
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .fallback import FallbackLadder, SafetyShield, braking_action
+from .fallback import FallbackLadder, SafetyShield, braking_action, through_shield
 from .inputs import check_flow, check_step_inputs, implausibility, real_array
 
 FlowPrediction = Callable[[np.ndarray], np.ndarray]
@@ -307,16 +307,15 @@ class PredictiveController(abc.ABC):
         record = Fallback(rung, cause, detail)
         message = f"{self.mode}: fell back to {rung} ({cause.value}: {detail})"
         logger.warning(message)
-        warnings.warn(message, FallbackWarning, stacklevel=4)  # the caller of step()
+        warnings.warn(message, FallbackWarning, stacklevel=3)  # the caller of step()
         return F, record
 
     def _shielded(self, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str, cov: np.ndarray | None,
                   traffic: Any) -> tuple[np.ndarray, str, str]:
-        """The ladder's input through the shield: the input applied, the rung and what the shield did."""
-        F, info = self.fallback_shield.filter(x, w, F, state_cov=cov, traffic=traffic)
+        """The ladder's input through the shield (:func:`~.fallback.through_shield`)."""
         self._shielding = True
-        own = info.extras.get("rung", "certified") if info.fallback is None else info.fallback.rung
-        return np.clip(F, self.u_min, self.u_max), "shield", f"{rung} through the certificate ({own})"
+        F, rung, detail = through_shield(self.fallback_shield, x, w, F, rung, cov, traffic)
+        return np.clip(F, self.u_min, self.u_max), rung, detail
 
     def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
              flow: FlowPrediction | None = None) -> tuple[np.ndarray, StepInfo]:
@@ -371,7 +370,9 @@ class PredictiveController(abc.ABC):
             cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
             F, record = self._fall_back(x, w, cause, detail, cov, traffic)
         self.commit(x, F)
-        info = StepInfo(status=plan.status, step_time=time.perf_counter() - t0, binding=plan.binding,
+        step_time = time.perf_counter() - t0
+        late = late or (self.deadline is not None and step_time > self.deadline)  # the shield's time counts
+        info = StepInfo(status=plan.status, step_time=step_time, binding=plan.binding,
                         binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,
                         fallback=record, deadline_miss=late, plan_u=plan.u, plan_x=plan.x,
                         extras={**plan.extras, "margin_max": float(np.max(margin, initial=0.0))})
@@ -386,6 +387,9 @@ class PredictiveController(abc.ABC):
         w_c = np.clip(w, -limits.FLOW_THRUST_RATIO * thrust, limits.FLOW_THRUST_RATIO * thrust)
         F = braking_action(self.model, x_c, w_c, self.u_min, self.u_max)
         self.ladder.reset()  # the last plan was made for a state this estimate contradicts
+        if self._shielding:  # and so was the shield's
+            self.fallback_shield.reset()
+        self._shielding = False
         record = Fallback("brake", FallbackCause.IMPLAUSIBLE_INPUT, why)
         message = f"{self.mode}: fell back to brake ({record.cause.value}: {why})"
         logger.warning(message)

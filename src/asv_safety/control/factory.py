@@ -7,12 +7,13 @@ settings. Nothing in :mod:`asv_safety.control` imports it back.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, RobustnessWarning
 from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, plan_route
 from ..traffic_forecast import TrafficModel
@@ -69,7 +70,7 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
                                      max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
                          realtime=c.realtime, traffic=traffic,
-                         fallback_shield=None if nominal else _shield(scenario, mode, model))
+                         fallback_shield=None if nominal else _shield(scenario, mode, model, reference))
 
 
 def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:
@@ -80,35 +81,57 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
                                  max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
                          deadline=c.deadline, realtime=c.realtime, traffic=traffic,
-                         fallback_shield=_shield(scenario, mode, model))
+                         fallback_shield=_shield(scenario, mode, model, reference))
 
 
-def _shield(scenario: Scenario, mode: str, model: CyberShipII) -> Shield | None:
-    """The certificate an optimization mode's fallback passes through (``controller.fallback``)."""
+def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> Shield | None:
+    """The certificate an optimization mode's fallback passes through (``controller.fallback``), on the route
+    of the mode's ``reference``.
+    """
     if scenario.controller.fallback != "shield":
         return None
     try:
-        return make_shield(scenario, model=model)
+        return Shield(_filter(scenario, model, make_reference(scenario, getattr(reference, "route", None))))
     except ConfigError as exc:
         raise ConfigError(f"{exc}; the fallback of mode {mode!r} passes through the filter's "
-                          'certificate (controller.fallback = "shield"): set controller.fallback = "brake" to '
-                          "run without it", field="controller.fallback") from exc
+                          'certificate (controller.fallback = "shield"): set controller.fallback = "ladder" to '
+                          "run without it", field=exc.field) from exc
 
 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
     c = scenario.controller
     nominal = _mpc(scenario, "mpc", model, reference, nominal=True)
-    route = getattr(reference, "route", None)
-    if route is None:  # regulation to the goal: the straight line there is where a plan may stop
-        route = Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
+    planned = getattr(reference, "route", None)
+    # regulation to the goal: the straight line there is where a plan may stop
+    route = planned if planned is not None else Route(np.array([scenario.x0[:2], scenario.x_goal[:2]]))
     flt, stops = _certificate(scenario, model, nominal.barriers, route, scenario.filter.backup_steps)
-    longer = min(stops.steps_to_cross(), scenario.filter.backup_steps_max)
-    if longer > flt.M:  # a stretch of the route without a hold that the shortest stop cannot cross
-        flt, stops = _certificate(scenario, model, nominal.barriers, route, longer)
+    if planned is not None:  # a straight line may cross an obstacle: its chord is no passage to cross
+        flt, stops = _lengthened(scenario, model, nominal.barriers, route, flt, stops)
     if isinstance(reference, GiveWay):  # the reference keeps room for a certified hold wherever it leads
         reference.clearance = reference.margin = stops.clearance
     return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime,
                             traffic=traffic_model(scenario))
+
+
+def _lengthened(scenario: Scenario, model: CyberShipII, barriers: Any, route: Route, flt: RobustCbfFilter,
+                stops: StopPlanner) -> tuple[RobustCbfFilter, StopPlanner]:
+    """The certificate with the stopping steps that cross the route's longest stretch without a hold
+    (:meth:`~.backup.StopPlanner.steps_to_cross`), up to ``filter.backup_steps_max``.
+
+    A longer stop asks a little more margin of a hold (``margin_growth`` per step), which can widen a
+    stretch: the steps are recomputed until they cross it (three rounds at most).
+    """
+    cap = scenario.filter.steps_cap
+    for _ in range(3):
+        needed = stops.steps_to_cross()
+        if needed <= flt.M or flt.M >= cap:
+            break
+        flt, stops = _certificate(scenario, model, barriers, route, min(needed, cap))
+    if (needed := stops.steps_to_cross()) > flt.M:
+        warnings.warn(f"the route's longest stretch without a hold point needs {needed} stopping steps; "
+                      f"filter.backup_steps_max allows {flt.M}: the vessel may stop, safe, in front of it",
+                      RobustnessWarning, stacklevel=4)
+    return flt, stops
 
 
 def _certificate(scenario: Scenario, model: CyberShipII, barriers: Any, route: Route, steps: int

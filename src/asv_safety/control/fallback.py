@@ -2,22 +2,27 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from ..model import NU, CyberShipII
 
-__all__ = ["FallbackLadder", "SafetyShield", "braking_action"]
+if TYPE_CHECKING:
+    from .base import StepInfo
+
+__all__ = ["CERTIFIED_RUNGS", "FallbackLadder", "SafetyShield", "braking_action", "through_shield"]
+
+CERTIFIED_RUNGS = frozenset({"hard", "backup"})
+"""The shield's rungs whose input a fallback applies: a new certified plan, or the last one continued."""
 
 
-@runtime_checkable
 class SafetyShield(Protocol):
     """What a controller's fallback passes through: the safe thrust nearest a desired one."""
 
     def filter(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
-               traffic: Any = None) -> tuple[np.ndarray, Any]:
-        """The safe thrust nearest ``u_desired`` and the shield's own report (a ``StepInfo``)."""
+               traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
+        """The safe thrust nearest ``u_desired`` and the shield's own report."""
 
     def reset(self) -> None:
         """Forget the shield's memory (its stored certified plan)."""
@@ -90,3 +95,19 @@ class FallbackLadder:
             return self._plan[self._age].copy(), "shifted-plan"
         self._plan = None
         return braking_action(self.model, x, w, self.u_min, self.u_max), "brake"
+
+
+def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str,
+                   cov: np.ndarray | None, traffic: Any) -> tuple[np.ndarray, str, str]:
+    """The ladder's input ``F`` (3,) of rung ``rung`` through ``shield``: the input to apply, its rung and what
+    the shield did.
+
+    The shield's answer replaces ``F`` only when it is certified (:data:`CERTIFIED_RUNGS`: a new
+    certified plan, rung ``"shield"``). An uncertified answer (a relaxed plan, stopping here) can be
+    worse than braking from a state that is already lost, so ``F`` is then applied as it is.
+    """
+    F_safe, info = shield.filter(x, w, F, state_cov=cov, traffic=traffic)
+    own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
+    if own not in CERTIFIED_RUNGS:
+        return F, rung, f"the certificate found no certified plan ({own}): {rung} as it is"
+    return np.asarray(F_safe, dtype=float), "shield", f"{rung} through the certificate ({own})"

@@ -26,10 +26,10 @@ class FilterConfig:
     a lateral correction needs the bow turned, which takes seconds); then the stopping policy."""
     backup_steps: int = 40
     """Steps of the hold policy after the free steps (the certified stop), at least."""
-    backup_steps_max: int = 100
-    """The most steps of the hold policy: where the route has a stretch without a hold point (a narrow
-    passage) that ``backup_steps`` cannot cross from the cruise speed, the stop is lengthened to the
-    steps it takes, up to this (equal to ``backup_steps``: fixed)."""
+    backup_steps_max: int | None = None
+    """The most steps of the hold policy (``None``: 100, or ``backup_steps`` if more): where the route has
+    a stretch without a hold point (a narrow passage) that ``backup_steps`` cannot cross from the cruise
+    speed, the stop is lengthened to the steps it takes, up to this (equal to ``backup_steps``: fixed)."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
@@ -53,6 +53,11 @@ class FilterConfig:
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
 
+    @property
+    def steps_cap(self) -> int:
+        """The most stopping steps: ``backup_steps_max``, or 100 (``backup_steps`` if more) when unset."""
+        return self.backup_steps_max if self.backup_steps_max is not None else max(100, self.backup_steps)
+
     def __post_init__(self) -> None:
         check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
         if self.nominal_Q is not None:
@@ -67,9 +72,10 @@ class FilterConfig:
         if self.horizon is not None:
             check.set_field(self, "horizon", check.integer("filter.horizon", self.horizon, 1, 100))
         check.set_field(self, "backup_steps", check.integer("filter.backup_steps", self.backup_steps, 1, 200))
-        check.set_field(self, "backup_steps_max",
-                        check.integer("filter.backup_steps_max", self.backup_steps_max, 1, 200))
-        if self.backup_steps_max < self.backup_steps:
+        if self.backup_steps_max is not None:
+            check.set_field(self, "backup_steps_max",
+                            check.integer("filter.backup_steps_max", self.backup_steps_max, 1, 200))
+        if self.steps_cap < self.backup_steps:
             raise ConfigError(f"filter.backup_steps_max = {self.backup_steps_max} is below filter.backup_steps = "
                               f"{self.backup_steps}", field="filter.backup_steps_max")
         check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))

@@ -135,7 +135,7 @@ class ControllerConfig:
     """What the optimization modes (``mpc`` ... ``rmpc-cbf``) apply when their optimizer has no answer:
     ``"shield"`` passes the fallback ladder's input (the shifted plan, then braking) through the ``filter``
     mode's robust certificate, which keeps the nearest input whose plan keeps every barrier for every
-    flow of the set and ends at rest at a clear hold point; ``"brake"``: the ladder's input as it is (the
+    flow of the set and ends at rest at a clear hold point; ``"ladder"``: the ladder's input as it is (the
     paper's methods alone, which have no terminal set and can lose feasibility for good)."""
     realtime: bool = False
     """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
@@ -169,7 +169,7 @@ class ControllerConfig:
         check.set_field(self, "solver", check.choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
-        check.set_field(self, "fallback", check.choice("controller.fallback", self.fallback, ("shield", "brake")))
+        check.set_field(self, "fallback", check.choice("controller.fallback", self.fallback, ("shield", "ladder")))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
         check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
         check.set_field(self, "traffic_hull",
