@@ -221,11 +221,15 @@ def test_weak_thrusters_warn_that_the_robust_set_cannot_be_rejected(paper):
         _with_thrust(offset, (-0.01,) * 3, (0.01,) * 3, 0.0001)  # an offset larger than the field: its key
     weak = _with_thrust(paper, (-0.5,) * 3, (0.5,) * 3, paper.flow.bound)
     assert limits.robust_authority(weak) is not None
-    with pytest.warns(RobustnessWarning, match="the robust modes cannot reject the disturbance set"):
-        simulate(weak, mode="rmpc-cbf", t_max=0.2)
-    # the certificate needs a plan that ends at rest: a box the thrusters cannot hold is refused
+    # the certificate needs a plan that ends at rest: a box the thrusters cannot hold is refused, also as
+    # the optimization modes' shielded fallback, with the way out
     with pytest.raises(ConfigError, match="flow.bound exceeds what the thrusters hold at rest at any heading"):
         simulate(weak, mode="filter", t_max=0.2)
+    with pytest.raises(ConfigError, match='set controller.fallback = "ladder"'):
+        simulate(weak, mode="rmpc-cbf", t_max=0.2)
+    weak = weak.replace(controller=dataclasses.replace(weak.controller, fallback="ladder"))
+    with pytest.warns(RobustnessWarning, match="the robust modes cannot reject the disturbance set"):
+        simulate(weak, mode="rmpc-cbf", t_max=0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RobustnessWarning)
         simulate(weak, mode="mpc", t_max=0.2)  # a non-robust mode does not use the bound

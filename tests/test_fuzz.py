@@ -144,7 +144,9 @@ def test_any_scenario_dict_is_refused_naming_a_field_or_runs_within_its_bounds(d
     assert np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.h))
     if build == 0:  # one in five valid scenarios also builds the cheapest controller and takes a step
         event("controller built")
-        ctrl = make_controller(sc, "mpc")
+        # without the shielded fallback, which builds the filter's certificate (and refuses a flow box the
+        # thrusters cannot hold at rest, a clean ConfigError tested elsewhere)
+        ctrl = make_controller(sc.replace(controller=dataclasses.replace(sc.controller, fallback="ladder")), "mpc")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", AsvSafetyWarning)
             F, _ = ctrl.step(sc.x0, np.zeros(2))

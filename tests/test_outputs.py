@@ -59,7 +59,7 @@ def parked():
 
     return load_scenario(CONFIGS / "paper.toml", ["controller.u_min=[-0.001, -0.001, -0.001]",
                                                   "controller.u_max=[0.001, 0.001, 0.001]", "flow.field='none'",
-                                                  "flow.bound=0",
+                                                  "flow.bound=0", "controller.fallback='ladder'",
                                                   "estimator.enabled=false"])
 
 

@@ -42,9 +42,10 @@ def test_nan_from_the_nlp_solver_is_a_solver_error_and_falls_back(paper, monkeyp
     ctrl = make_controller(paper, "mpc-cbf")
     ctrl.step(paper.x0, np.zeros(2))
     _nan_nlp(ctrl, monkeypatch)
-    with pytest.warns(FallbackWarning, match="mpc-cbf: fell back to shifted-plan"):
+    with pytest.warns(FallbackWarning, match="mpc-cbf: fell back to shield"):
         F, info = ctrl.step(paper.x0, np.zeros(2))
-    assert info.status is SolveStatus.SOLVER_ERROR and info.fallback.rung == "shifted-plan"
+    assert info.status is SolveStatus.SOLVER_ERROR and info.fallback.rung == "shield"
+    assert "shifted-plan through the certificate" in info.fallback.detail
     assert np.all(np.isfinite(F))
 
 
