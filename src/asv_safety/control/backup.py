@@ -37,12 +37,8 @@ from .rollout import Tail
 __all__ = ["StopPlanner", "hold_tail", "stop_here"]
 
 _AIM = 5e-3
-"""A hold point pushed off the route aims this far (m) beyond the hold clearance: a curved barrier's
-clearance grows slower than its tangent says, and each push would reach the clearance only in the limit."""
-
-_GRAZING = 0.1
-"""A clearance whose gradient is this close to parallel to the route (its component across the route,
-unit-free) is made up as if it were this steep: the push stays bounded, and the point fails if it cannot."""
+"""A hold point pushed off the route aims this far (m) beyond the hold clearance: a push makes up half of
+what each clearance lacks, so alone against one barrier it would reach the clearance only in the limit."""
 
 
 class StopPlanner:
@@ -146,19 +142,19 @@ class StopPlanner:
     def _shifted_holds(self, which: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
         r"""Hold points beside the route where it passes too close to a barrier for a hold on it.
 
-        Each route point of ``which`` (a mask) is moved across the route (along its normal :math:`n`)
-        by what its clearances lack, each divided by how fast it grows along :math:`n`
-        (:math:`a_i = g_i^\top n`, at least :data:`_GRAZING` in size):
+        Each route point of ``which`` (a mask) is pushed across the route (along its normal :math:`n`)
+        by the gradients of the clearances it lacks,
 
         .. math::
 
-            q \leftarrow q + n \Big[ \max_{a_i > 0} \frac{\ell_i}{|a_i|} - \max_{a_i < 0} \frac{\ell_i}{|a_i|} \Big],
-            \qquad \ell_i = \max(0, c + \epsilon - d_i(q)),
+            q \leftarrow q + n n^\top \tfrac12 \sum_i g_i \max(0, c + \epsilon - d_i(q)),
 
-        over every barrier and hull circle :math:`i` (:math:`\epsilon` = :data:`_AIM`), so that a route that
-        keeps only a passage's clearance past a wider stretch of water still has holds there. A point
-        qualifies when the hold clearance :math:`c` is reached within a shift of :math:`c`; between two
-        barriers closer than that (inside the passage) the moves cancel and it does not.
+        over every barrier and hull circle :math:`i` (:math:`\epsilon` = :data:`_AIM`), so that a route
+        that keeps only a passage's clearance past a wider stretch of water still has holds there.
+        Against one barrier a push makes up half of the lack; the circles of a hull beside a bank
+        each add theirs, and the point may overshoot a little (it is checked where it lands). A
+        point qualifies when the hold clearance :math:`c` is reached within a shift of :math:`c`;
+        between two barriers closer than that (inside the passage) the pushes cancel and it does not.
 
         Returns
         -------
@@ -174,11 +170,8 @@ class StopPlanner:
             lack = np.maximum(self.clearance + _AIM - d, 0.0)
             if not np.any(lack > 0.0):
                 break
-            along = np.einsum("kmi,ki->km", g, normal)  # how fast each clearance grows across the route
-            move = lack / np.maximum(np.abs(along), _GRAZING)  # the move that makes up each lack
-            up = np.max(np.where(along > 0.0, move, 0.0), axis=1, initial=0.0)
-            down = np.max(np.where(along < 0.0, move, 0.0), axis=1, initial=0.0)
-            q = q + (up - down)[:, None] * normal  # barriers on both sides: the moves cancel
+            push = 0.5 * (g * lack[..., None]).sum(axis=1)
+            q = q + np.sum(push * normal, axis=1, keepdims=True) * normal  # across the route only
         d = self._hold_distances(q, psi)[0].min(axis=1)
         shift = q - p0
         ok = (d >= self.clearance) & (np.hypot(shift[:, 0], shift[:, 1]) <= self.clearance)
@@ -299,9 +292,9 @@ class StopPlanner:
         heading = x[2] + alpha * (psi_hold - x[2])
         k_star = int(cand[0])
         if np.any(self.shift[k_star]):  # a hold beside the route: the reference ends there, progressively
-            offset = alpha[:, None] * (self.points[k_star] + self.shift[k_star] - pos[-1])[None, :]
-            pos, vel = pos + offset, vel + np.diff(np.vstack([0.0 * offset[:1], offset]), axis=0) / self.dt
-            acc = np.diff(np.vstack([vel[:1], vel]), axis=0) / self.dt
+            # (positions only, as for a hold moved off a traffic vessel's course: the policy's feedback
+            # answers the difference, and the certificate checks the states it gives)
+            pos = pos + alpha[:, None] * (self.points[k_star] + self.shift[k_star] - pos[-1])[None, :]
         ref = np.column_stack([pos, vel, heading, acc])
         ref[-1, 2:4] = 0.0
         ref[-1, 5:7] = 0.0

@@ -119,15 +119,13 @@ def _lengthened(scenario: Scenario, model: CyberShipII, barriers: Any, route: Ro
     (:meth:`~.backup.StopPlanner.steps_to_cross`), up to ``filter.backup_steps_max``.
 
     A longer stop asks a little more margin of a hold (``margin_growth`` per step), which can widen a
-    stretch: the steps are recomputed until they cross it (three rounds at most).
+    stretch a little; the steps are measured once, on the shortest stop.
     """
     cap = scenario.filter.steps_cap
-    for _ in range(3):
-        needed = stops.steps_to_cross()
-        if needed <= flt.M or flt.M >= cap:
-            break
+    needed = stops.steps_to_cross()
+    if needed > flt.M and flt.M < cap:
         flt, stops = _certificate(scenario, model, barriers, route, min(needed, cap))
-    if (needed := stops.steps_to_cross()) > flt.M:
+    if needed > flt.M:
         warnings.warn(f"the route's longest stretch without a hold point needs {needed} stopping steps; "
                       f"filter.backup_steps_max allows {flt.M}: the vessel may stop, safe, in front of it",
                       RobustnessWarning, stacklevel=4)
