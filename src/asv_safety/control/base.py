@@ -11,7 +11,8 @@ Every mode runs :meth:`PredictiveController.step`:
    its answer is not applied;
 5. accept the plan's first input, or take the next rung of the :class:`FallbackLadder`
    (a :class:`Fallback` record, a :class:`~asv_safety.errors.FallbackWarning` and a log record),
-   passed through the controller's :class:`SafetyShield` when it has one (rung ``"shield"``);
+   passed through the controller's :class:`SafetyShield` when it has one (rung ``"shield"`` when
+   the shield's answer is certified and applied);
 6. ``commit`` the applied input;
 7. report a :class:`StepInfo`.
 """
@@ -91,8 +92,8 @@ class Fallback:
     ----------
     rung : str
         ``"shifted-plan"`` (the next input of the last accepted plan) or ``"brake"``, or ``"shield"``
-        when that input went through the controller's shield (``detail`` says which, and what the
-        shield did); ``filter``:
+        when the controller's shield certified a plan near that input and its first input was applied
+        (``detail`` says which rung went through, and what the shield did); ``filter``:
         ``"backup"`` (the stored certified plan, continued), or ``"relaxed-plan"`` / ``"stop-here"``
         when that plan no longer keeps clear.
     cause : FallbackCause
