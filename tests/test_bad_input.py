@@ -28,8 +28,8 @@ CASES = {
     "centre as a string": ([("center = [5.0, 2.0]", 'center = "82"')], "obstacle[0].center must be a list of 2"),
     "radius as a string": ([("radius = 0.4", 'radius = "0.4"')], "obstacle[0].radius must be a number, got '0.4'"),
     "border of booleans": ([("a = 0.0\nb = 1.0", "a = false\nb = true")], "border[0].a must be a number, got False"),
-    "thrust matrix of strings": ([("[controller]\n", '[vessel]\nthrust_matrix = [["0", "0", "1"], ["1", "0", "0"], '
-                                                  '["0.5", "-0.1", "0.1"]]\n\n[controller]\n')],
+    "thrust matrix of strings": ([('hull = "circles"\n', 'hull = "circles"\nthrust_matrix = [["0", "0", "1"], '
+                                                  '["1", "0", "0"], ["0.5", "-0.1", "0.1"]]\n')],
                                  "vessel.thrust_matrix[0][0] must be a number, got '0'"),
     "table for a number": ([("[controller]\n", "[vessel.m]\nkg = 23.8\n\n[controller]\n")],
                            "vessel.m must be a number"),
@@ -56,10 +56,10 @@ CASES = {
     "plant work": ([("dt = 0.2", "dt = 0.01"), ("seed = 0", "seed = 0\nsubsteps = 1000")],
                    "simulation.substeps x t_max / dt = 9e+06 plant sub-steps exceeds the limit of 1000000"),
     "run length": ([("t_max = 90.0", "t_max = 1e6")], "control steps exceeds the limit of 50000"),
-    "positive damping": ([("[controller]\n", "[vessel]\nXu = 50.0\n\n[controller]\n")], "vessel.Xu must be <= 0"),
-    "undamped sway": ([("[controller]\n", "[vessel]\nYv = 0.0\nYvv = 0.0\n\n[controller]\n")],
+    "positive damping": ([('hull = "circles"\n', 'hull = "circles"\nXu = 50.0\n')], "vessel.Xu must be <= 0"),
+    "undamped sway": ([('hull = "circles"\n', 'hull = "circles"\nYv = 0.0\nYvv = 0.0\n')],
                       "vessel.Yv, Yvv are all 0: the sway is undamped"),
-    "stiff vessel": ([("[controller]\n", "[vessel]\nIz = 0.001\nNrd = 0.0\nxg = 0.0\n\n[controller]\n")],
+    "stiff vessel": ([('hull = "circles"\n', 'hull = "circles"\nIz = 0.001\nNrd = 0.0\nxg = 0.0\n')],
                      "simulation.substeps = 4 is too few"),
     "goal equal to start": ([("pose = [25.0, 3.0, 0.0]", "pose = [0.0, 2.0, 0.0]")],
                             "goal.tolerance = 0.3 is not below the start's distance to the goal"),
@@ -70,7 +70,7 @@ CASES = {
     "thrust bound 1e7": ([("u_max = [8.0, 8.0, 8.0]", "u_max = [8.0, 1e7, 8.0]")],
                          "controller.u_max must not exceed 1e+06 N"),
     "border far away": ([("c = 5.0", "c = 1e8")], "border[1].c puts the line 1e+08 m from the origin"),
-    "number beyond 1e9": ([("[controller]\n", "[vessel]\nm = 1e12\n\n[controller]\n")],
+    "number beyond 1e9": ([('hull = "circles"\n', 'hull = "circles"\nm = 1e12\n')],
                           "vessel.m must not exceed 1e+09 in magnitude"),
     "seed beyond 64 bits": ([("seed = 0", "seed = 99999999999999999999")], "simulation.seed must be <= "),
 }
