@@ -207,16 +207,10 @@ def test_braking_action_slows_the_vessel(paper):
     assert np.linalg.norm(x[3:]) < 0.05
 
 
-def _with_flow_model(scenario, value):
-    import dataclasses
-
-    return scenario.replace(controller=dataclasses.replace(scenario.controller, flow_model=value))
-
-
 def test_flow_model_none_predicts_without_the_flow(paper):
     x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])
     w = np.array([1.2, -0.9])
-    blind = make_controller(_with_flow_model(paper, "none"), "mpc-cbf")
+    blind = make_controller(_with(paper, flow_model="none"), "mpc-cbf")
     seeing = make_controller(paper, "mpc-cbf")
     _, with_w = blind.step(x, w)
     blind.reset()
@@ -228,14 +222,14 @@ def test_flow_model_none_predicts_without_the_flow(paper):
                                    blind.model.step(with_w.plan_x[k], with_w.plan_u[k], np.zeros(2), 0.2), atol=1e-6)
     _, informed = seeing.step(x, w)
     assert np.max(np.abs(informed.plan_u - with_w.plan_u)) > 0.1  # "estimate" does use it
-    assert make_controller(_with_flow_model(paper, "none"), "filter").nominal.flow_model == "none"
-    assert make_controller(_with_flow_model(paper, "none"), "rmpc-cbf").flow_model == "none"
+    assert make_controller(_with(paper, flow_model="none"), "filter").nominal.flow_model == "none"
+    assert make_controller(_with(paper, flow_model="none"), "rmpc-cbf").flow_model == "none"
 
 
 def test_flow_model_prediction_predicts_with_the_flow_along_the_horizon(paper):
     x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])
     w = np.array([0.2, -0.1])
-    ahead = make_controller(_with_flow_model(no_budget(paper), "prediction"), "mpc-cbf")
+    ahead = make_controller(_with(no_budget(paper), flow_model="prediction"), "mpc-cbf")
     held = make_controller(no_budget(paper), "mpc-cbf")
     asked = []
 
@@ -268,4 +262,4 @@ def test_flow_model_prediction_predicts_with_the_flow_along_the_horizon(paper):
 def test_flow_model_is_checked(paper):
     match = r"controller.flow_model must be one of 'estimate', 'prediction', 'none'.*'none'\?"
     with pytest.raises(ConfigError, match=match):
-        _with_flow_model(paper, "nine")
+        _with(paper, flow_model="nine")

@@ -298,25 +298,29 @@ class PredictiveController(abc.ABC):
             self.fallback_shield.reset()
         self._shielding = False
 
+    def _forget_shield(self) -> None:
+        """Reset the shield if it was used since: its stored plan was made for the states it last saw."""
+        if self._shielding:
+            self.fallback_shield.reset()
+        self._shielding = False
+
     def _fall_back(self, x: np.ndarray, w: np.ndarray, cause: FallbackCause, detail: str, cov: np.ndarray | None,
                    traffic: Any) -> tuple[np.ndarray, Fallback]:
         """The ladder's next rung, through the shield when there is one; warned and logged."""
         F, rung = self.fallback(x, w)
-        if self.fallback_shield is not None:
-            F, rung, shielded = self._shielded(x, w, F, rung, cov, traffic)
-            detail = f"{detail}; {shielded}"
+        if self.fallback_shield is not None:  # fallback.through_shield: a certified answer, or F as it is
+            self._shielding = True
+            F, rung, shielded = through_shield(self.fallback_shield, x, w, F, rung, cov, traffic)
+            F, detail = np.clip(F, self.u_min, self.u_max), f"{detail}; {shielded}"
         record = Fallback(rung, cause, detail)
-        message = f"{self.mode}: fell back to {rung} ({cause.value}: {detail})"
-        logger.warning(message)
-        warnings.warn(message, FallbackWarning, stacklevel=3)  # the caller of step()
+        self._announce(record)
         return F, record
 
-    def _shielded(self, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str, cov: np.ndarray | None,
-                  traffic: Any) -> tuple[np.ndarray, str, str]:
-        """The ladder's input through the shield (:func:`~.fallback.through_shield`)."""
-        self._shielding = True
-        F, rung, detail = through_shield(self.fallback_shield, x, w, F, rung, cov, traffic)
-        return np.clip(F, self.u_min, self.u_max), rung, detail
+    def _announce(self, record: Fallback) -> None:
+        """Log and warn a fallback (the warning points at the caller of :meth:`step`)."""
+        message = f"{self.mode}: fell back to {record.rung} ({record.cause.value}: {record.detail})"
+        logger.warning(message)
+        warnings.warn(message, FallbackWarning, stacklevel=4)
 
     def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
              flow: FlowPrediction | None = None) -> tuple[np.ndarray, StepInfo]:
@@ -363,16 +367,14 @@ class PredictiveController(abc.ABC):
         if fallback is None and plan.u is not None:
             F = np.clip(plan.u[0], self.u_min, self.u_max)
             self.ladder.accept(plan.u)
-            if self._shielding:  # the shield's stored plan was made for the states it last saw
-                self.fallback_shield.reset()
-            self._shielding = False
+            self._forget_shield()
             record = None
         else:
             cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
             F, record = self._fall_back(x, w, cause, detail, cov, traffic)
         self.commit(x, F)
         step_time = time.perf_counter() - t0
-        late = late or (self.deadline is not None and step_time > self.deadline)  # the shield's time counts
+        late = self.deadline is not None and step_time > self.deadline  # the whole step, the shield's time too
         info = StepInfo(status=plan.status, step_time=step_time, binding=plan.binding,
                         binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,
                         fallback=record, deadline_miss=late, plan_u=plan.u, plan_x=plan.x,
@@ -388,12 +390,8 @@ class PredictiveController(abc.ABC):
         w_c = np.clip(w, -limits.FLOW_THRUST_RATIO * thrust, limits.FLOW_THRUST_RATIO * thrust)
         F = braking_action(self.model, x_c, w_c, self.u_min, self.u_max)
         self.ladder.reset()  # the last plan was made for a state this estimate contradicts
-        if self._shielding:  # and so was the shield's
-            self.fallback_shield.reset()
-        self._shielding = False
+        self._forget_shield()  # and so was the shield's
         record = Fallback("brake", FallbackCause.IMPLAUSIBLE_INPUT, why)
-        message = f"{self.mode}: fell back to brake ({record.cause.value}: {why})"
-        logger.warning(message)
-        warnings.warn(message, FallbackWarning, stacklevel=3)
+        self._announce(record)
         self.commit(x_c, F)
         return F, StepInfo(status=SolveStatus.SKIPPED, step_time=time.perf_counter() - t0, fallback=record)

@@ -25,6 +25,7 @@ from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
 from .ocp import MODES, BarrierKind
 from .rmpc import RMPC_MODES, build_rmpc_problem
+from .terminal import TerminalSet
 
 if TYPE_CHECKING:
     from ..scenario import Scenario
@@ -124,7 +125,7 @@ def _lengthened(scenario: Scenario, model: CyberShipII, barriers: Any, route: Ro
     cap = scenario.filter.steps_cap
     needed = stops.steps_to_cross()
     if needed > flt.M and flt.M < cap:
-        flt, stops = _certificate(scenario, model, barriers, route, min(needed, cap))
+        flt, stops = _certificate(scenario, model, barriers, route, min(needed, cap), terminal=flt.terminal)
     if needed > flt.M:
         warnings.warn(f"the route's longest stretch without a hold point needs {needed} stopping steps; "
                       f"filter.backup_steps_max allows {flt.M}: the vessel may stop, safe, in front of it",
@@ -132,13 +133,15 @@ def _lengthened(scenario: Scenario, model: CyberShipII, barriers: Any, route: Ro
     return flt, stops
 
 
-def _certificate(scenario: Scenario, model: CyberShipII, barriers: Any, route: Route, steps: int
-                 ) -> tuple[RobustCbfFilter, StopPlanner]:
-    """The certificate with ``steps`` stopping steps, and where along ``route`` its plans may stop."""
+def _certificate(scenario: Scenario, model: CyberShipII, barriers: Any, route: Route, steps: int,
+                 terminal: TerminalSet | None = None) -> tuple[RobustCbfFilter, StopPlanner]:
+    """The certificate with ``steps`` stopping steps, and where along ``route`` its plans may stop
+    (``terminal``: an already calibrated terminal set, which does not depend on ``steps``).
+    """
     c = scenario.controller
     settings = dataclasses.replace(scenario.filter, backup_steps=steps)
     flt = RobustCbfFilter(model, barriers, scenario.disturbance_set(), c, settings,
-                          kappa=scenario.estimator.tightening_kappa)
+                          kappa=scenario.estimator.tightening_kappa, terminal=terminal)
     # a hold point needs its hold disk (the tube at rest, with room for a plan that has not quite
     # settled) and the margin it has at the end of a plan
     reach = max(float(flt.terminal.radius(0.0, offset=o).max()) for o in flt.barriers.hull.offsets)

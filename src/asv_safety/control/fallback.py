@@ -102,9 +102,10 @@ def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.nda
     """The ladder's input ``F`` (3,) of rung ``rung`` through ``shield``: the input to apply, its rung and what
     the shield did.
 
-    The shield's answer replaces ``F`` only when it is certified (:data:`CERTIFIED_RUNGS`: a new
-    certified plan, rung ``"shield"``). An uncertified answer (a relaxed plan, stopping here) can be
-    worse than braking from a state that is already lost, so ``F`` is then applied as it is.
+    The shield's answer replaces ``F`` (rung ``"shield"``) only when it is certified
+    (:data:`CERTIFIED_RUNGS`: a new certified plan, or the last one continued). An uncertified
+    answer (a relaxed plan, stopping here) can be worse than braking from a state that is already
+    lost, so ``F`` is then applied as it is, with its own rung.
     """
     F_safe, info = shield.filter(x, w, F, state_cov=cov, traffic=traffic)
     own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
