@@ -134,9 +134,10 @@ class ControllerConfig:
     fallback: str = "shield"
     """What the optimization modes (``mpc`` ... ``rmpc-cbf``) apply when their optimizer has no answer:
     ``"shield"`` passes the fallback ladder's input (the shifted plan, then braking) through the ``filter``
-    mode's robust certificate, which keeps the nearest input whose plan keeps every barrier for every
-    flow of the set and ends at rest at a clear hold point; ``"ladder"``: the ladder's input as it is (the
-    paper's methods alone, which have no terminal set and can lose feasibility for good)."""
+    mode's robust certificate and applies its answer when it is certified (a plan near that input that
+    keeps every barrier for every flow of the set and ends at rest at a clear hold point), else the
+    ladder's input; ``"ladder"``: the ladder's input as it is (the paper's methods alone, which have no
+    terminal set and can lose feasibility for good)."""
     realtime: bool = False
     """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
     is replaced by the fallback ladder. Off by default, so that a simulated run depends only on the
