@@ -28,6 +28,7 @@ from asv_safety.control.codegen import (
     generate_source,
 )
 from asv_safety.control.fastcall import FastFunction
+from asv_safety.control.rollout import OpenLoop
 from asv_safety.errors import ConfigError, DimensionError
 from asv_safety.model import CyberShipII
 
@@ -121,6 +122,18 @@ def test_compiled_rollout_equals_the_interpreted_rollout_and_a_numpy_loop(model,
             np.testing.assert_allclose(A[:, 6 * k:6 * k + 6], A_k, rtol=0, atol=1e-10)
             np.testing.assert_allclose(B[:, 3 * k:3 * k + 3], B_k, rtol=0, atol=1e-10)
             np.testing.assert_allclose(E[:, 2 * k:2 * k + 2], E_k, rtol=0, atol=1e-10)
+
+
+def test_the_controllers_open_loop_steps_equal_the_numpy_model(model):
+    """The compiled step the controllers roll their plans with is the model's own step, to rounding."""
+    loop = OpenLoop(model, DT)
+    for x, F, w in draws(np.random.default_rng(3), 50, horizon=5):
+        V = F.T
+        xk = x
+        for v in V:
+            xk = model.step(xk, v, w[:, 0], DT)
+        np.testing.assert_allclose(loop.step(x, V[0], w[:, 0]), model.step(x, V[0], w[:, 0], DT), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(loop.final(x, V, w[:, 0]), xk, rtol=0, atol=1e-11)
 
 
 def test_the_source_and_its_key_depend_on_the_structure_only(model):

@@ -175,6 +175,11 @@ class VesselParams:
         m_a = -np.array([[self.Xud, 0.0, 0.0], [0.0, self.Yvd, self.Yrd], [0.0, self.Nvd, self.Nrd]])
         return m_rb + m_a
 
+    @cached_property
+    def M_inv(self) -> np.ndarray:
+        """``M^{-1}``, shape (3, 3); computed once (the dynamics use it at every evaluation)."""
+        return np.linalg.inv(self.M)
+
     @property
     def hull_radius(self) -> float:
         """Half-diagonal of the hull, ``sqrt(w^2 + l^2) / 2`` (m)."""
@@ -269,7 +274,7 @@ def vessel_rhs(x: Any, F: Any, w: Any, p: VesselParams, ops: Ops) -> Any:
     tau_d = flow_in_body(psi, w, ops)
     cn, dn = coriolis_force(nu, p, ops), damping_force(nu, p, ops)
     rhs = [tau[i] + tau_d[i] - cn[i] - dn[i] for i in range(3)]
-    Minv = np.linalg.inv(p.M)
+    Minv = p.M_inv
     nu_dot = [Minv[i, 0] * rhs[0] + Minv[i, 1] * rhs[1] + Minv[i, 2] * rhs[2] for i in range(3)]
     return ops.stack([c * u - s * v, s * u + c * v, r, *nu_dot])
 

@@ -41,7 +41,7 @@ from .hold import STOP_GAINS, HoldLaw
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
-from .rollout import Linearization, Prediction, Tail, VertexRollouts
+from .rollout import Linearization, OpenLoop, Prediction, Tail, VertexRollouts
 from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
 from .terminal import TerminalSet
 
@@ -89,6 +89,7 @@ class RobustCbfFilter:
             if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
+        self.open_loop = OpenLoop(model, self.dt)
         self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1)
         self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
                                      settings.slack_penalty, settings.trust_region, settings.input_trust)
@@ -209,9 +210,7 @@ class RobustCbfFilter:
 
     def _stopping(self, ctx: Step, V: np.ndarray, stop: Callable[[np.ndarray], Tail | None] | None) -> Tail:
         """The settled stopping reference after the free inputs ``V`` (see :meth:`settle`)."""
-        xk = np.asarray(ctx.x, dtype=float)
-        for v in V:
-            xk = self.model.step(xk, v, ctx.w_hat, self.dt)
+        xk = self.open_loop.final(ctx.x, V, ctx.w_hat)
         tail = None if stop is None else stop(xk)
         if tail is None:
             tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))

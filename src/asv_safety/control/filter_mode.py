@@ -112,9 +112,7 @@ class FilterController(PredictiveController):
         """
         if self._stored is not None:
             V, tail = self._stored
-            xk = x.copy()
-            for v in V[1:]:
-                xk = self.model.step(xk, v, w, self.dt)
+            xk = self.filter.open_loop.final(x, V[1:], w)
             w_ff = w if tail.w_ff is None else tail.w_ff
             u_next = self.filter.law.track(xk, tail.ref[0], w_ff=w_ff)
             return np.vstack([V[1:], np.asarray(u_next, dtype=float)[None, :]]), tail.shifted()
@@ -199,7 +197,7 @@ class FilterController(PredictiveController):
         """
         self._stored, self._provenance = plan, rung
         self._backup = plan[0][0].copy() if fallback else None
-        self._expected = self.model.step(x, plan[0][0], w, self.dt)
+        self._expected = self.filter.open_loop.step(x, plan[0][0], w)
 
     def _safest(self, x: np.ndarray, w: np.ndarray, candidate: tuple[np.ndarray, Tail], fr: FilterResult,
                 forecast: TrafficForecast | None) -> tuple[tuple[np.ndarray, Tail], str, str | None]:

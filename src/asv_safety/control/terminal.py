@@ -305,11 +305,15 @@ class TerminalSet:
         if S_w is not None:
             K = S_w.shape[1] // 2
             dx = dx + S_w @ np.tile(c - w_plan, K)
-            spread = spread + np.abs(T @ S_w).reshape(len(T), len(G), K, 2).sum(axis=2) @ r
+            # one (n n_g, 6) x (6, 2K) product, not n stacked small ones, and its absolute value in place (a
+            # second array this large costs fresh pages at every call): the same sums, ten times faster
+            rows = T.reshape(-1, NX) @ S_w
+            spread = spread + (np.abs(rows, out=rows) @ np.tile(r, K)).reshape(len(T), len(G))
         mean = mean + T @ dx
         if cov is not None and S_0 is not None and kappa > 0.0:
-            TS = T @ S_0
-            spread = spread + kappa * np.sqrt(np.maximum(np.einsum("ngi,ij,ngj->ng", TS, cov, TS), 0.0))
+            TS = T.reshape(-1, NX) @ S_0
+            quad = np.sum((TS @ cov) * TS, axis=1).reshape(len(T), len(G))
+            spread = spread + kappa * np.sqrt(np.maximum(quad, 0.0))
         return -mean, spread
 
     def rest(self, p_star: np.ndarray, psi_star: float) -> np.ndarray:
