@@ -97,6 +97,9 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     report["filter_step"] = _stats(flt["step_ms"])
     report["nominal_mpc"] = _stats(flt["nlp_ms"])
     report["filter_qp_data"] = _stats([d for _, d in flt["qps"]])
+    converged = scenario.replace(filter=dataclasses.replace(scenario.filter, nominal="converged"))
+    conv = _replay(converged, "filter", X, W, every)
+    report["filter_converged_step"], report["nominal_mpc_converged"] = _stats(conv["step_ms"]), _stats(conv["nlp_ms"])
     qps = [q for q, _ in flt["qps"]]
     report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
     for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
@@ -124,6 +127,8 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
         "rmpc-cbf_over_filter": report["rmpc-cbf_step"]["median_ms"] / f_med,
         "rmpc-cbf_nominal-prediction_over_filter": report["rmpc-cbf_nominal-prediction_step"]["median_ms"] / f_med,
         "filter_over_mpc": f_med / report["mpc_step"]["median_ms"],
+        "converged_nominal_over_rti": report["nominal_mpc_converged"]["median_ms"] / report["nominal_mpc"]["median_ms"],
+        "filter_converged_nominal_over_filter": report["filter_converged_step"]["median_ms"] / f_med,
         "control_period_over_filter": 1e3 * scenario.controller.dt / f_med,
     }
     if "median_ms" in report.get("do_mpc", {}):
@@ -154,8 +159,12 @@ def performance_markdown(report: dict[str, Any]) -> str:
         "| what | median (ms) | p95 (ms) | max (ms) | steps |",
         "|---|---|---|---|---|",
         _row("`filter`: whole control step (nominal MPC + linearization + QP)", report["filter_step"]),
-        _row("  nominal tracking MPC inside it (sqpmethod/qrqp, warm-started)", report["nominal_mpc"]),
+        _row("  nominal tracking MPC inside it (real-time iteration: 2 Gauss-Newton steps, daqp)",
+             report["nominal_mpc"]),
         _row("  QP data, one linearization (one CasADi call)", report["filter_qp_data"]),
+        _row("`filter` with `nominal = \"converged\"`: whole control step", report["filter_converged_step"]),
+        _row("  nominal tracking MPC inside it (sqpmethod/qrqp to convergence, warm-started)",
+             report["nominal_mpc_converged"]),
         _row("`mpc` (nominal only)", report["mpc_step"]),
         _row("`mpc-cbf` (IPOPT)", report["mpc-cbf_step"]),
         _row("`rmpc-hard` (IPOPT, 4 vertices, robust predictions)", report["rmpc-hard_step"]),

@@ -92,21 +92,26 @@ class Route:
                          np.interp(s, self.arc, self.waypoints[:, 1])], axis=-1)
 
     def project(self, p: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
-        """Arc length of the point of the route nearest ``p`` within ``[s_lo, s_hi]``."""
-        best_s, best_d = s_lo, math.inf
-        for i in range(len(self.waypoints) - 1):
-            a, b = self.waypoints[i], self.waypoints[i + 1]
-            s0, s1 = self.arc[i], self.arc[i + 1]
-            if s1 < s_lo or s0 > s_hi or s1 <= s0:
-                continue
-            d = b - a
-            t = float(np.clip(np.dot(p - a, d) / np.dot(d, d), 0.0, 1.0))
-            s = float(np.clip(s0 + t * (s1 - s0), max(s0, s_lo), min(s1, s_hi)))
-            q = a + (s - s0) / (s1 - s0) * d
-            dist = float(np.linalg.norm(p - q))
-            if dist < best_d:
-                best_s, best_d = s, dist
-        return best_s
+        """Arc length of the point of the route nearest ``p`` within ``[s_lo, s_hi]`` (``s_lo`` when no
+        segment reaches into it; the first segment of a tie).
+        """
+        a, d, s0, s1 = self._segments
+        use = ~((s1 < s_lo) | (s0 > s_hi) | (s1 <= s0))
+        if not use.any():
+            return float(s_lo)
+        a, d, s0, s1 = a[use], d[use], s0[use], s1[use]
+        p = np.asarray(p, dtype=float)
+        t = np.clip(((p - a) * d).sum(axis=1) / (d * d).sum(axis=1), 0.0, 1.0)
+        s = np.clip(s0 + t * (s1 - s0), np.maximum(s0, s_lo), np.minimum(s1, s_hi))
+        q = a + ((s - s0) / (s1 - s0))[:, None] * d
+        i = int(np.argmin(np.hypot(*(p - q).T)))
+        return float(s[i])
+
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each segment's start, direction, and arc lengths at both ends, (M-1, 2) x 2 and (M-1,) x 2."""
+        w = self.waypoints
+        return w[:-1], np.diff(w, axis=0), self.arc[:-1], self.arc[1:]
 
 
 def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Polygon:
@@ -310,6 +315,10 @@ class PathReference:
         remaining = np.maximum(self.route.length - np.asarray(s, dtype=float), 0.0)
         return np.minimum(self.cruise_speed, np.sqrt(2.0 * self.decel * remaining))
 
+    def _speed_at(self, s: float) -> float:
+        """:meth:`speed` of one arc length (the same operations on floats, for the horizon's recursion)."""
+        return min(self.cruise_speed, math.sqrt(2.0 * self.decel * max(self.route.length - s, 0.0)))
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Reference states, shape (N+1, 6), starting at the vessel's projection."""
         L = self.route.length
@@ -324,8 +333,8 @@ class PathReference:
         s[0] = self.progress
         for k in range(self.horizon):
             # trapezoid on the speed profile keeps the last steps from overshooting the goal
-            v0 = self.speed(s[k])
-            s[k + 1] = min(L, s[k] + self.dt * 0.5 * (v0 + self.speed(s[k] + v0 * self.dt)))
+            v0 = self._speed_at(s[k])
+            s[k + 1] = min(L, s[k] + self.dt * 0.5 * (v0 + self._speed_at(s[k] + v0 * self.dt)))
         pos = self.route.point(s)
         ahead = self.route.point(s + self.heading_lookahead)
         # At the goal the lookahead point collapses onto the goal: blend into the goal heading.

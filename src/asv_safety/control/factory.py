@@ -25,6 +25,7 @@ from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
 from .ocp import MODES, BarrierKind
 from .rmpc import RMPC_MODES, build_rmpc_problem
+from .rti import RtiProblem
 from .terminal import TerminalSet
 
 if TYPE_CHECKING:
@@ -69,6 +70,8 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     traffic = traffic_model(scenario)
     problem = build_tracking_problem(model, barriers, c, kind, mode,
                                      max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
+    if nominal and scenario.filter.nominal == "rti":
+        problem = RtiProblem(model, c, problem, scenario.filter.rti_iterations)
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
                          realtime=c.realtime, traffic=traffic,
                          fallback_shield=None if nominal else _shield(scenario, mode, model, reference))

@@ -49,6 +49,13 @@ class FilterConfig:
     """How far (N) an input may move from its linearization point per QP: the steps the linearization
     describes well; the plan moves towards the nominal over successive steps."""
 
+    nominal: str = "rti"
+    """How the nominal tracking MPC is solved: ``"rti"`` (one Gauss-Newton step from the shifted last
+    answer, a box QP; :mod:`~asv_safety.control.rti`) or ``"converged"`` (the SQP to convergence, which
+    stays the RTI's cold start and fallback)."""
+    rti_iterations: int = 2
+    """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
+    7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
@@ -60,6 +67,8 @@ class FilterConfig:
 
     def __post_init__(self) -> None:
         check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
+        check.set_field(self, "nominal", check.choice("filter.nominal", self.nominal, ("rti", "converged")))
+        check.set_field(self, "rti_iterations", check.integer("filter.rti_iterations", self.rti_iterations, 1, 10))
         if self.nominal_Q is not None:
             d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
             if any(v < 0.0 for v in d):

@@ -240,6 +240,17 @@ class NlpProblem:
         self._lam_g: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
 
+    def seed(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Take states ``X`` (N+1, 6) and inputs ``U`` (N, 3) as the last solution, without multipliers (the
+        next warm start shifts them; every extra prediction starts from ``X``, the epigraph from 0).
+        """
+        L = self.layout
+        n_v = (L.n_z - NX * (L.N + 1) - NU * L.N - L.n_t) // (NX * (L.N + 1))
+        X = np.asarray(X, dtype=float).reshape(L.N + 1, NX)
+        self._z0 = np.concatenate([X.ravel(), np.asarray(U, dtype=float).ravel(), np.zeros(L.n_t),
+                                   np.tile(X.ravel(), n_v)])
+        self._lam_g = self._lam_x = None
+
     @property
     def has_warm_start(self) -> bool:
         """Whether a previous solution is stored."""

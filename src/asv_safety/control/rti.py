@@ -1,0 +1,199 @@
+r"""The tracking MPC by real-time iterations: one Gauss-Newton step per control step.
+
+The nominal tracking MPC (no barrier rows) has only box constraints on its inputs. Condensed on
+the inputs :math:`U = (u_0 .. u_{N-1})` (single shooting from the estimate :math:`\hat x_0`), its
+cost is a sum of squares :math:`J(U) = \|r(U)\|^2` with the residuals
+
+.. math::
+
+    r = \big(Q^{1/2}(x_k - r_k)\big)_{k<N},\; Q_T^{1/2}(x_N - r_N),\;
+        \big(R^{1/2}(\tilde u_k - \tilde u_{k-1})\big)_{k<N}, \qquad
+    \tilde u_k = u_k - w_F(\psi_k, \hat w),\; \tilde u_{-1} = F_{-1} - w_F(\psi_{-1}, \hat w),
+
+the same terms as :class:`~asv_safety.control.ocp.OcpBuilder`'s nominal cost. A real-time
+iteration (Diehl, Bock and Schloeder 2005) linearizes the residuals at the previous answer shifted
+by one step, :math:`r + J\delta`, and solves the box QP
+
+.. math::
+
+    \min_\delta\; \tfrac12 \delta^\top (2 J^\top J) \delta + (2 J^\top r)^\top \delta
+    \quad\text{s.t.}\quad u_{\min} - U \le \delta \le u_{\max} - U
+
+with daqp (its simple bounds), then moves :math:`U \leftarrow U + \delta`. The states and their
+input sensitivities :math:`\partial x_k / \partial U` come from one call of the compiled
+prediction (:class:`~asv_safety.control.rollout.Prediction`); the QP data are a few NumPy
+products. With ``R > 0`` the increments' Jacobian is unit lower triangular, so :math:`J^\top J`
+is positive definite.
+
+The converged SQP (:class:`~asv_safety.control.nlp.NlpProblem`) stays the cold start (the first
+step, a reset) and the fallback (a QP daqp does not solve, a non-finite answer); it is seeded with
+the last answer, so its warm start is never stale.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from ..model import NU, NX, CyberShipII
+from ..traffic_forecast import TrafficForecast
+from .base import SolveStatus
+from .nlp import MpcResult, NlpProblem
+from .ocp import ControllerConfig
+from .qp_backends import DAQP_STATUS_MAP
+from .rollout import Linearization, Prediction
+
+__all__ = ["RtiProblem"]
+
+
+class RtiProblem:
+    """The nominal tracking MPC by real-time iterations, with the converged NLP as cold start and fallback.
+
+    It answers like :class:`~asv_safety.control.nlp.NlpProblem` (the same :meth:`solve`), so the
+    controller around it does not change.
+
+    Parameters
+    ----------
+    model : CyberShipII
+        The controller's model.
+    config : ControllerConfig
+        Horizon, period, weights ``Q, QT, R`` (diagonal) and thrust bounds.
+    converged : NlpProblem
+        The same tracking problem, built with its solver (the cold start and fallback).
+    iterations : int
+        Gauss-Newton steps per control step (1: the real-time iteration).
+    """
+
+    solver_name = "rti"
+
+    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
+                 iterations: int = 1) -> None:
+        self.model, self.converged, self.iterations = model, converged, int(iterations)
+        self.N = N = config.horizon
+        self.prediction = Prediction(model, config.dt, N)
+        self.sq_Q, self.sq_QT, self.sq_R = (np.sqrt(np.asarray(v, dtype=float))
+                                            for v in (config.Q, config.QT, config.R))
+        self.lb, self.ub = (np.tile(np.asarray(b, dtype=float), N) for b in (config.u_min, config.u_max))
+        self._sense = np.zeros(NU * N, dtype=np.int32)
+        self._no_rows = np.zeros((0, NU * N))
+        self.reset()
+
+    @property
+    def layout(self) -> Any:
+        """The converged problem's layout (the nominal prediction's blocks)."""
+        return self.converged.layout
+
+    def reset(self) -> None:
+        """Forget the last answer (the next solve is the converged one)."""
+        self.converged.reset()
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def has_warm_start(self) -> bool:
+        """Whether a previous answer is stored."""
+        return self._last is not None
+
+    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` at the start of each stage of the shifted last answer (the NLP's guess without one)."""
+        if self._last is None:
+            return self.converged.predicted_positions(x0, w)
+        lin = self.prediction(x0, _shift(self._last[1]), None, np.tile(np.asarray(w, dtype=float), (self.N, 1)))
+        return lin.X[:-1, :2]
+
+    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
+              margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
+              traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None) -> MpcResult:
+        """One real-time iteration from the shifted last answer (the converged solve without one).
+
+        Same parameters and result as :meth:`NlpProblem.solve <asv_safety.control.nlp.NlpProblem.solve>`
+        (``margin``, ``forecast`` and ``traffic_margin`` only reach the converged solve: the nominal
+        problem has no barrier rows).
+        """
+        args = (x0, w, ref, F_prev, psi_prev, margin)
+        options = dict(forecast=forecast, traffic_margin=traffic_margin, flow_ahead=flow_ahead)
+        if not warm or self._last is None:
+            return self._converged(*args, warm=warm, **options)
+        t0 = time.perf_counter()
+        w = np.asarray(w, dtype=float)
+        W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
+        U = _shift(self._last[1])
+        for _ in range(self.iterations):
+            lin = self.prediction(x0, U, None, W)
+            r, J = self.residuals(lin, ref, F_prev, psi_prev, w)
+            delta, flag = self._box_qp(2.0 * J.T @ J, 2.0 * J.T @ r, U.ravel())
+            if delta is None:
+                self.converged.seed(*self._last)
+                return self._converged(*args, warm=True, **options, why=f"daqp exitflag {flag}")
+            U = np.clip(U + delta.reshape(self.N, NU), self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU))
+        lin = self.prediction(x0, U, None, W)
+        r, _ = self.residuals(lin, ref, F_prev, psi_prev, w, jacobian=False)
+        self._last = (lin.X.copy(), U.copy())
+        return MpcResult(u=U, x=lin.X, cost=float(r @ r), status=SolveStatus.OPTIMAL,
+                         native_status=f"{self.iterations} Gauss-Newton step(s)", iterations=self.iterations,
+                         solve_time=time.perf_counter() - t0, constraint_values=np.zeros((self.N, 0)))
+
+    def _converged(self, *args: Any, warm: bool, why: str | None = None, **options: Any) -> MpcResult:
+        """The converged solve; its answer becomes the next iteration's starting point."""
+        res = self.converged.solve(*args, warm=warm, **options)
+        self._last = (res.x.copy(), res.u.copy()) if res.found else None
+        return res
+
+    def _box_qp(self, H: np.ndarray, f: np.ndarray, u: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """The step ``delta`` of the box QP (None when daqp does not solve it) and daqp's exit flag."""
+        import daqp
+
+        delta, _, flag, _ = daqp.solve(H, f, self._no_rows, self.ub - u, self.lb - u, self._sense, primal_tol=1e-8)
+        ok = DAQP_STATUS_MAP.get(int(flag)) in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
+        delta = np.asarray(delta, dtype=float)
+        return (delta if ok and np.all(np.isfinite(delta)) else None), int(flag)
+
+    def residuals(self, lin: Linearization, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float, w: np.ndarray,
+                  jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        r"""The cost's residuals :math:`r` and (``jacobian``) their Jacobian :math:`\partial r / \partial U`.
+
+        Parameters
+        ----------
+        lin : Linearization
+            The prediction at ``U`` (states (N+1, 6), sensitivities (N+1, 6, n_s)).
+        ref : ndarray, shape (N+1, 6)
+        F_prev, psi_prev : ndarray, shape (3,), and float
+        w : ndarray, shape (2,)
+            The flow estimate of the increments' thrust equivalent.
+
+        Returns
+        -------
+        r : ndarray, shape (6(N+1) + 3N,)
+            ``J(U) = r @ r``.
+        J : ndarray, shape (6(N+1) + 3N, 3N), or None
+        """
+        N, X = self.N, lin.X
+        weights = np.vstack([np.tile(self.sq_Q, (N, 1)), self.sq_QT[None, :]])
+        r_x = (weights * (X - np.asarray(ref, dtype=float))).ravel()
+        psi = np.concatenate([[psi_prev], X[:N, 2]])
+        wF = self.model.thrust_equivalent(psi, w)  # (N+1, 3): u~_{k-1} = u_{k-1} - w_F(psi_{k-1})
+        u_tilde = np.vstack([np.asarray(F_prev, dtype=float), lin.V]) - wF
+        r_u = (self.sq_R * np.diff(u_tilde, axis=0)).ravel()
+        r = np.concatenate([r_x, r_u])
+        if not jacobian:
+            return r, None
+        S = lin.S[:, :, lin.cols_v]  # (N+1, 6, 3N): dx_k / dU
+        J_x = (weights[:, :, None] * S).reshape(NX * (N + 1), NU * N)
+        # d u~_k / dU = e_k (x) I_3 - dw_F/dpsi(psi_k) dpsi_k/dU; psi_prev and psi_0 do not move
+        c, s = np.cos(psi), np.sin(psi)
+        dtau = np.column_stack([-s * w[0] + c * w[1], -c * w[0] - s * w[1], np.zeros_like(psi)])
+        dwF = dtau @ self.model.B_T_inv.T  # (N+1, 3)
+        dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
+        D = np.zeros((N + 1, NU, NU * N))
+        D[1:] = np.eye(NU * N).reshape(N, NU, NU * N)
+        D = D - dwF[:, :, None] * dpsi[:, None, :]
+        J_u = (self.sq_R[None, :, None] * np.diff(D, axis=0)).reshape(NU * N, NU * N)
+        return r, np.vstack([J_x, J_u])
+
+
+def _shift(U: np.ndarray) -> np.ndarray:
+    """``U`` one step on, its last input repeated."""
+    return np.concatenate([U[1:], U[-1:]], axis=0)
+
+
