@@ -14,6 +14,7 @@ from .conftest import no_budget
 
 X0 = np.array([2.0, 2.6, 0.2, 0.3, 0.02, 0.01])
 W = np.array([0.6, -0.9])
+GAUSS_NEWTON = "2 Gauss-Newton step(s)"  # the status of an answer of the iterations, not of the fallback
 
 
 def _nominal(paper, nominal="rti", iterations=2):
@@ -69,13 +70,16 @@ def test_the_residual_jacobian_matches_finite_differences(rti):
     np.testing.assert_allclose(J, J_fd, atol=1e-6 * max(1.0, np.abs(J).max()))
 
 
-def test_iterations_from_a_perturbed_optimum_reach_it_and_keep_the_bounds(paper, rti):
-    """Gauss-Newton converges to the NLP's optimum, with inputs at their bounds where it has them."""
+@pytest.mark.parametrize("per_stage_flows", [False, True])
+def test_iterations_from_a_perturbed_optimum_reach_it_and_keep_the_bounds(paper, rti, per_stage_flows):
+    """Gauss-Newton converges to the NLP's optimum, with inputs at their bounds where it has them, under
+    the flow held or one flow per stage."""
     problem = rti.problem
     ref, F_prev, psi_prev = _point(rti)
     ref = ref.copy()
     ref[:, 3] = 1.5  # a surge no thrust reaches: the optimum holds the surge thrusters at their bound
-    best = problem.converged.solve(X0, W, ref, F_prev, psi_prev, warm=False)
+    ahead = W + np.linspace(0.0, 0.6, problem.N)[:, None] * np.array([1.0, 0.5]) if per_stage_flows else None
+    best = problem.converged.solve(X0, W, ref, F_prev, psi_prev, warm=False, flow_ahead=ahead)
     assert best.found
     lo, hi = np.asarray(paper.controller.u_min), np.asarray(paper.controller.u_max)
     assert np.any(np.isclose(best.u, hi, atol=1e-6) | np.isclose(best.u, lo, atol=1e-6))
@@ -85,11 +89,11 @@ def test_iterations_from_a_perturbed_optimum_reach_it_and_keep_the_bounds(paper,
     problem._last = (best.x, np.vstack([start[:1], start[:-1]]))
     problem.iterations = 6
     try:
-        res = problem.solve(X0, W, ref, F_prev, psi_prev)
+        res = problem.solve(X0, W, ref, F_prev, psi_prev, flow_ahead=ahead)
     finally:
         problem.iterations = 2
         problem.reset()
-    assert res.status is SolveStatus.OPTIMAL
+    assert res.status is SolveStatus.OPTIMAL and res.native_status == "6 Gauss-Newton step(s)"
     assert np.all(res.u >= lo - 1e-9) and np.all(res.u <= hi + 1e-9)
     assert res.cost == pytest.approx(best.cost, rel=1e-6)
     np.testing.assert_allclose(res.u, best.u, atol=1e-3)
@@ -103,12 +107,13 @@ def test_closed_loop_costs_stay_near_the_converged_optimum(paper):
     for _ in range(25):
         a, b = rti.optimize(x, w), conv.optimize(x, w)
         assert a.found and b.found
+        assert a.native_status == GAUSS_NEWTON or not excess  # the first step is the converged solve
         excess.append((a.cost - b.cost) / b.cost)
         F = b.u[0]
         rti.commit(x, F)
         conv.commit(x, F)
-        x = rti.model.step(x, F, w, 0.2)
-    assert max(excess) < 1e-3 and np.median(excess) < 1e-4
+        x = rti.model.step(x, F, w, paper.controller.dt)
+    assert max(excess) < 2e-4 and np.median(excess) < 3e-5
     assert min(excess) > -1e-6  # never below the optimum (beyond its tolerance)
 
 
@@ -117,11 +122,21 @@ def test_the_first_step_and_a_failed_qp_fall_back_to_the_converged_solve(rti, mo
     problem.reset()
     ref, F_prev, psi_prev = _point(rti)
     first = problem.solve(X0, W, ref, F_prev, psi_prev)
-    assert first.found and first.native_status != "2 Gauss-Newton step(s)"  # the SQP's own status
+    assert first.found and first.native_status != GAUSS_NEWTON  # the SQP's own status
     second = problem.solve(X0, W, ref, F_prev, psi_prev)
-    assert second.native_status == "2 Gauss-Newton step(s)"
+    assert second.native_status == GAUSS_NEWTON
+    seeded = []
+    real_seed = problem.converged.seed
+    monkeypatch.setattr(problem.converged, "seed", lambda X, U: (seeded.append(U.copy()), real_seed(X, U)))
     monkeypatch.setattr(problem, "_box_qp", lambda H, f, u: (None, -3))
     third = problem.solve(X0, W, ref, F_prev, psi_prev)
-    assert third.found and third.native_status != "2 Gauss-Newton step(s)"
+    assert third.found and third.native_status.endswith("(after the RTI: daqp exitflag -3)")
+    assert len(seeded) == 1 and np.array_equal(seeded[0], second.u)  # it starts where the iterations were
     assert problem.has_warm_start  # the converged answer is the next start
     problem.reset()
+
+
+def test_a_constrained_problem_is_refused(paper):
+    mpc_cbf = make_controller(no_budget(paper), "mpc-cbf")
+    with pytest.raises(ValueError, match="unconstrained"):
+        RtiProblem(mpc_cbf.model, paper.controller, mpc_cbf.problem)

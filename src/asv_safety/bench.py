@@ -100,6 +100,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     converged = scenario.replace(filter=dataclasses.replace(scenario.filter, nominal="converged"))
     conv = _replay(converged, "filter", X, W, every)
     report["filter_converged_step"], report["nominal_mpc_converged"] = _stats(conv["step_ms"]), _stats(conv["nlp_ms"])
+    report["rti_iterations"] = scenario.filter.rti_iterations
     qps = [q for q, _ in flt["qps"]]
     report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
     for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
@@ -159,11 +160,11 @@ def performance_markdown(report: dict[str, Any]) -> str:
         "| what | median (ms) | p95 (ms) | max (ms) | steps |",
         "|---|---|---|---|---|",
         _row("`filter`: whole control step (nominal MPC + linearization + QP)", report["filter_step"]),
-        _row("  nominal tracking MPC inside it (real-time iteration: 2 Gauss-Newton steps, daqp)",
-             report["nominal_mpc"]),
+        _row(f"  nominal tracking MPC inside it (real-time iterations: {report.get('rti_iterations', 2)} "
+             "Gauss-Newton steps, daqp; prediction, residuals and QPs)", report["nominal_mpc"]),
         _row("  QP data, one linearization (one CasADi call)", report["filter_qp_data"]),
         _row("`filter` with `nominal = \"converged\"`: whole control step", report["filter_converged_step"]),
-        _row("  nominal tracking MPC inside it (sqpmethod/qrqp to convergence, warm-started)",
+        _row("  nominal tracking MPC inside it (sqpmethod/qrqp to convergence, warm-started; the nlpsol call)",
              report["nominal_mpc_converged"]),
         _row("`mpc` (nominal only)", report["mpc_step"]),
         _row("`mpc-cbf` (IPOPT)", report["mpc-cbf_step"]),

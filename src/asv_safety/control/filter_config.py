@@ -50,9 +50,9 @@ class FilterConfig:
     describes well; the plan moves towards the nominal over successive steps."""
 
     nominal: str = "rti"
-    """How the nominal tracking MPC is solved: ``"rti"`` (one Gauss-Newton step from the shifted last
-    answer, a box QP; :mod:`~asv_safety.control.rti`) or ``"converged"`` (the SQP to convergence, which
-    stays the RTI's cold start and fallback)."""
+    """How the nominal tracking MPC is solved: ``"rti"`` (``rti_iterations`` Gauss-Newton steps from the
+    shifted last answer, each a box QP; :mod:`~asv_safety.control.rti`) or ``"converged"`` (the SQP to
+    convergence, which stays the RTI's cold start and fallback)."""
     rti_iterations: int = 2
     """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
     7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""

@@ -1,4 +1,4 @@
-r"""The tracking MPC by real-time iterations: one Gauss-Newton step per control step.
+r"""The tracking MPC by real-time iterations: a few Gauss-Newton steps per control step.
 
 The nominal tracking MPC (no barrier rows) has only box constraints on its inputs. Condensed on
 the inputs :math:`U = (u_0 .. u_{N-1})` (single shooting from the estimate :math:`\hat x_0`), its
@@ -19,24 +19,27 @@ by one step, :math:`r + J\delta`, and solves the box QP
     \min_\delta\; \tfrac12 \delta^\top (2 J^\top J) \delta + (2 J^\top r)^\top \delta
     \quad\text{s.t.}\quad u_{\min} - U \le \delta \le u_{\max} - U
 
-with daqp (its simple bounds), then moves :math:`U \leftarrow U + \delta`. The states and their
+with daqp (its simple bounds), then moves :math:`U \leftarrow U + \delta`; ``iterations`` such steps
+per control step (2 by default, ``filter.rti_iterations``). The states and their
 input sensitivities :math:`\partial x_k / \partial U` come from one call of the compiled
 prediction (:class:`~asv_safety.control.rollout.Prediction`); the QP data are a few NumPy
 products. With ``R > 0`` the increments' Jacobian is unit lower triangular, so :math:`J^\top J`
 is positive definite.
 
 The converged SQP (:class:`~asv_safety.control.nlp.NlpProblem`) stays the cold start (the first
-step, a reset) and the fallback (a QP daqp does not solve, a non-finite answer); it is seeded with
-the last answer, so its warm start is never stale.
+step, a reset) and the fallback (a QP daqp does not solve, a non-finite answer); on a fallback it is
+seeded with the last answer first, so it starts where the iterations were.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
 import numpy as np
 
+from ..errors import SolverError
 from ..model import NU, NX, CyberShipII
 from ..traffic_forecast import TrafficForecast
 from .base import SolveStatus
@@ -61,15 +64,24 @@ class RtiProblem:
     config : ControllerConfig
         Horizon, period, weights ``Q, QT, R`` (diagonal) and thrust bounds.
     converged : NlpProblem
-        The same tracking problem, built with its solver (the cold start and fallback).
+        The same tracking problem, built with its solver (the cold start and fallback); it must have
+        no barrier, epigraph or extra prediction rows.
     iterations : int
-        Gauss-Newton steps per control step (1: the real-time iteration).
+        Gauss-Newton steps per control step (1: the classic real-time iteration).
+
+    Raises
+    ------
+    ValueError
+        When ``converged`` has rows the iterations do not know (a constrained problem).
     """
 
     solver_name = "rti"
 
     def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
-                 iterations: int = 1) -> None:
+                 iterations: int = 2) -> None:
+        L = converged.layout
+        if L.n_cbf or L.n_epigraph or L.n_predictions != 1:
+            raise ValueError("real-time iterations solve the unconstrained nominal tracking problem only")
         self.model, self.converged, self.iterations = model, converged, int(iterations)
         self.N = N = config.horizon
         self.prediction = Prediction(model, config.dt, N)
@@ -92,15 +104,18 @@ class RtiProblem:
 
     @property
     def has_warm_start(self) -> bool:
-        """Whether a previous answer is stored."""
-        return self._last is not None
+        """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
+        return self._last is not None or self.converged.has_warm_start
 
     def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Positions ``(N, 2)`` at the start of each stage of the shifted last answer (the NLP's guess without one)."""
+        """Positions ``(N, 2)`` at the start of each stage of the next solve's starting point: the last answer's
+        states shifted by one step, the first one ``x0`` (as the NLP's warm start; its guess without one).
+        """
         if self._last is None:
             return self.converged.predicted_positions(x0, w)
-        lin = self.prediction(x0, _shift(self._last[1]), None, np.tile(np.asarray(w, dtype=float), (self.N, 1)))
-        return lin.X[:-1, :2]
+        X = _shift(self._last[0])
+        X[0] = x0
+        return X[:-1, :2]
 
     def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
               margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
@@ -118,23 +133,36 @@ class RtiProblem:
         t0 = time.perf_counter()
         w = np.asarray(w, dtype=float)
         W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
+        lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         U = _shift(self._last[1])
         for _ in range(self.iterations):
             lin = self.prediction(x0, U, None, W)
             r, J = self.residuals(lin, ref, F_prev, psi_prev, w)
             delta, flag = self._box_qp(2.0 * J.T @ J, 2.0 * J.T @ r, U.ravel())
             if delta is None:
-                self.converged.seed(*self._last)
-                return self._converged(*args, warm=True, **options, why=f"daqp exitflag {flag}")
-            U = np.clip(U + delta.reshape(self.N, NU), self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU))
+                return self._fall_back(args, options, f"daqp exitflag {flag}", t0)
+            # daqp meets the bounds to its tolerance (1e-8): clip, so the plan never asks for more thrust
+            U = np.clip(U + delta.reshape(self.N, NU), lo, hi)
         lin = self.prediction(x0, U, None, W)
         r, _ = self.residuals(lin, ref, F_prev, psi_prev, w, jacobian=False)
+        if not (np.all(np.isfinite(lin.X)) and np.all(np.isfinite(r))):
+            return self._fall_back(args, options, "a non-finite prediction", t0)
         self._last = (lin.X.copy(), U.copy())
         return MpcResult(u=U, x=lin.X, cost=float(r @ r), status=SolveStatus.OPTIMAL,
                          native_status=f"{self.iterations} Gauss-Newton step(s)", iterations=self.iterations,
                          solve_time=time.perf_counter() - t0, constraint_values=np.zeros((self.N, 0)))
 
-    def _converged(self, *args: Any, warm: bool, why: str | None = None, **options: Any) -> MpcResult:
+    def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
+        """The converged solve from the last answer (``why`` the iterations stopped); its status says so and
+        its time counts the iterations too.
+        """
+        if self._last is not None:
+            self.converged.seed(*self._last)
+        res = self._converged(*args, warm=True, **options)
+        return dataclasses.replace(res, native_status=f"{res.native_status} (after the RTI: {why})",
+                                   solve_time=time.perf_counter() - t0)
+
+    def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
         """The converged solve; its answer becomes the next iteration's starting point."""
         res = self.converged.solve(*args, warm=warm, **options)
         self._last = (res.x.copy(), res.u.copy()) if res.found else None
@@ -144,7 +172,11 @@ class RtiProblem:
         """The step ``delta`` of the box QP (None when daqp does not solve it) and daqp's exit flag."""
         import daqp
 
-        delta, _, flag, _ = daqp.solve(H, f, self._no_rows, self.ub - u, self.lb - u, self._sense, primal_tol=1e-8)
+        try:
+            delta, _, flag, _ = daqp.solve(H, f, self._no_rows, self.ub - u, self.lb - u, self._sense,
+                                           primal_tol=1e-8)
+        except Exception as exc:  # adapter boundary: a crash of the third-party solver becomes ours
+            raise SolverError(f"daqp crashed: {exc}") from exc
         ok = DAQP_STATUS_MAP.get(int(flag)) in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
         delta = np.asarray(delta, dtype=float)
         return (delta if ok and np.all(np.isfinite(delta)) else None), int(flag)
@@ -158,7 +190,9 @@ class RtiProblem:
         lin : Linearization
             The prediction at ``U`` (states (N+1, 6), sensitivities (N+1, 6, n_s)).
         ref : ndarray, shape (N+1, 6)
+            The reference states :math:`r_k`.
         F_prev, psi_prev : ndarray, shape (3,), and float
+            The input applied over the previous period and the heading then: :math:`\tilde u_{-1}`.
         w : ndarray, shape (2,)
             The flow estimate of the increments' thrust equivalent.
 
