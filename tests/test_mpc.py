@@ -207,6 +207,28 @@ def test_braking_action_slows_the_vessel(paper):
     assert np.linalg.norm(x[3:]) < 0.05
 
 
+def test_the_ladder_holds_where_its_braking_came_to_rest_despite_a_wrong_flow_estimate(paper):
+    """Braking alone drifts with the flow estimate's error for ever; the ladder's braking holds its anchor."""
+    from asv_safety import CyberShipII
+    from asv_safety.control import FallbackLadder
+
+    model = CyberShipII(paper.vessel)
+    lo, hi = np.full(3, -8.0), np.full(3, 8.0)
+    w_true, w_hat = np.array([0.0, -1.4]), np.array([0.0, -1.1])  # 0.3 N toward the lower bank unseen
+    ladder = FallbackLadder(model, lo, hi)
+    x_held = x_free = np.array([5.0, 2.0, 0.0, 0.4, 0.0, 0.0])
+    rests = []
+    for _ in range(300):  # 60 s
+        x_held = model.step(x_held, ladder.fallback(x_held, w_hat)[0], w_true, 0.2)
+        x_free = model.step(x_free, braking_action(model, x_free, w_hat, lo, hi), w_true, 0.2)
+        if ladder.anchor is not None and not rests:
+            rests.append(x_held[:2].copy())
+    assert rests, "the braking never slowed below the hold speed"
+    drift_held = float(np.hypot(*(x_held[:2] - rests[0])))
+    assert drift_held < 0.3 / 4.0 + 0.01  # |dw| / k_p
+    assert x_free[1] < x_held[1] - 0.3  # braking alone drifted far toward the bank meanwhile
+
+
 def test_flow_model_none_predicts_without_the_flow(paper):
     x = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.0])
     w = np.array([1.2, -0.9])

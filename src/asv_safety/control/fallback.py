@@ -29,16 +29,19 @@ class SafetyShield(Protocol):
 
 
 def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
-                   gain: float = 20.0) -> np.ndarray:
-    r"""The documented last-resort action: hold the heading and slow down.
+                   gain: float = 20.0, anchor: np.ndarray | None = None, stiffness: float = 4.0) -> np.ndarray:
+    r"""The documented last-resort action: hold the heading and slow down (then, with an ``anchor``, hold there).
 
     .. math::
 
-        \tau = -K\nu - \tau_d(\psi, w), \qquad F = \mathrm{clip}(B_T^{-1}\tau, u_{min}, u_{max})
+        \tau = -K\nu - \tau_d(\psi, w) - k_p R(\psi)^\top (p - p_a), \qquad
+        F = \mathrm{clip}(B_T^{-1}\tau, u_{min}, u_{max})
 
     with :math:`K = \mathrm{diag}(g, g, 0.2 g)`, :math:`g` = ``gain``: the body velocities, yaw
     rate included, are damped towards zero and the estimated flow is cancelled, so the vessel
-    comes to rest where it is with its heading held.
+    comes to rest where it is with its heading held. Without the position term (no ``anchor``) an
+    error of the flow estimate :math:`\delta w` leaves a drift :math:`\delta w / g` that never
+    stops; with it the vessel is held at :math:`p_a` to within :math:`|\delta w| / k_p`.
 
     Parameters
     ----------
@@ -48,6 +51,11 @@ def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.n
     u_min, u_max : ndarray, shape (3,)
     gain : float
         Velocity feedback gain (N per m/s).
+    anchor : ndarray, shape (2,), optional
+        Where to hold (m); none: damping only.
+    stiffness : float
+        Position feedback gain :math:`k_p` (N/m); with ``gain`` and the vessel's inertia the hold is
+        about critically damped.
 
     Returns
     -------
@@ -55,15 +63,26 @@ def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.n
     """
     nu = x[3:6]
     tau = -gain * nu * np.array([1.0, 1.0, 0.2]) - model.thrust_equivalent(x[2], w) @ model.B_T.T
+    if anchor is not None:
+        c, s = np.cos(x[2]), np.sin(x[2])
+        e = x[:2] - np.asarray(anchor, dtype=float)
+        tau = tau - stiffness * np.array([c * e[0] + s * e[1], -s * e[0] + c * e[1], 0.0])
     return np.clip(model.B_T_inv @ tau, u_min, u_max)
 
 
+HOLD_SPEED = 0.05
+"""Speed over ground (m/s) below which the ladder's braking holds its position (:class:`FallbackLadder`)."""
+
+
 class FallbackLadder:
-    """The shifted previous plan, then braking.
+    """The shifted previous plan, then braking, then holding where the braking came to rest.
 
     Keeps the last input sequence that was applied from a successful solve.
     ``fallback()`` returns its next unused input while there is one, then the
-    braking action.
+    braking action (:func:`braking_action`). Once the vessel is slower than
+    :data:`HOLD_SPEED`, the braking holds the position it has then (its anchor) against
+    the flow, instead of drifting with the flow estimate's error; a successful solve
+    (:meth:`accept`) or :meth:`reset` releases it.
     """
 
     def __init__(self, model: CyberShipII, u_min: np.ndarray, u_max: np.ndarray) -> None:
@@ -76,11 +95,18 @@ class FallbackLadder:
         """Forget the recorded plan."""
         self._plan: np.ndarray | None = None
         self._age = 0
+        self._anchor: np.ndarray | None = None
+
+    @property
+    def anchor(self) -> np.ndarray | None:
+        """Where the braking holds the vessel (2,), or None while it only slows down (or does not brake)."""
+        return None if self._anchor is None else self._anchor.copy()
 
     def accept(self, plan_u: np.ndarray) -> None:
         """Record a plan whose first input is being applied now."""
         self._plan = np.array(plan_u, dtype=float).reshape(-1, NU)
         self._age = 0
+        self._anchor = None
 
     def remaining(self) -> np.ndarray:
         """The not yet applied rest of the recorded plan, shape (k, 3) (possibly empty)."""
@@ -94,7 +120,9 @@ class FallbackLadder:
             self._age += 1
             return self._plan[self._age].copy(), "shifted-plan"
         self._plan = None
-        return braking_action(self.model, x, w, self.u_min, self.u_max), "brake"
+        if self._anchor is None and float(np.hypot(x[3], x[4])) < HOLD_SPEED:
+            self._anchor = np.array(x[:2], dtype=float)
+        return braking_action(self.model, x, w, self.u_min, self.u_max, anchor=self._anchor), "brake"
 
 
 def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str,
