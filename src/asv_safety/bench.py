@@ -57,7 +57,11 @@ def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: 
         nlp_ms.append(1e3 * info.extras.get("nlp_time", np.nan))
         fr = getattr(ctrl, "last_result", None)
         if fr is not None:
-            qps.append((fr.qp, 1e3 * fr.data_time / fr.iterations))
+            qp = fr.qp
+            if qp is None and fr.rows is not None:  # certified without a QP: the QP of its linearization
+                z_lin = np.concatenate([np.asarray(fr.u_linearization).ravel(), fr.p_star])
+                qp = ctrl.filter.problem(fr.rows, fr.u_nominal, z_lin, relaxed=False)
+            qps.append((qp, 1e3 * fr.data_time / fr.iterations))
     return {"step_ms": step_ms, "nlp_ms": nlp_ms, "qps": qps, "states": list(idx)}
 
 
@@ -77,10 +81,11 @@ def _time_qp_backends(qps: list[QpProblem], repeats: int = 3) -> dict[str, Any]:
                 best = min(best, time.perf_counter() - t0)
             times.append(1e3 * best)
             xs.append(sol.x)
-        X = np.array(xs)
         if reference is None:
-            reference = X
-        out[name] = {**_stats(times), "max_abs_diff_to_daqp": float(np.nanmax(np.abs(X - reference)))}
+            reference = xs
+        # the QPs differ in size (the rows, and the slacks with them, follow the plan): compare QP by QP
+        diff = max(float(np.nanmax(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(xs, reference, strict=True))
+        out[name] = {**_stats(times), "max_abs_diff_to_daqp": diff}
     return out
 
 
@@ -101,7 +106,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     conv = _replay(converged, "filter", X, W, every)
     report["filter_converged_step"], report["nominal_mpc_converged"] = _stats(conv["step_ms"]), _stats(conv["nlp_ms"])
     report["rti_iterations"] = scenario.filter.rti_iterations
-    qps = [q for q, _ in flt["qps"]]
+    qps = [q for q, _ in flt["qps"] if q is not None]
     report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
     for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
         report[f"{mode}_step"] = _stats(_replay(scenario, mode, X, W, every)["step_ms"])
@@ -206,4 +211,22 @@ def write_report(report: dict[str, Any], out_dir: str | Path, docs: str | Path |
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "bench.json", json.dumps(report, indent=2) + "\n")
     if docs is not None:
-        atomic_write_text(docs, performance_markdown(report))
+        text = performance_markdown(report)
+        atomic_write_text(docs, text + _other_sections(Path(docs), text))
+
+
+def _other_sections(docs: Path, text: str) -> str:
+    """The ``## `` sections of the existing page that ``text`` does not write (another benchmark's), kept."""
+    if not docs.exists():
+        return ""
+    def title(heading: str) -> str:  # a heading without its figures in parentheses
+        return heading.split(" (")[0]
+
+    ours = {title(line) for line in text.splitlines() if line.startswith("## ")}
+    kept, keep = [], False
+    for line in docs.read_text().splitlines():
+        if line.startswith("## "):
+            keep = title(line) not in ours
+        if keep:
+            kept.append(line)
+    return ("\n" + "\n".join(kept) + "\n") if kept else ""
