@@ -33,9 +33,10 @@ def _point(ctrl, x=X0):
     return ref, np.array([1.0, -0.5, 0.3]), float(x[2])
 
 
-def test_the_filter_nominal_is_the_rti_by_default_and_the_converged_sqp_on_request(paper, rti):
+def test_the_filter_nominal_is_the_converged_sqp_by_default_and_the_rti_on_request(paper, rti):
     assert isinstance(rti.problem, RtiProblem)
-    assert not isinstance(_nominal(paper, "converged").problem, RtiProblem)
+    assert paper.filter.nominal == "converged"
+    assert not isinstance(make_controller(no_budget(paper), "filter").nominal.problem, RtiProblem)
 
 
 def test_the_residuals_sum_to_the_nlp_cost_at_its_optimum(rti):

@@ -102,10 +102,13 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     report["filter_step"] = _stats(flt["step_ms"])
     report["nominal_mpc"] = _stats(flt["nlp_ms"])
     report["filter_qp_data"] = _stats([d for _, d in flt["qps"]])
-    converged = scenario.replace(filter=dataclasses.replace(scenario.filter, nominal="converged"))
-    conv = _replay(converged, "filter", X, W, every)
-    report["filter_converged_step"], report["nominal_mpc_converged"] = _stats(conv["step_ms"]), _stats(conv["nlp_ms"])
-    report["rti_iterations"] = scenario.filter.rti_iterations
+    other = "rti" if scenario.filter.nominal == "converged" else "converged"
+    alt = _replay(scenario.replace(filter=dataclasses.replace(scenario.filter, nominal=other)), "filter", X, W, every)
+    runs = {scenario.filter.nominal: (flt, report["filter_step"]), other: (alt, _stats(alt["step_ms"]))}
+    report["filter_rti_step"], report["nominal_mpc_rti"] = runs["rti"][1], _stats(runs["rti"][0]["nlp_ms"])
+    report["filter_converged_step"] = runs["converged"][1]
+    report["nominal_mpc_converged"] = _stats(runs["converged"][0]["nlp_ms"])
+    report["filter_nominal"], report["rti_iterations"] = scenario.filter.nominal, scenario.filter.rti_iterations
     qps = [q for q, _ in flt["qps"] if q is not None]
     report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
     for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
@@ -133,8 +136,10 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
         "rmpc-cbf_over_filter": report["rmpc-cbf_step"]["median_ms"] / f_med,
         "rmpc-cbf_nominal-prediction_over_filter": report["rmpc-cbf_nominal-prediction_step"]["median_ms"] / f_med,
         "filter_over_mpc": f_med / report["mpc_step"]["median_ms"],
-        "converged_nominal_over_rti": report["nominal_mpc_converged"]["median_ms"] / report["nominal_mpc"]["median_ms"],
-        "filter_converged_nominal_over_filter": report["filter_converged_step"]["median_ms"] / f_med,
+        "converged_nominal_over_rti": report["nominal_mpc_converged"]["median_ms"]
+        / report["nominal_mpc_rti"]["median_ms"],
+        "filter_converged_over_filter_rti": report["filter_converged_step"]["median_ms"]
+        / report["filter_rti_step"]["median_ms"],
         "control_period_over_filter": 1e3 * scenario.controller.dt / f_med,
     }
     if "median_ms" in report.get("do_mpc", {}):
@@ -164,13 +169,10 @@ def performance_markdown(report: dict[str, Any]) -> str:
         "",
         "| what | median (ms) | p95 (ms) | max (ms) | steps |",
         "|---|---|---|---|---|",
-        _row("`filter`: whole control step (nominal MPC + linearization + QP)", report["filter_step"]),
-        _row(f"  nominal tracking MPC inside it (real-time iterations: {report.get('rti_iterations', 2)} "
-             "Gauss-Newton steps, daqp; prediction, residuals and QPs)", report["nominal_mpc"]),
+        _row(f"`filter`: whole control step (nominal MPC + linearization + QP; `nominal = "
+             f"\"{report.get('filter_nominal', 'converged')}\"`, the default)", report["filter_step"]),
         _row("  QP data, one linearization (one CasADi call)", report["filter_qp_data"]),
-        _row("`filter` with `nominal = \"converged\"`: whole control step", report["filter_converged_step"]),
-        _row("  nominal tracking MPC inside it (sqpmethod/qrqp to convergence, warm-started; the nlpsol call)",
-             report["nominal_mpc_converged"]),
+        *_nominal_rows(report),
         _row("`mpc` (nominal only)", report["mpc_step"]),
         _row("`mpc-cbf` (IPOPT)", report["mpc-cbf_step"]),
         _row("`rmpc-hard` (IPOPT, 4 vertices, robust predictions)", report["rmpc-hard_step"]),
@@ -203,6 +205,20 @@ def performance_markdown(report: dict[str, Any]) -> str:
           "OSQP, is not timed. The default backend is `qpsolvers:daqp`, the fastest exact one. "
           "`cvxpy` (DPP + OSQP with tight tolerances and polishing) is the readable reference formulation.", ""]
     return "\n".join(L)
+
+
+def _nominal_rows(report: dict[str, Any]) -> list[str]:
+    """The two nominals' rows: the default's time inside its step, the other's step and its time inside it."""
+    default = report.get("filter_nominal", "converged")
+    what = {"converged": "sqpmethod/qrqp to convergence, warm-started; the nlpsol call",
+            "rti": f"real-time iterations: {report.get('rti_iterations', 2)} Gauss-Newton steps, daqp; "
+                   "prediction, residuals and QPs"}
+    rows = [_row(f"  nominal tracking MPC inside it ({what[default]})", report[f"nominal_mpc_{default}"])]
+    for other in ("converged", "rti"):
+        if other != default:
+            rows += [_row(f"`filter` with `nominal = \"{other}\"`: whole control step", report[f"filter_{other}_step"]),
+                     _row(f"  nominal tracking MPC inside it ({what[other]})", report[f"nominal_mpc_{other}"])]
+    return rows
 
 
 def write_report(report: dict[str, Any], out_dir: str | Path, docs: str | Path | None = None) -> None:

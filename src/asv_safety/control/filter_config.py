@@ -49,10 +49,12 @@ class FilterConfig:
     """How far (N) an input may move from its linearization point per QP: the steps the linearization
     describes well; the plan moves towards the nominal over successive steps."""
 
-    nominal: str = "rti"
-    """How the nominal tracking MPC is solved: ``"rti"`` (``rti_iterations`` Gauss-Newton steps from the
-    shifted last answer, each a box QP; :mod:`~asv_safety.control.rti`) or ``"converged"`` (the SQP to
-    convergence, which stays the RTI's cold start and fallback)."""
+    nominal: str = "converged"
+    """How the nominal tracking MPC is solved: ``"converged"`` (the SQP to convergence) or ``"rti"``
+    (``rti_iterations`` Gauss-Newton steps from the shifted last answer, each a box QP, with the SQP as
+    its cold start and fallback; :mod:`~asv_safety.control.rti`). The SQP stays the default: with the
+    RTI the vessel came to rest in front of two narrow passages it otherwise entered at speed, and
+    from rest the certificate finds no plan through them (``docs/reliability.md``)."""
     rti_iterations: int = 2
     """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
     7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""
