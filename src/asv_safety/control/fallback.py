@@ -6,7 +6,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from ..model import NU, CyberShipII
+from .._ops import NUMPY
+from ..model import NU, CyberShipII, flow_in_body
 
 if TYPE_CHECKING:
     from .base import StepInfo
@@ -63,10 +64,8 @@ def braking_action(model: CyberShipII, x: np.ndarray, w: np.ndarray, u_min: np.n
     """
     nu = x[3:6]
     tau = -gain * nu * np.array([1.0, 1.0, 0.2]) - model.thrust_equivalent(x[2], w) @ model.B_T.T
-    if anchor is not None:
-        c, s = np.cos(x[2]), np.sin(x[2])
-        e = x[:2] - np.asarray(anchor, dtype=float)
-        tau = tau - stiffness * np.array([c * e[0] + s * e[1], -s * e[0] + c * e[1], 0.0])
+    if anchor is not None:  # the earth-frame position error rotated into the body frame, like the flow force
+        tau = tau - stiffness * np.array(flow_in_body(x[2], x[:2] - np.asarray(anchor, dtype=float), NUMPY))
     return np.clip(model.B_T_inv @ tau, u_min, u_max)
 
 

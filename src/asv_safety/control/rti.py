@@ -90,6 +90,8 @@ class RtiProblem:
         self.lb, self.ub = (np.tile(np.asarray(b, dtype=float), N) for b in (config.u_min, config.u_max))
         self._sense = np.zeros(NU * N, dtype=np.int32)
         self._no_rows = np.zeros((0, NU * N))
+        # d u_{k-1} / dU for the rows of u~ (the first, F_prev, does not move): constant, built once
+        self._picks = np.concatenate([np.zeros((1, NU, NU * N)), np.eye(NU * N).reshape(N, NU, NU * N)])
         self.reset()
 
     @property
@@ -219,9 +221,7 @@ class RtiProblem:
         dtau = np.column_stack([-s * w[0] + c * w[1], -c * w[0] - s * w[1], np.zeros_like(psi)])
         dwF = dtau @ self.model.B_T_inv.T  # (N+1, 3)
         dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
-        D = np.zeros((N + 1, NU, NU * N))
-        D[1:] = np.eye(NU * N).reshape(N, NU, NU * N)
-        D = D - dwF[:, :, None] * dpsi[:, None, :]
+        D = self._picks - dwF[:, :, None] * dpsi[:, None, :]
         J_u = (self.sq_R[None, :, None] * np.diff(D, axis=0)).reshape(NU * N, NU * N)
         return r, np.vstack([J_x, J_u])
 
