@@ -10,6 +10,8 @@ import pytest
 
 from asv_safety import CyberShipII, FallbackWarning, SolverError, make_controller, simulate
 from asv_safety.control import FilterConfig, RobustCbfFilter
+from asv_safety.control.ancillary import feedback
+from asv_safety.control.rollout import Prediction
 from asv_safety.control.rows import BARRIER, TERMINAL, nonlinear_clearance
 
 from .conftest import CONFIGS, no_budget
@@ -42,10 +44,13 @@ def _cruise(n, surge=2.0):
 
 
 def _rollout(flt, x0, V, tail, flows):
-    """The certified plan on the nonlinear model (RK4 of the controller's model), its stopping policy in feedback."""
+    """The certified plan on the nonlinear model (RK4 of the controller's model), its stopping policy in feedback
+    (and its free steps in feedback around their nominal under the estimate, with ``ancillary``)."""
     x, X = np.asarray(x0, dtype=float), [np.asarray(x0, dtype=float)]
+    Xbar = flt.open_loop.states(x, V, tail.w_ff) if flt.ancillary else None
     for k, v in enumerate(V):
-        x = flt.model.step(x, v, flows[k], flt.dt)
+        u = v if Xbar is None else np.clip(v + feedback(flt.law, x, Xbar[k]), flt.u_min, flt.u_max)
+        x = flt.model.step(x, u, flows[k], flt.dt)
         X.append(x)
     w_ff = tail.w_ff
     for j in range(flt.M):
@@ -75,8 +80,10 @@ def test_sensitivities_match_finite_differences(flt, ctrl, x0, surge):
     """dx_k / d(V, p*, W, x0) of the compiled prediction against central differences of the same prediction.
 
     The free steps are exact; the stopping steps propagate deviations through the unsaturated
-    policy, so they match wherever the policy does not saturate (the calm case, throughout).
+    policy, so they match wherever the policy does not saturate (the calm case, throughout). The
+    free steps open loop (their ancillary feedback has its own test, ``tests/test_ancillary.py``).
     """
+    prediction = Prediction(flt.model, flt.dt, flt.N, flt.M, flt.law)
     V = _cruise(flt.N, surge) + np.array([0.3, 0.0, 0.0])
     x_N = x0
     for v in V:
@@ -84,13 +91,13 @@ def test_sensitivities_match_finite_differences(flt, ctrl, x0, surge):
     tail = ctrl.stops.tail(x_N)  # the stopping reference from where the free steps end, as the filter draws it
     K = flt.N + flt.M
     W = np.tile(W_HAT, (K, 1))
-    lin = flt.prediction(x0, V, tail.p_star, W, tail, w_ff=W_HAT)
+    lin = prediction(x0, V, tail.p_star, W, tail, w_ff=W_HAT)
     z0 = np.concatenate([V.ravel(), tail.p_star, W.ravel(), x0])
     n, eps = 3 * flt.N, 1e-6
 
     def states(z):
-        return flt.prediction(z[-6:], z[:n].reshape(flt.N, 3), z[n:n + 2], z[n + 2:-6].reshape(K, 2), tail,
-                              w_ff=W_HAT).X
+        return prediction(z[-6:], z[:n].reshape(flt.N, 3), z[n:n + 2], z[n + 2:-6].reshape(K, 2), tail,
+                          w_ff=W_HAT).X
 
     saturated = np.any(np.abs(lin.U[flt.N:]) >= 8.0 - 1e-9, axis=1)
     upto = K + 1 if not saturated.any() else flt.N + 1 + int(np.argmax(saturated))
@@ -256,10 +263,12 @@ def test_vertex_rollouts_match_the_numpy_model_and_catch_a_crossing(paper):
     tail = tail.with_feedforward(w)
     flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center[None, :]])
     P = flt.rollouts(x, V, tail, flows, w)
+    Xbar = flt.open_loop.states(x, V, w)  # the nominal the free steps' feedback tracks
+    assert flt.ancillary
     for i, fl in enumerate(flows):  # the compiled rollouts against the NumPy model, step by step
         xk = x.copy()
         for k, v in enumerate(V):
-            xk = flt.model.step(xk, v, fl, flt.dt)
+            xk = flt.model.step(xk, np.clip(v + feedback(flt.law, xk, Xbar[k]), -8.0, 8.0), fl, flt.dt)
             np.testing.assert_allclose(P[i, k], xk[:3], atol=1e-9)
         for j, r in enumerate(tail.ref):
             xk = flt.model.step(xk, flt.law.track(xk, r, w_ff=w), fl, flt.dt)

@@ -88,9 +88,11 @@ class RobustCbfFilter:
         self.terminal = TerminalSet(self.law, disturbance, self.dt, offsets=barriers.hull.offsets) \
             if terminal is None else terminal
         self.points = disturbance.points("grid" if self.robust == "grid" else "vertices")
-        self.prediction = Prediction(model, self.dt, self.N, self.M, self.law)
+        self.ancillary = settings.ancillary
+        self.prediction = Prediction(model, self.dt, self.N, self.M, self.law, self.ancillary)
         self.open_loop = OpenLoop(model, self.dt)
-        self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1)
+        self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1,
+                                       self.ancillary)
         self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
                                      settings.slack_penalty, settings.trust_region, settings.input_trust)
         self.build_time = time.perf_counter() - t0
@@ -240,11 +242,14 @@ class RobustCbfFilter:
         """
         n = NU * self.N
         tail = t.tail.moved(t.z[n:]).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
-        return self.clearance(ctx.x, t.z[:n].reshape(self.N, NU), tail, ctx.forecast) >= 0.0
+        return self.clearance(ctx.x, t.z[:n].reshape(self.N, NU), tail, ctx.forecast, ctx.w_hat) >= 0.0
 
-    def clearance(self, x: np.ndarray, V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None) -> float:
-        """The plan's least hull clearance (m) on the nonlinear model (:func:`~.rows.nonlinear_clearance`)."""
-        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, x, V, tail, forecast)
+    def clearance(self, x: np.ndarray, V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None,
+                  w_hat: np.ndarray | None = None) -> float:
+        """The plan's least hull clearance (m) on the nonlinear model (:func:`~.rows.nonlinear_clearance`; the
+        free steps' nominal, with ancillary feedback, under ``w_hat``, by default the tail's feedforward).
+        """
+        return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, x, V, tail, forecast, w_hat)
 
     def _solve_and_verify(self, ctx: Step, at: Try, base: Try | None, tries: list[Try]) -> FilterResult | None:
         """The QP linearized at ``at``; its answer, or a point between ``base`` and it, once verified."""

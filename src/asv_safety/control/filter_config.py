@@ -53,11 +53,17 @@ class FilterConfig:
     """How the nominal tracking MPC is solved: ``"converged"`` (the SQP to convergence) or ``"rti"``
     (``rti_iterations`` Gauss-Newton steps from the shifted last answer, each a box QP, with the SQP as
     its cold start and fallback; :mod:`~asv_safety.control.rti`). The SQP stays the default: with the
-    RTI the vessel came to rest in front of two narrow passages it otherwise entered at speed, and
-    from rest the certificate finds no plan through them (``docs/reliability.md``)."""
+    RTI and open-loop free steps the vessel came to rest in front of narrow passages it otherwise
+    entered at speed; with ``ancillary`` it passes them, but the RTI's campaigns with the feedback
+    have not been run (``docs/reliability.md``)."""
     rti_iterations: int = 2
     """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
     7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""
+    ancillary: bool = True
+    """Certify the plan's free steps in feedback around their nominal prediction, with the stopping
+    policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`); ``False``: open
+    loop. With the feedback the tube contracts in the free steps too, which a slow plan through a
+    narrow passage needs under the flow's corners (``docs/filter.md``)."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
@@ -71,6 +77,7 @@ class FilterConfig:
         check.set_field(self, "robust", check.choice("filter.robust", self.robust, ("tube", "vertices", "grid")))
         check.set_field(self, "nominal", check.choice("filter.nominal", self.nominal, ("rti", "converged")))
         check.set_field(self, "rti_iterations", check.integer("filter.rti_iterations", self.rti_iterations, 1, 10))
+        check.set_field(self, "ancillary", check.boolean("filter.ancillary", self.ancillary))
         if self.nominal_Q is not None:
             d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
             if any(v < 0.0 for v in d):

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..model import wrap_angle
 from ..traffic_forecast import TrafficForecast, TrafficModel
+from .ancillary import continued
 from .backup import StopPlanner
 from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
@@ -77,6 +78,7 @@ class FilterController(PredictiveController):
         self._provenance = "backup"  # where it comes from: "backup" (certified), "relaxed-plan", "stop-here"
         self._backup: np.ndarray | None = None  # the stored plan's next input, when this step has no new one
         self._expected: np.ndarray | None = None  # where the stored plan puts the vessel at the next step
+        self._xbar: np.ndarray | None = None  # the stored plan's nominal states (its feedback's, with ancillary)
         self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
 
     def reset(self) -> None:
@@ -87,7 +89,7 @@ class FilterController(PredictiveController):
         self._stored = None
         self._backup = None
         self._provenance = "backup"
-        self._expected = None
+        self._expected = self._xbar = None
 
     def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
         """The least clearance for every barrier (the estimate's error is covered inside the rows)."""
@@ -112,6 +114,9 @@ class FilterController(PredictiveController):
         """
         if self._stored is not None:
             V, tail = self._stored
+            if self._xbar is not None:  # the plan's free steps in feedback around its own nominal
+                V = np.vstack([V[:1], continued(self.filter.law, self.filter.open_loop.step, x, V[1:],
+                                                self._xbar[1:], w)])
             xk = self.filter.open_loop.final(x, V[1:], w)
             w_ff = w if tail.w_ff is None else tail.w_ff
             u_next = self.filter.law.track(xk, tail.ref[0], w_ff=w_ff)
@@ -197,7 +202,11 @@ class FilterController(PredictiveController):
         """
         self._stored, self._provenance = plan, rung
         self._backup = plan[0][0].copy() if fallback else None
-        self._expected = self.filter.open_loop.step(x, plan[0][0], w)
+        if self.filter.ancillary:
+            self._xbar = self.filter.open_loop.states(x, plan[0], w)
+            self._expected = self._xbar[1]
+        else:
+            self._expected = self.filter.open_loop.step(x, plan[0][0], w)
 
     def _safest(self, x: np.ndarray, w: np.ndarray, candidate: tuple[np.ndarray, Tail], fr: FilterResult,
                 forecast: TrafficForecast | None) -> tuple[tuple[np.ndarray, Tail], str, str | None]:
@@ -215,7 +224,7 @@ class FilterController(PredictiveController):
 
         def clearance(plan: tuple[np.ndarray, Tail]) -> float:
             V, tail = plan
-            least = f.clearance(x, V, tail, forecast)
+            least = f.clearance(x, V, tail, forecast, w)
             if forecast is not None and len(forecast):
                 least = min(least, float(forecast.hold_distances(tail.p_star[None, :], tau)[0].min()))
             return least

@@ -24,7 +24,9 @@ condensing is NumPy: with :math:`K = N + M` and the sensitivity matrix of step
 
 with :math:`A_k` the closed-loop Jacobian in the hold steps, so that a disturbance
 in the tail is answered by the policy (the tube contracts) while the free steps
-are open loop. In the hold steps the sensitivities follow the policy's smooth part
+are open loop (with ``ancillary``, in feedback around their nominal: the flows' and the
+initial state's columns then take :math:`A_k + B_k K_k`, :mod:`~asv_safety.control.ancillary`).
+In the hold steps the sensitivities follow the policy's smooth part
 (:meth:`~asv_safety.control.hold.HoldLaw.smooth_force`), whose linearization is
 well conditioned; the states follow the policy itself.
 """
@@ -38,6 +40,7 @@ import numpy as np
 
 from .._ops import CASADI
 from ..model import NU, NW, NX, CyberShipII, rk4, vessel_rhs
+from .ancillary import feedback
 from .codegen import compiled
 from .fastcall import FastFunction
 from .hold import HoldLaw
@@ -159,13 +162,17 @@ class Prediction:
     M : int
         Hold-policy steps (0: free steps only).
     law : HoldLaw, optional
-        The policy of the hold steps (required when ``M > 0``).
+        The policy of the hold steps (required when ``M > 0`` or ``ancillary``).
+    ancillary : bool
+        Free steps in feedback around their nominal (:mod:`~asv_safety.control.ancillary`).
     """
 
-    def __init__(self, model: CyberShipII, dt: float, N: int, M: int = 0, law: HoldLaw | None = None) -> None:
-        if M and law is None:
-            raise ValueError("a prediction with hold steps needs the hold law")
+    def __init__(self, model: CyberShipII, dt: float, N: int, M: int = 0, law: HoldLaw | None = None,
+                 ancillary: bool = False) -> None:
+        if (M or ancillary) and law is None:
+            raise ValueError("a prediction with hold steps or ancillary feedback needs the hold law")
         self.model, self.dt, self.N, self.M, self.law = model, float(dt), int(N), int(M), law
+        self.ancillary = bool(ancillary)
         self.K = self.N + self.M
         self._fn = FastFunction(compiled(self._graph()), copy=False)
 
@@ -187,13 +194,19 @@ class Prediction:
             return rk4(lambda z: vessel_rhs(z, u_, w, p, CASADI), x, self.dt, 1)
 
         xn = fd(u)
-        f_sx = ca.Function("free_jac", [x, u, w], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, w)])
+        jac = [xn, ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(xn, w)]
+        if self.ancillary:  # the feedback's gain at the nominal (where x is its own nominal)
+            xb = ca.SX.sym("xb", NX)
+            jac.append(ca.substitute(ca.jacobian(feedback(self.law, x, xb, CASADI), x), xb, x))
+        f_sx = ca.Function("free_jac", [x, u, w], jac)
         X, S = ca.MX.sym("x", NX), ca.MX.sym("S", NX, n_s)
         Uin, Win, Pin = ca.MX.sym("u", NU), ca.MX.sym("w", NW), ca.MX.sym("p", 2)
         ev, ew = ca.MX.sym("ev", N), ca.MX.sym("ew", K)  # which free input, which flow, this step is
         zeros_x0 = ca.MX.zeros(NX, NX)
-        xf, A, B, E = f_sx(X, Uin, Win)
+        xf, A, B, E, *gain = f_sx(X, Uin, Win)
         Sf = ca.mtimes(A, S) + ca.horzcat(ca.kron(ev.T, B), ca.MX.zeros(NX, 2), ca.kron(ew.T, E), zeros_x0)
+        if gain:  # the inputs' columns move the nominal too (no feedback); the flows' and x0's are answered
+            Sf = Sf + ca.mtimes(ca.mtimes(B, gain[0]), ca.horzcat(ca.MX.zeros(NX, NU * N), S[:, NU * N:]))
         free = ca.Function("free_step", [X, S, Uin, Win, ev, ew], [xf, Sf])
         if not self.M:
             return free, None
@@ -236,7 +249,7 @@ class Prediction:
                 eye_k[:, N:])
             outs += [Xh, Sh, Uh]
             ins += [P, Wh, R, Al, Pb, Wff]
-        return ca.Function(f"rollout_{N}_{M}", ins, outs)
+        return ca.Function(f"rollout_{N}_{M}" + ("_fb" if self.ancillary else ""), ins, outs)
 
     def __call__(self, x0: np.ndarray, V: np.ndarray, p_star: np.ndarray | None, W: np.ndarray,
                  tail: Tail | None = None, w_ff: np.ndarray | None = None) -> Linearization:
@@ -298,11 +311,20 @@ class OpenLoop:
             xk = self._fn(xk, v, w)[0]
         return xk
 
+    def states(self, x: np.ndarray, V: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The states (n + 1, 6) from ``x`` through the inputs ``V`` (n, 3) under the flow ``w`` (2,)."""
+        X = np.empty((len(V) + 1, NX))
+        X[0] = x
+        for k, v in enumerate(V):
+            X[k + 1] = self._fn(X[k], v, w)[0]
+        return X
+
 
 class VertexRollouts:
     """A plan's poses on the nonlinear, saturating model, one rollout per constant flow (compiled).
 
-    The free inputs ``V`` (N, 3), then the stopping policy tracking the tail's reference with its
+    The free inputs ``V`` (N, 3) (with ``ancillary``, in feedback around their nominal under the
+    nominal flow), then the stopping policy tracking the tail's reference with its
     feedforward, from ``x0`` under each of ``n_flows`` flows held constant. Built once per filter.
 
     Parameters
@@ -313,28 +335,46 @@ class VertexRollouts:
     N, M : int
         Free and stopping steps.
     n_flows : int
+    ancillary : bool
+        Free steps in feedback (:mod:`~asv_safety.control.ancillary`).
     """
 
-    def __init__(self, model: CyberShipII, law: HoldLaw, dt: float, N: int, M: int, n_flows: int) -> None:
+    def __init__(self, model: CyberShipII, law: HoldLaw, dt: float, N: int, M: int, n_flows: int,
+                 ancillary: bool = False) -> None:
         p = model.params
         x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
-        ref, wff = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2)
+        ref, wff, xb = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2), ca.SX.sym("xb", NX)
         free = ca.Function("free", [x, u, w], [rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, dt, 1)])
+        uf = ca.fmin(ca.fmax(u + feedback(law, x, xb, CASADI), law.u_min), law.u_max)
+        fed = ca.Function("fed", [x, u, w, xb], [rk4(lambda z: vessel_rhs(z, uf, w, p, CASADI), x, dt, 1)])
         uh = law.track(x, ref, CASADI, w_ff=wff)
         hold = ca.Function("hold", [x, w, ref, wff], [rk4(lambda z: vessel_rhs(z, uh, w, p, CASADI), x, dt, 1)])
         X0, Vs, Wv = ca.MX.sym("x0", NX), ca.MX.sym("V", NU, N), ca.MX.sym("w", NW)
-        R, Wff = ca.MX.sym("R", 7, M), ca.MX.sym("wff", NW)
-        Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
+        R, Wff, Wn = ca.MX.sym("R", 7, M), ca.MX.sym("wff", NW), ca.MX.sym("wn", NW)
+        ins = [X0, Vs, Wv, R, Wff]
+        if ancillary:  # the nominal under the nominal flow, then each flow's rollout in feedback around it
+            Xb = free.mapaccum("nominal_roll", N)(X0, Vs, ca.repmat(Wn, 1, N))
+            Xf = fed.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N), ca.horzcat(X0, Xb[:, :N - 1]))
+            ins.append(Wn)
+        else:
+            Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
         Xh = hold.mapaccum("hold_roll", M)(Xf[:, N - 1], ca.repmat(Wv, 1, M), R, ca.repmat(Wff, 1, M))
-        one = ca.Function("vertex_rollout", [X0, Vs, Wv, R, Wff], [ca.horzcat(Xf[0:3, :], Xh[0:3, :])])
-        self.N, self.M, self.n_flows, self.dt = N, M, n_flows, float(dt)
+        name = "vertex_rollout" + ("_fb" if ancillary else "")
+        one = ca.Function(name, ins, [ca.horzcat(Xf[0:3, :], Xh[0:3, :])])
+        self.N, self.M, self.n_flows, self.dt, self.ancillary = N, M, n_flows, float(dt), bool(ancillary)
         self._fn = FastFunction(compiled(one.map(n_flows)))
 
-    def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray) -> np.ndarray:
-        """Poses ``(x, y, psi)``, shape (n_flows, N + M, 3)."""
+    def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray,
+                 w_nom: np.ndarray | None = None) -> np.ndarray:
+        """Poses ``(x, y, psi)``, shape (n_flows, N + M, 3); ``w_nom`` (by default ``w_ff``) is the flow of the
+        nominal the free steps' feedback tracks (with ``ancillary``).
+        """
         n = self.n_flows
-        (P,) = self._fn(np.tile(np.asarray(x0, dtype=float)[:, None], (1, n)),
-                        np.tile(np.asarray(V, dtype=float).reshape(self.N, NU).T, (1, n)),
-                        np.asarray(flows, dtype=float).T, np.tile(tail.ref.T, (1, n)),
-                        np.tile(np.asarray(w_ff, dtype=float)[:, None], (1, n)))
+        args = [np.tile(np.asarray(x0, dtype=float)[:, None], (1, n)),
+                np.tile(np.asarray(V, dtype=float).reshape(self.N, NU).T, (1, n)),
+                np.asarray(flows, dtype=float).T, np.tile(tail.ref.T, (1, n)),
+                np.tile(np.asarray(w_ff, dtype=float)[:, None], (1, n))]
+        if self.ancillary:
+            args.append(np.tile(np.asarray(w_ff if w_nom is None else w_nom, dtype=float)[:, None], (1, n)))
+        (P,) = self._fn(*args)
         return P.reshape(3, self.n_flows, self.N + self.M).transpose(1, 2, 0)

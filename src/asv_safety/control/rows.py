@@ -322,17 +322,19 @@ class _Moving:
 
 
 def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: DisturbanceSet, x0: np.ndarray,
-                        V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None) -> float:
+                        V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None,
+                        w_nom: np.ndarray | None = None) -> float:
     """The least hull clearance (m) of a plan on the nonlinear model, under every corner of the box and its centre.
 
     The rows are the plan linearized; where the stopping policy saturates a thruster for long
     (braking a sideways drift against the flow) its true path leaves that linear tube. This is
-    the check at the plan itself, with the saturating policy and its frozen feedforward.
+    the check at the plan itself, with the saturating policy and its frozen feedforward (and, with
+    ancillary feedback, the free steps' feedback around their nominal under ``w_nom``).
     """
     if not len(barriers) and forecast is None:
         return float("inf")
     flows = np.vstack([box.vertices(), box.center[None, :]])
-    X = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center)
+    X = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center, w_nom)
     P = X[..., :2]
     least = float("inf")
     if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")

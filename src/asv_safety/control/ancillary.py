@@ -1,0 +1,84 @@
+r"""Ancillary feedback in the certified plan's free steps (an option, ``filter.ancillary``).
+
+By default the free steps of a certified plan are open loop: the flow's error acts on the
+vessel for the whole free horizon unanswered, and in a narrow passage the nonlinear check
+of a slow plan fails by up to a metre (``docs/reliability.md``). With this option the free
+steps are in feedback around the plan's own nominal prediction :math:`\bar x_k` (the
+states the inputs :math:`v_k` give under the flow estimate), as in tube MPC:
+
+.. math::
+
+    u_k = \operatorname{sat}\big(v_k + \kappa(x_k, \bar x_k)\big), \qquad
+    \kappa(x, \bar x) = \pi_s(x; r(\bar x)) - \pi_s(\bar x; r(\bar x)),
+
+with :math:`\pi_s` the stopping policy's unsaturated law
+(:meth:`~asv_safety.control.hold.HoldLaw.track`, its gains) and :math:`r(\bar x)` the
+reference at rest in :math:`\bar x`'s position, velocity and heading:
+:math:`\kappa(\bar x, \bar x) = 0`, so the nominal plan is unchanged, and a deviation
+is answered with the stopping policy's position, velocity and heading gains. At the
+linearization (the nominal flow) the prediction equals its nominal, so the sensitivities
+to the inputs stay those of the open loop while those to the flows and to the initial
+state are closed loop (:class:`~asv_safety.control.rollout.Prediction`).
+
+A plan certified so is continued as certified: its next inputs are
+:func:`continued`, the policy rolled out from where the vessel is, around the
+plan's own nominal.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .._ops import NUMPY, Ops
+from .hold import HoldLaw
+
+__all__ = ["continued", "feedback", "reference_at"]
+
+
+def reference_at(xbar: Any, ops: Ops = NUMPY) -> Any:
+    r"""The policy's reference (7,) at a state :math:`\bar x` (6,): its position, earth-frame velocity and
+    heading, no acceleration.
+    """
+    get = ops.get
+    psi, u, v = get(xbar, 2), get(xbar, 3), get(xbar, 4)
+    c, s = ops.cos(psi), ops.sin(psi)
+    return ops.stack([get(xbar, 0), get(xbar, 1), c * u - s * v, s * u + c * v, psi, 0.0 * psi, 0.0 * psi])
+
+
+def feedback(law: HoldLaw, x: Any, xbar: Any, ops: Ops = NUMPY) -> Any:
+    r""":math:`\kappa(x, \bar x)` (3,): the thrust that answers the deviation of ``x`` from ``xbar`` (zero at
+    ``x = xbar``).
+    """
+    ref = reference_at(xbar, ops)
+    return law.track(x, ref, ops, smooth=True) - law.track(xbar, ref, ops, smooth=True)
+
+
+def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.ndarray, w: np.ndarray
+              ) -> np.ndarray:
+    r"""The inputs (n, 3) a plan in feedback applies from ``x`` under the flow ``w``.
+
+    Parameters
+    ----------
+    law : HoldLaw
+    step : callable
+        ``step(x, u, w) -> x+``, the model's step.
+    x : ndarray, shape (6,)
+        Where the vessel is.
+    V, Xbar : ndarray, shape (n, 3) and (n, 6)
+        The plan's remaining feedforward inputs and the nominal states they start from.
+    w : ndarray, shape (2,)
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        :math:`\operatorname{sat}(v_k + \kappa(x_k, \bar x_k))` along the rollout: a plan of
+        feedforward inputs whose own nominal, from ``x``, is the policy's path.
+    """
+    out = np.empty_like(np.asarray(V, dtype=float))
+    xk = np.asarray(x, dtype=float)
+    for k in range(len(out)):
+        out[k] = np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
+        xk = step(xk, out[k], w)
+    return out
