@@ -263,12 +263,12 @@ def test_vertex_rollouts_match_the_numpy_model_and_catch_a_crossing(paper):
     tail = tail.with_feedforward(w)
     flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center[None, :]])
     P = flt.rollouts(x, V, tail, flows, w)
-    Xbar = flt.open_loop.states(x, V, w)  # the nominal the free steps' feedback tracks
-    assert flt.ancillary
+    Xbar = flt.open_loop.states(x, V, w) if flt.ancillary else None  # the nominal the feedback tracks
     for i, fl in enumerate(flows):  # the compiled rollouts against the NumPy model, step by step
         xk = x.copy()
         for k, v in enumerate(V):
-            xk = flt.model.step(xk, np.clip(v + feedback(flt.law, xk, Xbar[k]), -8.0, 8.0), fl, flt.dt)
+            u = v if Xbar is None else np.clip(v + feedback(flt.law, xk, Xbar[k]), -8.0, 8.0)
+            xk = flt.model.step(xk, u, fl, flt.dt)
             np.testing.assert_allclose(P[i, k], xk[:3], atol=1e-9)
         for j, r in enumerate(tail.ref):
             xk = flt.model.step(xk, flt.law.track(xk, r, w_ff=w), fl, flt.dt)

@@ -59,11 +59,12 @@ class FilterConfig:
     rti_iterations: int = 2
     """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
     7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""
-    ancillary: bool = True
+    ancillary: bool = False
     """Certify the plan's free steps in feedback around their nominal prediction, with the stopping
-    policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`); ``False``: open
-    loop. With the feedback the tube contracts in the free steps too, which a slow plan through a
-    narrow passage needs under the flow's corners (``docs/filter.md``)."""
+    policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`), instead of open
+    loop. The tube then contracts in the free steps too, which a slow plan through a narrow passage
+    needs under the flow's corners; not the default yet: in one campaign episode of a flow at the
+    box's bound toward a bank its certificate failed near the goal (``docs/reliability.md``)."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
