@@ -1,5 +1,6 @@
 """Ancillary feedback in the certified plan's free steps (``filter.ancillary``): its sensitivities, its
-nonlinear check, the certificate's promise with it, and a narrow passage it makes passable from rest."""
+nonlinear check, its continuation, and a narrow passage it makes passable from rest (its recursive
+feasibility is checked with the open loop's, in ``tests/test_certificate.py``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ from asv_safety.control.ancillary import continued, feedback
 from asv_safety.control.rollout import Prediction
 
 from .conftest import no_budget
-from .test_certificate import _safe_state
 from .test_hull import POCKET
 
 X0 = np.array([2.0, 2.5, 0.1, 0.3, 0.02, 0.01])
@@ -107,38 +107,14 @@ def test_a_stored_plan_continues_in_feedback_around_its_own_nominal(ctrl):
     flt = ctrl.filter
     V, _ = _plan(flt, ctrl.stops)
     Xbar = flt.open_loop.states(X0, V, W_HAT)
-    same = continued(flt.law, flt.open_loop.step, X0, V, Xbar, W_HAT)
+    same, end = continued(flt.law, flt.open_loop.step, X0, V, Xbar, W_HAT)
     np.testing.assert_allclose(same, V, atol=1e-12)  # on its nominal a plan is its own inputs
+    np.testing.assert_allclose(end, Xbar[-1], atol=1e-12)
     off = X0 + np.array([0.05, -0.1, 0.02, 0.0, 0.0, 0.0])
-    moved = continued(flt.law, flt.open_loop.step, off, V, Xbar, W_HAT)
+    moved, _ = continued(flt.law, flt.open_loop.step, off, V, Xbar, W_HAT)
     X = _free(flt, off, V, Xbar, np.tile(W_HAT, (flt.N, 1)), clip=True)
     np.testing.assert_allclose(moved[0], np.clip(V[0] + feedback(flt.law, off, Xbar[0]), -8.0, 8.0))
     np.testing.assert_allclose(flt.open_loop.states(off, moved, W_HAT), X, atol=1e-9)
-
-
-def test_recursive_feasibility_with_ancillary_feedback(paper):
-    """As without it (tests/test_certificate.py): a certified step leaves a certified plan for the next, from
-    the exact next state under a random flow of the box."""
-    sc = paper.replace(vessel=paper.vessel.replace(hull="circles"),
-                       filter=dataclasses.replace(paper.filter, ancillary=True))
-    ctrl = make_controller(sc, "filter")
-    bs, box = sc.barrier_set(), sc.disturbance_set()
-    rng = np.random.default_rng(3)
-    certified = 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FallbackWarning)
-        for _ in range(50):
-            x = _safe_state(rng, sc, bs)
-            w = box.lower + (np.array(box.upper) - box.lower) * rng.random(2)
-            ctrl.reset()
-            F, info = ctrl.step(x, w)
-            if info.fallback is not None or info.extras["rung"] != "hard":
-                continue
-            certified += 1
-            x1 = ctrl.model.step(x, F, box.lower + (np.array(box.upper) - box.lower) * rng.random(2), ctrl.dt)
-            _, info1 = ctrl.step(x1, w)
-            assert info1.fallback is None and info1.extras["rung"] == "hard", (x, w, info1.extras)
-    assert certified >= 30
 
 
 def test_the_rti_nominal_passes_the_pocket_from_rest_with_it():

@@ -3,6 +3,7 @@ plan leaves a certified plan for the next step whatever admissible flow acts mea
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -72,13 +73,16 @@ def _safe_state(rng, paper, bs):
                              rng.uniform(-0.03, 0.03), rng.uniform(-0.05, 0.05)])
 
 
-@pytest.mark.parametrize("seed, hull", [(0, "circle"), (1, "circle"), (0, "circles")])
-def test_recursive_feasibility_with_an_exact_state(paper, seed, hull):
+@pytest.mark.parametrize("seed, hull, ancillary", [(0, "circle", False), (1, "circle", False),
+                                                    (0, "circles", False), (3, "circles", True)])
+def test_recursive_feasibility_with_an_exact_state(paper, seed, hull, ancillary):
     """From random safe states: certify, apply the first input under a random flow of the box on the
     nonlinear model, certify again from the exact next state (with the same flow estimate: the state is
     known, the flow is not). Every certified step must leave a certified plan (the hard rung: the
-    nominal, a QP answer or the shifted plan) for the next."""
-    paper = paper.replace(vessel=paper.vessel.replace(hull=hull))
+    nominal, a QP answer or the shifted plan) for the next, with the free steps open loop or in
+    feedback (``filter.ancillary``)."""
+    paper = paper.replace(vessel=paper.vessel.replace(hull=hull),
+                          filter=dataclasses.replace(paper.filter, ancillary=ancillary))
     ctrl = make_controller(paper, "filter")
     bs, box = paper.barrier_set(), paper.disturbance_set()
     rng = np.random.default_rng(seed)

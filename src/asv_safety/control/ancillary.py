@@ -56,7 +56,7 @@ def feedback(law: HoldLaw, x: Any, xbar: Any, ops: Ops = NUMPY) -> Any:
 
 
 def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.ndarray, w: np.ndarray
-              ) -> np.ndarray:
+              ) -> tuple[np.ndarray, np.ndarray]:
     r"""The inputs (n, 3) a plan in feedback applies from ``x`` under the flow ``w``.
 
     Parameters
@@ -72,13 +72,15 @@ def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.nd
 
     Returns
     -------
-    ndarray, shape (n, 3)
+    U : ndarray, shape (n, 3)
         :math:`\operatorname{sat}(v_k + \kappa(x_k, \bar x_k))` along the rollout: a plan of
         feedforward inputs whose own nominal, from ``x``, is the policy's path.
+    x_n : ndarray, shape (6,)
+        Where they end.
     """
     out = np.empty_like(np.asarray(V, dtype=float))
     xk = np.asarray(x, dtype=float)
     for k in range(len(out)):
         out[k] = np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
         xk = step(xk, out[k], w)
-    return out
+    return out, xk

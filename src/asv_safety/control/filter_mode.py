@@ -115,9 +115,10 @@ class FilterController(PredictiveController):
         if self._stored is not None:
             V, tail = self._stored
             if self._xbar is not None:  # the plan's free steps in feedback around its own nominal
-                V = np.vstack([V[:1], continued(self.filter.law, self.filter.open_loop.step, x, V[1:],
-                                                self._xbar[1:], w)])
-            xk = self.filter.open_loop.final(x, V[1:], w)
+                rest, xk = continued(self.filter.law, self.filter.open_loop.step, x, V[1:], self._xbar[1:], w)
+                V = np.vstack([V[:1], rest])
+            else:
+                xk = self.filter.open_loop.final(x, V[1:], w)
             w_ff = w if tail.w_ff is None else tail.w_ff
             u_next = self.filter.law.track(xk, tail.ref[0], w_ff=w_ff)
             return np.vstack([V[1:], np.asarray(u_next, dtype=float)[None, :]]), tail.shifted()

@@ -343,16 +343,17 @@ class VertexRollouts:
                  ancillary: bool = False) -> None:
         p = model.params
         x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
-        ref, wff, xb = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2), ca.SX.sym("xb", NX)
+        ref, wff = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2)
         free = ca.Function("free", [x, u, w], [rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, dt, 1)])
-        uf = ca.fmin(ca.fmax(u + feedback(law, x, xb, CASADI), law.u_min), law.u_max)
-        fed = ca.Function("fed", [x, u, w, xb], [rk4(lambda z: vessel_rhs(z, uf, w, p, CASADI), x, dt, 1)])
         uh = law.track(x, ref, CASADI, w_ff=wff)
         hold = ca.Function("hold", [x, w, ref, wff], [rk4(lambda z: vessel_rhs(z, uh, w, p, CASADI), x, dt, 1)])
         X0, Vs, Wv = ca.MX.sym("x0", NX), ca.MX.sym("V", NU, N), ca.MX.sym("w", NW)
         R, Wff, Wn = ca.MX.sym("R", 7, M), ca.MX.sym("wff", NW), ca.MX.sym("wn", NW)
         ins = [X0, Vs, Wv, R, Wff]
         if ancillary:  # the nominal under the nominal flow, then each flow's rollout in feedback around it
+            xb = ca.SX.sym("xb", NX)
+            uf = ca.fmin(ca.fmax(u + feedback(law, x, xb, CASADI), law.u_min), law.u_max)
+            fed = ca.Function("fed", [x, u, w, xb], [rk4(lambda z: vessel_rhs(z, uf, w, p, CASADI), x, dt, 1)])
             Xb = free.mapaccum("nominal_roll", N)(X0, Vs, ca.repmat(Wn, 1, N))
             Xf = fed.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N), ca.horzcat(X0, Xb[:, :N - 1]))
             ins.append(Wn)
