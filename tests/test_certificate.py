@@ -32,6 +32,46 @@ def test_holdable_headings_hold_every_corner_at_rest(ctrl):
     assert T.holdable[int(round(np.degrees(psi))) % 360]
 
 
+def test_hold_heading_for_the_estimate_spares_the_feedback_and_is_the_nearest_that_does(ctrl):
+    T = ctrl.filter.terminal
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        w_hat = rng.uniform(T.box.lower, T.box.upper)
+        psi0 = float(rng.uniform(-np.pi, np.pi))
+        F = -np.array([T.law.model.thrust_equivalent(p, w_hat) for p in T.headings])  # holding w_hat at rest
+        spare = np.min(np.minimum(T.law.u_max - F, F - T.law.u_min), axis=1)
+        np.testing.assert_allclose(T.spare(T.headings, w_hat), spare, atol=1e-12)
+        psi = T.nearest_heading(psi0, w_hat)
+        j = int(round(np.degrees(psi))) % 360
+        need = min(T.feedback_force, spare[T.holdable].max())
+        assert T.holdable[j] and spare[j] >= need - 1e-9
+        nearer = np.abs(np.angle(np.exp(1j * (T.headings - psi0)))) < abs(psi - psi0) - 1e-9
+        assert not np.any(nearer & T.holdable & (spare >= need - 1e-9))  # no nearer heading qualifies
+        assert abs(psi - psi0) <= np.pi + 1e-9  # on the branch of psi0
+
+
+def test_hold_at_the_heading_for_the_estimate_does_not_saturate_where_the_robust_one_does(ctrl):
+    """A flow at the box's bound across the route: at the holdable heading nearest the route's the thrusters
+    hold it with about 1 N to spare, and a vessel arriving at 0.1 m/s across saturates them and strays a third
+    of a metre; at the heading chosen for the estimate it stays within a few centimetres."""
+    T, law = ctrl.filter.terminal, ctrl.filter.law
+    w = np.array([-0.955, 1.408])
+    w_hat = w + np.array([0.0, -0.05])  # an estimate a little off, as an EKF's is
+    strays = {}
+    for label, psi in (("route", T.nearest_heading(0.0)), ("estimate", T.nearest_heading(0.0, w_hat))):
+        x = np.array([0.0, 0.0, psi, 0.1 * np.sin(psi), 0.1 * np.cos(psi), 0.0])  # 0.1 m/s along +y
+        ref = np.array([0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0])
+        stray, saturated = 0.0, 0
+        for _ in range(150):
+            F = law.track(x, ref, w_ff=w_hat)
+            saturated += int(np.any(np.abs(F) > 8.0 - 1e-6))
+            x = law.model.step(x, F, w, 0.2, 4)
+            stray = max(stray, float(np.hypot(x[0], x[1])))
+        strays[label] = (stray, saturated)
+    assert strays["estimate"][1] == 0 and strays["estimate"][0] < 0.1
+    assert strays["route"][1] > 20 and strays["route"][0] > 3 * strays["estimate"][0]
+
+
 def test_a_box_no_heading_holds_is_refused(paper, ctrl):
     from asv_safety import DisturbanceSet
 

@@ -62,7 +62,9 @@ class StopPlanner:
     spacing : float
         Arc length (m) between the route points where a hold may be.
     hold_heading : callable, optional
-        The heading (rad) to come to rest at, given the route's heading there.
+        ``hold_heading(psi, w_hat=None)``: the heading (rad) to come to rest at, given the heading
+        ``psi`` and the flow estimate (:meth:`TerminalSet.nearest_heading
+        <asv_safety.control.terminal.TerminalSet.nearest_heading>`).
     lateral_decel : float
         Braking rate (m/s^2) of the velocity across the route.
     escape_decel : float
@@ -74,12 +76,12 @@ class StopPlanner:
 
     def __init__(self, route: Route, barriers: BarrierSet, clearance: float, dt: float, steps: int,
                  cruise_speed: float, decel: float = 0.2, settle: float = 1.6, spacing: float = 0.05,
-                 hold_heading: Callable[[float], float] | None = None, lateral_decel: float = 0.03,
+                 hold_heading: Callable[..., float] | None = None, lateral_decel: float = 0.03,
                  escape_decel: float = 0.4) -> None:
         self.dt, self.steps, self.cruise, self.decel, self.settle = dt, steps, cruise_speed, decel, settle
         self.escape_decel = max(float(escape_decel), float(decel))
         self.lateral_decel = lateral_decel
-        self.hold_heading = (lambda psi: psi) if hold_heading is None else hold_heading
+        self.hold_heading = (lambda psi, w_hat=None: psi) if hold_heading is None else hold_heading
         goal_hold = self._clear_point(route.waypoints[-1], barriers, clearance)
         pts = np.vstack([route.waypoints, goal_hold[None, :]])
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -228,15 +230,18 @@ class StopPlanner:
         out = np.where(brk, d1 + v_peak * t2 + v_peak * tb - 0.5 * a * tb * tb, out)
         return np.minimum(out, distance)
 
-    def tail(self, x: np.ndarray, forecast: TrafficForecast | None = None, tau: float = 0.0) -> Tail | None:
+    def tail(self, x: np.ndarray, forecast: TrafficForecast | None = None, tau: float = 0.0,
+             w_hat: np.ndarray | None = None) -> Tail | None:
         """The stopping reference for a tail that starts at state ``x`` (6,), or None when no hold point
         ahead is reachable in time.
+
+        It comes to rest at the heading ``hold_heading`` gives for the flow estimate ``w_hat`` (2,).
 
         With a traffic ``forecast`` (the tail ending ``tau`` s ahead), a hold point on a traffic
         vessel's course is moved off it (and the reference towards it, progressively): stopping in
         the way of a vessel that keeps its course is never safe.
         """
-        tail = self._along_route(x)
+        tail = self._along_route(x, w_hat)
         if tail is None or forecast is None:
             return tail
         q = self._clear_point(tail.p_star, self.barriers, self.clearance, forecast=forecast, tau=tau)
@@ -247,7 +252,7 @@ class StopPlanner:
         ref[:, 0:2] += tail.alpha[:, None] * shift[None, :]
         return Tail(ref=ref, alpha=tail.alpha, p_star=q)
 
-    def _along_route(self, x: np.ndarray) -> Tail | None:
+    def _along_route(self, x: np.ndarray, w_hat: np.ndarray | None = None) -> Tail | None:
         """:meth:`tail` without traffic."""
         p = x[:2]
         k0 = int(np.argmin(np.sum((self.points - p) ** 2, axis=1)))
@@ -287,8 +292,9 @@ class StopPlanner:
         acc = np.diff(np.vstack([vel[:1], vel]), axis=0) / self.dt
         alpha = np.clip(prof / max(s_star - s0, 1e-9), 0.0, 1.0)
         # the heading turns smoothly, as the vessel slows down, from its own to the nearest one at which
-        # the thrusters hold every flow of the box (the route's corners would ask for yaw jumps)
-        psi_hold = self.hold_heading(float(x[2]))
+        # the thrusters hold every flow of the box, and the estimated one with thrust to spare (the
+        # route's corners would ask for yaw jumps)
+        psi_hold = self.hold_heading(float(x[2]), w_hat)
         heading = x[2] + alpha * (psi_hold - x[2])
         k_star = int(cand[0])
         if np.any(self.shift[k_star]):  # a hold beside the route: the reference ends there, progressively
@@ -300,9 +306,9 @@ class StopPlanner:
         ref[-1, 5:7] = 0.0
         return Tail(ref=ref, alpha=alpha, p_star=pos[-1].copy())
 
-    def hold_here(self, x: np.ndarray) -> Tail:
+    def hold_here(self, x: np.ndarray, w_hat: np.ndarray | None = None) -> Tail:
         """A reference that stops where the state ``x`` is (its current position, at rest)."""
-        return hold_tail(x, self.steps, self.hold_heading(float(x[2])))
+        return hold_tail(x, self.steps, self.hold_heading(float(x[2]), w_hat))
 
 
 def hold_tail(x: np.ndarray, steps: int, psi_hold: float | None = None) -> Tail:
@@ -313,13 +319,13 @@ def hold_tail(x: np.ndarray, steps: int, psi_hold: float | None = None) -> Tail:
     return Tail(ref=ref, alpha=np.ones(steps), p_star=np.asarray(x[:2], dtype=float).copy())
 
 
-def stop_here(law: HoldLaw, nearest_heading: Callable[[float], float], x: np.ndarray, w_hat: np.ndarray,
+def stop_here(law: HoldLaw, nearest_heading: Callable[..., float], x: np.ndarray, w_hat: np.ndarray,
               N: int, M: int, dt: float) -> tuple[np.ndarray, Tail]:
     """Free inputs (N, 3) and reference (M steps) that stop the vessel where it is, with ``law``.
 
     The plan of last resort: the policy brakes over the free steps too (holding the present
     position), then holds where the vessel came to rest, turning to the holdable heading
-    ``nearest_heading`` gives.
+    ``nearest_heading(psi, w_hat)`` gives.
     """
     x = np.asarray(x, dtype=float)
     hold = hold_tail(x, N, float(x[2]))
@@ -327,4 +333,4 @@ def stop_here(law: HoldLaw, nearest_heading: Callable[[float], float], x: np.nda
     for k in range(N):
         V[k] = law.track(xk, hold.ref[0], w_ff=w_hat)
         xk = law.model.step(xk, V[k], w_hat, dt)
-    return V, hold_tail(xk, M, nearest_heading(float(xk[2])))
+    return V, hold_tail(xk, M, nearest_heading(float(xk[2]), w_hat))

@@ -215,7 +215,7 @@ class RobustCbfFilter:
         xk = self.open_loop.final(ctx.x, V, ctx.w_hat)
         tail = None if stop is None else stop(xk)
         if tail is None:
-            tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2])))
+            tail = hold_tail(xk, self.M, self.terminal.nearest_heading(float(xk[2]), ctx.w_hat))
         return self.settle(ctx.x, V, tail, ctx.w_hat)
 
     def _evaluate(self, ctx: Step, z: np.ndarray, tail: Tail) -> Try:

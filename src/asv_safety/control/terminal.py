@@ -36,8 +36,22 @@ thrusters balance only up to about 1.6 N: a beam flow of 2 N (the box's corner
 at 45 degrees to the hull) cannot be held. :class:`TerminalSet` therefore lists
 the headings at which every corner of the box is held with
 :math:`B_T^{-1}\tau` inside the thrust bounds less a headroom for the feedback,
-and the plan comes to rest at the holdable heading nearest the route's. A box
-that no heading holds is refused: no plan could end safely.
+and the plan comes to rest at a holdable heading. A box that no heading holds is
+refused: no plan could end safely.
+
+**Holding needs thrust to spare.** Holdable is not enough: at the edge of a holdable
+window every corner is held with only the headroom to spare, and the flow actually
+met may use most of the rest. The policy's position feedback then saturates at a few
+centimetres of error, the linear tube no longer describes the hold, and the flow
+carries the vessel off its hold point. Under a flow at the box's bound across the
+hull (a bank the flow pushes toward) this is what happens at the windows nearest a
+heading along the route. With the flow estimate :math:`\hat w` known, the heading is
+therefore the holdable one nearest the vessel's at which the thrusters hold
+:math:`\hat w` with at least the force the feedback uses at the edge of the linear
+tube, :math:`k_p \rho_0` (:attr:`TerminalSet.feedback_force`; :math:`\rho_0` the
+linear tube's radius at rest, without the nonlinear factor), to spare on every
+thruster: the linear tube describes the hold only while that feedback fits. When
+no holdable heading leaves that much, the one that leaves most.
 """
 
 from __future__ import annotations
@@ -100,6 +114,10 @@ class TerminalSet:
         self._lever_cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}  # seen at a circle's offset
         self.factor = 1.0
         self.factor = self._calibrate()
+        mean, spread = self._parts(self.nearest_heading(0.0), None, None, None, None, None, 0.0, None, None)
+        self.feedback_force = self.law.gains.kp * float(np.max(mean + spread))
+        r"""Thrust (N per thruster) a hold keeps to spare under the flow estimate: the position feedback at
+        the edge of the linear tube at rest, :math:`k_p \rho_0` (see the module docstring)."""
 
     def __repr__(self) -> str:
         return (f"TerminalSet(holdable={int(self.holdable.sum())}/{_HEADINGS} headings, "
@@ -117,11 +135,30 @@ class TerminalSet:
             ok &= np.all((F >= lo) & (F <= hi), axis=1)
         return ok
 
-    def nearest_heading(self, psi: float) -> float:
-        """The holdable heading nearest ``psi`` (rad), on the same branch as ``psi``."""
+    def spare(self, psi: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Thrust (N) the most loaded thruster has to spare when holding the flow ``w`` (2,) at rest at each
+        heading of ``psi`` (K,): negative where ``w`` cannot be held there.
+        """
+        psi = np.asarray(psi, dtype=float)
+        c, s = np.cos(psi), np.sin(psi)
+        tau = np.column_stack([-(c * w[0] + s * w[1]), -(-s * w[0] + c * w[1]), np.zeros(len(psi))])
+        F = tau @ self.law.Binv.T
+        return np.min(np.minimum(self.law.u_max - F, F - self.law.u_min), axis=1)
+
+    def nearest_heading(self, psi: float, w_hat: np.ndarray | None = None) -> float:
+        """The holdable heading nearest ``psi`` (rad), on the same branch as ``psi``.
+
+        With a flow estimate ``w_hat`` (2,), the nearest of those that hold it with
+        :attr:`feedback_force` to spare, or the one that spares most when none does (the module
+        docstring, *Holding needs thrust to spare*).
+        """
         diff = np.angle(np.exp(1j * (self.headings - psi)))
-        diff[~self.holdable] = np.inf
-        j = int(np.argmin(np.abs(diff)))
+        ok = self.holdable
+        if w_hat is not None:
+            spare = self.spare(self.headings, np.asarray(w_hat, dtype=float))
+            best = float(spare[ok].max())
+            ok = ok & (spare >= min(self.feedback_force, best) - 1e-9)
+        j = int(np.argmin(np.where(ok, np.abs(diff), np.inf)))
         return float(psi + diff[j])
 
     def _jacobian(self) -> ca.Function:
