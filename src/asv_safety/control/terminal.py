@@ -125,14 +125,9 @@ class TerminalSet:
 
     def _holdable(self, psi: np.ndarray) -> np.ndarray:
         """Headings at which every corner of the box is held at rest inside the thrust bounds less the headroom."""
-        Binv = self.law.Binv
-        lo, hi = self.law.u_min + self.headroom, self.law.u_max - self.headroom
         ok = np.ones(len(psi), dtype=bool)
-        c, s = np.cos(psi), np.sin(psi)
         for w in self.box.vertices():
-            tau = np.column_stack([-(c * w[0] + s * w[1]), -(-s * w[0] + c * w[1]), np.zeros(len(psi))])
-            F = tau @ Binv.T
-            ok &= np.all((F >= lo) & (F <= hi), axis=1)
+            ok &= self.spare(psi, w) >= self.headroom
         return ok
 
     def spare(self, psi: np.ndarray, w: np.ndarray) -> np.ndarray:
