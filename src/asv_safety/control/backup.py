@@ -306,10 +306,6 @@ class StopPlanner:
         ref[-1, 5:7] = 0.0
         return Tail(ref=ref, alpha=alpha, p_star=pos[-1].copy())
 
-    def hold_here(self, x: np.ndarray, w_hat: np.ndarray | None = None) -> Tail:
-        """A reference that stops where the state ``x`` is (its current position, at rest)."""
-        return hold_tail(x, self.steps, self.hold_heading(float(x[2]), w_hat))
-
 
 def hold_tail(x: np.ndarray, steps: int, psi_hold: float | None = None) -> Tail:
     """A reference of ``steps`` points at rest where the state ``x`` (6,) is, turning to ``psi_hold``."""

@@ -63,8 +63,8 @@ class FilterConfig:
     """Certify the plan's free steps in feedback around their nominal prediction, with the stopping
     policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`), instead of open
     loop. The tube then contracts in the free steps too, which a slow plan through a narrow passage
-    needs under the flow's corners; not the default yet: in one campaign episode of a flow at the
-    box's bound toward a bank its certificate failed near the goal (``docs/reliability.md``)."""
+    needs under the flow's corners. Not the default yet: its campaigns of 200 episodes per family
+    have not all been run since the hold heading changed (``docs/reliability.md``)."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
