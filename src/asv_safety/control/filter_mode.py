@@ -173,8 +173,8 @@ class FilterController(PredictiveController):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast, flow)
         candidate = self._candidate(x, w)
-        stop = functools.partial(self.stops.tail, w_hat=w) if forecast is None else functools.partial(
-            self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M), w_hat=w)
+        stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
+                                 w_hat=w)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate, stop=stop, forecast=forecast)
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
