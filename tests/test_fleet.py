@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -10,8 +11,9 @@ import pytest
 
 from asv_safety import ConfigError, simulate
 from asv_safety.control import make_controller
-from asv_safety.fleet import _observation, broadcast, simulate_fleet
+from asv_safety.fleet import _Member, _observation, broadcast, simulate_fleet
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
+from asv_safety.traffic import SharedPlan
 from asv_safety.traffic_forecast import TrafficModel
 
 from .conftest import CONFIGS
@@ -73,3 +75,64 @@ def test_a_fleet_runs_together_and_reports_every_pair(tmp_path):
     assert (tmp_path / "own" / "trajectory.csv").is_file() and (tmp_path / "b" / "summary.json").is_file()
     on_disk = json.loads((tmp_path / "fleet.json").read_text())
     assert on_disk["min_separation"]["own|b"] == pytest.approx(summary["min_separation"]["own|b"]) == gap.min()
+
+
+def _plan(age=0.0):
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0], [2.0, 1.0]])
+    return SharedPlan(0.5, points, np.array([0.0, 0.1, 0.2, 0.2]), age)
+
+
+def test_a_shared_plan_is_interpolated_aged_and_held_at_its_end():
+    plan = _plan()
+    c, s = plan.where(np.array([0.25, 0.75, 5.0]))
+    assert np.allclose(c, [[0.5, 0.0], [1.5, 0.5], [2.0, 1.0]]) and np.allclose(s, [0.1, 0.2, 0.2])
+    assert np.allclose(plan.aged(0.5).where(0.25)[0], plan.where(0.75)[0])
+    for bad in ({"points": np.zeros((3, 3))}, {"spread": np.array([0.0, -0.1, 0.0, 0.0])}, {"age": -1.0},
+                {"points": np.array([[0.0, np.nan]] * 4)}):
+        with pytest.raises(ConfigError, match="plan"):
+            SharedPlan(**{"dt": 0.5, "points": plan.points, "spread": plan.spread, "age": 0.0, **bad})
+
+
+def test_the_forecast_follows_a_shared_plan_and_keeps_a_hold_clear_of_its_rest():
+    plan = _plan(age=0.25)
+    obs = _observation(None, [(np.zeros(2), np.array([1.0, 0.0]), 0.05, 0.0)], ["m"], 0.5, [plan])
+    fc = TrafficModel(1, 0.6, margin=0.05, rate=0.05, departure=0.4).forecast(obs)
+    r0, rdot = fc.growth()
+    rng = np.random.default_rng(3)
+    p, tau = rng.uniform(-1.0, 3.0, (50, 2)), rng.uniform(0.0, 3.0, 50)
+    d, g = fc.distances(p, tau)
+    c, s = plan.where(tau)
+    assert np.allclose(d[:, 0], np.linalg.norm(p - c, axis=1) - r0[0] - s - rdot[0] * tau)
+    e = 1e-6  # the gradient is the clearance's, by finite differences
+    fd = np.column_stack([(fc.distances(p + e * u, tau)[0][:, 0] - d[:, 0]) / e for u in np.eye(2)])
+    assert np.allclose(g[:, 0], fd, atol=1e-4)
+    # a point held from tau on keeps clear of every later point of the plan, sampled densely
+    for t0 in (0.0, 0.6, 2.0):
+        held, _ = fc.hold_distances(p, t0)
+        later = np.linspace(t0, 3.0, 3001)
+        cl, _ = plan.where(later)
+        brute = np.min(np.linalg.norm(p[:, None, :] - cl[None], axis=-1), axis=1) - r0[0] - 0.2 - rdot[0] * t0
+        assert np.all(held[:, 0] <= brute + 1e-3) and np.all(held[:, 0] >= brute - 0.2 - 1e-9)
+    with pytest.raises(ConfigError, match="plans"):
+        TrafficModel(1, 0.6).forecast(dataclasses.replace(obs, plans=(plan, None)))
+
+
+def test_a_filter_member_shares_a_plan_that_ends_at_rest_and_members_commit_in_turn(monkeypatch):
+    seen, act = [], _Member.act
+
+    def spy(self, t, k, horizon_t, traffic):
+        seen.append((self.sc.name, k, None if traffic.plans is None else traffic.plans[0]))
+        act(self, t, k, horizon_t, traffic)
+
+    monkeypatch.setattr(_Member, "act", spy)
+    simulate_fleet(fleet(B, mode="filter"), t_max=0.4)  # by default states only
+    assert all(plan is None for _, _, plan in seen)
+    seen.clear()
+    sc = fleet(B, mode="filter", share_plans=True)
+    simulate_fleet(sc, t_max=0.6)
+    ages = {(who.endswith("b"), k): plan.age for who, k, plan in seen if plan is not None}
+    # the second member sees the plan the first committed at this very step; the first, the second's of the last
+    assert ages[(True, 1)] == 0.0 and ages[(False, 1)] == pytest.approx(sc.controller.dt)
+    plan = next(p for who, k, p in seen if who.endswith("b") and k == 2)
+    assert np.all(plan.spread >= 0.0) and plan.spread[0] == 0.0
+    assert np.linalg.norm(plan.points[-1] - plan.points[-2]) < 0.02  # it ends at rest

@@ -8,14 +8,21 @@ each vessel is told where the others are, as traffic:
 - the scripted ``[[traffic]]``, observed as usual (:func:`~asv_safety.traffic.observe_traffic`);
 - every other member's **broadcast**: its own estimate of its position and earth-frame velocity,
   with three standard deviations of its position estimate (the largest axis) as the observation
-  noise's margin (:class:`~asv_safety.traffic.TrafficObservation`).
+  noise's margin (:class:`~asv_safety.traffic.TrafficObservation`);
+- with ``controller.share_plans`` in ``filter`` mode, every other member's **plan**: the plan it
+  is committed to (:meth:`~asv_safety.control.filter_mode.FilterController.shared_plan`: its
+  nominal rollout and the spread of its rollouts under the disturbance set's corners, ending at
+  rest), which the forecast follows instead of a straight course.
 
 So each member holds every barrier of the scenario and keeps its hull circle clear of the others
 through the traffic rows of its mode (``docs/traffic.md``). A member that has reached its goal
-is held there (its state frozen, at rest) and broadcasts a vessel at rest. The members are told
-the others' states, not their plans: the forecast assumes that each one keeps its course at any
-speed up to its present one, which a member that gives way does not. ``docs/traffic.md``
-(*Several own vessels*) gives what this covers.
+is held there (its state frozen, at rest) and broadcasts a vessel at rest. The members act in
+turn within a step: with shared plans, each one is told the plans the members before it
+committed at this step and those of the members after it from the step before, so every pair's
+plans were certified against each other by the later of the two. Without them (the default, and
+every mode but ``filter``, whose plans do not end at rest), the forecast is a straight course at
+any speed up to the present one, which a member that gives way does not keep. ``docs/traffic.md``
+(*Several own vessels*) gives what each covers, and where shared plans stall.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import numpy as np
 from . import _checks as check
 from ._files import atomic_write_text, safe_file_name
 from .control import make_controller
+from .control.filter_mode import FilterController
 from .estimation import make_estimator, make_sensors
 from .margins import largest_position_sigma
 from .model import CyberShipII
@@ -39,7 +47,7 @@ from .planning import plan_route
 from .result import Result
 from .scenario_tables import goal_error
 from .simulation import Plant, Recorder
-from .traffic import TrafficObservation, observe_traffic
+from .traffic import SharedPlan, TrafficObservation, observe_traffic
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -57,8 +65,9 @@ def broadcast(x_hat: np.ndarray, cov: np.ndarray | None) -> tuple[np.ndarray, np
 
 
 def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndarray, np.ndarray, float, float]],
-                 names: list[str], radius: float) -> TrafficObservation:
-    """The scripted traffic's observation followed by the other members' broadcasts."""
+                 names: list[str], radius: float, plans: list[SharedPlan | None] | None = None) -> TrafficObservation:
+    """The scripted traffic's observation followed by the other members' broadcasts (and plans, when shared)."""
+    plans = [None] * len(others) if plans is None else list(plans)
     pos = [o[0] for o in others]
     vel = [o[1] for o in others]
     sig = [(o[2], 0.0) for o in others]
@@ -76,12 +85,14 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
         sig = [tuple(s) for s in scripted.sigma] + sig
         names = list(scripted.names) + names
         radii = list(scripted.radius) + [radius] * len(others)
+        plans = [None] * len(scripted) + plans
     else:
         radii = [radius] * len(others)
     return TrafficObservation(np.array(pos, dtype=float).reshape(-1, 2), np.array(vel, dtype=float).reshape(-1, 2),
                               np.array(radii, dtype=float), np.array(sig, dtype=float).reshape(-1, 2), tuple(names),
                               np.array(heading, dtype=float), np.array(leave, dtype=bool),
-                              np.array(size, dtype=float).reshape(-1, 2))
+                              np.array(size, dtype=float).reshape(-1, 2),
+                              tuple(plans) if any(p is not None for p in plans) else None)
 
 
 @dataclass
@@ -160,6 +171,7 @@ def simulate_fleet(scenario: Scenario, mode: str | None = None, seed: int | None
     mode = scenario.controller.mode if mode is None else mode
     seed = scenario.simulation.seed if seed is None else check.integer("seed", seed, 0)
     horizon_t = scenario.simulation.t_max if t_max is None else check.positive("t_max", t_max)
+    share_plans = scenario.controller.share_plans
     members = [scenario.member(i) for i in range(1 + len(scenario.fleet))]
     names = [scenario.member_name(i) for i in range(len(members))]
     streams = np.random.default_rng(seed).spawn(len(members) + 1)
@@ -171,12 +183,16 @@ def simulate_fleet(scenario: Scenario, mode: str | None = None, seed: int | None
             m.sense(t)
         scripted = observe_traffic(scenario.traffic, t, streams[-1]) if scenario.traffic else None
         said = [m.said() for m in run]
+        plans = [m.plan(t) if share_plans else None for m in run]
         for i, m in enumerate(run):
             if m.done:
                 continue
             others = [s for j, s in enumerate(said) if j != i]
+            told = [p for j, p in enumerate(plans) if j != i]
             m.act(t, k, horizon_t, _observation(scripted, others, [n for j, n in enumerate(names) if j != i],
-                                                 scenario.vessel.hull_radius))
+                                                 scenario.vessel.hull_radius, told))
+            if share_plans:  # in turn: the members after it plan against the plan it has just committed
+                plans[i] = m.plan(t)
         if all(m.done for m in run):
             break
     results = [m.result(seed, horizon_t) for m in run]
@@ -199,6 +215,7 @@ class _Member:
         self.x = sc.x0.copy()
         self.estimator.reset(0.0, self.x)
         self.rec, self.F_prev, self.done, self.t_goal = Recorder(), None, False, None
+        self.committed: tuple[float, SharedPlan] | None = None  # (when, plan) of the latest committed plan
 
     def sense(self, t: float) -> None:
         """Measure and estimate at ``t`` (a finished member is not recorded any more)."""
@@ -218,6 +235,13 @@ class _Member:
             return self.x[:2].copy(), np.zeros(2), 0.0, float(self.x[2])
         return broadcast(self.x_hat, self.cov)
 
+    def plan(self, t: float) -> SharedPlan | None:
+        """The plan it tells the others at ``t``: its latest committed plan, aged (none once finished)."""
+        if self.done or self.committed is None:
+            return None
+        made, plan = self.committed
+        return plan.aged(t - made)
+
     def act(self, t: float, k: int, horizon_t: float, traffic: TrafficObservation) -> None:
         """Control and integrate over one period (the last instant ends the run)."""
         if t + 1e-9 >= horizon_t:
@@ -227,6 +251,10 @@ class _Member:
         cov = None if self.cov is None else self.cov[:6, :6]
         flow = {"flow": self.estimator.flow_prediction} if self.sc.controller.flow_model == "prediction" else {}
         F, info = self.controller.step(self.x_hat, self.w_hat, state_cov=cov, traffic=traffic, **flow)
+        # only the filter's plans end at rest (the other modes' run on past their horizon)
+        if self.sc.controller.share_plans and isinstance(self.controller, FilterController):
+            shared = self.controller.shared_plan()
+            self.committed = None if shared is None else (t, shared)
         sigma = self.sc.flow.gust_sigma
         gust = self.r_gusts.normal(0.0, sigma, 2) if sigma > 0.0 else np.zeros(2)
         self.rec.step(F, gust, info)

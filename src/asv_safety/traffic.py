@@ -25,7 +25,7 @@ from . import _checks as check
 from .errors import ConfigError
 from .limits import MAX_COORDINATE
 
-__all__ = ["TrafficVessel", "TrafficObservation", "traffic_poses", "observe_traffic",
+__all__ = ["TrafficVessel", "TrafficObservation", "SharedPlan", "traffic_poses", "observe_traffic",
            "name_traffic", "check_clear_start", "traffic_clearances"]
 
 MAX_WAYPOINTS = 1000
@@ -129,6 +129,70 @@ def traffic_poses(traffic: Sequence[TrafficVessel], t: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class SharedPlan:
+    r"""A vessel's own plan, broadcast: where its nominal prediction puts it, and the tube around it.
+
+    The plan's points :math:`c_j` are the vessel's positions :math:`j\,\Delta t` after the plan was
+    made, :math:`j = 0 \dots K`; it ends at rest, and the vessel holds its last point from then
+    on. Under any flow of its disturbance set the vessel stays within :math:`s_j` of
+    :math:`c_j` (the spread of its rollouts under the set's corners), as far as its own
+    estimate is exact. Between the points it is interpolated linearly.
+
+    Attributes
+    ----------
+    dt : float
+        :math:`\Delta t` (s).
+    points : ndarray, shape (K+1, 2)
+        :math:`c_j` (m).
+    spread : ndarray, shape (K+1,)
+        :math:`s_j` (m).
+    age : float
+        How long before the observation the plan was made (s).
+    """
+
+    dt: float
+    points: np.ndarray
+    spread: np.ndarray
+    age: float = 0.0
+
+    def __post_init__(self) -> None:
+        check.positive("traffic.plans.dt", self.dt)
+        check.nonnegative("traffic.plans.age", self.age)
+        p, s = np.asarray(self.points, dtype=float), np.asarray(self.spread, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2 or len(p) < 1 or s.shape != (len(p),) or not np.all(np.isfinite(p)) \
+                or not np.all(np.isfinite(s)) or np.any(s < 0.0):
+            raise ConfigError("a shared plan has points (K+1, 2) and spreads (K+1,) >= 0, all finite",
+                              field="traffic.plans")
+        check.set_field(self, "points", p)
+        check.set_field(self, "spread", s)
+
+    def aged(self, seconds: float) -> SharedPlan:
+        """The same plan, ``seconds`` older."""
+        return dataclasses.replace(self, age=self.age + seconds)
+
+    def where(self, tau: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (..., 2) and spreads (...) ``tau`` (...) seconds after the observation (held at the end)."""
+        j = np.clip((self.age + np.asarray(tau, dtype=float)) / self.dt, 0.0, len(self.points) - 1.0)
+        lo = np.minimum(np.floor(j).astype(int), len(self.points) - 1)
+        hi = np.minimum(lo + 1, len(self.points) - 1)
+        f = (j - lo)[..., None]
+        c = (1.0 - f) * self.points[lo] + f * self.points[hi]
+        s = np.maximum(self.spread[lo], self.spread[hi])
+        return c, s
+
+    def remaining(self, tau: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """The path from ``tau`` s after the observation to the end: segment starts (m, 2), steps (m, 2), and
+        the largest spread on it (m). A plan already at its end gives one segment of length zero.
+        """
+        c, _ = self.where(tau)
+        j = int(np.clip(np.floor((self.age + tau) / self.dt), 0, len(self.points) - 1))
+        path = np.vstack([c[None, :], self.points[j + 1:]])
+        if len(path) == 1:
+            path = np.vstack([path, path])
+        return path[:-1], np.diff(path, axis=0), float(self.spread[j:].max())
+
+
+@dataclass(frozen=True)
 class TrafficObservation:
     """What a controller is told of the traffic at one instant.
 
@@ -152,6 +216,10 @@ class TrafficObservation:
     size : ndarray, shape (n, 2), optional
         Each vessel's length and beam (m; NaN where unknown): with them and the heading a controller
         may cover the hull by several circles (``controller.traffic_hull``) instead of ``radius``.
+    plans : tuple of (SharedPlan or None), optional
+        A vessel's broadcast plan (a member of our fleet in ``filter`` mode): the forecast then follows
+        the plan instead of the straight course, and ``velocity``, ``heading`` and ``may_leave`` serve only
+        the nominal MPC's proposal.
     """
 
     position: np.ndarray
@@ -162,6 +230,7 @@ class TrafficObservation:
     heading: np.ndarray | None = None
     may_leave: np.ndarray | None = None
     size: np.ndarray | None = None
+    plans: tuple[SharedPlan | None, ...] | None = None
 
     def __len__(self) -> int:
         return len(self.names)

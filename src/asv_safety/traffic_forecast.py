@@ -21,6 +21,10 @@ segment is the one it sweeps leaving along its heading at up to the departure sp
 :math:`v_{dep}` (``controller.traffic_departure``), blended continuously into the moving
 vessel's segment as its observed speed (less three standard deviations of its noise) grows
 to :data:`REST_SPEED`. A vessel that may not leave (moored, or a member of our fleet) stays.
+A vessel that broadcasts its plan (:class:`~asv_safety.traffic.SharedPlan`, a member of our
+fleet in ``filter`` mode) is forecast along it instead: :math:`c(\tau) \in \mathcal{B}(c_p(\tau),
+\rho_0 + s(\tau) + \dot\rho\,\tau)`, with :math:`c_p` the plan's point and :math:`s` its spread,
+held at the plan's end (a held point must stay clear of the rest of the plan and of that end).
 The clearance of our hull to it,
 
 .. math::
@@ -46,7 +50,7 @@ import numpy as np
 from ._ops import NUMPY, Ops
 from .errors import ConfigError
 from .limits import MAX_HEADING
-from .traffic import TrafficObservation
+from .traffic import SharedPlan, TrafficObservation
 
 __all__ = ["REST_SPEED", "TrafficForecast", "TrafficModel", "cover", "segment_residual"]
 
@@ -172,7 +176,37 @@ class TrafficForecast:
             side = np.stack([-v0[:, 1], v0[:, 0]], axis=-1) + np.array([1e-12, 0.0])
             side /= np.linalg.norm(side, axis=-1, keepdims=True)
             g = np.where(on[..., None], np.broadcast_to(side[None], g.shape), g)
-        return dist - self.inflation(tau), g
+        d = dist - self.inflation(tau)
+        for i, plan in self._planned():
+            d[:, i], g[:, i] = self._plan_distance(i, plan, p, tau)
+        return d, g
+
+    def _planned(self) -> list[tuple[int, SharedPlan]]:
+        """The vessels that broadcast a plan, with it."""
+        plans = self.observation.plans
+        return [] if plans is None else [(i, plan) for i, plan in enumerate(plans) if plan is not None]
+
+    def _plan_distance(self, i: int, plan: SharedPlan, p: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r"""Vessel ``i``'s clearance along its plan: :math:`\lVert p - c(\tau)\rVert - R_0 - s(\tau) - \dot R \tau`."""
+        c, spread = plan.where(tau)
+        r = p - c
+        dist = np.sqrt(np.sum(r * r, axis=-1) + 1e-24)
+        g = np.where((dist < 1e-9)[:, None], np.array([1.0, 0.0]), r / dist[:, None])
+        r0, rdot = self.growth()
+        return dist - r0[i] - spread - rdot[i] * tau, g
+
+    def _plan_hold(self, i: int, plan: SharedPlan, p: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """Vessel ``i``'s clearance of points held from ``tau`` on: to the rest of its plan and its hold."""
+        a, step, spread = plan.remaining(tau)
+        rx, ry = segment_residual(p[:, None, :], a[None, :, :], step[None, :, :], NUMPY)
+        dist = np.sqrt(rx * rx + ry * ry + 1e-24)  # (M, segments)
+        k = np.argmin(dist, axis=1)
+        rows = np.arange(len(p))
+        near = dist[rows, k]
+        r = np.column_stack([rx[rows, k], ry[rows, k]])
+        g = np.where((near < 1e-9)[:, None], np.array([1.0, 0.0]), r / near[:, None])
+        r0, rdot = self.growth()
+        return near - r0[i] - spread - rdot[i] * tau, g
 
     def hold_distances(self, points: Any, tau: float) -> tuple[np.ndarray, np.ndarray]:
         """Clearances and gradients of hold points (M, 2) reached ``tau`` s ahead and held from then on.
@@ -184,7 +218,10 @@ class TrafficForecast:
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         far = np.full(len(p), tau + self.hold_time)
         d, g = self.distances(p, far)
-        return d + self.inflation(far) - self.inflation(np.full(len(p), tau)), g
+        d = d + self.inflation(far) - self.inflation(np.full(len(p), tau))
+        for i, plan in self._planned():  # a plan is followed to its end, and held there for good
+            d[:, i], g[:, i] = self._plan_hold(i, plan, p, tau)
+        return d, g
 
 
 def cover(observation: TrafficObservation, circles: int) -> TrafficObservation:
@@ -219,9 +256,10 @@ def _repeat(obs: TrafficObservation, k: int, offsets: np.ndarray, radius: np.nda
     def rep(a: Any) -> Any:
         return None if a is None else np.repeat(np.asarray(a), k, axis=0)
 
+    plans = None if obs.plans is None else tuple(plan for plan in obs.plans for _ in range(k))
     return TrafficObservation(pos, rep(obs.velocity), np.repeat(radius, k), rep(obs.sigma),
                               tuple(name for name in obs.names for _ in range(k)), rep(obs.heading),
-                              rep(obs.may_leave), rep(obs.size))
+                              rep(obs.may_leave), rep(obs.size), plans)
 
 
 @dataclass(frozen=True)
@@ -297,6 +335,10 @@ def _check(observation: TrafficObservation, count: int) -> None:
     if observation.may_leave is not None and (np.shape(observation.may_leave) != (count,)
                                               or np.asarray(observation.may_leave).dtype != bool):
         raise ConfigError(f"traffic.may_leave must be booleans, shape ({count},)", field="traffic.may_leave")
+    plans = observation.plans
+    if plans is not None and (not isinstance(plans, tuple) or len(plans) != count
+                              or not all(p is None or isinstance(p, SharedPlan) for p in plans)):
+        raise ConfigError(f"traffic.plans must be a tuple of {count} SharedPlan or None", field="traffic.plans")
     if observation.size is not None and (np.shape(observation.size) != (count, 2)
                                          or np.any(np.asarray(observation.size, dtype=float) <= 0.0)):
         raise ConfigError(f"traffic.size must be positive or NaN, shape ({count}, 2)", field="traffic.size")

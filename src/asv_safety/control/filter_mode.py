@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..model import wrap_angle
+from ..traffic import SharedPlan
 from ..traffic_forecast import TrafficForecast, TrafficModel
 from .ancillary import continued
 from .backup import StopPlanner
@@ -80,6 +81,7 @@ class FilterController(PredictiveController):
         self._expected: np.ndarray | None = None  # where the stored plan puts the vessel at the next step
         self._xbar: np.ndarray | None = None  # the stored plan's nominal states (its feedback's, with ancillary)
         self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
+        self._made: tuple[np.ndarray, np.ndarray] | None = None  # the state and flow estimate the stored plan is from
 
     def reset(self) -> None:
         """Forget the nominal's warm start, the certified plan and the last result."""
@@ -89,7 +91,24 @@ class FilterController(PredictiveController):
         self._stored = None
         self._backup = None
         self._provenance = "backup"
-        self._expected = self._xbar = None
+        self._expected = self._xbar = self._made = None
+
+    def shared_plan(self) -> SharedPlan | None:
+        r"""The plan this controller is committed to, as it tells the other vessels of a fleet (``None`` before any).
+
+        The stored plan (the latest certified one, or the fallback's) rolled out on the nonlinear
+        model from the state it was made from, under every corner of the disturbance set and its
+        centre: the points are the centre's rollout, the spread the largest distance of a corner's
+        rollout from it. The plan ends at rest at its hold point, which the vessel then keeps.
+        """
+        if self._stored is None or self._made is None:
+            return None
+        (x, w), (V, tail), f = self._made, self._stored, self.filter
+        box = f.disturbance
+        flows = np.vstack([box.vertices(), box.center[None, :]])
+        P = f.rollouts(x, V, tail, flows, box.center if tail.w_ff is None else tail.w_ff, w)[..., :2]
+        spread = np.linalg.norm(P[:-1] - P[-1][None], axis=-1).max(axis=0)
+        return SharedPlan(self.dt, np.vstack([x[None, :2], P[-1]]), np.concatenate([[0.0], spread]))
 
     def margins(self, x: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
         """The least clearance for every barrier (the estimate's error is covered inside the rows)."""
@@ -202,6 +221,7 @@ class FilterController(PredictiveController):
         ``fallback``, its first input is also this step's fallback.
         """
         self._stored, self._provenance = plan, rung
+        self._made = (np.asarray(x, dtype=float).copy(), np.asarray(w, dtype=float).copy())
         self._backup = plan[0][0].copy() if fallback else None
         if self.filter.ancillary:
             self._xbar = self.filter.open_loop.states(x, plan[0], w)

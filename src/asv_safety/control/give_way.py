@@ -17,8 +17,10 @@ preview window clear, preferring the current offset (no dithering between sides)
 direction) of an oncoming vessel, then the smallest :math:`|\delta|`. When no offset clears the
 whole window, the reference keeps the offset that clears the longest stretch and stops
 ``standoff`` metres before the first point that none clears: it waits there, beside the route,
-until the traffic has passed. It does not stop when no vessel can move (every one at rest and
-not allowed to leave: moored, or a member of our fleet that has reached its goal): that wait
+until the traffic has passed. A member of our fleet that shares its plan
+(``controller.share_plans``) is forecast along it here too. It does not stop when no vessel
+can move (every one at rest and not allowed to leave: moored, or a member of our fleet that has
+reached its goal): that wait
 would never end, and the certificate keeps the distance. Near the goal the offset fades out (the
 goal is where it is).
 

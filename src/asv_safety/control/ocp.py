@@ -131,6 +131,9 @@ class ControllerConfig:
     passing: str = "any"
     """With traffic, the side the route reference gives way on: ``"any"`` (the nearest clear offset) or
     ``"starboard"`` (an oncoming vessel is passed port to port, keeping to the right)."""
+    share_plans: bool = False
+    """A fleet in ``filter`` mode: each member tells the others the plan it is committed to, which their
+    certificates' forecast follows (off: their states only, forecast as straight courses)."""
     fallback: str = "shield"
     """What the optimization modes (``mpc`` ... ``rmpc-cbf``) apply when their optimizer has no answer:
     ``"shield"`` passes the fallback ladder's input (the shifted plan, then braking) through the ``filter``
@@ -172,6 +175,7 @@ class ControllerConfig:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "fallback", check.choice("controller.fallback", self.fallback, ("shield", "ladder")))
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
+        check.set_field(self, "share_plans", check.boolean("controller.share_plans", self.share_plans))
         check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
         check.set_field(self, "traffic_hull",
                         check.choice("controller.traffic_hull", self.traffic_hull, ("circle", "circles")))
