@@ -13,7 +13,7 @@ from asv_safety import ConfigError, simulate
 from asv_safety.control import make_controller
 from asv_safety.fleet import _Member, _observation, broadcast, simulate_fleet
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
-from asv_safety.traffic import SharedPlan
+from asv_safety.traffic import SharedPlan, TrafficObservation
 from asv_safety.traffic_forecast import TrafficModel
 
 from .conftest import CONFIGS
@@ -87,6 +87,11 @@ def test_a_shared_plan_is_interpolated_aged_and_held_at_its_end():
     c, s = plan.where(np.array([0.25, 0.75, 5.0]))
     assert np.allclose(c, [[0.5, 0.0], [1.5, 0.5], [2.0, 1.0]]) and np.allclose(s, [0.1, 0.2, 0.2])
     assert np.allclose(plan.aged(0.5).where(0.25)[0], plan.where(0.75)[0])
+    # at the sample times (where every caller asks) each point has its own spread, not the next one's
+    c, s = plan.where(np.array([0.0, 0.5, 1.0]))
+    assert np.allclose(c, plan.points[:3]) and np.allclose(s, plan.spread[:3])
+    a, step, most = plan.remaining(0.5)
+    assert np.allclose(a, plan.points[1:3]) and np.allclose(a + step, plan.points[2:]) and most == 0.2
     for bad in ({"points": np.zeros((3, 3))}, {"spread": np.array([0.0, -0.1, 0.0, 0.0])}, {"age": -1.0},
                 {"points": np.array([[0.0, np.nan]] * 4)}):
         with pytest.raises(ConfigError, match="plan"):
@@ -115,6 +120,22 @@ def test_the_forecast_follows_a_shared_plan_and_keeps_a_hold_clear_of_its_rest()
         assert np.all(held[:, 0] <= brute + 1e-3) and np.all(held[:, 0] >= brute - 0.2 - 1e-9)
     with pytest.raises(ConfigError, match="plans"):
         TrafficModel(1, 0.6).forecast(dataclasses.replace(obs, plans=(plan, None)))
+
+
+def test_a_planned_member_after_scripted_traffic_keeps_its_column_and_is_one_circle():
+    plan = _plan()
+    scripted = TrafficObservation(np.array([[10.0, 0.0]]), np.zeros((1, 2)), np.array([0.5]), np.zeros((1, 2)),
+                                  ("boat",), np.zeros(1), np.array([True]), np.array([[3.0, 1.0]]))
+    obs = _observation(scripted, [(np.zeros(2), np.zeros(2), 0.0, 0.0)], ["m"], 0.5, [plan])
+    assert obs.plans == (None, plan)
+    fc = TrafficModel(2, 0.6, circles=3).forecast(obs)
+    assert fc.observation.plans == (None,) * 3 + (plan,) * 3
+    # the member's three entries are its one circle at the plan's point; the boat's cover its hull
+    assert np.allclose(fc.observation.position[3:], 0.0) and np.allclose(fc.observation.radius[3:], 0.5)
+    assert np.ptp(fc.observation.position[:3, 0]) > 1.0
+    d, _ = fc.distances(np.array([[2.0, 1.0]]), np.array([1.0]))
+    r0, rdot = fc.growth()
+    assert np.allclose(d[0, 3:], 0.0 - r0[3:] - 0.2 - rdot[3:] * 1.0)  # on the plan's point 1 s ahead
 
 
 def test_a_filter_member_shares_a_plan_that_ends_at_rest_and_members_commit_in_turn(monkeypatch):

@@ -19,7 +19,8 @@ through the traffic rows of its mode (``docs/traffic.md``). A member that has re
 is held there (its state frozen, at rest) and broadcasts a vessel at rest. The members act in
 turn within a step: with shared plans, each one is told the plans the members before it
 committed at this step and those of the members after it from the step before, so every pair's
-plans were certified against each other by the later of the two. Without them (the default, and
+plans were checked against each other by the later of the two (a pairing, not a recursive
+certificate between members: ``docs/traffic.md`` says where it falls short). Without them (the default, and
 every mode but ``filter``, whose plans do not end at rest), the forecast is a straight course at
 any speed up to the present one, which a member that gives way does not keep. ``docs/traffic.md``
 (*Several own vessels*) gives what each covers, and where shared plans stall.
@@ -253,7 +254,7 @@ class _Member:
         F, info = self.controller.step(self.x_hat, self.w_hat, state_cov=cov, traffic=traffic, **flow)
         # only the filter's plans end at rest (the other modes' run on past their horizon)
         if self.sc.controller.share_plans and isinstance(self.controller, FilterController):
-            shared = self.controller.shared_plan()
+            shared = self.controller.shared_plan(F)
             self.committed = None if shared is None else (t, shared)
         sigma = self.sc.flow.gust_sigma
         gust = self.r_gusts.normal(0.0, sigma, 2) if sigma > 0.0 else np.zeros(2)

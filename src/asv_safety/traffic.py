@@ -130,13 +130,15 @@ def traffic_poses(traffic: Sequence[TrafficVessel], t: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SharedPlan:
-    r"""A vessel's own plan, broadcast: where its nominal prediction puts it, and the tube around it.
+    r"""A vessel's own plan, broadcast: where its rollout puts it, and the spread around it.
 
     The plan's points :math:`c_j` are the vessel's positions :math:`j\,\Delta t` after the plan was
-    made, :math:`j = 0 \dots K`; it ends at rest, and the vessel holds its last point from then
-    on. Under any flow of its disturbance set the vessel stays within :math:`s_j` of
-    :math:`c_j` (the spread of its rollouts under the set's corners), as far as its own
-    estimate is exact. Between the points it is interpolated linearly.
+    made, :math:`j = 0 \dots K`, in its rollout under the centre of its disturbance set; it ends at
+    rest, and the vessel holds its last point from then on. :math:`s_j` is the farthest of its
+    rollouts under the set's corners from :math:`c_j`. That the vessel stays within :math:`s_j` of
+    :math:`c_j` is an assumption (constant flows at the corners bound the others, the estimate is
+    exact), not a property. Between two points the position is interpolated linearly and the spread
+    is the larger of the two.
 
     Attributes
     ----------
@@ -173,19 +175,20 @@ class SharedPlan:
     def where(self, tau: Any) -> tuple[np.ndarray, np.ndarray]:
         """Centres (..., 2) and spreads (...) ``tau`` (...) seconds after the observation (held at the end)."""
         j = np.clip((self.age + np.asarray(tau, dtype=float)) / self.dt, 0.0, len(self.points) - 1.0)
-        lo = np.minimum(np.floor(j).astype(int), len(self.points) - 1)
+        lo = np.minimum(np.floor(j + 1e-9).astype(int), len(self.points) - 1)  # a sample time is its own point
         hi = np.minimum(lo + 1, len(self.points) - 1)
-        f = (j - lo)[..., None]
-        c = (1.0 - f) * self.points[lo] + f * self.points[hi]
-        s = np.maximum(self.spread[lo], self.spread[hi])
+        f = np.maximum(j - lo, 0.0)
+        c = (1.0 - f)[..., None] * self.points[lo] + f[..., None] * self.points[hi]
+        s = np.where(f <= 1e-9, self.spread[lo], np.maximum(self.spread[lo], self.spread[hi]))
         return c, s
 
     def remaining(self, tau: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """The path from ``tau`` s after the observation to the end: segment starts (m, 2), steps (m, 2), and
-        the largest spread on it (m). A plan already at its end gives one segment of length zero.
+        """The path from ``tau`` s after the observation to the end: segment starts (n_seg, 2) and steps
+        (n_seg, 2) (m), and the largest spread on it (m). A plan already at its end gives one segment of
+        length zero.
         """
         c, _ = self.where(tau)
-        j = int(np.clip(np.floor((self.age + tau) / self.dt), 0, len(self.points) - 1))
+        j = int(np.clip(np.floor((self.age + tau) / self.dt + 1e-9), 0, len(self.points) - 1))
         path = np.vstack([c[None, :], self.points[j + 1:]])
         if len(path) == 1:
             path = np.vstack([path, path])
@@ -217,9 +220,10 @@ class TrafficObservation:
         Each vessel's length and beam (m; NaN where unknown): with them and the heading a controller
         may cover the hull by several circles (``controller.traffic_hull``) instead of ``radius``.
     plans : tuple of (SharedPlan or None), optional
-        A vessel's broadcast plan (a member of our fleet in ``filter`` mode): the forecast then follows
-        the plan instead of the straight course, and ``velocity``, ``heading`` and ``may_leave`` serve only
-        the nominal MPC's proposal.
+        A vessel's broadcast plan (a member of our fleet in ``filter`` mode, ``controller.share_plans``):
+        the forecast's clearances then follow the plan instead of the straight course. ``velocity``,
+        ``heading`` and ``may_leave`` still serve the nominal MPC's proposal and the give-way reference's
+        tests (an oncoming vessel, a vessel that cannot move). A planned vessel is one circle.
     """
 
     position: np.ndarray

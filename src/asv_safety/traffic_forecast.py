@@ -41,6 +41,7 @@ its square is continuously differentiable, so the DCBF condition of the OCP mode
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -213,7 +214,9 @@ class TrafficForecast:
 
         The segment is the one swept until ``tau + hold_time`` (a vessel that keeps its course
         must not run into the held vessel for that long); the margin is the one at ``tau``: the
-        turn allowance covers the plan's horizon, beyond it only a straight course is covered.
+        turn allowance covers the plan's horizon, beyond it only a straight course is covered. For a
+        vessel with a shared plan: the distance to the rest of its plan and to its end (held for good,
+        not only for ``hold_time``), less the margin at ``tau`` with the largest spread on that rest.
         """
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         far = np.full(len(p), tau + self.hold_time)
@@ -236,6 +239,10 @@ def cover(observation: TrafficObservation, circles: int) -> TrafficObservation:
     the growing margin's).
     """
     n = len(observation)
+    if observation.plans is not None and observation.size is not None:  # a planned vessel is one circle
+        planned = np.array([p is not None for p in observation.plans])
+        size = np.where(planned[:, None], np.nan, np.asarray(observation.size, dtype=float))
+        observation = dataclasses.replace(observation, size=size)
     if circles == 1 or observation.heading is None or observation.size is None or not n:
         return observation if circles == 1 else _repeat(observation, circles, np.zeros((n, circles)),
                                                          np.asarray(observation.radius, dtype=float))

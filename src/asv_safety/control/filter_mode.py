@@ -93,17 +93,25 @@ class FilterController(PredictiveController):
         self._provenance = "backup"
         self._expected = self._xbar = self._made = None
 
-    def shared_plan(self) -> SharedPlan | None:
-        r"""The plan this controller is committed to, as it tells the other vessels of a fleet (``None`` before any).
+    def shared_plan(self, applied: np.ndarray) -> SharedPlan | None:
+        r"""The plan this controller is committed to, as it tells the other vessels of a fleet.
 
         The stored plan (the latest certified one, or the fallback's) rolled out on the nonlinear
         model from the state it was made from, under every corner of the disturbance set and its
         centre: the points are the centre's rollout, the spread the largest distance of a corner's
         rollout from it. The plan ends at rest at its hold point, which the vessel then keeps.
+
+        Parameters
+        ----------
+        applied : ndarray, shape (3,)
+            The input this step applied. ``None`` is returned when it is not the stored plan's first
+            input (braking an implausible estimate, a late answer discarded), and before any plan.
         """
         if self._stored is None or self._made is None:
             return None
         (x, w), (V, tail), f = self._made, self._stored, self.filter
+        if np.max(np.abs(np.asarray(applied, dtype=float) - V[0])) > 1e-9:
+            return None
         box = f.disturbance
         flows = np.vstack([box.vertices(), box.center[None, :]])
         P = f.rollouts(x, V, tail, flows, box.center if tail.w_ff is None else tail.w_ff, w)[..., :2]
