@@ -125,6 +125,31 @@ def test_channel_frame_box_turns_with_the_centre_line(bend):
     np.testing.assert_array_equal(earth.rotation(p), np.tile(np.eye(2), (3, 1, 1)))
 
 
+def test_the_robust_controllers_take_an_earth_frame_box_that_holds_the_channel_box_everywhere(bend):
+    """The rows, the terminal set and the rollouts take earth-frame flows: a channel-frame box is replaced by
+    an earth-frame cover, which holds the rotated box at every point near the centre line (and the river)."""
+    from asv_safety.control import make_controller
+
+    ds = bend.disturbance_set()
+    cover = ds.earth_cover()
+    assert cover.frame == "earth" and cover.levels == ds.levels and ds.earth_cover() == cover
+    lo, hi = np.array(cover.lower), np.array(cover.upper)
+    line = bend.centerline()
+    s = np.linspace(0.0, 1.0, 4001)[:, None]
+    p = line.vertices[:-1][None] * (1 - s[..., None]) + line.vertices[1:][None] * s[..., None]  # along the line
+    p = p.reshape(-1, 2) + np.random.default_rng(0).normal(0.0, 2.0, (p.size // 2, 2))
+    corners = np.einsum("kij,vj->kvi", ds.rotation(p), ds.vertices()).reshape(-1, 2)
+    assert np.all(corners >= lo - 1e-12) and np.all(corners <= hi + 1e-12)
+    w = bend.flow_field()(p)
+    assert np.all(w >= lo - 1e-12) and np.all(w <= hi + 1e-12)
+    assert np.abs(w[:, 1]).max() > ds.half_width[1], "the river leaves the box read in the earth frame"
+    assert np.all(hi - corners.max(axis=0) < 0.02), "and the cover is not much wider than it must be"
+    ctrl = make_controller(bend, "filter")
+    assert ctrl.filter.disturbance == cover and ctrl.filter.terminal.box == cover
+    paper = load_scenario(CONFIGS / "paper.toml").disturbance_set()
+    assert paper.earth_cover() is paper
+
+
 def test_route_around_an_island_stays_inside_the_shrunk_water():
     sc = _scenario()
     route = plan_route(sc)

@@ -28,7 +28,8 @@ The robust controllers reason about the box
 ``levels`` values per axis (``linspace``, endpoints included), as in the paper. The box
 lives in the earth frame, or in the channel frame (along and across the centre line's
 tangent): :meth:`DisturbanceSet.rotation` turns box coordinates into earth coordinates at a
-position.
+position, and :meth:`DisturbanceSet.earth_cover` is the earth-frame box the robust controllers
+take, which holds the set at every position along the centre line.
 """
 
 from __future__ import annotations
@@ -242,6 +243,10 @@ def make_flow_field(config: FlowConfig, channel: Centerline | None = None) -> Fl
     return NoFlow()
 
 
+COVER_STEP = math.radians(0.5)
+"""Sampling step (rad) of the tangent angles for :meth:`DisturbanceSet.earth_cover`."""
+
+
 @dataclass(frozen=True)
 class DisturbanceSet:
     r"""The box :math:`[lower, upper] \subset \mathbb R^2` and its quantization.
@@ -345,3 +350,27 @@ class DisturbanceSet:
         """True when ``w`` (shape (2,)) lies in the box (with tolerance)."""
         w = np.asarray(w, dtype=float)
         return bool(np.all(w >= np.array(self.lower) - tol) and np.all(w <= np.array(self.upper) + tol))
+
+    def earth_cover(self) -> DisturbanceSet:
+        r"""An earth-frame box that holds this set wherever the vessel is: itself in the earth frame.
+
+        In the channel frame, the earth-frame set at :math:`p` is :math:`R(\theta(p))\,\mathcal W`,
+        with :math:`\theta` the centre line's tangent angle there. :math:`\theta` runs over the arcs
+        between consecutive vertex tangents (the tangent is blended between them); the cover is the
+        bounding box of the rotated corners over those arcs, sampled every :data:`COVER_STEP` rad,
+        grown by the sampling's error (the corners move at most :math:`\lVert w\rVert\,\Delta\theta/2`
+        between samples). The robust controllers' rows, terminal set and rollouts take the flow in
+        the earth frame and one box for the whole plan, so they are given this cover.
+        """
+        if self.frame == "earth" or self.channel is None:
+            return self
+        t = self.channel.tangents
+        a0 = np.arctan2(t[:-1, 1], t[:-1, 0])
+        turn = np.arctan2(t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0], np.einsum("ij,ij->i", t[:-1], t[1:]))
+        n = int(np.ceil(np.max(np.abs(turn), initial=0.0) / COVER_STEP)) + 1
+        theta = (a0[:, None] + turn[:, None] * np.linspace(0.0, 1.0, n)[None, :]).ravel()
+        c, s = np.cos(theta), np.sin(theta)
+        R = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)  # (n, 2, 2)
+        corners = np.einsum("nij,vj->nvi", R, self.vertices()).reshape(-1, 2)
+        grow = float(np.max(np.linalg.norm(self.vertices(), axis=1))) * COVER_STEP / 2.0
+        return DisturbanceSet(tuple(corners.min(axis=0) - grow), tuple(corners.max(axis=0) + grow), self.levels)

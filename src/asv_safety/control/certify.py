@@ -62,6 +62,8 @@ class RobustCbfFilter:
     model : CyberShipII
     barriers : BarrierSet
     disturbance : DisturbanceSet
+        The flow's box; one in the channel frame is replaced by its earth-frame cover
+        (:meth:`~asv_safety.disturbance.DisturbanceSet.earth_cover`).
     controller : ControllerConfig
         Horizon (unless ``settings.horizon``), control period and thrust bounds.
     settings : FilterConfig
@@ -78,6 +80,7 @@ class RobustCbfFilter:
                  backend: QpBackend | None = None, terminal: TerminalSet | None = None) -> None:
         t0 = time.perf_counter()
         self.settings = settings = FilterConfig() if settings is None else settings
+        disturbance = disturbance.earth_cover()  # the rows take earth-frame flows and one box for the plan
         self.model, self.barriers, self.disturbance, self.kappa = model, barriers, disturbance, float(kappa)
         self.N, self.M = settings.horizon or controller.horizon, settings.backup_steps
         self.dt, self.robust = controller.dt, settings.robust

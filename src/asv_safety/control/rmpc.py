@@ -77,6 +77,7 @@ def build_rmpc_problem(mode: str, model: CyberShipII, barriers: BarrierSet, dist
                        ) -> NlpProblem:
     """The NLP of ``rmpc-cbf`` or ``rmpc-hard`` with rows for ``n_traffic`` traffic vessels, built once."""
     builder = OcpBuilder(model, barriers, config, RMPC_MODES[mode], n_traffic)
+    disturbance = disturbance.earth_cover()  # the predictions take earth-frame flows
     minmax = np.asarray(disturbance.points(config.minmax), dtype=float).reshape(-1, 2)
     cost = add_minmax_epigraph(builder, minmax)
     if config.robust_prediction == "vertices":
