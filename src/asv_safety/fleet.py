@@ -20,9 +20,9 @@ is held there (its state frozen, at rest) and broadcasts a vessel at rest. The m
 turn within a step: with shared plans, each one is told the plans the members before it
 committed at this step and those of the members after it from the step before, so every pair's
 plans were checked against each other by the later of the two (a pairing, not a recursive
-certificate between members: ``docs/traffic.md`` says where it falls short). Without them (the default, and
-every mode but ``filter``, whose plans do not end at rest), the forecast is a straight course at
-any speed up to the present one, which a member that gives way does not keep. ``docs/traffic.md``
+certificate between members: ``docs/traffic.md`` says where it falls short). Without them (the
+default, and every mode but ``filter``, whose plans do not end at rest), the forecast is a
+straight course at any speed up to the present one, which a member that gives way does not keep. ``docs/traffic.md``
 (*Several own vessels*) gives what each covers, and where shared plans stall.
 """
 
