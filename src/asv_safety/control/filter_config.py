@@ -64,7 +64,8 @@ class FilterConfig:
     policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`), instead of open
     loop. The tube then contracts in the free steps too, which a slow plan through a narrow passage
     needs under the flow's corners. Not the default yet: its campaigns of 200 episodes per family
-    have not all been run since the hold heading changed (``docs/reliability.md``)."""
+    hold (0 violations, 997 of 1 000 at the goal, ``docs/reliability.md``), but the open loop's have
+    not been run beside them on the same code."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
