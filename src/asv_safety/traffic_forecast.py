@@ -190,9 +190,7 @@ class TrafficForecast:
     def _plan_distance(self, i: int, plan: SharedPlan, p: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r"""Vessel ``i``'s clearance along its plan: :math:`\lVert p - c(\tau)\rVert - R_0 - s(\tau) - \dot R \tau`."""
         c, spread = plan.where(tau)
-        r = p - c
-        dist = np.sqrt(np.sum(r * r, axis=-1) + 1e-24)
-        g = np.where((dist < 1e-9)[:, None], np.array([1.0, 0.0]), r / dist[:, None])
+        dist, g = _away(p - c)
         r0, rdot = self.growth()
         return dist - r0[i] - spread - rdot[i] * tau, g
 
@@ -200,12 +198,9 @@ class TrafficForecast:
         """Vessel ``i``'s clearance of points held from ``tau`` on: to the rest of its plan and its hold."""
         a, step, spread = plan.remaining(tau)
         rx, ry = segment_residual(p[:, None, :], a[None, :, :], step[None, :, :], NUMPY)
-        dist = np.sqrt(rx * rx + ry * ry + 1e-24)  # (M, segments)
-        k = np.argmin(dist, axis=1)
+        k = np.argmin(rx * rx + ry * ry, axis=1)  # the nearest segment of each point
         rows = np.arange(len(p))
-        near = dist[rows, k]
-        r = np.column_stack([rx[rows, k], ry[rows, k]])
-        g = np.where((near < 1e-9)[:, None], np.array([1.0, 0.0]), r / near[:, None])
+        near, g = _away(np.column_stack([rx[rows, k], ry[rows, k]]))
         r0, rdot = self.growth()
         return near - r0[i] - spread - rdot[i] * tau, g
 
@@ -225,6 +220,12 @@ class TrafficForecast:
         for i, plan in self._planned():  # a plan is followed to its end, and held there for good
             d[:, i], g[:, i] = self._plan_hold(i, plan, p, tau)
         return d, g
+
+
+def _away(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lengths (K,) of the offsets ``r`` (K, 2) and their unit vectors (any unit vector for a zero offset)."""
+    dist = np.sqrt(np.sum(r * r, axis=-1) + 1e-24)
+    return dist, np.where((dist < 1e-9)[:, None], np.array([1.0, 0.0]), r / dist[:, None])
 
 
 def cover(observation: TrafficObservation, circles: int) -> TrafficObservation:

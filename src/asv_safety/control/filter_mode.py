@@ -28,6 +28,7 @@ from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, Ste
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
+from .rows import corner_rollouts
 
 __all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
 
@@ -112,9 +113,7 @@ class FilterController(PredictiveController):
         (x, w), (V, tail), f = self._made, self._stored, self.filter
         if np.max(np.abs(np.asarray(applied, dtype=float) - V[0])) > 1e-9:
             return None
-        box = f.disturbance
-        flows = np.vstack([box.vertices(), box.center[None, :]])
-        P = f.rollouts(x, V, tail, flows, box.center if tail.w_ff is None else tail.w_ff, w)[..., :2]
+        P = corner_rollouts(f.rollouts, f.disturbance, x, V, tail, w)[..., :2]
         spread = np.linalg.norm(P[:-1] - P[-1][None], axis=-1).max(axis=0)
         return SharedPlan(self.dt, np.vstack([x[None, :2], P[-1]]), np.concatenate([[0.0], spread]))
 

@@ -52,7 +52,7 @@ from ..traffic_forecast import TrafficForecast
 from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "nonlinear_clearance"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "corner_rollouts", "nonlinear_clearance"]
 
 BARRIER, TERMINAL = 0, 1
 KINDS = ("barrier", "terminal")
@@ -321,6 +321,15 @@ class _Moving:
         return self.forecast.hold_distances(p_star[None, :], K * self.dt)
 
 
+def corner_rollouts(rollouts: VertexRollouts, box: DisturbanceSet, x0: np.ndarray, V: np.ndarray, tail: Tail,
+                    w_nom: np.ndarray | None = None) -> np.ndarray:
+    """A plan's poses (5, N + M, 3) on the nonlinear model under each corner of ``box`` and, last, its centre,
+    with the tail's frozen feedforward (the box's centre when none is fixed yet).
+    """
+    flows = np.vstack([box.vertices(), box.center[None, :]])
+    return rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center, w_nom)
+
+
 def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: DisturbanceSet, x0: np.ndarray,
                         V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None,
                         w_nom: np.ndarray | None = None) -> float:
@@ -333,8 +342,7 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
     """
     if not len(barriers) and forecast is None:
         return float("inf")
-    flows = np.vstack([box.vertices(), box.center[None, :]])
-    X = rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center, w_nom)
+    X = corner_rollouts(rollouts, box, x0, V, tail, w_nom)
     P = X[..., :2]
     least = float("inf")
     if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")
