@@ -222,12 +222,12 @@ def test_ctrl_c_inside_a_solver_still_stops_the_command():
     try:
         threading.Timer(0.5, signal.raise_signal, args=(signal.SIGINT,)).start()
         t0 = time.time()
-        # most of this loop's time is inside IPOPT, where each repeated interrupt is likely caught too, so
-        # it takes a few of them (seconds on a loaded machine); without the repeats the loop runs to its end
+        # nearly all of this loop's time is inside IPOPT, which catches the interrupt and carries on: it
+        # must surface when that solve returns, not by the luck of a repeat landing between two solves
         with pytest.raises(KeyboardInterrupt), _interruptible():
             while time.time() - t0 < 60.0:
                 nlp(x0=np.ones(60), lbg=1, ubg=4)
-        assert time.time() - t0 < 50.0, "the interrupt was lost"
+        assert time.time() - t0 < 10.0, "the interrupt was lost"
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
     finally:
         signal.signal(signal.SIGINT, before)

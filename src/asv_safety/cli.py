@@ -322,13 +322,17 @@ def _interruptible() -> Iterator[None]:
 
     CasADi's solvers catch an interrupt that lands inside them and carry on (IPOPT logs
     ``KeyboardInterruptException`` and returns its answer), so a Ctrl-C could be lost and a
-    campaign run to its end. After the first one, the main thread is interrupted again every
-    0.1 s until the interrupt reaches Python code and the command ends.
+    campaign run to its end. The handler therefore also watches the Python frame that called
+    into the solver: when that frame returns, a profile hook raises ``KeyboardInterrupt`` at
+    once, so the interrupt reaches Python code on the solver's return, whatever its share of
+    the run time. As a second line, the main thread is interrupted again every 0.1 s until
+    the command ends (for a solver that calls back into Python and swallows the interrupt there).
     """
     if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         yield  # a background job that ignores Ctrl-C keeps ignoring it
         return
     stop = threading.Event()
+    outer_profile = sys.getprofile()
 
     def repeat() -> None:
         while not stop.wait(0.1):
@@ -336,9 +340,20 @@ def _interruptible() -> Iterator[None]:
 
     repeater = threading.Thread(target=repeat, daemon=True)
 
+    def watch(caller: Any) -> None:
+        def on_return(frame: Any, event: str, arg: Any) -> None:
+            # a hook set during a C call sees no "c_return" for it, but it sees its caller return;
+            # a profile hook that raises is unset by the interpreter, so this fires once
+            if event == "return" and frame is caller:
+                raise KeyboardInterrupt
+
+        sys.setprofile(on_return)
+
     def on_sigint(signum: int, frame: Any) -> None:
         if not repeater.is_alive() and not stop.is_set():
             repeater.start()
+        if frame is not None:
+            watch(frame)  # the frame that was running: a solver's caller, if it landed inside one
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, on_sigint)
@@ -346,6 +361,7 @@ def _interruptible() -> Iterator[None]:
         yield
     finally:
         stop.set()
+        sys.setprofile(outer_profile)
         if repeater.is_alive():
             repeater.join()
         signal.signal(signal.SIGINT, previous)
