@@ -13,6 +13,7 @@ from asv_safety.estimation import EkfEstimator, Sensors
 from asv_safety.margins import distance_margins, position_margins
 
 from .conftest import CONFIGS, no_budget
+from .test_ancillary import _free
 
 
 def _uniform(paper, value=(0.6, -0.4), **est):
@@ -119,14 +120,27 @@ def test_distance_margins_are_a_clearance_in_metres(paper):
     np.testing.assert_array_equal(distance_margins(bs, p, 0.0), 0.0)
 
 
-def test_filter_tightens_with_position_uncertainty(paper):
-    ctrl = make_controller(paper, "filter")
+@pytest.mark.parametrize("ancillary", [False, True], ids=["open-loop", "feedback"])
+def test_filter_tightens_with_position_uncertainty(paper, ancillary):
+    """The rows tighten by kappa sigma |d d_k / d p_0|: the initial position's error carried to step k open
+    loop, or in the free steps' feedback around the plan's fixed nominal (``filter.ancillary``)."""
+    ctrl = make_controller(paper.replace(filter=dataclasses.replace(paper.filter, ancillary=ancillary)), "filter")
     assert ctrl.kappa == paper.estimator.kappa > 0
     flt, kappa, sigma = ctrl.filter, ctrl.kappa, 0.05
     x = np.array([3.85, 2.0, 0.0, 0.1, 0.0, 0.0])  # 0.1 m of clearance from obstacle 0, moving towards it
     w = np.zeros(2)
     V, tail = flt.stop_here(x, w)
     lin = flt.linearize(x, V, tail.p_star, w, tail)
+    Xbar = flt.open_loop.states(x, V, w)
+
+    def position_at(k, x0):
+        if not ancillary:  # the whole prediction moves with its initial state
+            return flt.linearize(x0, V, tail.p_star, w, tail).X[k, :2]
+        # the free steps answer the deviation in feedback around the fixed nominal, then the stopping policy
+        xk = _free(flt, x0, V, Xbar, np.tile(w, (flt.N, 1)))[min(k, flt.N)]
+        for j in range(k - flt.N):
+            xk = flt.model.step(xk, flt.law.track(xk, tail.ref[j], w_ff=w), w, flt.dt)
+        return xk[:2]
     margin = np.full(len(flt.barriers), flt.settings.min_margin)
     cov = np.diag([sigma**2, sigma**2, 0.0, 0.0, 0.0, 0.0])
     loose, tight = flt.rows(lin, w, margin, None), flt.rows(lin, w, margin, cov)
@@ -148,7 +162,7 @@ def test_filter_tightens_with_position_uncertainty(paper):
             for axis in range(2):
                 dx = np.zeros(6)
                 dx[axis] = 1e-5
-                ends = [flt.linearize(x + sgn * dx, V, tail.p_star, w, tail).X[k, :2] for sgn in (1.0, -1.0)]
+                ends = [position_at(k, x + sgn * dx) for sgn in (1.0, -1.0)]
                 d = [flt.barriers.distances(e[None, :])[0][0, obstacle0] for e in ends]
                 grad[axis] = (d[0] - d[1]) / 2e-5
             assert tight.b[j] - loose.b[i] == pytest.approx(kappa * sigma * np.linalg.norm(grad), rel=1e-3)

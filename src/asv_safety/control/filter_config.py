@@ -54,18 +54,18 @@ class FilterConfig:
     (``rti_iterations`` Gauss-Newton steps from the shifted last answer, each a box QP, with the SQP as
     its cold start and fallback; :mod:`~asv_safety.control.rti`). The SQP stays the default: with the
     RTI and open-loop free steps the vessel came to rest in front of narrow passages it otherwise
-    entered at speed; with ``ancillary`` it passes them, but the RTI's campaigns with the feedback
-    have not been run (``docs/reliability.md``)."""
+    entered at speed; with the free steps in feedback (``ancillary``, the default) it passes them,
+    but the RTI's campaigns with the feedback have not been run (``docs/reliability.md``)."""
     rti_iterations: int = 2
     """Gauss-Newton steps per control step with ``nominal = "rti"`` (a second one brings the cost from
     7e-5 to 1e-6 of the converged optimum at the median, for a tenth of a millisecond)."""
-    ancillary: bool = False
+    ancillary: bool = True
     """Certify the plan's free steps in feedback around their nominal prediction, with the stopping
-    policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`), instead of open
-    loop. The tube then contracts in the free steps too, which a slow plan through a narrow passage
-    needs under the flow's corners. Not the default yet: its campaigns of 200 episodes per family
-    hold (0 violations, 997 of 1 000 at the goal, ``docs/reliability.md``), but the open loop's have
-    not been run beside them on the same code."""
+    policy's gains (tube MPC's ancillary law; :mod:`~asv_safety.control.ancillary`); ``False``:
+    open loop, as before. The tube then contracts in the free steps too, which a slow plan through
+    a narrow passage needs under the flow's corners. Its campaigns of 200 episodes per family hold
+    (0 violations, 997 of 1 000 at the goal), where the open loop's last ones left five narrow
+    passages unpassed (``docs/reliability.md``); it costs about 2 ms a step."""
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
