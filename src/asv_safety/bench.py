@@ -109,6 +109,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     report["filter_converged_step"] = runs["converged"][1]
     report["nominal_mpc_converged"] = _stats(runs["converged"][0]["nlp_ms"])
     report["filter_nominal"], report["rti_iterations"] = scenario.filter.nominal, scenario.filter.rti_iterations
+    report["filter_free_steps"] = "feedback" if scenario.filter.ancillary else "open loop"
     qps = [q for q, _ in flt["qps"] if q is not None]
     report["qp"] = {"variables": qps[0].n, "rows": qps[0].m, "backends": _time_qp_backends(qps)}
     for mode in ("mpc", "mpc-cbf", "rmpc-hard", "rmpc-cbf"):
@@ -170,7 +171,8 @@ def performance_markdown(report: dict[str, Any]) -> str:
         "| what | median (ms) | p95 (ms) | max (ms) | steps |",
         "|---|---|---|---|---|",
         _row(f"`filter`: whole control step (nominal MPC + linearization + QP; `nominal = "
-             f"\"{report.get('filter_nominal', 'converged')}\"`, the default)", report["filter_step"]),
+             f"\"{report.get('filter_nominal', 'converged')}\"`, free steps in "
+             f"{report.get('filter_free_steps', 'feedback')}: the default)", report["filter_step"]),
         _row("  QP data, one linearization (one CasADi call)", report["filter_qp_data"]),
         *_nominal_rows(report),
         _row("`mpc` (nominal only)", report["mpc_step"]),
