@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from asv_safety import SolveStatus, make_controller
+from asv_safety.control.arrival import ArrivalProblem
 from asv_safety.control.rti import RtiProblem
 
 from .conftest import no_budget
@@ -18,8 +19,9 @@ GAUSS_NEWTON = "2 Gauss-Newton step(s)"  # the status of an answer of the iterat
 
 
 def _nominal(paper, nominal="rti", iterations=2):
+    """The filter's nominal, with one weighting to the end (its arrival weights have their own tests)."""
     sc = no_budget(paper)
-    sc = sc.replace(filter=dataclasses.replace(sc.filter, nominal=nominal, rti_iterations=iterations))
+    sc = sc.replace(filter=dataclasses.replace(sc.filter, nominal=nominal, rti_iterations=iterations, arrival_Q=None))
     return make_controller(sc, "filter").nominal
 
 
@@ -36,7 +38,12 @@ def _point(ctrl, x=X0):
 def test_the_filter_nominal_is_the_converged_sqp_by_default_and_the_rti_on_request(paper, rti):
     assert isinstance(rti.problem, RtiProblem)
     assert paper.filter.nominal == "converged"
-    assert not isinstance(make_controller(no_budget(paper), "filter").nominal.problem, RtiProblem)
+    default = make_controller(no_budget(paper), "filter").nominal.problem
+    assert isinstance(default, ArrivalProblem)  # the route's weights, then the arrival's
+    assert not isinstance(default.cruise, RtiProblem) and not isinstance(default.arrival, RtiProblem)
+    on_request = make_controller(no_budget(paper.replace(filter=dataclasses.replace(paper.filter, nominal="rti"))),
+                                 "filter").nominal.problem
+    assert isinstance(on_request.cruise, RtiProblem) and isinstance(on_request.arrival, RtiProblem)
 
 
 def test_the_residuals_sum_to_the_nlp_cost_at_its_optimum(rti):

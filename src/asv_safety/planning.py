@@ -276,6 +276,15 @@ class GoalReference:
         return ref
 
 
+DECEL = 0.08
+"""Deceleration (m/s^2) of the route reference's speed profile before the goal."""
+
+
+def braking_distance(cruise_speed: float, decel: float = DECEL) -> float:
+    """How far (m) before the goal the route reference starts to slow down: ``v^2 / (2 a)``."""
+    return cruise_speed**2 / (2.0 * decel)
+
+
 class PathReference:
     """Reference states along a :class:`Route` at a cruise speed.
 
@@ -296,7 +305,7 @@ class PathReference:
     """
 
     def __init__(self, route: Route, goal: np.ndarray, cruise_speed: float, dt: float, horizon: int,
-                 decel: float = 0.08, heading_lookahead: float = 1.0) -> None:
+                 decel: float = DECEL, heading_lookahead: float = 1.0) -> None:
         self.route = route
         self.goal = np.asarray(goal, dtype=float)
         self.cruise_speed = cruise_speed

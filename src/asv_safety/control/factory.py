@@ -15,15 +15,16 @@ import numpy as np
 
 from ..errors import ConfigError, RobustnessWarning
 from ..model import CyberShipII
-from ..planning import GoalReference, PathReference, Route, plan_route
+from ..planning import GoalReference, PathReference, Route, braking_distance, plan_route
 from ..traffic_forecast import TrafficModel
+from .arrival import ArrivalProblem
 from .backup import StopPlanner
 from .base import Controller
 from .certify import RobustCbfFilter
 from .filter_mode import FilterController, Shield
 from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
-from .ocp import MODES, BarrierKind
+from .ocp import MODES, BarrierKind, ControllerConfig
 from .rmpc import RMPC_MODES, build_rmpc_problem
 from .rti import RtiProblem
 from .terminal import TerminalSet
@@ -72,9 +73,21 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
                                      max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
     if nominal and scenario.filter.nominal == "rti":
         problem = RtiProblem(model, c, problem, scenario.filter.rti_iterations)
+    if nominal and scenario.filter.arrival_Q is not None:
+        problem = ArrivalProblem(problem, _arrival(scenario, model, c, traffic.slots), scenario.x_goal,
+                                 braking_distance(c.cruise_speed))
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
                          realtime=c.realtime, traffic=traffic,
                          fallback_shield=None if nominal else _shield(scenario, mode, model, reference))
+
+
+def _arrival(scenario: Scenario, model: CyberShipII, c: ControllerConfig, n_traffic: int) -> Any:
+    """The filter's nominal problem with ``filter.arrival_Q`` (:mod:`~asv_safety.control.arrival`)."""
+    c = dataclasses.replace(c, Q=scenario.filter.arrival_Q)
+    problem = build_tracking_problem(model, scenario.barrier_set(), c, BarrierKind.NONE, "mpc", max_wall_time=None,
+                                     n_traffic=n_traffic)
+    return RtiProblem(model, c, problem, scenario.filter.rti_iterations) if scenario.filter.nominal == "rti" \
+        else problem
 
 
 def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> MpcController:

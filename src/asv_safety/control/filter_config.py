@@ -69,6 +69,12 @@ class FilterConfig:
     nominal_Q: tuple[float, ...] | None = (50.0, 50.0, 1.0, 1.0, 1.0, 1.0)
     """Stage state weight of the filter's nominal MPC (``None``: the controller's ``Q``): 25 times the
     paper's position weight keeps it within 0.2 m of the route instead of 1.5 m (``docs/filter.md``)."""
+    arrival_Q: tuple[float, ...] | None = (50.0, 50.0, 50.0, 1.0, 1.0, 1.0)
+    """Stage state weight of the filter's nominal MPC once its reference ends within the route
+    reference's braking distance of the goal (:mod:`~asv_safety.control.arrival`); a second nominal
+    problem is built with it (``None``: none, ``nominal_Q`` to the end). The heading weighted like
+    the position, as in the paper's ``Q``: it settles a vessel that otherwise circles its goal under
+    a following flow (``docs/filter.md``)."""
 
     @property
     def steps_cap(self) -> int:
@@ -80,11 +86,12 @@ class FilterConfig:
         check.set_field(self, "nominal", check.choice("filter.nominal", self.nominal, ("rti", "converged")))
         check.set_field(self, "rti_iterations", check.integer("filter.rti_iterations", self.rti_iterations, 1, 10))
         check.set_field(self, "ancillary", check.boolean("filter.ancillary", self.ancillary))
-        if self.nominal_Q is not None:
-            d = check.vector("filter.nominal_Q", self.nominal_Q, 6)
-            if any(v < 0.0 for v in d):
-                raise ConfigError("filter.nominal_Q must be non-negative (diagonal weights)", field="filter.nominal_Q")
-            check.set_field(self, "nominal_Q", d)
+        for name in ("nominal_Q", "arrival_Q"):
+            if getattr(self, name) is not None:
+                d = check.vector(f"filter.{name}", getattr(self, name), 6)
+                if any(v < 0.0 for v in d):
+                    raise ConfigError(f"filter.{name} must be non-negative (diagonal weights)", field=f"filter.{name}")
+                check.set_field(self, name, d)
         b = self.backend
         if not isinstance(b, str) or not (b in ("daqp", "cvxpy", "osqp") or b.startswith(("qpsolvers:", "cvxpy:"))):
             raise ConfigError(f"filter.backend must be 'daqp', 'cvxpy', 'cvxpy:<SOLVER>', 'osqp' or "

@@ -104,6 +104,12 @@ class RtiProblem:
         self.converged.reset()
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
+    def seed(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Take states ``X`` (N+1, 6) and inputs ``U`` (N, 3) as the last answer (the next iteration shifts them)."""
+        X = np.asarray(X, dtype=float).reshape(self.N + 1, NX)
+        self._last = (X.copy(), np.asarray(U, dtype=float).reshape(self.N, NU).copy())
+        self.converged.seed(X, U)
+
     @property
     def has_warm_start(self) -> bool:
         """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
