@@ -69,21 +69,24 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     kind = BarrierKind.DCBF if mode == "mpc-cbf" else BarrierKind.NONE
     barriers = scenario.barrier_set()
     traffic = traffic_model(scenario)
-    problem = build_tracking_problem(model, barriers, c, kind, mode,
-                                     max_wall_time=None if nominal else c.wall_time_limit, n_traffic=traffic.slots)
-    if nominal and scenario.filter.nominal == "rti":
-        problem = RtiProblem(model, c, problem, scenario.filter.rti_iterations)
-    if nominal and scenario.filter.arrival_Q is not None:
-        problem = ArrivalProblem(problem, _arrival(scenario, model, c, traffic.slots), scenario.x_goal,
-                                 braking_distance(c.cruise_speed))
+    if not nominal:
+        problem = build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=c.wall_time_limit,
+                                         n_traffic=traffic.slots)
+    else:
+        problem = _nominal_problem(scenario, model, c, traffic.slots)
+        if scenario.filter.arrival_Q is not None:
+            arrival = _nominal_problem(scenario, model, dataclasses.replace(c, Q=scenario.filter.arrival_Q),
+                                       traffic.slots)
+            problem = ArrivalProblem(problem, arrival, scenario.x_goal, braking_distance(c.cruise_speed))
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
                          realtime=c.realtime, traffic=traffic,
                          fallback_shield=None if nominal else _shield(scenario, mode, model, reference))
 
 
-def _arrival(scenario: Scenario, model: CyberShipII, c: ControllerConfig, n_traffic: int) -> Any:
-    """The filter's nominal problem with ``filter.arrival_Q`` (:mod:`~asv_safety.control.arrival`)."""
-    c = dataclasses.replace(c, Q=scenario.filter.arrival_Q)
+def _nominal_problem(scenario: Scenario, model: CyberShipII, c: ControllerConfig, n_traffic: int) -> Any:
+    """The filter's nominal tracking problem on the weights of ``c`` (no barriers, no wall-clock limit: the
+    filter keeps the deadline), by real-time iterations with ``filter.nominal = "rti"``.
+    """
     problem = build_tracking_problem(model, scenario.barrier_set(), c, BarrierKind.NONE, "mpc", max_wall_time=None,
                                      n_traffic=n_traffic)
     return RtiProblem(model, c, problem, scenario.filter.rti_iterations) if scenario.filter.nominal == "rti" \
