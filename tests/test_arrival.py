@@ -40,8 +40,8 @@ def test_the_arrival_begins_where_the_reference_slows_down_for_the_goal(arriving
 
 
 def test_the_nominal_switches_to_the_arrival_problem_and_back_on_reset(paper, arriving):
-    """Before the reference rests at the goal, the nominal answers like the cruise problem; after, like a
-    problem built with the arrival weights alone (the same solve, to solver precision); reset: cruise again."""
+    """Once the reference ends near the goal, the nominal answers like a problem built with the arrival
+    weights alone (the same solve, to solver precision); the switch holds until a reset."""
     problem = arriving.nominal.problem
     assert isinstance(problem, ArrivalProblem) and not problem.arriving
     one_weighting = dataclasses.replace(paper.filter, nominal_Q=ARRIVAL_Q, arrival_Q=None)

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..barriers import BarrierSet
 from ..errors import ConfigError, RobustnessWarning
 from ..model import CyberShipII
 from ..planning import GoalReference, PathReference, Route, braking_distance, plan_route
@@ -73,9 +74,9 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
         problem = build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=c.wall_time_limit,
                                          n_traffic=traffic.slots)
     else:
-        problem = _nominal_problem(scenario, model, c, traffic.slots)
+        problem = _nominal_problem(scenario, model, barriers, c, traffic.slots)
         if scenario.filter.arrival_Q is not None:
-            arrival = _nominal_problem(scenario, model, dataclasses.replace(c, Q=scenario.filter.arrival_Q),
+            arrival = _nominal_problem(scenario, model, barriers, dataclasses.replace(c, Q=scenario.filter.arrival_Q),
                                        traffic.slots)
             problem = ArrivalProblem(problem, arrival, scenario.x_goal, braking_distance(c.cruise_speed))
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
@@ -83,11 +84,12 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
                          fallback_shield=None if nominal else _shield(scenario, mode, model, reference))
 
 
-def _nominal_problem(scenario: Scenario, model: CyberShipII, c: ControllerConfig, n_traffic: int) -> Any:
+def _nominal_problem(scenario: Scenario, model: CyberShipII, barriers: BarrierSet, c: ControllerConfig,
+                     n_traffic: int) -> Any:
     """The filter's nominal tracking problem on the weights of ``c`` (no barriers, no wall-clock limit: the
     filter keeps the deadline), by real-time iterations with ``filter.nominal = "rti"``.
     """
-    problem = build_tracking_problem(model, scenario.barrier_set(), c, BarrierKind.NONE, "mpc", max_wall_time=None,
+    problem = build_tracking_problem(model, barriers, c, BarrierKind.NONE, "mpc", max_wall_time=None,
                                      n_traffic=n_traffic)
     return RtiProblem(model, c, problem, scenario.filter.rti_iterations) if scenario.filter.nominal == "rti" \
         else problem
