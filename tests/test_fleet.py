@@ -69,7 +69,15 @@ def test_a_fleet_runs_together_and_reports_every_pair(tmp_path):
     sc = fleet(B, mode="mpc-cbf")
     fr = simulate_fleet(sc, t_max=3.0)
     assert [len(r.t) for r in fr.results] == [16, 16]
-    gap = np.linalg.norm(fr.results[0].x[:, :2] - fr.results[1].x[:, :2], axis=1) - 2 * sc.vessel.hull_radius
+    hull = sc.barrier_set().hull  # the default three circles, or each vessel's enclosing circle
+    assert not hull.rotation_invariant
+
+    def covers(x):
+        axis = np.column_stack([np.cos(x[:, 2]), np.sin(x[:, 2])])
+        return [([x[:, :2]], hull.enclosing), ([x[:, :2] + o * axis for o in hull.offsets], hull.radius)]
+
+    gap = np.max([np.min([np.linalg.norm(a - b, axis=1) for a in qa for b in qb], axis=0) - ra - rb
+                  for qa, ra in covers(fr.results[0].x) for qb, rb in covers(fr.results[1].x)], axis=0)
     assert np.allclose(fr.separation[:, 0], gap) and fr.safe == (gap.min() >= 0 and all(r.safe for r in fr.results))
     summary = fr.save(tmp_path, plot=False)
     assert (tmp_path / "own" / "trajectory.csv").is_file() and (tmp_path / "b" / "summary.json").is_file()

@@ -14,8 +14,9 @@ each vessel is told where the others are, as traffic:
   nominal rollout and the spread of its rollouts under the disturbance set's corners, ending at
   rest), which the forecast follows instead of a straight course.
 
-So each member holds every barrier of the scenario and keeps its hull circle clear of the others
-through the traffic rows of its mode (``docs/traffic.md``). A member that has reached its goal
+So each member holds every barrier of the scenario and keeps its hull clear of the others' enclosing
+circles through the traffic rows of its mode (``docs/traffic.md``; in ``filter``, each of its hull's
+circles). A member that has reached its goal
 is held there (its state frozen, at rest) and broadcasts a vessel at rest. The members act in
 turn within a step: with shared plans, each one is told the plans the members before it
 committed at this step and those of the members after it from the step before, so every pair's
@@ -42,6 +43,7 @@ from ._files import atomic_write_text, safe_file_name
 from .control import make_controller
 from .control.filter_mode import FilterController
 from .estimation import make_estimator, make_sensors
+from .hull import Hull, vessel_hull
 from .margins import largest_position_sigma
 from .model import CyberShipII
 from .planning import plan_route
@@ -76,7 +78,7 @@ def _observation(scripted: TrafficObservation | None, others: list[tuple[np.ndar
     # a member at rest is not forecast to leave at any moment, as scripted traffic is: when it leaves,
     # its own certificate keeps it clear of the others' courses (the obligation is the mover's)
     leave = [False] * len(others)
-    # a member is one hull circle (the pair separations are measured so): no size for a cover
+    # a member is forecast as its enclosing circle (its circles are not broadcast): no size for a cover
     size = [(math.nan, math.nan)] * len(others)
     if scripted is not None:
         pos, vel = list(scripted.position) + pos, list(scripted.velocity) + vel
@@ -106,8 +108,10 @@ class FleetResult:
         In the fleet's order (the scenario's own vessel first).
     names : list of str
     separation : ndarray, shape (K+1, n_pairs)
-        Hull circle to hull circle (m) of every pair ``(i, j)``, ``i < j``, at every instant of the
-        longest run (a finished member stays where it stopped).
+        The distance of the hull covers (m) of every pair ``(i, j)``, ``i < j``, at every instant of
+        the longest run (a finished member stays where it stopped): the largest over the covers of
+        the two (the enclosing circle, or the circles at the vessel's heading), each a lower bound of
+        the hulls' distance.
     """
 
     results: list[Result]
@@ -143,10 +147,27 @@ class FleetResult:
         return summary
 
 
-def _separation(results: list[Result], radius: float) -> np.ndarray:
+def _separation(results: list[Result], hull: Hull) -> np.ndarray:
+    """Every pair's separation (K, n_pairs), m: the distance of their hull covers, each vessel's cover its
+    enclosing circle or (a hull of several circles) its circles at its heading, the nearest two circles'
+    distance less their radii, and of the four pairings of covers the largest (each covers its hull, so
+    each is a lower bound of the hulls' distance). A member that has finished stays where it is.
+    """
     n, K = len(results), max(len(r.t) for r in results)
-    P = np.array([np.vstack([r.x[:, :2], np.repeat(r.x[-1:, :2], K - len(r.t), axis=0)]) for r in results])
-    cols = [np.linalg.norm(P[i] - P[j], axis=1) - 2.0 * radius for i in range(n) for j in range(i + 1, n)]
+    X = np.array([np.vstack([r.x[:, :3], np.repeat(r.x[-1:, :3], K - len(r.t), axis=0)]) for r in results])
+    covers = [(X[..., None, :2], hull.enclosing)]  # (n, K, n_c, 2) centres and their radius
+    if not hull.rotation_invariant:
+        covers.append((hull.centres(X[..., :2], X[..., 2]), hull.radius))
+
+    def apart(i: int, j: int) -> np.ndarray:
+        best = np.full(K, -np.inf)
+        for Qi, ri in covers:
+            for Qj, rj in covers:
+                gap = np.linalg.norm(Qi[i][:, :, None, :] - Qj[j][:, None, :, :], axis=-1)
+                best = np.maximum(best, gap.reshape(K, -1).min(axis=1) - ri - rj)
+        return best
+
+    cols = [apart(i, j) for i in range(n) for j in range(i + 1, n)]
     return np.column_stack(cols) if cols else np.zeros((K, 0))
 
 
@@ -197,7 +218,7 @@ def simulate_fleet(scenario: Scenario, mode: str | None = None, seed: int | None
         if all(m.done for m in run):
             break
     results = [m.result(seed, horizon_t) for m in run]
-    return FleetResult(results, names, _separation(results, scenario.vessel.hull_radius))
+    return FleetResult(results, names, _separation(results, vessel_hull(scenario.vessel)))
 
 
 class _Member:

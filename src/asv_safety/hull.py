@@ -46,9 +46,9 @@ class Hull:
         Radius of every circle (m), >= 0 (0: a point).
     enclosing : float
         Radius of one circle around the reference point that covers the whole hull (m): what the
-        uses that do not follow the heading keep (the traffic's rows, the goal's hold point, a call
-        without headings). Each model covers the hull on its own; the circles' union and this
-        circle need not contain each other.
+        uses that do not follow the heading keep (the OCP modes' traffic rows, a fleet member as
+        the others' traffic, the goal's hold point, a call without headings). Each model covers
+        the hull on its own; the circles' union and this circle need not contain each other.
     """
 
     offsets: tuple[float, ...]

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .control import StepInfo
+from .hull import vessel_hull
 from .planning import Route
 from .traffic import traffic_clearances, traffic_poses
 
@@ -133,7 +134,7 @@ class Result:
     @cached_property
     def _traffic(self) -> tuple[np.ndarray, np.ndarray]:
         return traffic_clearances(self.scenario.traffic, self._poses, self.x[:, :2],
-                                  self.scenario.vessel.hull_radius)
+                                  self.scenario.vessel.hull_radius, vessel_hull(self.scenario.vessel), self.x[:, 2])
 
     @property
     def traffic_h(self) -> np.ndarray:
@@ -142,7 +143,7 @@ class Result:
 
     @property
     def traffic_clearance(self) -> np.ndarray:
-        """Hull circle to each traffic vessel's hull rectangle (m), shape (K+1, n_traffic)."""
+        """Our hull (its circles, or its one circle) to each traffic vessel's rectangle (m), shape (K+1, n_traffic)."""
         return self._traffic[1]
 
     def traffic_poses(self) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _checks as check
 from .errors import ConfigError
+from .hull import Hull
 from .limits import MAX_COORDINATE
 
 __all__ = ["TrafficVessel", "TrafficObservation", "SharedPlan", "traffic_poses", "observe_traffic",
@@ -287,13 +288,18 @@ def check_clear_start(traffic: Sequence[TrafficVessel], position: Sequence[float
                               f"(hull circles of {tv.radius:.3f} m and {hull_radius:.3f} m)", field=f"traffic[{i}]")
 
 
-def traffic_clearances(traffic: Sequence[TrafficVessel], poses: Any, positions: Any, hull_radius: float
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    r"""Our hull circle against every traffic vessel's hull rectangle along a trajectory.
+def traffic_clearances(traffic: Sequence[TrafficVessel], poses: Any, positions: Any, hull_radius: float,
+                       hull: Hull | None = None, headings: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    r"""Our hull against every traffic vessel's hull rectangle along a trajectory.
 
-    The measure of the truth, whatever a controller assumed of the hulls: the distance
-    :math:`d_j` from our centre :math:`p` to vessel :math:`j`'s rectangle (``length`` by
-    ``beam``, centred at :math:`c_j(t)`, along its heading).
+    Whatever a controller assumed of the traffic's hull: the distance :math:`d_j` from our
+    circle's centre :math:`p` to vessel :math:`j`'s rectangle (``length`` by ``beam``, centred at
+    :math:`c_j(t)`, along its heading), less our circle's radius :math:`r_a`. With a ``hull``
+    (:mod:`~asv_safety.hull`) of several circles and our ``headings``, also the least over those
+    circles, each from its centre, as the barriers' clearances are measured, and the larger of the
+    two: each model covers our hull, so each is a lower bound of the distance between the two hulls
+    (the end circles reach a little beyond the enclosing circle along the centre line, which that
+    circle covers, and the circles cover the beam much more closely).
 
     Parameters
     ----------
@@ -303,22 +309,35 @@ def traffic_clearances(traffic: Sequence[TrafficVessel], poses: Any, positions: 
     positions : array_like, shape (K, 2)
         Our positions (m).
     hull_radius : float
-        ``r_a`` (m).
+        ``r_a`` (m), the enclosing circle's radius.
+    hull : Hull, optional
+        Our hull's circles (with ``headings``; a rotation-invariant hull is the one circle of ``hull_radius``).
+    headings : array_like, shape (K,), optional
+        Our headings (rad).
 
     Returns
     -------
     h : ndarray, shape (K, n)
-        :math:`d_j^2 / r_a^2 - 1`, the moving obstacle's barrier (non-negative when clear).
+        :math:`d_j^2 / r^2 - 1`, the moving obstacle's barrier (non-negative when clear), with
+        :math:`r` the circle's radius, of the model with the larger clearance.
     clearance : ndarray, shape (K, n)
-        :math:`d_j - r_a` (m): our hull circle to its rectangle.
+        :math:`d_j - r` (m): our hull to its rectangle.
     """
     p = np.asarray(positions, dtype=float).reshape(-1, 2)
     if not len(traffic):
         return np.zeros((len(p), 0)), np.zeros((len(p), 0))
     q = np.asarray(poses, dtype=float).reshape(len(p), len(traffic), -1)
     half = np.array([(tv.length / 2.0, tv.beam / 2.0) for tv in traffic], dtype=float).reshape(-1, 2)
-    e = p[:, None, :] - q[..., 0:2]
-    c, s = np.cos(q[..., 2]), np.sin(q[..., 2])
-    body = np.stack([c * e[..., 0] + s * e[..., 1], -s * e[..., 0] + c * e[..., 1]], axis=-1)
-    dist = np.linalg.norm(np.maximum(np.abs(body) - half[None, :, :], 0.0), axis=-1)
-    return dist**2 / hull_radius**2 - 1.0, dist - hull_radius
+
+    def model(centres: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+        e = centres[:, :, None, :] - q[:, None, :, 0:2]  # (K, n_c, n, 2)
+        c, s = np.cos(q[:, None, :, 2]), np.sin(q[:, None, :, 2])
+        body = np.stack([c * e[..., 0] + s * e[..., 1], -s * e[..., 0] + c * e[..., 1]], axis=-1)
+        dist = np.linalg.norm(np.maximum(np.abs(body) - half[None, None, :, :], 0.0), axis=-1).min(axis=1)
+        return dist**2 / r**2 - 1.0, dist - r
+
+    h, d = model(p[:, None, :], hull_radius)
+    if hull is not None and headings is not None and not hull.rotation_invariant:
+        h_c, d_c = model(hull.centres(p, headings), hull.radius)
+        h, d = np.where(d_c > d, h_c, h), np.maximum(d, d_c)
+    return h, d

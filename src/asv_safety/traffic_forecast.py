@@ -50,6 +50,7 @@ import numpy as np
 
 from ._ops import NUMPY, Ops
 from .errors import ConfigError
+from .hull import Hull
 from .limits import MAX_HEADING
 from .traffic import SharedPlan, TrafficObservation
 
@@ -156,8 +157,12 @@ class TrafficForecast:
         obs = self.observation
         return np.column_stack([obs.position, self._sweep, r0 + extra, rdot, np.ones(len(self))])
 
-    def distances(self, points: Any, tau: Any) -> tuple[np.ndarray, np.ndarray]:
+    def distances(self, points: Any, tau: Any, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Clearances (m) and their gradients at ``points`` (K, 2), predicted ``tau`` (K,) seconds ahead.
+
+        ``radius``: of a circle of ours of that radius (m) centred at each point, one of the hull's
+        circles (:mod:`~asv_safety.hull`), instead of the hull's ``r_a``; the clearance is then larger
+        by ``r_a - radius``.
 
         Returns
         -------
@@ -180,7 +185,11 @@ class TrafficForecast:
         d = dist - self.inflation(tau)
         for i, plan in self._planned():
             d[:, i], g[:, i] = self._plan_distance(i, plan, p, tau)
-        return d, g
+        return self._own(d, radius), g
+
+    def _own(self, d: np.ndarray, radius: float | None) -> np.ndarray:
+        """Clearances ``d`` of the hull's ``r_a`` as those of a circle of ours of ``radius`` (m)."""
+        return d if radius is None else d + (self.hull_radius - float(radius))
 
     def _planned(self) -> list[tuple[int, SharedPlan]]:
         """The vessels that broadcast a plan, with it."""
@@ -204,8 +213,9 @@ class TrafficForecast:
         r0, rdot = self.growth()
         return near - r0[i] - spread - rdot[i] * tau, g
 
-    def hold_distances(self, points: Any, tau: float) -> tuple[np.ndarray, np.ndarray]:
-        """Clearances and gradients of hold points (M, 2) reached ``tau`` s ahead and held from then on.
+    def hold_distances(self, points: Any, tau: float, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Clearances and gradients of hold points (M, 2) reached ``tau`` s ahead and held from then on
+        (``radius``: of a circle of ours of that radius there, as in :meth:`distances`).
 
         The segment is the one swept until ``tau + hold_time`` (a vessel that keeps its course
         must not run into the held vessel for that long); the margin is the one at ``tau``: the
@@ -219,7 +229,31 @@ class TrafficForecast:
         d = d + self.inflation(far) - self.inflation(np.full(len(p), tau))
         for i, plan in self._planned():  # a plan is followed to its end, and held there for good
             d[:, i], g[:, i] = self._plan_hold(i, plan, p, tau)
-        return d, g
+        return self._own(d, radius), g
+
+    def hull_distances(self, hull: Hull, points: Any, headings: Any, tau: Any, hold: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Clearances (K, n_c, n) and gradients (K, n_c, n, 2) of each of our hull's circles at poses
+        ``points`` (K, 2), ``headings`` (K,), ``tau`` (K,) s ahead (:meth:`distances`), or held from
+        ``tau`` (a float) on (``hold``: :meth:`hold_distances`).
+
+        A rotation-invariant hull (the one circle) is its circle of ``r_a`` at the points
+        (``n_c = 1``); else each circle, of the hull's circle radius, at its centre. A gradient is by
+        the circle's centre, which is by the position at a fixed heading.
+        """
+        if abs(hull.enclosing - self.hull_radius) > 1e-12:
+            raise ConfigError(f"hull.enclosing {hull.enclosing!r} differs from the forecast's hull_radius "
+                              f"{self.hull_radius!r}", field="vessel.hull")
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        if hull.rotation_invariant:
+            q, radius, n_c = p, None, 1
+        else:
+            q, radius, n_c = hull.centres(p, headings).reshape(-1, 2), hull.radius, hull.n
+        if hold:
+            d, g = self.hold_distances(q, float(tau), radius)
+        else:
+            d, g = self.distances(q, np.repeat(np.broadcast_to(np.asarray(tau, dtype=float), (len(p),)), n_c), radius)
+        return d.reshape(len(p), n_c, -1), g.reshape(len(p), n_c, -1, 2)
 
 
 def _away(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

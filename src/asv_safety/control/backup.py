@@ -181,18 +181,28 @@ class StopPlanner:
 
     @staticmethod
     def _clear_point(p: np.ndarray, barriers: BarrierSet, clearance: float, iterations: int = 20,
-                     forecast: TrafficForecast | None = None, tau: float = 0.0) -> np.ndarray:
+                     forecast: TrafficForecast | None = None, tau: float = 0.0, psi: float | None = None
+                     ) -> np.ndarray:
         """``p`` moved away from the barriers (and the traffic's courses, for a hold reached ``tau`` s ahead)
-        until its clearance reaches ``clearance`` (or as far as it gets).
+        until its clearance reaches ``clearance`` (or as far as it gets): of each of the hull's circles at
+        rest with heading ``psi``, or of the enclosing circle when no heading is given.
         """
         q = np.asarray(p, dtype=float).copy()
         if not len(barriers) and forecast is None:
             return q
+        hull = barriers.hull
+        circles = psi is not None and not hull.rotation_invariant
         for _ in range(iterations):
-            d, g = barriers.distances(q[None, :])
+            if circles:  # a circle's clearance moves with the hold point at a fixed heading
+                d, g = barriers.distances(hull.centres(q, psi), circles=True)
+                d, g = d.reshape(1, -1), g.reshape(1, -1, 2)
+            else:
+                d, g = barriers.distances(q[None, :])
             if forecast is not None:
-                dt_, gt = forecast.hold_distances(q[None, :], tau)
-                d, g = np.concatenate([d, dt_], axis=1), np.concatenate([g, gt], axis=1)
+                dt_, gt = (forecast.hull_distances(hull, q[None, :], np.array([psi]), tau, hold=True) if circles
+                           else forecast.hold_distances(q[None, :], tau))
+                d = np.concatenate([d, dt_.reshape(1, -1)], axis=1)
+                g = np.concatenate([g, gt.reshape(1, -1, 2)], axis=1)
             lack = clearance - d[0]
             if np.all(lack <= 0.0):
                 break
@@ -244,7 +254,8 @@ class StopPlanner:
         tail = self._along_route(x, w_hat)
         if tail is None or forecast is None:
             return tail
-        q = self._clear_point(tail.p_star, self.barriers, self.clearance, forecast=forecast, tau=tau)
+        q = self._clear_point(tail.p_star, self.barriers, self.clearance, forecast=forecast, tau=tau,
+                              psi=float(tail.ref[-1, 4]))
         shift = q - tail.p_star
         if float(np.hypot(*shift)) < 1e-6:
             return tail

@@ -131,6 +131,7 @@ def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterCon
         flt, stops = _lengthened(scenario, model, nominal.barriers, route, flt, stops)
     if isinstance(reference, GiveWay):  # the reference keeps room for a certified hold wherever it leads
         reference.clearance = reference.margin = stops.clearance
+        reference.circles = not nominal.barriers.hull.rotation_invariant  # circle by circle, as the rows are
     return FilterController(nominal, flt, stops, deadline=c.deadline, realtime=c.realtime,
                             traffic=traffic_model(scenario))
 

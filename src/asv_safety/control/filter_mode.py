@@ -254,7 +254,8 @@ class FilterController(PredictiveController):
             V, tail = plan
             least = f.clearance(x, V, tail, forecast, w)
             if forecast is not None and len(forecast):
-                least = min(least, float(forecast.hold_distances(tail.p_star[None, :], tau)[0].min()))
+                held = forecast.hull_distances(f.barriers.hull, tail.p_star[None, :], tail.ref[-1:, 4], tau, hold=True)
+                least = min(least, float(held[0].min()))
             return least
 
         kept = clearance(candidate)

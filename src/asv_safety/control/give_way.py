@@ -11,6 +11,11 @@ route point :math:`\gamma(s)` shifted by :math:`\delta` along the route's left n
 - ``margin`` (m) from every scenario barrier (hull-inflated obstacles, banks), or as much as the
   route itself keeps there (the route is planned around them; an offset must not make it worse).
 
+Both are of the hull's enclosing circle, or (``circles``, the filter's: its certificate keeps the
+traffic and the barriers circle by circle) of each of the hull's circles with the heading along
+the route. A certified plan comes to rest at a holdable heading near its own (under a cross-flow,
+a crab angle), not exactly along the route: the test guides, the certificate decides.
+
 The offset :math:`\delta` is the one, on a grid over ``[-width, width]``, that keeps the whole
 preview window clear, preferring the current offset (no dithering between sides), then with
 ``passing = "starboard"`` the starboard side (:math:`\delta \le 0`, to the right of the route's
@@ -63,18 +68,24 @@ class GiveWay:
         The largest offset (m) either side.
     standoff : float
         How far (m) before a conflict nobody can clear the reference stops.
+    spacing : float
+        Arc length (m) between the points tested in the window.
+    circles : bool
+        Test the hull's circles (``barriers.hull``) along the route's direction, as the filter's
+        certificate does, instead of its enclosing circle (which the OCP modes' constraints keep).
     """
 
     gives_way = True
 
     def __init__(self, reference: Callable[[np.ndarray], np.ndarray], route: Route, barriers: BarrierSet,
                  clearance: float, margin: float, speed: float, passing: str = "any", preview: float = 20.0,
-                 width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25) -> None:
+                 width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25, circles: bool = False) -> None:
         self.reference, self.route, self.barriers = reference, route, barriers
         self.clearance, self.margin, self.passing = float(clearance), float(margin), passing
         self.window = max(float(speed) * float(preview), 1.0)
         self.offsets = np.linspace(-width, width, int(round(2 * width / 0.1)) + 1)
         self.standoff, self.spacing = float(standoff), float(spacing)
+        self.circles = bool(circles)
         self.reset()
 
     def reset(self) -> None:
@@ -106,16 +117,28 @@ class GiveWay:
     def _clear(self, s: np.ndarray, forecast: TrafficForecast) -> np.ndarray:
         """Whether each route point, shifted by each offset, is clear: shape (n_s, n_offsets)."""
         base, n = self._frame(s)
+        psi = np.arctan2(-n[:, 0], n[:, 1])  # along the route: the left normal turned back by a quarter turn
         pts = base[:, None, :] + self.offsets[None, :, None] * n[:, None, :]
-        flat = pts.reshape(-1, 2)
-        d_t, _ = forecast.hold_distances(flat, 0.0)
+        flat, psi_flat = pts.reshape(-1, 2), np.repeat(psi, len(self.offsets))
+        hull = self.barriers.hull if self.circles else None
+        if hull is None:
+            d_t = forecast.hold_distances(flat, 0.0)[0]
+        else:
+            d_t = forecast.hull_distances(hull, flat, psi_flat, 0.0, hold=True)[0].reshape(len(flat), -1)
         ok = d_t.min(axis=1) >= self.clearance
         ok = ok.reshape(len(s), len(self.offsets))
         if len(self.barriers):  # an offset may not take the route closer to a barrier than margin, or than it is
-            d_b = self.barriers.distances(flat)[0].min(axis=1).reshape(len(s), len(self.offsets))
-            d_0 = self.barriers.distances(base)[0].min(axis=1)
-            ok &= d_b >= np.minimum(self.margin, d_0)[:, None] - 1e-9
+            d_b = self._barrier_clearance(flat, psi_flat).reshape(len(s), len(self.offsets))
+            ok &= d_b >= np.minimum(self.margin, self._barrier_clearance(base, psi))[:, None] - 1e-9
         return ok
+
+    def _barrier_clearance(self, points: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """The hull's least clearance (K,) to the barriers at poses ``points`` (K, 2), ``psi`` (K,)."""
+        hull = self.barriers.hull
+        if not self.circles or hull.rotation_invariant:
+            return self.barriers.distances(points)[0].min(axis=1)
+        d = self.barriers.distances(hull.centres(points, psi).reshape(-1, 2), circles=True)[0]
+        return d.reshape(len(points), -1).min(axis=1)
 
     def _frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Route points (n, 2) and their left unit normals (n, 2)."""

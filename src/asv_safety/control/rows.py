@@ -41,6 +41,7 @@ Rows that the variable bounds make redundant are dropped: a row is kept only whe
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,9 @@ from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
 __all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "corner_rollouts", "nonlinear_clearance"]
+
+_TrafficAt = Callable[[np.ndarray, "float | None"], tuple[np.ndarray, np.ndarray]]
+"""``traffic(points, radius) -> (d, g)``: the traffic's clearances of a circle of ours at the points."""
 
 BARRIER, TERMINAL = 0, 1
 KINDS = ("barrier", "terminal")
@@ -181,8 +185,8 @@ def _barrier_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, mar
     """Barrier rows ``J dz >= b0`` (before the flow's worst case) that could bind, their barriers and steps.
 
     A row is left out when its clearance exceeds what every decision in the box, every flow and
-    the estimate's spread could take away (first order). One row per hull circle (and step) for
-    the fixed barriers, at the circle's centre; the traffic's at the reference point.
+    the estimate's spread could take away (first order). One row per hull circle (and step), at
+    the circle's centre, for the fixed barriers and the traffic alike.
     """
     K, cv, cp, cw, c0 = lin.K, lin.cols_v, lin.cols_p, lin.cols_w, lin.cols_x0
     Js, b0s, owners, steps = [], [], [], []
@@ -204,31 +208,27 @@ def _column_groups(lin: Linearization, barriers: BarrierSet, moving: _Moving
                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Clearances (K, n), gradients (K, n, 2), barriers (n,) and the sensitivities (K, 2, n_s) of the points
     they are measured at, along the plan: at the reference point for a one-circle hull, else one group per
-    circle of the hull (:meth:`~asv_safety.hull.Hull.centre_sensitivities`) and the traffic's at the reference.
+    circle of the hull (:meth:`~asv_safety.hull.Hull.centre_sensitivities`), the traffic's included.
     """
     X = lin.X[1:]
-    groups = _circle_groups(barriers, X[:, :2], X[:, 2], moving.at(X[:, :2], np.arange(1, lin.K + 1)))
+    groups = _circle_groups(barriers, X[:, :2], X[:, 2], moving.at(np.arange(1, lin.K + 1)))
     Sq = None if barriers.hull.rotation_invariant else barriers.hull.centre_sensitivities(lin.S[1:], X[:, 2])
     return [(d, g, owner, lin.S[1:, 0:2, :] if c is None else Sq[:, c]) for d, g, owner, c in groups]
 
 
-def _circle_groups(barriers: BarrierSet, points: np.ndarray, headings: np.ndarray,
-                   traffic: tuple[np.ndarray, np.ndarray] | None
+def _circle_groups(barriers: BarrierSet, points: np.ndarray, headings: np.ndarray, traffic: _TrafficAt | None
                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, int | None]]:
     """Clearances (K, n), gradients (K, n, 2) and barriers (n,) at poses ``points`` (K, 2), ``headings`` (K,),
-    with the hull circle they are measured for: ``None`` for the reference point (the one circle, and the
-    traffic's columns), else the circle's index, at its centre.
+    with the hull circle they are measured for: ``None`` for the reference point (the one circle), else the
+    circle's index, at its centre. ``traffic(centres, radius)``: the traffic's clearances of a circle of ours
+    of ``radius`` (``None``: the hull's ``r_a``) at the centres, appended to every group.
     """
     hull = barriers.hull
     if hull.rotation_invariant:
-        return [(*_clearances(barriers, points, traffic), None)]
-    groups: list[tuple[np.ndarray, np.ndarray, np.ndarray, int | None]] = []
-    if len(barriers):
-        q = hull.centres(points, headings)
-        groups = [(*_clearances(barriers, q[:, c], circles=True), c) for c in range(hull.n)]
-    if traffic is not None:
-        groups.append((traffic[0], traffic[1], len(barriers) + np.arange(traffic[0].shape[1]), None))
-    return groups
+        return [(*_clearances(barriers, points, None if traffic is None else traffic(points, None)), None)]
+    q = hull.centres(points, headings)
+    return [(*_clearances(barriers, q[:, c], None if traffic is None else traffic(q[:, c], hull.radius),
+                          circles=True), c) for c in range(hull.n)]
 
 
 def hold_radius(lin: Linearization, terminal: TerminalSet, w_hat: np.ndarray, cov: np.ndarray | None,
@@ -281,10 +281,9 @@ def _hold_rows(lin: Linearization, barriers: BarrierSet, moving: _Moving, margin
     the clearance (a disk's, a half-plane's), the whole hold then keeps the barrier's margin. With a
     hull of several circles there is one row per circle, at its place at rest
     :math:`q^\star_c = p^\star + o_c e(\psi^\star)` (which moves with the hold point, the heading at
-    rest fixed), with that circle's reach; the traffic's rows stay at the reference point.
+    rest fixed), with that circle's reach, for the fixed barriers and the traffic alike.
     """
-    groups = _circle_groups(barriers, lin.p_star[None, :], np.array([_rest_heading(lin)]),
-                            moving.held(lin.p_star, lin.K))
+    groups = _circle_groups(barriers, lin.p_star[None, :], np.array([_rest_heading(lin)]), moving.held(lin.K))
     n = NU * lin.N
     As, bs, owners = [], [], []
     for d, g, owner, c in groups:
@@ -308,17 +307,21 @@ class _Moving:
     def __len__(self) -> int:
         return 0 if self.forecast is None else len(self.forecast)
 
-    def at(self, points: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Clearances (K, n) and gradients (K, n, 2) of the points (K, 2) of prediction steps ``steps`` (K,)."""
-        if self.forecast is None:
+    def at(self, steps: np.ndarray) -> _TrafficAt | None:
+        """Clearances (K, n) and gradients (K, n, 2) at points (K, 2) of prediction steps ``steps`` (K,),
+        of a circle of ours of a radius there (``None``: the hull's ``r_a``).
+        """
+        forecast, tau = self.forecast, self.dt * np.asarray(steps, dtype=float)
+        if forecast is None:
             return None
-        return self.forecast.distances(points, self.dt * np.asarray(steps, dtype=float))
+        return lambda points, radius: forecast.distances(points, tau, radius)
 
-    def held(self, p_star: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The hold point's clearances and gradients (reached ``K dt`` ahead, held for the hold time)."""
-        if self.forecast is None:
+    def held(self, K: int) -> _TrafficAt | None:
+        """:meth:`at` for hold points: reached ``K dt`` ahead, held for the hold time."""
+        forecast = self.forecast
+        if forecast is None:
             return None
-        return self.forecast.hold_distances(p_star[None, :], K * self.dt)
+        return lambda points, radius: forecast.hold_distances(points, K * self.dt, radius)
 
 
 def corner_rollouts(rollouts: VertexRollouts, box: DisturbanceSet, x0: np.ndarray, V: np.ndarray, tail: Tail,
@@ -349,7 +352,8 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
         circles = not barriers.hull.rotation_invariant
         q = barriers.hull.centres(P, X[..., 2]) if circles else P
         least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
-    if forecast is not None:  # each rollout's step k against the traffic k dt ahead
+    if forecast is not None:  # each rollout's step k against the traffic k dt ahead, circle by circle
         tau = np.tile(rollouts.dt * np.arange(1, P.shape[1] + 1), P.shape[0])
-        least = min(least, float(forecast.distances(P.reshape(-1, 2), tau)[0].min(initial=np.inf)))
+        d = forecast.hull_distances(barriers.hull, P.reshape(-1, 2), X[..., 2].reshape(-1), tau)[0]
+        least = min(least, float(d.min(initial=np.inf)))
     return least
