@@ -143,7 +143,7 @@ class Result:
 
     @property
     def traffic_clearance(self) -> np.ndarray:
-        """Our hull (its circles, or its one circle) to each traffic vessel's rectangle (m), shape (K+1, n_traffic)."""
+        """Our hull to each traffic vessel's rectangle (m), the better of our two covers, shape (K+1, n_traffic)."""
         return self._traffic[1]
 
     def traffic_poses(self) -> np.ndarray:

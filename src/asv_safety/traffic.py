@@ -297,9 +297,9 @@ def traffic_clearances(traffic: Sequence[TrafficVessel], poses: Any, positions: 
     :math:`c_j(t)`, along its heading), less our circle's radius :math:`r_a`. With a ``hull``
     (:mod:`~asv_safety.hull`) of several circles and our ``headings``, also the least over those
     circles, each from its centre, as the barriers' clearances are measured, and the larger of the
-    two: each model covers our hull, so each is a lower bound of the distance between the two hulls
-    (the end circles reach a little beyond the enclosing circle along the centre line, which that
-    circle covers, and the circles cover the beam much more closely).
+    two: each model covers our hull, so each is a lower bound of the distance between the two hulls.
+    The circles are the closer cover across the beam; the enclosing circle is at bow and stern,
+    where the end circles reach 3 cm beyond it (for CyberShip II).
 
     Parameters
     ----------
