@@ -153,3 +153,35 @@ def test_a_fleet_pairs_separation_is_a_lower_bound_of_the_hulls_distance(gap, ke
     sep = _separation(results, hull)[0, 0]
     true = _rectangle(*ours).distance(_rectangle(*other))
     assert 0.0 <= sep <= true + 1e-9
+
+
+def test_the_filters_traffic_columns_are_per_circle_and_match_finite_differences():
+    """Along the free steps of a plan beside the slower vessel, each hull circle has its own traffic column:
+    its clearance is the forecast's of a circle of radius rho at the circle's centre, and its row (gradient
+    times the centre's sensitivity) matches central differences of the nonlinear prediction."""
+    from asv_safety.control.rows import _column_groups, _Moving
+
+    sc = _overtake()
+    ctl = make_controller(sc)
+    f, hull = ctl.filter, sc.barrier_set().hull
+    fc = ctl.traffic.forecast(observe_traffic(sc.traffic, 8.0))
+    x, w = np.array([4.0, 2.6, 0.2, 0.3, 0.0, 0.05]), np.array([0.2, 0.1])
+    V, tail = f.stop_here(x, w)
+    V = V + np.array([1.0, 0.5, 0.3])
+    lin = f.linearize(x, V, tail.p_star, w, tail)
+    groups = _column_groups(lin, f.barriers, _Moving(fc, f.dt))
+    assert len(groups) == hull.n  # one group per circle, the traffic's column last in each
+    dV, eps = np.random.default_rng(0).normal(size=V.shape), 1e-5
+
+    def clearance(Vv, k):
+        X = f.linearize(x, Vv, tail.p_star, w, tail).X[k]
+        return fc.hull_distances(hull, X[None, :2], X[None, 2], np.array([k * f.dt]))[0][0, :, 0]
+
+    for k in (1, 5, f.N):
+        fd = (clearance(V + eps * dV, k) - clearance(V - eps * dV, k)) / (2 * eps)
+        rows = [(g[k - 1, -1] @ Sq[k - 1][:, lin.cols_v]) @ dV.ravel() for _, g, _, Sq in groups]
+        values = [d[k - 1, -1] for d, _, _, _ in groups]
+        assert np.allclose(values, clearance(V, k), atol=1e-12)
+        assert np.allclose(rows, fd, rtol=1e-5, atol=1e-8), (k, rows, fd)
+    ends = clearance(V, f.N)
+    assert np.ptp(ends) > 0.1, "the circles along the hull see the vessel at different clearances"
