@@ -129,17 +129,8 @@ class StopPlanner:
         return int(math.ceil(t / self.dt - 1e-9))
 
     def _hold_distances(self, points: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Clearances (K, m) and gradients (K, m, 2) of the hull at rest at ``points`` (K, 2) with headings
-        ``psi`` (K,): of the one hull circle to every barrier (``m = n_b``), or of each circle to every
-        barrier (``m = n_c n_b``).
-        """
-        hull, K = self.barriers.hull, len(points)
-        if not len(self.barriers):
-            return np.zeros((K, 0)), np.zeros((K, 0, 2))
-        if hull.rotation_invariant:
-            return self.barriers.distances(points)
-        d, g = self.barriers.distances(hull.centres(points, psi).reshape(-1, 2), circles=True)
-        return d.reshape(K, -1), g.reshape(K, -1, 2)
+        """:func:`_hull_distances` of the planner's barriers."""
+        return _hull_distances(self.barriers, points, psi)
 
     def _shifted_holds(self, which: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
         r"""Hold points beside the route where it passes too close to a barrier for a hold on it.
@@ -192,12 +183,8 @@ class StopPlanner:
             return q
         hull = barriers.hull
         circles = psi is not None and not hull.rotation_invariant
-        for _ in range(iterations):
-            if circles:  # a circle's clearance moves with the hold point at a fixed heading
-                d, g = barriers.distances(hull.centres(q, psi), circles=True)
-                d, g = d.reshape(1, -1), g.reshape(1, -1, 2)
-            else:
-                d, g = barriers.distances(q[None, :])
+        for _ in range(iterations):  # a circle's clearance moves with the hold point at a fixed heading
+            d, g = _hull_distances(barriers, q[None, :], np.array([psi])) if circles else barriers.distances(q[None, :])
             if forecast is not None:
                 dt_, gt = (forecast.hull_distances(hull, q[None, :], np.array([psi]), tau, hold=True) if circles
                            else forecast.hold_distances(q[None, :], tau))
@@ -341,3 +328,17 @@ def stop_here(law: HoldLaw, nearest_heading: Callable[..., float], x: np.ndarray
         V[k] = law.track(xk, hold.ref[0], w_ff=w_hat)
         xk = law.model.step(xk, V[k], w_hat, dt)
     return V, hold_tail(xk, M, nearest_heading(float(xk[2]), w_hat))
+
+
+def _hull_distances(barriers: BarrierSet, points: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clearances (K, m) and gradients (K, m, 2) of the hull at rest at ``points`` (K, 2) with headings
+    ``psi`` (K,): of the one hull circle to every barrier (``m = n_b``), or of each circle to every
+    barrier (``m = n_c n_b``).
+    """
+    hull, K = barriers.hull, len(points)
+    if not len(barriers):
+        return np.zeros((K, 0)), np.zeros((K, 0, 2))
+    if hull.rotation_invariant:
+        return barriers.distances(points)
+    d, g = barriers.distances(hull.centres(points, psi).reshape(-1, 2), circles=True)
+    return d.reshape(K, -1), g.reshape(K, -1, 2)

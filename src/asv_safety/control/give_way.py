@@ -128,17 +128,11 @@ class GiveWay:
         ok = d_t.min(axis=1) >= self.clearance
         ok = ok.reshape(len(s), len(self.offsets))
         if len(self.barriers):  # an offset may not take the route closer to a barrier than margin, or than it is
-            d_b = self._barrier_clearance(flat, psi_flat).reshape(len(s), len(self.offsets))
-            ok &= d_b >= np.minimum(self.margin, self._barrier_clearance(base, psi))[:, None] - 1e-9
+            at, along = (psi_flat, psi) if self.circles else (None, None)  # no heading: the enclosing circle
+            d_b = self.barriers.clearances(flat, at).min(axis=1).reshape(len(s), len(self.offsets))
+            d_0 = self.barriers.clearances(base, along).min(axis=1)
+            ok &= d_b >= np.minimum(self.margin, d_0)[:, None] - 1e-9
         return ok
-
-    def _barrier_clearance(self, points: np.ndarray, psi: np.ndarray) -> np.ndarray:
-        """The hull's least clearance (K,) to the barriers at poses ``points`` (K, 2), ``psi`` (K,)."""
-        hull = self.barriers.hull
-        if not self.circles or hull.rotation_invariant:
-            return self.barriers.distances(points)[0].min(axis=1)
-        d = self.barriers.distances(hull.centres(points, psi).reshape(-1, 2), circles=True)[0]
-        return d.reshape(len(points), -1).min(axis=1)
 
     def _frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Route points (n, 2) and their left unit normals (n, 2)."""
