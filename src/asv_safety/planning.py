@@ -14,6 +14,11 @@ found with networkx. When no route exists with the requested clearance, the
 route is the widest one (the largest clearance below it that leaves a route, by
 bisection); without any route the scenario is refused.
 
+:func:`replan_route` plans again, from where the vessel is, around further :class:`KeepOut`
+capsules (a traffic vessel that will not move, with what its forecast sweeps): the give-way
+reference (:mod:`asv_safety.control.give_way`) takes it when such a vessel blocks every offset of
+the planned route, which may be another way around the obstacles.
+
 :class:`PathReference` turns the route into the tracking MPC's reference: it
 projects the vessel onto the route, walks ahead at the cruise speed (slowing
 down to rest at the goal) and points the heading along the route.
@@ -29,7 +34,7 @@ from typing import TYPE_CHECKING
 import networkx as nx
 import numpy as np
 import shapely
-from shapely.geometry import Point, Polygon, box
+from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.polygon import orient
 
 from . import _checks as check
@@ -40,8 +45,8 @@ from .model import wrap_angle
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["RouteConfig", "Route", "plan_route", "route_with_clearance", "free_space", "shrunk_water", "PathReference",
-           "GoalReference"]
+__all__ = ["RouteConfig", "Route", "KeepOut", "plan_route", "replan_route", "route_with_clearance", "free_space",
+           "shrunk_water", "PathReference", "GoalReference"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,24 @@ class Route:
         return w[:-1], np.diff(w, axis=0), self.arc[:-1], self.arc[1:]
 
 
+@dataclass(frozen=True)
+class KeepOut:
+    """Water a route keeps out of besides the scenario's obstacles: within ``radius`` (m) of the segment
+    from ``a`` to ``b`` (m), inflated like an obstacle (by the hull's lateral radius and the clearance).
+    """
+
+    a: tuple[float, float]
+    b: tuple[float, float]
+    radius: float
+
+    def polygon(self, extra: float, quad: int) -> Polygon:
+        """The capsule grown by ``extra`` (m), circumscribed like the obstacles' circles."""
+        inflate = 1.0 / math.cos(math.pi / (4 * quad))
+        a, b = np.asarray(self.a, dtype=float), np.asarray(self.b, dtype=float)
+        shape = Point(a) if float(np.hypot(*(b - a))) < 1e-9 else LineString([a, b])
+        return shape.buffer((max(self.radius, 0.0) + extra) * inflate, quad_segs=quad)
+
+
 def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Polygon:
     n = np.array([a, b]) / math.hypot(a, b)
     d = np.array([-n[1], n[0]])
@@ -162,10 +185,14 @@ def concave_corners(free: Polygon) -> list[tuple[float, float]]:
     return out
 
 
-def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) -> tuple[Polygon, list[Polygon]]:
-    """The polygonal navigable water and the inflated obstacle polygons."""
+def free_space(scenario: Scenario, clearance: float, corner_points: int = 16, start: np.ndarray | None = None,
+               keep_out: tuple[KeepOut, ...] = ()) -> tuple[Polygon, list[Polygon]]:
+    """The polygonal navigable water and the inflated obstacle polygons (with the ``keep_out`` capsules'; the
+    region around ``start`` instead of the scenario's start).
+    """
     r_a = lateral_radius(scenario)
-    pts = [scenario.start.pose[:2], scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles]
+    first = scenario.start.pose[:2] if start is None else tuple(start)
+    pts = [first, scenario.goal.pose[:2]] + [o.center for o in scenario.obstacles] + [k.a for k in keep_out]
     arr = np.array(pts)
     pad = 10.0 + max([o.radius for o in scenario.obstacles], default=0.0)
     region: Polygon = box(arr[:, 0].min() - pad, arr[:, 1].min() - pad, arr[:, 0].max() + pad, arr[:, 1].max() + pad)
@@ -180,7 +207,7 @@ def free_space(scenario: Scenario, clearance: float, corner_points: int = 16) ->
     n_vertices = 4 * quad
     inflate = 1.0 / math.cos(math.pi / n_vertices)  # circumscribe: chords stay outside the circle
     obstacles = [Point(o.center).buffer((o.radius + r_a + clearance) * inflate, quad_segs=quad)
-                 for o in scenario.obstacles]
+                 for o in scenario.obstacles] + [k.polygon(r_a + clearance, quad) for k in keep_out]
     free = region
     for poly in obstacles:
         free = free.difference(poly)
@@ -216,14 +243,17 @@ def _visibility_path(free: Polygon, obstacles: list[Polygon], start: np.ndarray,
     return np.array([nodes[i] for i in idx])
 
 
-def route_with_clearance(scenario: Scenario, clearance: float) -> Route | None:
-    """The visibility-graph route keeping ``clearance`` (m) beyond the hull margins, or ``None``."""
-    free, obstacles = free_space(scenario, clearance, scenario.route.corner_points)
+def route_with_clearance(scenario: Scenario, clearance: float, start: np.ndarray | None = None,
+                         keep_out: tuple[KeepOut, ...] = ()) -> Route | None:
+    """The visibility-graph route keeping ``clearance`` (m) beyond the hull margins, or ``None`` (from ``start``,
+    by default the scenario's, and out of ``keep_out``).
+    """
+    first = np.array(scenario.start.pose[:2] if start is None else start, dtype=float)
+    free, obstacles = free_space(scenario, clearance, scenario.route.corner_points, first, keep_out)
     if free.is_empty:
         return None
     corners = concave_corners(free) if scenario.waterway is not None else []
-    path = _visibility_path(free, obstacles, np.array(scenario.start.pose[:2]), np.array(scenario.goal.pose[:2]),
-                            corners)
+    path = _visibility_path(free, obstacles, first, np.array(scenario.goal.pose[:2]), corners)
     return None if path is None else Route(waypoints=path)
 
 
@@ -244,17 +274,27 @@ def plan_route(scenario: Scenario) -> Route:
     ConfigError
         When no route exists even without clearance.
     """
+    route = replan_route(scenario, None)
+    if route is None:
+        raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
+    return route
+
+
+def replan_route(scenario: Scenario, start: np.ndarray | None, keep_out: tuple[KeepOut, ...] = ()) -> Route | None:
+    """:func:`plan_route` from ``start`` (m; ``None``: the scenario's) out of ``keep_out``, or ``None`` without
+    a route (the same clearance and bisection).
+    """
     c0 = scenario.route.clearance
-    route = route_with_clearance(scenario, c0)
+    route = route_with_clearance(scenario, c0, start, keep_out)
     if route is not None:
         return route
-    best = route_with_clearance(scenario, 0.0) if c0 > 0.0 else None
+    best = route_with_clearance(scenario, 0.0, start, keep_out) if c0 > 0.0 else None
     if best is None:
-        raise ConfigError(f"scenario {scenario.name!r}: no collision-free route from start to goal for the hull")
+        return None
     lo, hi = 0.0, c0
     for _ in range(ROUTE_BISECTIONS):
         mid = 0.5 * (lo + hi)
-        found = route_with_clearance(scenario, mid)
+        found = route_with_clearance(scenario, mid, start, keep_out)
         lo, hi, best = (mid, hi, found) if found is not None else (lo, mid, best)
     return best
 

@@ -78,6 +78,11 @@ class StopPlanner:
                  cruise_speed: float, decel: float = 0.2, settle: float = 1.6, spacing: float = 0.05,
                  hold_heading: Callable[..., float] | None = None, lateral_decel: float = 0.03,
                  escape_decel: float = 0.4) -> None:
+        self.source = route
+        """The route it was built along (its own ``route`` ends at the goal's hold point)."""
+        self._settings = dict(barriers=barriers, clearance=clearance, dt=dt, steps=steps, cruise_speed=cruise_speed,
+                              decel=decel, settle=settle, spacing=spacing, hold_heading=hold_heading,
+                              lateral_decel=lateral_decel, escape_decel=escape_decel)
         self.dt, self.steps, self.cruise, self.decel, self.settle = dt, steps, cruise_speed, decel, settle
         self.escape_decel = max(float(escape_decel), float(decel))
         self.lateral_decel = lateral_decel
@@ -100,6 +105,10 @@ class StopPlanner:
         off = ~self.ok
         if np.any(off) and len(barriers):
             self.shift[off], self.ok[off] = self._shifted_holds(off)
+
+    def along(self, route: Route) -> StopPlanner:
+        """The same planner along another route (a re-planned one: :mod:`~asv_safety.control.give_way`)."""
+        return StopPlanner(route, **self._settings)
 
     def steps_to_cross(self) -> int:
         r"""Tail steps the stopping reference needs to cross the route's longest stretch without a hold.

@@ -7,6 +7,7 @@ settings. Nothing in :mod:`asv_safety.control` imports it back.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -16,7 +17,7 @@ import numpy as np
 from ..barriers import BarrierSet
 from ..errors import ConfigError, RobustnessWarning
 from ..model import CyberShipII
-from ..planning import GoalReference, PathReference, Route, braking_distance, plan_route
+from ..planning import GoalReference, PathReference, Route, braking_distance, plan_route, replan_route
 from ..traffic_forecast import TrafficModel
 from .arrival import ArrivalProblem
 from .backup import StopPlanner
@@ -50,7 +51,8 @@ def make_reference(scenario: Scenario, route: Route | None = None, clearance: fl
     ref = PathReference(route, scenario.x_goal, c.cruise_speed, c.dt, c.horizon)
     if not scenario.traffic:
         return ref
-    return GiveWay(ref, route, scenario.barrier_set(), clearance, margin, c.cruise_speed, c.passing)
+    return GiveWay(ref, route, scenario.barrier_set(), clearance, margin, c.cruise_speed, c.passing,
+                   replan=functools.partial(replan_route, scenario))
 
 
 def traffic_model(scenario: Scenario) -> TrafficModel:

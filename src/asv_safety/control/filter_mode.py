@@ -72,7 +72,7 @@ class FilterController(PredictiveController):
                          safety_filter.kappa, deadline, realtime, traffic)
         self.nominal = nominal
         self.filter = safety_filter
-        self.stops = stops
+        self.stops = self._planned_stops = stops
         self.last_result: FilterResult | None = None
         """The certificate's full result of the latest step (QP, rows, slack), for diagnostics."""
         self._desired: np.ndarray | None = None  # set only during a shield() step
@@ -88,6 +88,7 @@ class FilterController(PredictiveController):
         """Forget the nominal's warm start, the certified plan and the last result."""
         super().reset()
         self.nominal.reset()
+        self.stops = self._planned_stops
         self.last_result = None
         self._stored = None
         self._backup = None
@@ -198,6 +199,9 @@ class FilterController(PredictiveController):
         if self._expected is not None and _jumped(x, self._expected):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast, flow)
+        route = getattr(self.nominal.reference, "route", None)
+        if route is not None and route is not self.stops.source:  # the reference re-planned: stop along its route
+            self.stops = self.stops.along(route)
         candidate = self._candidate(x, w)
         stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
                                  w_hat=w)

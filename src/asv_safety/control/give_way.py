@@ -29,18 +29,33 @@ reached its goal): that wait
 would never end, and the certificate keeps the distance. Near the goal the offset fades out (the
 goal is where it is).
 
+**Re-planning.** When no offset clears the window and the vessels that cannot move block it by
+themselves (tested with the others left out), the route is planned again (``replan``: from where
+the vessel is to the goal, :func:`~asv_safety.planning.replan_route`) around a
+:class:`~asv_safety.planning.KeepOut` capsule per vessel that cannot move: the segment its
+forecast holds (:meth:`~asv_safety.traffic_forecast.TrafficForecast.hold_distances`), grown by
+what this test asks beyond it, so that the new route is clear of them for the same test. That
+route may pass the obstacles on other sides (another homotopy class). The reference follows it
+from then on, and so does the filter's certificate, whose stops are rebuilt along it. A vessel
+that moves is waited for, never planned around (it will be gone). A re-plan is tried once per
+set of vessels that cannot move (positions within ``0.5`` m), found or not: a route that does not
+exist is not searched for at every step. :attr:`GiveWay.routes` lists the routes taken, the
+planned one first; :meth:`GiveWay.reset` goes back to it.
+
 The reference only guides: the safety comes from the certificate (``filter``) or the constraints
 (the OCP modes), which hold the traffic's barriers whatever the reference asks.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
 
 from ..barriers import BarrierSet
-from ..planning import Route
+from ..planning import KeepOut, Route
+from ..traffic import TrafficObservation
 from ..traffic_forecast import REST_SPEED, TrafficForecast
 
 __all__ = ["GiveWay"]
@@ -73,14 +88,20 @@ class GiveWay:
     circles : bool
         Test the hull's circles (``barriers.hull``) along the route's direction, as the filter's
         certificate does, instead of its enclosing circle (which the OCP modes' constraints keep).
+    replan : callable, optional
+        ``replan(start (2,), keep_out) -> Route | None``: a route from ``start`` to the goal out of the
+        :class:`~asv_safety.planning.KeepOut` capsules (module docstring, *Re-planning*); ``None``: never
+        re-plan. Needs a wrapped reference with a ``route`` attribute.
     """
 
     gives_way = True
 
     def __init__(self, reference: Callable[[np.ndarray], np.ndarray], route: Route, barriers: BarrierSet,
                  clearance: float, margin: float, speed: float, passing: str = "any", preview: float = 20.0,
-                 width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25, circles: bool = False) -> None:
-        self.reference, self.route, self.barriers = reference, route, barriers
+                 width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25, circles: bool = False,
+                 replan: Callable[[np.ndarray, tuple[KeepOut, ...]], Route | None] | None = None) -> None:
+        self.reference, self.route, self.barriers, self.planned = reference, route, barriers, route
+        self.replan = replan if hasattr(reference, "route") else None
         self.clearance, self.margin, self.passing = float(clearance), float(margin), passing
         self.window = max(float(speed) * float(preview), 1.0)
         self.offsets = np.linspace(-width, width, int(round(2 * width / 0.1)) + 1)
@@ -89,10 +110,20 @@ class GiveWay:
         self.reset()
 
     def reset(self) -> None:
-        """Back to no offset, and the wrapped reference to its start."""
+        """Back to no offset and the planned route, and the wrapped reference to its start."""
         self.delta = 0.0
+        self.routes: list[Route] = [self.planned]
+        """The routes taken, the planned one first (a re-plan appends its route)."""
+        self._tried: np.ndarray | None = None  # where the vessels that cannot move were at the last re-plan
+        self._follow(self.planned)
         if hasattr(self.reference, "reset"):
             self.reference.reset()
+
+    def _follow(self, route: Route) -> None:
+        """Take ``route`` (the wrapped reference too, from its start)."""
+        self.route = route
+        if self.replan is not None:
+            self.reference.route = route
 
     def __call__(self, x: np.ndarray, forecast: TrafficForecast | None = None) -> np.ndarray:
         """Reference states (N+1, 6): the route's, shifted by the offset, or stopping before a conflict."""
@@ -105,6 +136,8 @@ class GiveWay:
         clear = self._clear(s, forecast)  # (n_s, n_offsets)
         blocked = ~clear.all(axis=0)
         ok = np.flatnonzero(~blocked)
+        if not ok.size and self.replan is not None and self._replanned(x, s, forecast):
+            return self(x, forecast)  # once: the new route keeps out of what blocked this one
         if ok.size:
             j, s_stop = self._choose(ok, x, forecast), None
         else:  # the offset that clears the longest stretch; stop before its first conflict
@@ -113,6 +146,42 @@ class GiveWay:
             s_stop = None if _none_can_move(forecast) else s[min(int(reach[j]), len(s) - 1)] - self.standoff
         self.delta = float(self.offsets[j])
         return self._shifted(ref, s0, s_stop)
+
+    def _replanned(self, x: np.ndarray, s: np.ndarray, forecast: TrafficForecast) -> bool:
+        """Re-plan around the vessels that cannot move, if they alone block the window ``s``; True when the
+        route changed.
+        """
+        fixed = _cannot_move(forecast)
+        if not fixed.any():
+            return False
+        still = _subset(forecast, fixed)
+        if self._clear(s, still).all(axis=0).any():  # they leave a way: what blocks moves, and is waited for
+            return False
+        where = still.observation.position
+        if self._tried is not None and self._tried.shape == where.shape and np.allclose(self._tried, where, atol=0.5):
+            return False
+        self._tried = where.copy()
+        route = self.replan(np.asarray(x[:2], dtype=float), self._keep_out(still))
+        if route is None:
+            return False
+        self._follow(route)
+        self.reference.reset()
+        self.routes.append(route)
+        self.delta = 0.0
+        return True
+
+    def _keep_out(self, still: TrafficForecast) -> tuple[KeepOut, ...]:
+        r"""A capsule per circle of ``still``: its held segment :math:`[c_0, c_0 + \bar v_0 T_{hold}]`, and the
+        radius at which a route point keeps :meth:`_clear`'s clearance of it, less what the planner adds
+        (the hull's lateral radius): :math:`R_0 - r_a + r_{own} - r + c`, with :math:`r_{own}` the circle
+        tested (one of the hull's, or its enclosing one) and :math:`r` the lateral radius.
+        """
+        hull = self.barriers.hull
+        own = hull.radius if self.circles else still.hull_radius
+        r0 = still.growth()[0] - still.hull_radius + own - hull.radius + self.clearance
+        a = still.observation.position
+        b = a + still.sweep_velocity() * still.hold_time
+        return tuple(KeepOut(tuple(a[i]), tuple(b[i]), float(r0[i])) for i in range(len(a)))
 
     def _clear(self, s: np.ndarray, forecast: TrafficForecast) -> np.ndarray:
         """Whether each route point, shifted by each offset, is clear: shape (n_s, n_offsets)."""
@@ -177,10 +246,28 @@ class GiveWay:
         return out
 
 
-def _none_can_move(forecast: TrafficForecast) -> bool:
-    """Every vessel of the forecast is at rest and may not leave (the departure allowance is for the others)."""
+def _cannot_move(forecast: TrafficForecast) -> np.ndarray:
+    """Which vessels of the forecast are at rest and may not leave (moored, or a fleet's member at its goal)."""
     obs = forecast.observation
     if obs.may_leave is None:
-        return False
-    at_rest = np.linalg.norm(obs.velocity, axis=1) < REST_SPEED
-    return bool(np.all(at_rest & ~np.asarray(obs.may_leave, dtype=bool)))
+        return np.zeros(len(obs), dtype=bool)
+    return (np.linalg.norm(obs.velocity, axis=1) < REST_SPEED) & ~np.asarray(obs.may_leave, dtype=bool)
+
+
+def _subset(forecast: TrafficForecast, mask: np.ndarray) -> TrafficForecast:
+    """The forecast of the vessels of ``mask`` only (the same margins)."""
+    obs, idx = forecast.observation, np.flatnonzero(mask)
+
+    def pick(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else np.asarray(a)[idx]
+
+    sub = TrafficObservation(pick(obs.position), pick(obs.velocity), pick(obs.radius), pick(obs.sigma),
+                             tuple(obs.names[i] for i in idx), pick(obs.heading), pick(obs.may_leave), pick(obs.size),
+                             None if obs.plans is None else tuple(obs.plans[i] for i in idx))
+    return dataclasses.replace(forecast, observation=sub)
+
+
+def _none_can_move(forecast: TrafficForecast) -> bool:
+    """Every vessel of the forecast is at rest and may not leave (the departure allowance is for the others)."""
+    fixed = _cannot_move(forecast)
+    return bool(fixed.size and fixed.all())
