@@ -32,6 +32,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from .. import limits
+from .._threads import BlasThreads, one_blas_thread
 from ..barriers import BarrierSet
 from ..errors import FallbackWarning
 from ..margins import position_margins
@@ -267,6 +268,7 @@ class PredictiveController(abc.ABC):
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
         self.fallback_shield = fallback_shield
         self._shielding = False
+        self._blas = BlasThreads()  # the step's products on one thread (_threads.py)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(mode={self.mode!r}, dt={self.dt}, barriers={len(self.barriers)}, "
@@ -322,6 +324,7 @@ class PredictiveController(abc.ABC):
         logger.warning(message)
         warnings.warn(message, FallbackWarning, stacklevel=4)
 
+    @one_blas_thread
     def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,
              flow: FlowPrediction | None = None) -> tuple[np.ndarray, StepInfo]:
         """Thrust for the next period, shape (3,), and a :class:`StepInfo`.
