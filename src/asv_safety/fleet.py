@@ -286,4 +286,4 @@ class _Member:
     def result(self, seed: int, horizon_t: float) -> Result:
         """The member's run."""
         return self.rec.result(self.sc, self.mode, seed, self.route, self.build_s, self.t_goal is not None,
-                               self.t_goal, horizon_t)
+                               self.t_goal, horizon_t, self.controller)

@@ -14,10 +14,8 @@ found with networkx. When no route exists with the requested clearance, the
 route is the widest one (the largest clearance below it that leaves a route, by
 bisection); without any route the scenario is refused.
 
-:func:`replan_route` plans again, from where the vessel is, around further :class:`KeepOut`
-capsules (a traffic vessel that will not move, with what its forecast sweeps): the give-way
-reference (:mod:`asv_safety.control.give_way`) takes it when such a vessel blocks every offset of
-the planned route, which may be another way around the obstacles.
+:func:`replan_route` plans again from where the vessel is, out of further :class:`KeepOut` capsules
+(a vessel that will not move; a wall that closes a passage the vessel stalled in front of).
 
 :class:`PathReference` turns the route into the tracking MPC's reference: it
 projects the vessel onto the route, walks ahead at the cruise speed (slowing
@@ -58,10 +56,13 @@ class RouteConfig:
     is narrower, the widest route: :func:`plan_route`): room for the filter to stop and hold on the route."""
     corner_points: int = 16
     """Vertices of the polygon approximating each inflated obstacle circle."""
+    escape_after: float = 15.0
+    """Seconds under 0.5 m of progress before the route goes round the obstacle ahead (``control.escape``; 0: never)."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "clearance", check.nonnegative("route.clearance", self.clearance))
         check.set_field(self, "corner_points", check.integer("route.corner_points", self.corner_points, 6, 256))
+        check.set_field(self, "escape_after", check.nonnegative("route.escape_after", self.escape_after, maximum=1e4))
 
 
 @dataclass(frozen=True)

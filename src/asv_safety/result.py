@@ -97,6 +97,8 @@ class Result:
     """The simulated time limit of the run (s); the scenario's when not given."""
     label: str = ""
     """A name for the run in tables and legends (the mode when empty)."""
+    replanned: tuple[Route, ...] = ()
+    """The routes the reference planned again during the run, in order (traffic that will not move, a stall)."""
 
     def __post_init__(self) -> None:
         if self.clearance is None:
@@ -249,6 +251,7 @@ class Result:
             "statuses": dict(Counter(i.status.value for i in self.infos)),
             "path_length": path,
             "route_length": self.route.length if self.route is not None else None,
+            "replans": len(self.replanned),
             "control_effort": float(np.sum(self.F**2) * self.dt),
             "input_roughness": float(np.sum(np.diff(self.F, axis=0) ** 2)) if len(self.F) > 1 else 0.0,
             "build_s": self.build_s,

@@ -109,8 +109,11 @@ class Recorder:
         self.gust.append(np.zeros(2))
 
     def result(self, scenario: Scenario, mode: str, seed: int, route: Route | None, build_s: float,
-               reached: bool, t_goal: float | None, t_max: float | None = None) -> Result:
-        """The finished run, with the barrier values and clearances of the true trajectory."""
+               reached: bool, t_goal: float | None, t_max: float | None = None, controller: Any = None) -> Result:
+        """The finished run, with the barrier values and clearances of the true trajectory (and the routes
+        ``controller``'s reference planned again).
+        """
+        reference = getattr(getattr(controller, "nominal", controller), "reference", None)
         X = np.array(self.x)
         barriers = scenario.barrier_set()
         return Result(
@@ -121,6 +124,7 @@ class Recorder:
             reached_goal=reached, time_to_goal=t_goal, build_s=build_s,
             P=None if any(p is None for p in self.P) else np.array(self.P),
             clearance=barriers.clearances(X[:, :2], X[:, 2]), t_max=t_max,
+            replanned=tuple(getattr(reference, "routes", ())[1:]),
         )
 
 
@@ -183,7 +187,7 @@ def simulate(scenario: Scenario, mode: str | None = None, seed: int | None = Non
     controller.reset()
     horizon_t = scenario.simulation.t_max if t_max is None else t_max
     rec, reached, t_goal = _loop(scenario, controller, estimator, sensors, plant, (rng_gusts, rng_traffic), horizon_t)
-    return rec.result(scenario, mode, seed, route, build_s, reached, t_goal, horizon_t)
+    return rec.result(scenario, mode, seed, route, build_s, reached, t_goal, horizon_t, controller)
 
 
 def _loop(scenario: Scenario, controller: Controller, estimator: Estimator, sensors: Any, plant: Plant,

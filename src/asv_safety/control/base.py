@@ -322,7 +322,7 @@ class PredictiveController(abc.ABC):
         """Log and warn a fallback (the warning points at the caller of :meth:`step`)."""
         message = f"{self.mode}: fell back to {record.rung} ({record.cause.value}: {record.detail})"
         logger.warning(message)
-        warnings.warn(message, FallbackWarning, stacklevel=4)
+        warnings.warn(message, FallbackWarning, stacklevel=5)  # past step and its BLAS wrapper
 
     @one_blas_thread
     def step(self, x_hat: Any, w_hat: Any, position_cov: Any = None, state_cov: Any = None, traffic: Any = None,

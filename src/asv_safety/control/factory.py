@@ -23,6 +23,7 @@ from .arrival import ArrivalProblem
 from .backup import StopPlanner
 from .base import Controller
 from .certify import RobustCbfFilter
+from .escape import StallEscape
 from .filter_mode import FilterController, Shield
 from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
@@ -49,10 +50,13 @@ def make_reference(scenario: Scenario, route: Route | None = None, clearance: fl
         return GoalReference(scenario.x_goal, c.horizon)
     route = plan_route(scenario) if route is None else route
     ref = PathReference(route, scenario.x_goal, c.cruise_speed, c.dt, c.horizon)
-    if not scenario.traffic:
+    replan = functools.partial(replan_route, scenario)
+    barriers = scenario.barrier_set()
+    after = scenario.route.escape_after
+    escape = StallEscape(replan, barriers, c.dt, after=after) if after > 0.0 else None
+    if not scenario.traffic and escape is None:
         return ref
-    return GiveWay(ref, route, scenario.barrier_set(), clearance, margin, c.cruise_speed, c.passing,
-                   replan=functools.partial(replan_route, scenario))
+    return GiveWay(ref, route, barriers, clearance, margin, c.cruise_speed, c.passing, replan=replan, escape=escape)
 
 
 def traffic_model(scenario: Scenario) -> TrafficModel:

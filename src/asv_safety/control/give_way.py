@@ -42,6 +42,11 @@ set of vessels that cannot move (positions within ``0.5`` m), found or not: a ro
 exist is not searched for at every step. :attr:`GiveWay.routes` lists the routes taken, the
 planned one first; :meth:`GiveWay.reset` goes back to it.
 
+**A stall** (``escape``, :class:`~.escape.StallEscape`, with or without traffic): when the vessel
+makes no progress along the route for a while, the route is planned again round the other side
+of the obstacle in front; a wait for traffic (the reference stopping before a conflict) is not a
+stall.
+
 The reference only guides: the safety comes from the certificate (``filter``) or the constraints
 (the OCP modes), which hold the traffic's barriers whatever the reference asks.
 """
@@ -57,6 +62,7 @@ from ..barriers import BarrierSet
 from ..planning import KeepOut, Route
 from ..traffic import TrafficObservation
 from ..traffic_forecast import REST_SPEED, TrafficForecast
+from .escape import StallEscape
 
 __all__ = ["GiveWay"]
 
@@ -92,6 +98,8 @@ class GiveWay:
         ``replan(start (2,), keep_out) -> Route | None``: a route from ``start`` to the goal out of the
         :class:`~asv_safety.planning.KeepOut` capsules (module docstring, *Re-planning*); ``None``: never
         re-plan. Needs a wrapped reference with a ``route`` attribute.
+    escape : StallEscape, optional
+        What plans the route again when the vessel stalls (module docstring); needs ``replan``.
     """
 
     gives_way = True
@@ -99,9 +107,11 @@ class GiveWay:
     def __init__(self, reference: Callable[[np.ndarray], np.ndarray], route: Route, barriers: BarrierSet,
                  clearance: float, margin: float, speed: float, passing: str = "any", preview: float = 20.0,
                  width: float = 4.0, standoff: float = 1.5, spacing: float = 0.25, circles: bool = False,
-                 replan: Callable[[np.ndarray, tuple[KeepOut, ...]], Route | None] | None = None) -> None:
+                 replan: Callable[[np.ndarray, tuple[KeepOut, ...]], Route | None] | None = None,
+                 escape: StallEscape | None = None) -> None:
         self.reference, self.route, self.barriers, self.planned = reference, route, barriers, route
         self.replan = replan if hasattr(reference, "route") else None
+        self.escape = escape if self.replan is not None else None
         self.clearance, self.margin, self.passing = float(clearance), float(margin), passing
         self.window = max(float(speed) * float(preview), 1.0)
         self.offsets = np.linspace(-width, width, int(round(2 * width / 0.1)) + 1)
@@ -116,6 +126,8 @@ class GiveWay:
         """The routes taken, the planned one first (a re-plan appends its route)."""
         self._tried: np.ndarray | None = None  # where the vessels that cannot move were at the last re-plan
         self._follow(self.planned)
+        if self.escape is not None:
+            self.escape.reset()
         if hasattr(self.reference, "reset"):
             self.reference.reset()
 
@@ -125,9 +137,23 @@ class GiveWay:
         if self.replan is not None:
             self.reference.route = route
 
+    def _take(self, route: Route) -> None:
+        """Follow a re-planned ``route`` from here (its start): no offset, the progress from the start again."""
+        self._follow(route)
+        self.reference.reset()
+        self.routes.append(route)
+        self.delta = 0.0
+        if self.escape is not None:
+            self.escape.hold()
+
     def __call__(self, x: np.ndarray, forecast: TrafficForecast | None = None) -> np.ndarray:
         """Reference states (N+1, 6): the route's, shifted by the offset, or stopping before a conflict."""
         ref = self.reference(x)
+        if self.escape is not None:
+            stalled = self.escape(x, float(getattr(self.reference, "progress", 0.0)), self.route)
+            if stalled is not None:
+                self._take(stalled)
+                ref = self.reference(x)
         if forecast is None or not len(forecast):
             self.delta = 0.0
             return ref
@@ -144,6 +170,8 @@ class GiveWay:
             reach = np.where(clear.all(axis=0), len(s), np.argmin(clear, axis=0))
             j = int(np.argmax(reach - 1e-3 * np.abs(self.offsets)))
             s_stop = None if _none_can_move(forecast) else s[min(int(reach[j]), len(s) - 1)] - self.standoff
+            if s_stop is not None and self.escape is not None:
+                self.escape.hold()  # waiting for traffic is no stall
         self.delta = float(self.offsets[j])
         return self._shifted(ref, s0, s_stop)
 
@@ -161,13 +189,11 @@ class GiveWay:
         if self._tried is not None and self._tried.shape == where.shape and np.allclose(self._tried, where, atol=0.5):
             return False
         self._tried = where.copy()
-        route = self.replan(np.asarray(x[:2], dtype=float), self._keep_out(still))
+        walls = () if self.escape is None else self.escape.walls
+        route = self.replan(np.asarray(x[:2], dtype=float), self._keep_out(still) + walls)
         if route is None:
             return False
-        self._follow(route)
-        self.reference.reset()
-        self.routes.append(route)
-        self.delta = 0.0
+        self._take(route)
         return True
 
     def _keep_out(self, still: TrafficForecast) -> tuple[KeepOut, ...]:
