@@ -57,21 +57,66 @@ def test_no_progress_plans_the_route_round_the_other_side_of_the_obstacle_in_fro
         assert LineString(new.waypoints).distance(Point(o.center)) >= o.radius + r - 1e-9
 
 
-def test_no_escape_near_the_goal_nor_round_the_same_obstacle_twice(stalled):
+def test_no_escape_near_the_goal_alongside_an_obstacle_nor_round_the_same_obstacle_twice(stalled):
     gw = make_reference(stalled)
     escape, route = gw.escape, gw.route
+    calls = []
+    replan = escape.replan
+    escape.replan = lambda *a: calls.append(a) or replan(*a)
     end = route.length - 0.5 * escape.goal_distance
     x = np.concatenate([route.point(end), [0.0, 0.0, 0.0, 0.0]])
-    assert all(escape(x, end, route) is None for _ in range(3 * escape.steps))
+    assert all(escape(x, end, route) is None for _ in range(3 * escape.steps)) and not calls
+    escape.hold()
+    beside = route.project(np.asarray(stalled.obstacles[1].center))  # alongside obstacle 1: it is not ahead
+    x = np.concatenate([route.point(beside), [0.0, 0.0, 0.0, 0.0]])
+    walls = escape._walls(route, beside, x[:2])
+    assert all(i != 1 for i, _ in walls)  # obstacle[1] is the first barrier
     escape.hold()
     x = np.array([9.4, 2.8, 1.3, 0.0, 0.0, 0.0])
     s = route.project(x[:2])
     new = [escape(x, s, route) for _ in range(escape.steps + 1)][-1]
-    assert new is not None and len(escape.walls) == 1
-    wall = escape.walls[0]
-    for _ in range(escape.steps + 1):  # stalled again in front of it: that obstacle is not passed again
-        escape(x, s, route)
-    assert all(not np.allclose(w.a, wall.a) for w in escape.walls[1:])
+    assert new is not None and escape._escaped == {1} and len(calls) == 1
+    assert all(i != 1 for i, _ in escape._walls(route, s, x[:2]))  # stalled there again: not passed again
+
+
+def test_a_wall_that_leaves_no_route_does_not_use_the_obstacle_up(stalled):
+    gw = make_reference(stalled)
+    escape, route = gw.escape, gw.route
+    escape.replan = lambda *a: None
+    x = np.array([9.4, 2.8, 1.3, 0.0, 0.0, 0.0])
+    s = route.project(x[:2])
+    assert [escape(x, s, route) for _ in range(escape.steps + 1)][-1] is None
+    assert escape._escaped == set() and escape.walls == ()
+
+
+def test_a_wait_for_moving_traffic_is_no_stall_and_the_escape_keeps_the_moored_capsules():
+    """A vessel that can move blocking the window makes the reference forget the progress; a re-plan around a
+    moored pontoon hands its capsules to every later escape."""
+    from asv_safety.traffic import observe_traffic
+
+    from .test_replan import PONTOON, _give_way, _island
+
+    slow = dict(PONTOON, waypoints=[[12.0, 10.1], [40.0, 10.1]], speed=0.05)
+    sc = _island(traffic=(slow,))
+    controller, gw = _give_way(sc)
+    x = np.array([2.0, 7.4, 0.3, 0.0, 0.0, 0.0])
+    forecast = controller.traffic.forecast(observe_traffic(sc.traffic, 1.0))
+    for _ in range(3 * gw.escape.steps):
+        gw(x, forecast)
+    assert len(gw.routes) == 1 and len(gw.escape._trace) <= 1
+    sc = _island()
+    controller, gw = _give_way(sc)
+    forecast = controller.traffic.forecast(observe_traffic(sc.traffic, 0.0))
+    gw(x, forecast)
+    assert len(gw.routes) == 2 and len(gw._kept) >= 1  # the pontoon (one capsule per circle of its cover)
+    seen = []
+    escape = gw.escape
+    replan = escape.replan
+    escape.replan = lambda start, keep_out: seen.append(keep_out) or replan(start, keep_out)
+    s = gw.route.project(x[:2])
+    for _ in range(escape.steps + 1):
+        escape(x, s, gw.route, gw._kept)
+    assert seen and all(set(gw._kept) <= set(k) for k in seen)
 
 
 def test_escape_after_zero_keeps_the_plain_route_reference(stalled):
@@ -81,6 +126,9 @@ def test_escape_after_zero_keeps_the_plain_route_reference(stalled):
     data = scenario_to_dict(stalled)
     data["route"]["escape_after"] = 0.0
     assert isinstance(make_reference(scenario_from_dict(data)), PathReference)
+    data["route"]["escape_after"] = 15.0
+    data["controller"]["reference"] = "goal"
+    assert not hasattr(make_reference(scenario_from_dict(data)), "escape")
     data["route"]["escape_after"] = -1.0
     with pytest.raises(ConfigError, match="route.escape_after"):
         scenario_from_dict(data)
@@ -94,3 +142,22 @@ def test_the_stalled_crossflow_episode_escapes_and_reaches_the_goal_safe(stalled
     assert res.reached_goal and res.safe and len(res.replanned) == 1
     assert float(np.min(res.h)) >= 0.0
     assert res.summary()["replans"] == 1
+
+
+@pytest.mark.slow
+def test_a_controller_run_twice_gives_the_same_run_and_a_saved_run_keeps_its_routes(stalled, tmp_path):
+    """The escape's walls, the re-planned route and the filter's stops go back to the planned ones on reset;
+    the re-planned routes are saved with the run and read back."""
+    from asv_safety import make_controller
+    from asv_safety.result import Result
+
+    controller = make_controller(stalled, "filter")
+    short = 45.0  # past the escape (about 37 s), not to the goal
+    first = simulate(stalled, controller=controller, t_max=short)
+    assert len(first.replanned) == 1
+    second = simulate(stalled, controller=controller, t_max=short)
+    assert np.array_equal(first.x, second.x) and len(second.replanned) == 1
+    first.save(tmp_path / "run")
+    loaded = Result.load(tmp_path / "run")
+    assert loaded.summary()["replans"] == 1
+    assert np.allclose(loaded.replanned[0].waypoints, first.replanned[0].waypoints)

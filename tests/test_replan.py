@@ -6,6 +6,7 @@ route; a moving vessel is waited for."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from shapely.geometry import LineString, Point
 
 from asv_safety import make_controller, simulate
@@ -106,13 +107,14 @@ def test_a_moving_vessel_is_waited_for_and_no_way_round_keeps_the_route():
     assert len(calls) == 1 and gw.routes == [gw.planned]
 
 
+@pytest.mark.slow
 def test_the_filter_replans_around_a_moored_pontoon_and_reaches_the_goal_safe():
     """Closed loop, estimator on: the filter's certificate stops along the re-planned route, the vessel
     passes south of the island and reaches the goal with every barrier (the pontoon's too) kept on the
     true trajectory."""
     sc = _island()
     res = simulate(sc, mode="filter")
-    assert res.reached_goal and res.safe
+    assert res.reached_goal and res.safe and len(res.replanned) == 1 and res.summary()["replans"] == 1
     assert float(np.min(res.h)) >= 0.0 and float(np.min(res.traffic_h)) >= 0.0
     near = np.abs(res.x[:, 0] - 12.0) < 2.0
     assert np.all(res.x[near, 1] < 6.0)  # south of the island

@@ -3,9 +3,10 @@
 A control step's matrix products are small to medium (a few thousand rows by a few dozen
 columns at most). OpenBLAS splits them across every core it finds, and on a machine whose cores
 are busy (parallel campaign episodes, a simulator, the estimator of another vessel) its threads
-wait for each other: measured on 2 cores with two other processes running, the ``filter``
-mode's median step took 47.6 ms with OpenBLAS's two threads and 18.6 ms with one
-(``docs/performance.md``). One thread is also one order of operations, whatever the machine.
+wait for each other. Measured on 2 cores with two other processes running, 100 steps of
+``configs/paper.toml``: the ``filter`` mode's median step took 47.6 ms with OpenBLAS's two
+threads and 17.8 ms with this limit, the same trajectory to the digit. One thread is also one
+order of operations, whatever the machine.
 The limit is set for the step only (the caller's own numpy keeps its settings), and costs about
 20 us per step.
 """

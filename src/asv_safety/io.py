@@ -326,6 +326,7 @@ def write_run(result: Result, out_dir: str | Path, plot: bool = True) -> dict[st
         arrays["P"] = result.P
     if result.route is not None:
         arrays["route"] = result.route.waypoints
+    arrays.update({f"replanned_{i}": r.waypoints for i, r in enumerate(result.replanned)})
     _write_npz(out / "result.npz", {**arrays, **_step_arrays(result)})
     if plot:
         from .plotting import plot_trajectory
@@ -373,6 +374,8 @@ def read_run(directory: str | Path) -> dict[str, Any]:
             arrays = {name: z[name] for name in _ARRAYS}
             P = z["P"] if "P" in z.files else None
             route = Route(z["route"]) if "route" in z.files else None
+            n_replanned = sum(f.startswith("replanned_") for f in z.files)
+            replanned = tuple(Route(z[f"replanned_{i}"]) for i in range(n_replanned))
             infos = _infos(z)
     except (OSError, KeyError, ValueError) as exc:
         raise ConfigError(f"cannot read {str(d / 'result.npz')!r}: {exc}") from exc
@@ -383,4 +386,5 @@ def read_run(directory: str | Path) -> dict[str, Any]:
             "barrier_names": barriers.names, "is_obstacle": barriers.is_obstacle,
             "reached_goal": bool(summary["reached_goal"]), "time_to_goal": summary["time_to_goal"],
             "build_s": float(summary["build_s"]), "P": P, "clearance": barriers.clearances(x[:, :2], x[:, 2]),
-            "t_max": summary.get("t_max"), "label": "" if summary.get("label") == summary["mode"] else summary["label"]}
+            "t_max": summary.get("t_max"), "replanned": replanned,
+            "label": "" if summary.get("label") == summary["mode"] else summary["label"]}

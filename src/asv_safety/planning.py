@@ -32,12 +32,13 @@ from typing import TYPE_CHECKING
 import networkx as nx
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import Point, Polygon, box
 from shapely.geometry.polygon import orient
 
 from . import _checks as check
 from .errors import ConfigError
 from .hull import vessel_hull
+from .keep_out import KeepOut
 from .model import wrap_angle
 
 if TYPE_CHECKING:
@@ -57,7 +58,7 @@ class RouteConfig:
     corner_points: int = 16
     """Vertices of the polygon approximating each inflated obstacle circle."""
     escape_after: float = 15.0
-    """Seconds under 0.5 m of progress before the route goes round the obstacle ahead (``control.escape``; 0: never)."""
+    """Seconds without progress before the route goes round the obstacle ahead (``control.escape``; 0: never)."""
 
     def __post_init__(self) -> None:
         check.set_field(self, "clearance", check.nonnegative("route.clearance", self.clearance))
@@ -118,24 +119,6 @@ class Route:
         """Each segment's start, direction, and arc lengths at both ends, (M-1, 2) x 2 and (M-1,) x 2."""
         w = self.waypoints
         return w[:-1], np.diff(w, axis=0), self.arc[:-1], self.arc[1:]
-
-
-@dataclass(frozen=True)
-class KeepOut:
-    """Water a route keeps out of besides the scenario's obstacles: within ``radius`` (m) of the segment
-    from ``a`` to ``b`` (m), inflated like an obstacle (by the hull's lateral radius and the clearance).
-    """
-
-    a: tuple[float, float]
-    b: tuple[float, float]
-    radius: float
-
-    def polygon(self, extra: float, quad: int) -> Polygon:
-        """The capsule grown by ``extra`` (m), circumscribed like the obstacles' circles."""
-        inflate = 1.0 / math.cos(math.pi / (4 * quad))
-        a, b = np.asarray(self.a, dtype=float), np.asarray(self.b, dtype=float)
-        shape = Point(a) if float(np.hypot(*(b - a))) < 1e-9 else LineString([a, b])
-        return shape.buffer((max(self.radius, 0.0) + extra) * inflate, quad_segs=quad)
 
 
 def _half_plane(a: float, b: float, c: float, margin: float, size: float) -> Polygon:
@@ -248,9 +231,16 @@ def route_with_clearance(scenario: Scenario, clearance: float, start: np.ndarray
                          keep_out: tuple[KeepOut, ...] = ()) -> Route | None:
     """The visibility-graph route keeping ``clearance`` (m) beyond the hull margins, or ``None`` (from ``start``,
     by default the scenario's, and out of ``keep_out``).
+
+    A given ``start`` (a vessel re-planning where it is, maybe closer to an obstacle than ``clearance``)
+    connects at its own clearance: within ``1.5 clearance`` of it the free space is the one without
+    clearance, so that the route keeps ``clearance`` everywhere else.
     """
     first = np.array(scenario.start.pose[:2] if start is None else start, dtype=float)
     free, obstacles = free_space(scenario, clearance, scenario.route.corner_points, first, keep_out)
+    if start is not None and clearance > 0.0:
+        near = free_space(scenario, 0.0, scenario.route.corner_points, first, keep_out)[0]
+        free = free.union(near.intersection(Point(first).buffer(1.5 * clearance)))
     if free.is_empty:
         return None
     corners = concave_corners(free) if scenario.waterway is not None else []

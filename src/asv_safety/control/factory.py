@@ -42,8 +42,10 @@ def make_reference(scenario: Scenario, route: Route | None = None, clearance: fl
                    ) -> Callable[[np.ndarray], np.ndarray]:
     """The reference generator the scenario asks for: along ``route`` (planned if not given) or the goal.
 
-    With traffic, the route's reference gives way (:class:`~.give_way.GiveWay`), keeping ``clearance``
-    (m) beyond every traffic vessel's course and ``margin`` (m) from every barrier.
+    The route's reference is a :class:`~.give_way.GiveWay` when the scenario has traffic or a stall escape
+    (``route.escape_after > 0``, the default): it gives way to traffic, keeping ``clearance`` (m) beyond
+    every traffic vessel's course and ``margin`` (m) from every barrier, and plans the route again around
+    traffic that will not move and out of a stall. Otherwise the plain :class:`PathReference`.
     """
     c = scenario.controller
     if c.reference == "goal":

@@ -38,14 +38,15 @@ what this test asks beyond it, so that the new route is clear of them for the sa
 route may pass the obstacles on other sides (another homotopy class). The reference follows it
 from then on, and so does the filter's certificate, whose stops are rebuilt along it. A vessel
 that moves is waited for, never planned around (it will be gone). A re-plan is tried once per
-set of vessels that cannot move (positions within ``0.5`` m), found or not: a route that does not
-exist is not searched for at every step. :attr:`GiveWay.routes` lists the routes taken, the
+set of vessels that cannot move (positions within ``0.5`` m of a set tried before), found or not:
+a route that does not exist is not searched for at every step. :attr:`GiveWay.routes` lists the routes taken, the
 planned one first; :meth:`GiveWay.reset` goes back to it.
 
 **A stall** (``escape``, :class:`~.escape.StallEscape`, with or without traffic): when the vessel
 makes no progress along the route for a while, the route is planned again round the other side
-of the obstacle in front; a wait for traffic (the reference stopping before a conflict) is not a
-stall.
+of the obstacle in front, out of the capsules of the vessels it was planned around. A wait for
+traffic is not a stall: while the vessels that can move block some offset of the window by
+themselves (the reference stops for them, or the certificate may), the progress is forgotten.
 
 The reference only guides: the safety comes from the certificate (``filter``) or the constraints
 (the OCP modes), which hold the traffic's barriers whatever the reference asks.
@@ -59,7 +60,8 @@ from collections.abc import Callable
 import numpy as np
 
 from ..barriers import BarrierSet
-from ..planning import KeepOut, Route
+from ..keep_out import KeepOut
+from ..planning import Route
 from ..traffic import TrafficObservation
 from ..traffic_forecast import REST_SPEED, TrafficForecast
 from .escape import StallEscape
@@ -124,7 +126,8 @@ class GiveWay:
         self.delta = 0.0
         self.routes: list[Route] = [self.planned]
         """The routes taken, the planned one first (a re-plan appends its route)."""
-        self._tried: np.ndarray | None = None  # where the vessels that cannot move were at the last re-plan
+        self._tried: list[np.ndarray] = []  # where the vessels that cannot move were at each re-plan tried
+        self._kept: tuple[KeepOut, ...] = ()  # the capsules of the vessels the route was planned around
         self._follow(self.planned)
         if self.escape is not None:
             self.escape.reset()
@@ -150,7 +153,7 @@ class GiveWay:
         """Reference states (N+1, 6): the route's, shifted by the offset, or stopping before a conflict."""
         ref = self.reference(x)
         if self.escape is not None:
-            stalled = self.escape(x, float(getattr(self.reference, "progress", 0.0)), self.route)
+            stalled = self.escape(x, float(getattr(self.reference, "progress", 0.0)), self.route, self._kept)
             if stalled is not None:
                 self._take(stalled)
                 ref = self.reference(x)
@@ -161,6 +164,8 @@ class GiveWay:
         s = np.arange(s0, min(s0 + self.window, self.route.length) + 1e-9, self.spacing)
         clear = self._clear(s, forecast)  # (n_s, n_offsets)
         blocked = ~clear.all(axis=0)
+        if self.escape is not None and blocked.any() and self._moving_blocks(s, forecast):
+            self.escape.hold()  # waiting for traffic (here or at the certificate) is no stall
         ok = np.flatnonzero(~blocked)
         if not ok.size and self.replan is not None and self._replanned(x, s, forecast):
             return self(x, forecast)  # once: the new route keeps out of what blocked this one
@@ -170,8 +175,6 @@ class GiveWay:
             reach = np.where(clear.all(axis=0), len(s), np.argmin(clear, axis=0))
             j = int(np.argmax(reach - 1e-3 * np.abs(self.offsets)))
             s_stop = None if _none_can_move(forecast) else s[min(int(reach[j]), len(s) - 1)] - self.standoff
-            if s_stop is not None and self.escape is not None:
-                self.escape.hold()  # waiting for traffic is no stall
         self.delta = float(self.offsets[j])
         return self._shifted(ref, s0, s_stop)
 
@@ -186,15 +189,25 @@ class GiveWay:
         if self._clear(s, still).all(axis=0).any():  # they leave a way: what blocks moves, and is waited for
             return False
         where = still.observation.position
-        if self._tried is not None and self._tried.shape == where.shape and np.allclose(self._tried, where, atol=0.5):
+        if any(t.shape == where.shape and np.allclose(t, where, atol=0.5) for t in self._tried):
             return False
-        self._tried = where.copy()
+        self._tried.append(where.copy())
         walls = () if self.escape is None else self.escape.walls
-        route = self.replan(np.asarray(x[:2], dtype=float), self._keep_out(still) + walls)
+        capsules = self._keep_out(still)
+        route = self.replan(np.asarray(x[:2], dtype=float), capsules + walls)
         if route is None:
             return False
+        self._kept = capsules
         self._take(route)
         return True
+
+    def _moving_blocks(self, s: np.ndarray, forecast: TrafficForecast) -> bool:
+        """Whether the vessels that can move block some offset of the window ``s`` by themselves."""
+        moving = ~_cannot_move(forecast)
+        if not moving.any():
+            return False
+        sub = forecast if moving.all() else _subset(forecast, moving)
+        return bool((~self._clear(s, sub).all(axis=0)).any())
 
     def _keep_out(self, still: TrafficForecast) -> tuple[KeepOut, ...]:
         r"""A capsule per circle of ``still``: its held segment :math:`[c_0, c_0 + \bar v_0 T_{hold}]`, and the
@@ -273,11 +286,15 @@ class GiveWay:
 
 
 def _cannot_move(forecast: TrafficForecast) -> np.ndarray:
-    """Which vessels of the forecast are at rest and may not leave (moored, or a fleet's member at its goal)."""
+    """Which vessels of the forecast are at rest and may not leave (moored, or a fleet's member at its goal); at
+    rest: the observed speed less three standard deviations of its noise under :data:`REST_SPEED`, as in the
+    forecast's departure allowance.
+    """
     obs = forecast.observation
     if obs.may_leave is None:
         return np.zeros(len(obs), dtype=bool)
-    return (np.linalg.norm(obs.velocity, axis=1) < REST_SPEED) & ~np.asarray(obs.may_leave, dtype=bool)
+    speed = np.maximum(0.0, np.linalg.norm(obs.velocity, axis=1) - 3.0 * np.asarray(obs.sigma, dtype=float)[:, 1])
+    return (speed < REST_SPEED) & ~np.asarray(obs.may_leave, dtype=bool)
 
 
 def _subset(forecast: TrafficForecast, mask: np.ndarray) -> TrafficForecast:
