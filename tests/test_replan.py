@@ -118,3 +118,16 @@ def test_the_filter_replans_around_a_moored_pontoon_and_reaches_the_goal_safe():
     assert float(np.min(res.h)) >= 0.0 and float(np.min(res.traffic_h)) >= 0.0
     near = np.abs(res.x[:, 0] - 12.0) < 2.0
     assert np.all(res.x[near, 1] < 6.0)  # south of the island
+
+
+def test_the_fallback_shield_of_an_ocp_mode_stops_along_the_mode_s_replanned_route():
+    """``controller.fallback = "shield"``: the shield's certificate takes its stops along the route the mode's
+    reference follows, the re-planned one too, not along the route planned once."""
+    sc = _island(mode="mpc-cbf")
+    controller = make_controller(sc, "mpc-cbf")
+    shield = controller.fallback_shield
+    x = np.array([2.0, 7.4, 0.3, 0.3, 0.0, 0.0])
+    controller.step(x, np.zeros(2), traffic=observe_traffic(sc.traffic, 0.0))
+    assert len(controller.reference.routes) == 2
+    shield.filter(x, np.zeros(2), np.zeros(3), traffic=observe_traffic(sc.traffic, 0.0))
+    assert shield.controller.stops.source is controller.reference.route

@@ -121,7 +121,10 @@ def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -
     if scenario.controller.fallback != "shield":
         return None
     try:
-        return Shield(_filter(scenario, model, make_reference(scenario, getattr(reference, "route", None))))
+        shield = Shield(_filter(scenario, model, make_reference(scenario, getattr(reference, "route", None))))
+        if hasattr(reference, "route"):  # its stops follow the mode's route when the mode's reference re-plans
+            shield.controller.route_source = lambda: reference.route
+        return shield
     except ConfigError as exc:
         raise ConfigError(f"{exc}; the fallback of mode {mode!r} passes through the filter's "
                           'certificate (controller.fallback = "shield"): set controller.fallback = "ladder" to '

@@ -15,11 +15,13 @@ before any plan was certified.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from ..model import wrap_angle
+from ..planning import Route
 from ..traffic import SharedPlan
 from ..traffic_forecast import TrafficForecast, TrafficModel
 from .ancillary import continued
@@ -73,6 +75,9 @@ class FilterController(PredictiveController):
         self.nominal = nominal
         self.filter = safety_filter
         self.stops = self._planned_stops = stops
+        self.route_source: Callable[[], Route | None] | None = None
+        """Where the route its stops follow comes from (by default its nominal's reference; a shield of another
+        mode is given that mode's)."""
         self.last_result: FilterResult | None = None
         """The certificate's full result of the latest step (QP, rows, slack), for diagnostics."""
         self._desired: np.ndarray | None = None  # set only during a shield() step
@@ -199,7 +204,8 @@ class FilterController(PredictiveController):
         if self._expected is not None and _jumped(x, self._expected):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast, flow)
-        route = getattr(self.nominal.reference, "route", None)
+        source = self.route_source
+        route = source() if source is not None else getattr(self.nominal.reference, "route", None)
         if route is not None and route is not self.stops.source:  # the reference re-planned: stop along its route
             self.stops = self.stops.along(route)
         candidate = self._candidate(x, w)
