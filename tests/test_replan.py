@@ -131,3 +131,17 @@ def test_the_fallback_shield_of_an_ocp_mode_stops_along_the_mode_s_replanned_rou
     assert len(controller.reference.routes) == 2
     shield.filter(x, np.zeros(2), np.zeros(3), traffic=observe_traffic(sc.traffic, 0.0))
     assert shield.controller.stops.source is controller.reference.route
+
+
+def test_a_keep_out_is_validated_and_measures_its_distance():
+    from asv_safety.errors import ConfigError
+
+    for bad in (dict(a=(float("nan"), 0.0), b=(1.0, 0.0), radius=0.5), dict(a=(0.0, 0.0), b=(1.0, 0.0), radius=-0.1),
+                dict(a=(0.0,), b=(1.0, 0.0), radius=0.1)):
+        with pytest.raises(ConfigError, match="keep_out"):
+            KeepOut(**bad)
+    k = KeepOut((0.0, 0.0), (2.0, 0.0), 0.5)
+    pts = np.array([[1.0, 2.0], [-3.0, 4.0], [1.0, 0.25]])
+    expected = [LineString([k.a, k.b]).distance(Point(p)) - 0.5 for p in pts]
+    assert np.allclose(k.distance(pts), expected)
+    assert k.polygon(0.3, 4).contains(Point(1.0, 0.79)) and not k.polygon(0.3, 4).contains(Point(1.0, 0.9))
