@@ -285,3 +285,18 @@ def test_flow_model_is_checked(paper):
     match = r"controller.flow_model must be one of 'estimate', 'prediction', 'none'.*'none'\?"
     with pytest.raises(ConfigError, match=match):
         _with(paper, flow_model="nine")
+
+
+def test_sqpmethod_at_its_iteration_limit_is_an_iteration_limit_not_a_solver_error():
+    """The status map covers the spelling of the installed CasADi: a real sqpmethod solve stopped by
+    ``max_iter`` (a Rosenbrock valley, far from its optimum) maps onto ``MAX_ITER``.
+    """
+    import casadi as ca
+
+    from asv_safety.control.nlp import nlp_options, nlp_status
+
+    z = ca.SX.sym("z", 2)
+    solver = ca.nlpsol("limited", "sqpmethod", {"x": z, "f": (1 - z[0]) ** 2 + 100 * (z[1] - z[0] ** 2) ** 2},
+                       nlp_options("sqpmethod", max_iter=1))
+    solver(x0=[-1.2, 1.0])
+    assert nlp_status("sqpmethod", solver.stats()) is SolveStatus.MAX_ITER

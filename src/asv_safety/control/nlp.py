@@ -43,6 +43,7 @@ SQPMETHOD_STATUS_MAP: dict[str, SolveStatus] = {
     "SUCCESS": SolveStatus.OPTIMAL,
     "MAX_ITER": SolveStatus.MAX_ITER,
     "Maximum_Iterations_Reached": SolveStatus.MAX_ITER,
+    "Maximum_Iterations_Exceeded": SolveStatus.MAX_ITER,  # CasADi 3.6 and later
     "Search_Direction_Becomes_Too_Small": SolveStatus.OPTIMAL_INACCURATE,
 }
 """CasADi sqpmethod's ``return_status`` -> :class:`SolveStatus`."""
