@@ -139,7 +139,8 @@ class RobustCbfFilter:
         return self.builder.problem(rows, U_nom, z_lin, relaxed)
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
-                cov: np.ndarray | None = None, candidate: tuple[np.ndarray, Tail] | None = None,
+                cov: np.ndarray | None = None,
+                candidate: tuple[np.ndarray, Tail] | Callable[[], tuple[np.ndarray, Tail]] | None = None,
                 stop: Callable[[np.ndarray], Tail | None] | None = None, forecast: TrafficForecast | None = None
                 ) -> FilterResult:
         """Certify a nominal sequence.
@@ -157,8 +158,9 @@ class RobustCbfFilter:
             Flow estimate (the prediction's flow, the flows' linearization point).
         margin, cov : ndarray, shape (n_b,) and (6, 6), optional
             Base clearance of every barrier (m; ``min_margin`` by default); the estimate's covariance.
-        candidate : (ndarray (N, 3), Tail), optional
-            The shifted previous plan; by default stopping here (:meth:`stop_here`).
+        candidate : (ndarray (N, 3), Tail), or a callable returning one, optional
+            The shifted previous plan (a callable is called only when the nominal and its SQP rounds
+            certify nothing); by default stopping here (:meth:`stop_here`).
         stop : callable, optional
             ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``);
             by default, and as its fallback, rest where they end.
@@ -189,6 +191,8 @@ class RobustCbfFilter:
                 if tries[-1].rung != "unverified":
                     break
                 V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
+            if callable(candidate):
+                candidate = candidate()
             found = self._from_candidate(ctx, self.stop_here(x, w_hat) if candidate is None else candidate, tries)
             if found is not None:
                 return found

@@ -204,11 +204,17 @@ class FilterController(PredictiveController):
         if self._expected is not None and _jumped(x, self._expected):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
         U_nom, source, nom = self._nominal(x, w, forecast, flow)
-        source = self.route_source
-        route = source() if source is not None else getattr(self.nominal.reference, "route", None)
+        route_of = self.route_source
+        route = route_of() if route_of is not None else getattr(self.nominal.reference, "route", None)
         if route is not None and route is not self.stops.source:  # the reference re-planned: stop along its route
             self.stops = self.stops.along(route)
-        candidate = self._candidate(x, w)
+        memo: list[tuple[np.ndarray, Tail]] = []
+
+        def candidate() -> tuple[np.ndarray, Tail]:  # built only when a step needs it: most certify the nominal
+            if not memo:
+                memo.append(self._candidate(x, w))
+            return memo[0]
+
         stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
                                  w_hat=w)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate, stop=stop, forecast=forecast)
@@ -221,7 +227,7 @@ class FilterController(PredictiveController):
         if fr.rung == "hard":
             self._store(x, w, (fr.u.copy(), fr.tail), "backup")
         elif self._stored is not None:
-            plan, rung, why = self._safest(x, w, candidate, fr, forecast)
+            plan, rung, why = self._safest(x, w, candidate(), fr, forecast)
             self._store(x, w, plan, rung, fallback=True)
             detail = why or detail
         cause = None if found else (FallbackCause.INFEASIBLE if fr.found else FallbackCause.of(fr.status))
