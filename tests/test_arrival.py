@@ -26,15 +26,16 @@ def arriving(paper):
 def test_the_arrival_begins_where_the_reference_slows_down_for_the_goal(arriving):
     """The switch: the reference's last point within the route reference's braking distance of the goal."""
     nominal = arriving.nominal
-    problem, route = nominal.problem, nominal.reference.route
+    path = getattr(nominal.reference, "reference", nominal.reference)  # the route's, inside the give-way wrapper
+    problem, route = nominal.problem, path.route
     assert problem.radius == pytest.approx(braking_distance(0.5))  # the paper's cruise speed
-    reach = nominal.reference.cruise_speed * nominal.reference.dt * problem.cruise.layout.N  # at most, one horizon
+    reach = path.cruise_speed * path.dt * problem.cruise.layout.N  # at most, one horizon
     for s, expected in ((0.0, False), (route.length - problem.radius - reach - 0.1, False),
                         (route.length - problem.radius + 0.1, True)):
         p = route.point(s)
-        nominal.reference.reset()
-        nominal.reference.progress = s
-        ref = nominal.reference(np.array([p[0], p[1], 0.0, 0.5, 0.0, 0.0]))
+        path.reset()
+        path.progress = s
+        ref = path(np.array([p[0], p[1], 0.0, 0.5, 0.0, 0.0]))
         assert ends_near(ref, problem.goal, problem.radius) is expected, s
         assert np.all(ref[:, 3] < 0.5) == (s > route.length - problem.radius)  # where the profile slows down
 

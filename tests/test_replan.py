@@ -10,7 +10,8 @@ import pytest
 from shapely.geometry import LineString, Point
 
 from asv_safety import make_controller, simulate
-from asv_safety.planning import KeepOut, lateral_radius, plan_route, replan_route
+from asv_safety.keep_out import KeepOut
+from asv_safety.planning import lateral_radius, plan_route, replan_route
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
 from asv_safety.traffic import observe_traffic
 

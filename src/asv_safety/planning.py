@@ -14,7 +14,8 @@ found with networkx. When no route exists with the requested clearance, the
 route is the widest one (the largest clearance below it that leaves a route, by
 bisection); without any route the scenario is refused.
 
-:func:`replan_route` plans again from where the vessel is, out of further :class:`KeepOut` capsules
+:func:`replan_route` plans again from where the vessel is, out of further
+:class:`~asv_safety.keep_out.KeepOut` capsules
 (a vessel that will not move; a wall that closes a passage the vessel stalled in front of).
 
 :class:`PathReference` turns the route into the tracking MPC's reference: it
@@ -38,13 +39,13 @@ from shapely.geometry.polygon import orient
 from . import _checks as check
 from .errors import ConfigError
 from .hull import vessel_hull
-from .keep_out import KeepOut
 from .model import wrap_angle
 
 if TYPE_CHECKING:
+    from .keep_out import KeepOut  # only its polygon is read here: keep_out imports limits, limits this module
     from .scenario import Scenario
 
-__all__ = ["RouteConfig", "Route", "KeepOut", "plan_route", "replan_route", "route_with_clearance", "free_space",
+__all__ = ["RouteConfig", "Route", "plan_route", "replan_route", "route_with_clearance", "free_space",
            "shrunk_water", "PathReference", "GoalReference"]
 
 

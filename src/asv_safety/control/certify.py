@@ -52,6 +52,8 @@ _VERIFY_TOL = 1e-6
 _SOFT_TOL = 1e-2
 """A certified answer's later rows (the rest of the plan, its stop, its hold disk), linearized at it, may be
 violated by at most this (m): the linearization error the margin growth absorbs."""
+_Candidate = tuple[np.ndarray, Tail]
+"""A plan to fall back on: free inputs (N, 3) and its stopping reference."""
 
 
 class RobustCbfFilter:
@@ -139,8 +141,7 @@ class RobustCbfFilter:
         return self.builder.problem(rows, U_nom, z_lin, relaxed)
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
-                cov: np.ndarray | None = None,
-                candidate: tuple[np.ndarray, Tail] | Callable[[], tuple[np.ndarray, Tail]] | None = None,
+                cov: np.ndarray | None = None, candidate: _Candidate | Callable[[], _Candidate] | None = None,
                 stop: Callable[[np.ndarray], Tail | None] | None = None, forecast: TrafficForecast | None = None
                 ) -> FilterResult:
         """Certify a nominal sequence.
@@ -159,8 +160,8 @@ class RobustCbfFilter:
         margin, cov : ndarray, shape (n_b,) and (6, 6), optional
             Base clearance of every barrier (m; ``min_margin`` by default); the estimate's covariance.
         candidate : (ndarray (N, 3), Tail), or a callable returning one, optional
-            The shifted previous plan (a callable is called only when the nominal and its SQP rounds
-            certify nothing); by default stopping here (:meth:`stop_here`).
+            The shifted previous plan (a callable: called only when the nominal's rounds certify nothing);
+            by default stopping here (:meth:`stop_here`).
         stop : callable, optional
             ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``);
             by default, and as its fallback, rest where they end.
@@ -191,9 +192,7 @@ class RobustCbfFilter:
                 if tries[-1].rung != "unverified":
                     break
                 V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
-            if callable(candidate):
-                candidate = candidate()
-            found = self._from_candidate(ctx, self.stop_here(x, w_hat) if candidate is None else candidate, tries)
+            found = self._from_candidate(ctx, candidate, tries)
             if found is not None:
                 return found
         except SolverError as exc:
@@ -202,9 +201,13 @@ class RobustCbfFilter:
             return self._result(ctx, tries[-1], "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
         return self._relaxed(ctx, tries)
 
-    def _from_candidate(self, ctx: Step, candidate: tuple[np.ndarray, Tail], tries: list[Try]) -> FilterResult | None:
-        """The QP linearized at the candidate, points towards its answer, else the candidate itself."""
-        V_c, tail_c = candidate
+    def _from_candidate(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try]
+                        ) -> FilterResult | None:
+        """The QP linearized at the candidate (by default stopping here), points towards its answer, else the
+        candidate itself.
+        """
+        plan = candidate() if callable(candidate) else candidate
+        V_c, tail_c = self.stop_here(ctx.x, ctx.w_hat) if plan is None else plan
         first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
                                tail_c)
         base = first if self._certified(ctx, first, nonlinear=False) else None

@@ -32,7 +32,7 @@ goal is where it is).
 **Re-planning.** When no offset clears the window and the vessels that cannot move block it by
 themselves (tested with the others left out), the route is planned again (``replan``: from where
 the vessel is to the goal, :func:`~asv_safety.planning.replan_route`) around a
-:class:`~asv_safety.planning.KeepOut` capsule per vessel that cannot move: the segment its
+:class:`~asv_safety.keep_out.KeepOut` capsule per vessel that cannot move: the segment its
 forecast holds (:meth:`~asv_safety.traffic_forecast.TrafficForecast.hold_distances`), grown by
 what this test asks beyond it, so that the new route is clear of them for the same test. That
 route may pass the obstacles on other sides (another homotopy class). The reference follows it
@@ -98,7 +98,7 @@ class GiveWay:
         certificate does, instead of its enclosing circle (which the OCP modes' constraints keep).
     replan : callable, optional
         ``replan(start (2,), keep_out) -> Route | None``: a route from ``start`` to the goal out of the
-        :class:`~asv_safety.planning.KeepOut` capsules (module docstring, *Re-planning*); ``None``: never
+        :class:`~asv_safety.keep_out.KeepOut` capsules (module docstring, *Re-planning*); ``None``: never
         re-plan. Needs a wrapped reference with a ``route`` attribute.
     escape : StallEscape, optional
         What plans the route again when the vessel stalls (module docstring); needs ``replan``.
