@@ -134,6 +134,19 @@ def test_escape_after_zero_keeps_the_plain_route_reference(stalled):
         scenario_from_dict(data)
 
 
+def test_only_the_filter_escapes_the_ocp_modes_and_their_shield_follow_the_planned_route(stalled):
+    """A new route is safe to follow where a certificate with a backup decides what is safe: the OCP modes
+    (which can lose feasibility on the way to it) and their fallback shield keep the planned route."""
+    from asv_safety import make_controller
+    from asv_safety.planning import PathReference
+
+    assert make_controller(stalled, "filter").nominal.reference.escape is not None
+    for mode in ("mpc-cbf", "rmpc-cbf"):
+        ctrl = make_controller(stalled, mode)
+        assert isinstance(ctrl.reference, PathReference), mode
+        assert isinstance(ctrl.fallback_shield.controller.nominal.reference, PathReference), mode
+
+
 @pytest.mark.slow
 def test_the_stalled_crossflow_episode_escapes_and_reaches_the_goal_safe(stalled):
     """Closed loop, estimator on: the vessel that held in front of the obstacle until ``t_max`` plans the

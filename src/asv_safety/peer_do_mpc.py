@@ -88,7 +88,7 @@ def replay_do_mpc(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int =
 
 def _replay(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int) -> list[float]:
     mpc, current = build_do_mpc(scenario)
-    reference = make_reference(scenario)
+    reference = make_reference(scenario, escape=False)  # the peer follows the route as the OCP modes do
     times = []
     first = True
     for k in range(0, len(X), every):

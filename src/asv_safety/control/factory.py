@@ -38,14 +38,16 @@ if TYPE_CHECKING:
 __all__ = ["make_controller", "make_reference", "make_shield", "traffic_model"]
 
 
-def make_reference(scenario: Scenario, route: Route | None = None, clearance: float = 0.3, margin: float = 0.1
-                   ) -> Callable[[np.ndarray], np.ndarray]:
+def make_reference(scenario: Scenario, route: Route | None = None, clearance: float = 0.3, margin: float = 0.1,
+                   escape: bool = True) -> Callable[[np.ndarray], np.ndarray]:
     """The reference generator the scenario asks for: along ``route`` (planned if not given) or the goal.
 
     The route's reference is a :class:`~.give_way.GiveWay` when the scenario has traffic or a stall escape
-    (``route.escape_after > 0``, the default): it gives way to traffic, keeping ``clearance`` (m) beyond
-    every traffic vessel's course and ``margin`` (m) from every barrier, and plans the route again around
-    traffic that will not move and out of a stall. Otherwise the plain :class:`PathReference`.
+    (``escape`` and ``route.escape_after > 0``, the default): it gives way to traffic, keeping ``clearance``
+    (m) beyond every traffic vessel's course and ``margin`` (m) from every barrier, and plans the route again
+    around traffic that will not move and out of a stall. Otherwise the plain :class:`PathReference`.
+    :func:`make_controller` asks for the escape in ``filter`` mode only: a new route is safe to follow
+    where a certificate with a backup decides what is safe, not for an OCP that can lose feasibility.
     """
     c = scenario.controller
     if c.reference == "goal":
@@ -55,10 +57,10 @@ def make_reference(scenario: Scenario, route: Route | None = None, clearance: fl
     replan = functools.partial(replan_route, scenario)
     barriers = scenario.barrier_set()
     after = scenario.route.escape_after
-    escape = StallEscape(replan, barriers, c.dt, after=after) if after > 0.0 else None
-    if not scenario.traffic and escape is None:
+    monitor = StallEscape(replan, barriers, c.dt, after=after) if escape and after > 0.0 else None
+    if not scenario.traffic and monitor is None:
         return ref
-    return GiveWay(ref, route, barriers, clearance, margin, c.cruise_speed, c.passing, replan=replan, escape=escape)
+    return GiveWay(ref, route, barriers, clearance, margin, c.cruise_speed, c.passing, replan=replan, escape=monitor)
 
 
 def traffic_model(scenario: Scenario) -> TrafficModel:
@@ -121,7 +123,8 @@ def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -
     if scenario.controller.fallback != "shield":
         return None
     try:
-        shield = Shield(_filter(scenario, model, make_reference(scenario, getattr(reference, "route", None))))
+        shield = Shield(_filter(scenario, model, make_reference(scenario, getattr(reference, "route", None),
+                                                               escape=False)))
         if hasattr(reference, "route"):  # its stops follow the mode's route when the mode's reference re-plans
             shield.controller.route_source = lambda: reference.route
         return shield
@@ -210,7 +213,7 @@ def make_controller(scenario: Scenario, mode: str | None = None, *, model: Cyber
     if mode not in MODES:
         raise ConfigError(f"unknown mode {mode!r} (choose from {', '.join(MODES)})", field="mode")
     model = CyberShipII(scenario.vessel) if model is None else model
-    reference = make_reference(scenario, route)
+    reference = make_reference(scenario, route, escape=mode == "filter")
     if mode in RMPC_MODES:
         return _rmpc(scenario, mode, model, reference)
     if mode == "filter":
