@@ -16,7 +16,6 @@ import numpy as np
 from shapely.geometry import LineString, Point, Polygon
 
 from . import _checks as check
-from .limits import MAX_COORDINATE
 
 __all__ = ["KeepOut"]
 
@@ -36,15 +35,15 @@ class KeepOut:
     radius: float
 
     def __post_init__(self) -> None:
-        check.set_field(self, "a", check.vector("keep_out.a", tuple(np.asarray(self.a, dtype=float)), 2,
-                                                maximum=MAX_COORDINATE))
-        check.set_field(self, "b", check.vector("keep_out.b", tuple(np.asarray(self.b, dtype=float)), 2,
-                                                maximum=MAX_COORDINATE))
-        check.set_field(self, "radius", check.nonnegative("keep_out.radius", self.radius, maximum=MAX_COORDINATE))
+        # finite numbers, not the scenario's coordinate bound: a wall may reach past the scenario's points
+        # (to the next barrier), and a capsule is made inside the loop, where a bound would stop the run
+        check.set_field(self, "a", check.vector("keep_out.a", tuple(np.asarray(self.a, dtype=float)), 2))
+        check.set_field(self, "b", check.vector("keep_out.b", tuple(np.asarray(self.b, dtype=float)), 2))
+        check.set_field(self, "radius", check.nonnegative("keep_out.radius", self.radius))
 
     def polygon(self, extra: float, quad: int) -> Polygon:
-        """The capsule grown by ``extra`` (m), its round ends circumscribed by ``4 quad`` chords per turn (like
-        the obstacles' circles: the chords stay outside the true capsule).
+        """The capsule grown by ``extra`` (m), its round ends circumscribed by ``4 quad`` chords per turn (the
+        chords stay outside the true capsule; the route planner's obstacle discs are capsules of one point).
         """
         inflate = 1.0 / math.cos(math.pi / (4 * quad))
         a, b = np.asarray(self.a, dtype=float), np.asarray(self.b, dtype=float)

@@ -39,10 +39,10 @@ from shapely.geometry.polygon import orient
 from . import _checks as check
 from .errors import ConfigError
 from .hull import vessel_hull
+from .keep_out import KeepOut
 from .model import wrap_angle
 
 if TYPE_CHECKING:
-    from .keep_out import KeepOut  # only its polygon is read here: keep_out imports limits, limits this module
     from .scenario import Scenario
 
 __all__ = ["RouteConfig", "Route", "plan_route", "replan_route", "route_with_clearance", "free_space",
@@ -189,10 +189,8 @@ def free_space(scenario: Scenario, clearance: float, corner_points: int = 16, st
     for bd in scenario.borders:
         region = region.intersection(_half_plane(bd.a, bd.b, bd.c, r_a + clearance, size))
     quad = max(2, corner_points // 4)
-    n_vertices = 4 * quad
-    inflate = 1.0 / math.cos(math.pi / n_vertices)  # circumscribe: chords stay outside the circle
-    obstacles = [Point(o.center).buffer((o.radius + r_a + clearance) * inflate, quad_segs=quad)
-                 for o in scenario.obstacles] + [k.polygon(r_a + clearance, quad) for k in keep_out]
+    discs = tuple(KeepOut(o.center, o.center, o.radius) for o in scenario.obstacles)  # circumscribed, like the rest
+    obstacles = [k.polygon(r_a + clearance, quad) for k in discs + tuple(keep_out)]
     free = region
     for poly in obstacles:
         free = free.difference(poly)
