@@ -188,7 +188,8 @@ class FilterController(PredictiveController):
             self._desired = None
 
     def _nominal(self, x: np.ndarray, w: np.ndarray, forecast: TrafficForecast | None,
-                 flow: FlowPrediction | None = None) -> tuple[np.ndarray, str, Any]:
+                 flow: FlowPrediction | None, candidate: Callable[[], tuple[np.ndarray, Tail]]
+                 ) -> tuple[np.ndarray, str, Any]:
         N = self.filter.N
         if self._desired is not None:
             return np.tile(self._desired, (N, 1)), "desired", None
@@ -196,25 +197,20 @@ class FilterController(PredictiveController):
         if nom.found:
             U = nom.u[:N] if len(nom.u) >= N else np.vstack([nom.u, np.repeat(nom.u[-1:], N - len(nom.u), axis=0)])
             return U, "mpc", nom
-        return self._candidate(x, w)[0], "shifted-plan", nom
+        return candidate()[0], "shifted-plan", nom
 
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
              forecast: TrafficForecast | None = None, flow: FlowPrediction | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         if self._expected is not None and _jumped(x, self._expected):
             self._stored = self._backup = None  # a plan made for another state certifies nothing here
-        U_nom, source, nom = self._nominal(x, w, forecast, flow)
+        # the shifted candidate, built once and only when a step needs it: most certify the nominal
+        candidate = functools.cache(functools.partial(self._candidate, x, w))
+        U_nom, source, nom = self._nominal(x, w, forecast, flow, candidate)
         route_of = self.route_source
         route = route_of() if route_of is not None else getattr(self.nominal.reference, "route", None)
         if route is not None and route is not self.stops.source:  # the reference re-planned: stop along its route
             self.stops = self.stops.along(route)
-        memo: list[tuple[np.ndarray, Tail]] = []
-
-        def candidate() -> tuple[np.ndarray, Tail]:  # built only when a step needs it: most certify the nominal
-            if not memo:
-                memo.append(self._candidate(x, w))
-            return memo[0]
-
         stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
                                  w_hat=w)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate, stop=stop, forecast=forecast)
