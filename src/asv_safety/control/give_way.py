@@ -164,7 +164,7 @@ class GiveWay:
         s = np.arange(s0, min(s0 + self.window, self.route.length) + 1e-9, self.spacing)
         clear = self._clear(s, forecast)  # (n_s, n_offsets)
         blocked = ~clear.all(axis=0)
-        if self.escape is not None and blocked.any() and self._moving_blocks(s, forecast):
+        if self.escape is not None and blocked.any() and self._moving_blocks(s, forecast, blocked):
             self.escape.hold()  # waiting for traffic (here or at the certificate) is no stall
         ok = np.flatnonzero(~blocked)
         if not ok.size and self.replan is not None and self._replanned(x, s, forecast):
@@ -201,13 +201,16 @@ class GiveWay:
         self._take(route)
         return True
 
-    def _moving_blocks(self, s: np.ndarray, forecast: TrafficForecast) -> bool:
-        """Whether the vessels that can move block some offset of the window ``s`` by themselves."""
+    def _moving_blocks(self, s: np.ndarray, forecast: TrafficForecast, blocked: np.ndarray) -> bool:
+        """Whether the vessels that can move block some offset of the window ``s`` by themselves (``blocked``:
+        the offsets every vessel blocks, which is the answer when all of them can move).
+        """
         moving = ~_cannot_move(forecast)
         if not moving.any():
             return False
-        sub = forecast if moving.all() else _subset(forecast, moving)
-        return bool((~self._clear(s, sub).all(axis=0)).any())
+        if moving.all():
+            return bool(blocked.any())
+        return bool((~self._clear(s, _subset(forecast, moving)).all(axis=0)).any())
 
     def _keep_out(self, still: TrafficForecast) -> tuple[KeepOut, ...]:
         r"""A capsule per circle of ``still``: its held segment :math:`[c_0, c_0 + \bar v_0 T_{hold}]`, and the
