@@ -143,3 +143,26 @@ def test_recursive_feasibility_with_an_exact_state(paper, seed, hull, ancillary)
             assert info1.fallback is None and info1.extras["rung"] == "hard", (x, w, w_true, info1.extras)
             followed += 1
     assert certified >= 40 and followed == certified
+
+
+
+def test_stopping_here_is_certified_when_the_shifted_plan_no_longer_is(ctrl, monkeypatch):
+    """When neither the nominal's rounds nor the shifted plan certify anything, stopping here (the other
+    backup) is tried before the relaxed rung, and certifies a plan that keeps every barrier on the
+    nonlinear model. Here the nominal pushes the vessel into the lower bank at full sway thrust, and the
+    shifted plan is made to certify nothing."""
+    f = ctrl.filter
+    x, w = np.array([6.0, 0.9, 0.0, 0.3, 0.0, 0.0]), np.zeros(2)
+    bad = np.tile([0.0, -8.0, 0.0], (f.N, 1))
+    _, tail = f.stop_here(x, w)
+    tried, real = [], f._from_candidate
+
+    def from_candidate(ctx, candidate, tries):
+        tried.append(candidate)
+        return None if candidate is not None else real(ctx, candidate, tries)
+
+    monkeypatch.setattr(f, "_from_candidate", from_candidate)
+    fr = f.certify(x, bad, w, candidate=(bad, tail))
+    assert len(tried) == 2 and tried[1] is None
+    assert fr.rung == "hard", (fr.rung, fr.detail)
+    assert f.clearance(x, fr.u, fr.tail, None, w) >= 0.0

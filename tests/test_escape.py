@@ -1,8 +1,10 @@
 """The stall escape: with no progress along the route for ``route.escape_after`` seconds, the route is
 planned again round the other side of the obstacle in front. Its trigger, its wall, and the
-closed loop of the `crossflow` episode that held in front of an obstacle until ``t_max`` without it."""
+closed loop of a `crossflow` episode that holds in front of an obstacle until ``t_max`` without it."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -16,12 +18,22 @@ from asv_safety.planning import lateral_radius
 
 STALLED = ("crossflow", 134)
 """A beam flow of 1.5 N toward the lower bank; the route passes north of the obstacle at (10.3, 2.5)."""
+STALLED_RADIUS = 0.7
+"""That obstacle's radius (m) in the closed-loop tests: with its drawn 0.4 m the filter now passes north of it
+(the stop as the second backup), with 0.7 m it holds in front of it until ``t_max`` without the escape."""
 
 
 @pytest.fixture(scope="module")
 def stalled(paper):
     family, index = STALLED
     return generate_episode(paper, index, 0, family=family)
+
+
+@pytest.fixture(scope="module")
+def stalled_loop(stalled):
+    obstacles = list(stalled.obstacles)
+    obstacles[1] = dataclasses.replace(obstacles[1], radius=STALLED_RADIUS)
+    return stalled.replace(obstacles=tuple(obstacles))
 
 
 def _side(route, centre):
@@ -148,27 +160,27 @@ def test_only_the_filter_escapes_the_ocp_modes_and_their_shield_follow_the_plann
 
 
 @pytest.mark.slow
-def test_the_stalled_crossflow_episode_escapes_and_reaches_the_goal_safe(stalled):
+def test_the_stalled_crossflow_episode_escapes_and_reaches_the_goal_safe(stalled_loop):
     """Closed loop, estimator on: the vessel that held in front of the obstacle until ``t_max`` plans the
     route again once and reaches the goal, every barrier kept on the true trajectory."""
-    res = simulate(stalled, mode="filter")
+    res = simulate(stalled_loop, mode="filter")
     assert res.reached_goal and res.safe and len(res.replanned) == 1
     assert float(np.min(res.h)) >= 0.0
     assert res.summary()["replans"] == 1
 
 
 @pytest.mark.slow
-def test_a_controller_run_twice_gives_the_same_run_and_a_saved_run_keeps_its_routes(stalled, tmp_path):
+def test_a_controller_run_twice_gives_the_same_run_and_a_saved_run_keeps_its_routes(stalled_loop, tmp_path):
     """The escape's walls, the re-planned route and the filter's stops go back to the planned ones on reset;
     the re-planned routes are saved with the run and read back."""
     from asv_safety import make_controller
     from asv_safety.result import Result
 
-    controller = make_controller(stalled, "filter")
-    short = 45.0  # past the escape (about 37 s), not to the goal
-    first = simulate(stalled, controller=controller, t_max=short)
+    controller = make_controller(stalled_loop, "filter")
+    short = 45.0  # past the escape, not to the goal
+    first = simulate(stalled_loop, controller=controller, t_max=short)
     assert len(first.replanned) == 1
-    second = simulate(stalled, controller=controller, t_max=short)
+    second = simulate(stalled_loop, controller=controller, t_max=short)
     assert np.array_equal(first.x, second.x) and len(second.replanned) == 1
     first.save(tmp_path / "run")
     loaded = Result.load(tmp_path / "run")

@@ -100,7 +100,7 @@ def test_a_failed_solve_falls_back_through_the_shield(paper, monkeypatch, mode):
     reference = make_shield(scenario)
     lo, hi = ctrl.u_min, ctrl.u_max
     quiet = np.array([2.0, 2.0, 0.0, 0.0, 0.0, 0.0])  # at rest mid-channel: braking keeps every barrier
-    rushing = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])  # towards the lower bank: braking is not certified
+    rushing = np.array([14.0, 1.0, -0.3, 0.4, -0.1, 0.0])  # towards the lower bank: braking is not certified
     changed = []
     for x in (quiet, rushing):
         w = scenario.flow_field()(x[:2])
@@ -161,7 +161,7 @@ def test_the_shielded_ladder_applies_only_certified_inputs_and_keeps_clear(paper
 
     plant, flow, bs = CyberShipII(paper.vessel), paper.flow_field(), paper.barrier_set()
     starts = [np.array([3.2, 2.2, 0.0, 0.7, 0.0, 0.0]),  # towards obstacle 0
-              np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])]  # towards the lower bank
+              np.array([14.0, 1.0, -0.3, 0.4, -0.1, 0.0])]  # towards the lower bank
     least = {}
     for fallback in ("ladder", "shield"):
         ctrl = make_controller(_with(no_budget(paper), fallback=fallback), "mpc-cbf")

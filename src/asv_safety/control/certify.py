@@ -149,7 +149,7 @@ class RobustCbfFilter:
         Tried in turn, each certified only where the rows linearized at it hold at it: the nominal
         as it is; up to ``iterations`` SQP rounds from it (each with the stopping reference from
         where its answer ends); the QP linearized at ``candidate``, points towards its answer, the
-        candidate itself; else the relaxed rung (the clearance given up reported as slack).
+        candidate itself; the same from stopping here (:meth:`_backups`); else the relaxed rung.
 
         Parameters
         ----------
@@ -192,7 +192,7 @@ class RobustCbfFilter:
                 if tries[-1].rung != "unverified":
                     break
                 V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
-            found = self._from_candidate(ctx, candidate, tries)
+            found = self._backups(ctx, candidate, tries)
             if found is not None:
                 return found
         except SolverError as exc:
@@ -201,19 +201,32 @@ class RobustCbfFilter:
             return self._result(ctx, tries[-1], "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
         return self._relaxed(ctx, tries)
 
+    def _backups(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try]
+                 ) -> FilterResult | None:
+        """From the shifted plan (:meth:`_from_candidate`), then from stopping here: a shifted plan that no
+        longer certifies does not make stopping impossible.
+        """
+        found = self._from_candidate(ctx, candidate, tries)
+        if found is None and candidate is not None:
+            found = self._from_candidate(ctx, None, tries)
+        return found
+
     def _from_candidate(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try]
                         ) -> FilterResult | None:
         """The QP linearized at the candidate (by default stopping here), points towards its answer, else the
-        candidate itself.
+        candidate itself (a stop only when it holds on the nonlinear model: unlike a shifted plan, it was never
+        checked there).
         """
         plan = candidate() if callable(candidate) else candidate
         V_c, tail_c = self.stop_here(ctx.x, ctx.w_hat) if plan is None else plan
+        what = "stopping here" if plan is None else "the shifted certified plan"
         first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
                                tail_c)
-        base = first if self._certified(ctx, first, nonlinear=False) else None
+        # the shifted plan was checked on the nonlinear model when it was certified; a stop never was
+        base = first if self._certified(ctx, first, nonlinear=plan is None) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
-            return self._result(ctx, base, "hard", "the candidate (the shifted certified plan)", None, None)
+            return self._result(ctx, base, "hard", f"the candidate ({what})", None, None)
         return found
 
     def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:

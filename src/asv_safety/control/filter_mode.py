@@ -213,7 +213,8 @@ class FilterController(PredictiveController):
             self.stops = self.stops.along(route)
         stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
                                  w_hat=w)
-        fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=candidate, stop=stop, forecast=forecast)
+        fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=None if self._stored is None else candidate,
+                                 stop=stop, forecast=forecast)
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
