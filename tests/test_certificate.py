@@ -119,8 +119,8 @@ def test_recursive_feasibility_with_an_exact_state(paper, seed, hull, ancillary)
     """From random safe states: certify, apply the first input under a random flow of the box on the
     nonlinear model, certify again from the exact next state (with the same flow estimate: the state is
     known, the flow is not). Every certified step must leave a certified plan (the hard rung: the
-    nominal, a QP answer or the shifted plan) for the next, with the free steps open loop or in
-    feedback (``filter.ancillary``)."""
+    nominal, a QP answer, the shifted plan or, its second backup, a stop from there) for the next,
+    with the free steps open loop or in feedback (``filter.ancillary``)."""
     paper = paper.replace(vessel=paper.vessel.replace(hull=hull),
                           filter=dataclasses.replace(paper.filter, ancillary=ancillary))
     ctrl = make_controller(paper, "filter")
@@ -157,12 +157,44 @@ def test_stopping_here_is_certified_when_the_shifted_plan_no_longer_is(ctrl, mon
     _, tail = f.stop_here(x, w)
     tried, real = [], f._from_candidate
 
-    def from_candidate(ctx, candidate, tries):
+    def from_candidate(ctx, candidate, tries, checked):
         tried.append(candidate)
-        return None if candidate is not None else real(ctx, candidate, tries)
+        return None if candidate is not None else real(ctx, candidate, tries, checked)
 
     monkeypatch.setattr(f, "_from_candidate", from_candidate)
     fr = f.certify(x, bad, w, candidate=(bad, tail))
     assert len(tried) == 2 and tried[1] is None
     assert fr.rung == "hard", (fr.rung, fr.detail)
     assert f.clearance(x, fr.u, fr.tail, None, w) >= 0.0
+
+
+def test_a_stop_into_the_bank_on_the_nonlinear_model_is_not_certified(ctrl, paper):
+    """From a state rushing toward the lower bank, stopping there keeps the linearized rows but its
+    nonlinear rollouts under a corner of the box go into the bank: with the braking input as the
+    nominal and no shifted plan, the step is not certified (the stop is never applied as it is
+    without the nonlinear check)."""
+    from asv_safety.control.fallback import braking_action
+
+    f = ctrl.filter
+    x = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])
+    w = paper.flow_field()(x[:2])
+    V, tail = f.stop_here(x, w)
+    assert f.clearance(x, V, tail.with_feedforward(w), None, w) < 0.0
+    fr = f.certify(x, np.tile(braking_action(f.model, x, w, f.u_min, f.u_max), (f.N, 1)), w)
+    assert fr.rung != "hard", fr.detail
+
+
+def test_a_candidate_never_checked_on_the_nonlinear_model_is_not_applied_as_it_is(ctrl, paper):
+    """The same stop into the bank, given as the candidate: trusted as a shifted certified plan
+    (``checked``, it held when certified) it is applied as it is; as a plan the fallback chose without
+    a certificate (``checked=False``) it is not."""
+    from asv_safety.control.fallback import braking_action
+
+    f = ctrl.filter
+    x = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])
+    w = paper.flow_field()(x[:2])
+    U = np.tile(braking_action(f.model, x, w, f.u_min, f.u_max), (f.N, 1))
+    plan = f.stop_here(x, w)
+    trusted = f.certify(x, U, w, candidate=plan, checked=True)
+    assert trusted.rung == "hard" and trusted.detail == "the candidate (the shifted certified plan)"
+    assert f.certify(x, U, w, candidate=plan, checked=False).rung != "hard"

@@ -142,8 +142,8 @@ class RobustCbfFilter:
 
     def certify(self, x: np.ndarray, U_nom: np.ndarray, w_hat: np.ndarray, margin: np.ndarray | None = None,
                 cov: np.ndarray | None = None, candidate: _Candidate | Callable[[], _Candidate] | None = None,
-                stop: Callable[[np.ndarray], Tail | None] | None = None, forecast: TrafficForecast | None = None
-                ) -> FilterResult:
+                stop: Callable[[np.ndarray], Tail | None] | None = None, forecast: TrafficForecast | None = None,
+                checked: bool = True) -> FilterResult:
         """Certify a nominal sequence.
 
         Tried in turn, each certified only where the rows linearized at it hold at it: the nominal
@@ -160,13 +160,13 @@ class RobustCbfFilter:
         margin, cov : ndarray, shape (n_b,) and (6, 6), optional
             Base clearance of every barrier (m; ``min_margin`` by default); the estimate's covariance.
         candidate : (ndarray (N, 3), Tail), or a callable returning one, optional
-            The shifted previous plan (a callable: called only when the nominal's rounds certify nothing);
-            by default stopping here (:meth:`stop_here`).
+            The shifted previous plan (a callable: called only if the nominal's rounds certify nothing).
         stop : callable, optional
-            ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``);
-            by default, and as its fallback, rest where they end.
+            ``stop(x_N)``: the stopping reference after free steps ending at ``x_N`` (or ``None``: rest there).
         forecast : TrafficForecast, optional
             The traffic (a barrier per vessel along the plan, its course kept clear of the hold).
+        checked : bool
+            ``candidate`` held on the nonlinear model when certified (else applied as is only if it holds now).
 
         Returns
         -------
@@ -192,7 +192,7 @@ class RobustCbfFilter:
                 if tries[-1].rung != "unverified":
                     break
                 V = tries[-1].z[: NU * self.N].reshape(self.N, NU)
-            found = self._backups(ctx, candidate, tries)
+            found = self._backups(ctx, candidate, tries, checked)
             if found is not None:
                 return found
         except SolverError as exc:
@@ -201,29 +201,28 @@ class RobustCbfFilter:
             return self._result(ctx, tries[-1], "failed", str(exc), None, None, status=SolveStatus.SOLVER_ERROR)
         return self._relaxed(ctx, tries)
 
-    def _backups(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try]
-                 ) -> FilterResult | None:
+    def _backups(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try],
+                 checked: bool = True) -> FilterResult | None:
         """From the shifted plan (:meth:`_from_candidate`), then from stopping here: a shifted plan that no
         longer certifies does not make stopping impossible.
         """
-        found = self._from_candidate(ctx, candidate, tries)
+        found = self._from_candidate(ctx, candidate, tries, checked and candidate is not None)
         if found is None and candidate is not None:
-            found = self._from_candidate(ctx, None, tries)
+            found = self._from_candidate(ctx, None, tries, False)
         return found
 
-    def _from_candidate(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try]
-                        ) -> FilterResult | None:
+    def _from_candidate(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try],
+                        checked: bool) -> FilterResult | None:
         """The QP linearized at the candidate (by default stopping here), points towards its answer, else the
-        candidate itself (a stop only when it holds on the nonlinear model: unlike a shifted plan, it was never
-        checked there).
+        candidate itself (one not ``checked`` on the nonlinear model when certified, a stop for instance, only
+        when it holds there).
         """
         plan = candidate() if callable(candidate) else candidate
         V_c, tail_c = self.stop_here(ctx.x, ctx.w_hat) if plan is None else plan
         what = "stopping here" if plan is None else "the shifted certified plan"
         first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
                                tail_c)
-        # the shifted plan was checked on the nonlinear model when it was certified; a stop never was
-        base = first if self._certified(ctx, first, nonlinear=plan is None) else None
+        base = first if self._certified(ctx, first, nonlinear=not checked) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
             return self._result(ctx, base, "hard", f"the candidate ({what})", None, None)

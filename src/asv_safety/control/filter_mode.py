@@ -213,8 +213,9 @@ class FilterController(PredictiveController):
             self.stops = self.stops.along(route)
         stop = functools.partial(self.stops.tail, forecast=forecast, tau=self.dt * (self.filter.N + self.filter.M),
                                  w_hat=w)
+        # a relaxed answer or a stop the fallback chose was never checked on the nonlinear model (``checked``)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=None if self._stored is None else candidate,
-                                 stop=stop, forecast=forecast)
+                                 stop=stop, forecast=forecast, checked=self._provenance == "backup")
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
