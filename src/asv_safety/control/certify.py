@@ -219,7 +219,7 @@ class RobustCbfFilter:
         """
         plan = candidate() if callable(candidate) else candidate
         V_c, tail_c = self.stop_here(ctx.x, ctx.w_hat) if plan is None else plan
-        what = "stopping here" if plan is None else "the shifted certified plan"
+        what = "stopping here" if plan is None else "the shifted certified plan" if checked else "the shifted plan"
         first = self._evaluate(ctx, np.concatenate([np.clip(V_c, self.u_min, self.u_max).ravel(), tail_c.p_star]),
                                tail_c)
         base = first if self._certified(ctx, first, nonlinear=not checked) else None
