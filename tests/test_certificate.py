@@ -168,19 +168,25 @@ def test_stopping_here_is_certified_when_the_shifted_plan_no_longer_is(ctrl, mon
     assert f.clearance(x, fr.u, fr.tail, None, w) >= 0.0
 
 
+def _rushing(f, paper):
+    """A state rushing toward the lower bank, its flow, and braking held over the horizon as the nominal."""
+    from asv_safety.control.fallback import braking_action
+
+    x = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])
+    w = paper.flow_field()(x[:2])
+    return x, w, np.tile(braking_action(f.model, x, w, f.u_min, f.u_max), (f.N, 1))
+
+
 def test_a_stop_into_the_bank_on_the_nonlinear_model_is_not_certified(ctrl, paper):
     """From a state rushing toward the lower bank, stopping there keeps the linearized rows but its
     nonlinear rollouts under a corner of the box go into the bank: with the braking input as the
     nominal and no shifted plan, the step is not certified (the stop is never applied as it is
     without the nonlinear check)."""
-    from asv_safety.control.fallback import braking_action
-
     f = ctrl.filter
-    x = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])
-    w = paper.flow_field()(x[:2])
+    x, w, U = _rushing(f, paper)
     V, tail = f.stop_here(x, w)
     assert f.clearance(x, V, tail.with_feedforward(w), None, w) < 0.0
-    fr = f.certify(x, np.tile(braking_action(f.model, x, w, f.u_min, f.u_max), (f.N, 1)), w)
+    fr = f.certify(x, U, w)
     assert fr.rung != "hard", fr.detail
 
 
@@ -188,12 +194,8 @@ def test_a_candidate_never_checked_on_the_nonlinear_model_is_not_applied_as_it_i
     """The same stop into the bank, given as the candidate: trusted as a shifted certified plan
     (``checked``, it held when certified) it is applied as it is; as a plan the fallback chose without
     a certificate (``checked=False``) it is not."""
-    from asv_safety.control.fallback import braking_action
-
     f = ctrl.filter
-    x = np.array([14.0, 1.0, -0.4, 0.5, -0.1, 0.0])
-    w = paper.flow_field()(x[:2])
-    U = np.tile(braking_action(f.model, x, w, f.u_min, f.u_max), (f.N, 1))
+    x, w, U = _rushing(f, paper)
     plan = f.stop_here(x, w)
     trusted = f.certify(x, U, w, candidate=plan, checked=True)
     assert trusted.rung == "hard" and trusted.detail == "the candidate (the shifted certified plan)"

@@ -202,7 +202,7 @@ class RobustCbfFilter:
         return self._relaxed(ctx, tries)
 
     def _backups(self, ctx: Step, candidate: _Candidate | Callable[[], _Candidate] | None, tries: list[Try],
-                 checked: bool = True) -> FilterResult | None:
+                 checked: bool) -> FilterResult | None:
         """From the shifted plan (:meth:`_from_candidate`), then from stopping here: a shifted plan that no
         longer certifies does not make stopping impossible.
         """
@@ -260,7 +260,8 @@ class RobustCbfFilter:
 
     def _holds(self, ctx: Step, t: Try) -> bool:
         """Every barrier holds on the nonlinear, saturating model under each corner flow and the centre (not
-        asked of the shifted candidate: checked when certified, from where the flow pushed it, it asks more).
+        asked of a shifted candidate that was ``checked`` when certified: from where the flow pushed it, it
+        asks more).
         """
         n = NU * self.N
         tail = t.tail.moved(t.z[n:]).with_feedforward(t.tail.w_ff if t.tail.w_ff is not None else ctx.w_hat)
