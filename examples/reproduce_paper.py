@@ -25,13 +25,18 @@ DOCS = ROOT / "docs" / "results.md"
 NO_FLOW = Variant("mpc-cbf", ("controller.flow_model=none",), label="mpc-cbf-noflow")
 """The paper's Fig. 3 baseline: a conventional MPC-DCBF whose predictions ignore the flow."""
 
+ALONE = Variant("rmpc-cbf", ('controller.shield="fallback"',), label="rmpc-cbf-alone")
+"""The paper's RMPC-CBF as it is: its answers applied without the certificate (which only its fallback meets)."""
+
 PAPER_HULL = tuple(Variant(mode, ('vessel.hull="circle"',), label=f"{mode}-circle") for mode in ("rmpc-cbf", "filter"))
 """The paper's RMPC-CBF and the filter with the paper's hull model, one circle of half the diagonal."""
 
 LABELS = {"mpc": "nominal MPC, no barriers",
           "mpc-cbf": "non-robust MPC-DCBF predicting with the flow estimate",
           NO_FLOW.label: "non-robust MPC-DCBF that does not know the flow (paper Fig. 3)",
-          "rmpc-hard": "RMPC, hard state constraints (paper Fig. 5)", "rmpc-cbf": "RMPC-CBF (paper Fig. 4)",
+          "rmpc-hard": "RMPC, hard state constraints (paper Fig. 5)",
+          "rmpc-cbf": "RMPC-CBF, each answer through the certificate (the default)",
+          ALONE.label: "RMPC-CBF alone, the paper's method (paper Fig. 4)",
           "filter": "tracking MPC + robust CBF safety filter (this library)",
           PAPER_HULL[0].label: "RMPC-CBF with the paper's hull, one circle of half the diagonal",
           PAPER_HULL[1].label: "the safety filter with the paper's one circle"}
@@ -68,10 +73,15 @@ def reading(rows: dict[str, dict]) -> list[str]:
         out.append("- Does RMPC with hard constraints touch the banks (Fig. 5)? "
                    f"`rmpc-hard` {_safety(rows['rmpc-hard'])}; RMPC-CBF keeps "
                    f"{_f(rows['rmpc-cbf']['min_clearance_border'])} m from a bank.")
+    if ALONE.label in rows:
+        r = rows[ALONE.label]
+        out.append(f"- Is RMPC-CBF safe, as the paper claims (Fig. 4)? `{ALONE.label}` {_safety(r)} and "
+                   f"{_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms per step.")
     if "rmpc-cbf" in rows:
         r = rows["rmpc-cbf"]
-        out.append(f"- Is RMPC-CBF safe, as the paper claims (Fig. 4)? `rmpc-cbf` {_safety(r)} and "
-                   f"{_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms per step.")
+        out.append(f"- With each answer through the certificate (the default), `rmpc-cbf` {_safety(r)} and "
+                   f"{_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms per step; the certificate changed "
+                   f"{r['modified_steps']} of its {r['steps']} inputs.")
     if "filter" in rows:
         r = rows["filter"]
         faster = (f" ({rows['rmpc-cbf']['solve_ms_median'] / r['solve_ms_median']:.1f}x faster than RMPC-CBF)"
@@ -134,6 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scenario", default=str(ROOT / "configs" / "paper.toml"))
     default_runs = [m for mode in MODES for m in ([mode, f"{NO_FLOW.mode}:{NO_FLOW.settings[0]}"]
                                                   if mode == NO_FLOW.mode else [mode])]
+    default_runs.insert(default_runs.index("rmpc-cbf"), f"{ALONE.mode}:{ALONE.settings[0]}")
     default_runs += [f"{v.mode}:{v.settings[0]}" for v in PAPER_HULL]
     parser.add_argument("--modes", default=",".join(default_runs),
                         help="runs, each MODE or MODE:TABLE.KEY=VALUE (the no-flow baseline by default too)")
@@ -145,11 +156,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--update-docs", action="store_true", help=f"write the page to {DOCS.relative_to(ROOT)}")
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
-    named = {(v.mode, v.settings): v for v in (NO_FLOW, *PAPER_HULL)}
+    named = {(v.mode, v.settings): v for v in (NO_FLOW, ALONE, *PAPER_HULL)}
     runs = [named.get((v.mode, v.settings), v) for v in (parse_variant(m) for m in args.modes.split(","))]
     results = compare(scenario, runs, seed=args.seed, out_dir=args.out, t_max=args.t_max, jobs=args.jobs,
                       progress=True)
-    rows = {r.name: comparison_row(r) for r in results}
+    rows = {r.name: {**comparison_row(r), **{k: r.summary()[k] for k in ("modified_steps", "steps")}} for r in results}
     out_rel = Path(args.out).resolve()
     try:
         out_rel = out_rel.relative_to(ROOT)

@@ -118,6 +118,13 @@ STIFFNESS_LIMIT = 2.0
 """Largest ``step x stiffness`` an RK4 step may take (RK4 is stable up to about 2.78 on the real axis)."""
 
 
+def clip_estimate(x: np.ndarray, w: np.ndarray, thrust: float) -> tuple[np.ndarray, np.ndarray]:
+    """A state (6,) and flow estimate (2,) clipped to the plausibility bounds (``thrust``: the largest thrust, N)."""
+    bounds = np.array([MAX_POSITION, MAX_POSITION, MAX_HEADING, MAX_SPEED, MAX_SPEED, MAX_YAW_RATE])
+    top = FLOW_THRUST_RATIO * thrust
+    return np.clip(x, -bounds, bounds), np.clip(w, -top, top)
+
+
 def _refuse(field: str, message: str) -> ConfigError:
     return ConfigError(f"{field} {message}", field=field)
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from .barriers import BarrierSet
 
-__all__ = ["distance_margins", "largest_position_sigma", "position_margins"]
+__all__ = ["distance_margins", "largest_position_sigma", "position_margins", "tightening"]
 
 
 def position_margins(barriers: BarrierSet, position: np.ndarray, cov_position: np.ndarray | None,
@@ -74,3 +74,10 @@ def largest_position_sigma(cov: np.ndarray | None) -> float:
     if cov is None:
         return 0.0
     return float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(cov)[:2, :2])[-1], 0.0)))
+
+
+def tightening(barriers: BarrierSet, x: np.ndarray, cov: np.ndarray | None, kappa: float) -> np.ndarray:
+    """Barrier margins from the position block of the state covariance (zero without one or with ``kappa = 0``)."""
+    if cov is None or kappa == 0.0:
+        return np.zeros(len(barriers))
+    return position_margins(barriers, x[:2], cov[:3, :3], kappa, heading=float(x[2]))

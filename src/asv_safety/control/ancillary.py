@@ -27,14 +27,17 @@ plan's own nominal.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .._ops import NUMPY, Ops
 from .hold import HoldLaw
 
-__all__ = ["continued", "feedback", "reference_at"]
+if TYPE_CHECKING:
+    from .rollout import Tail
+
+__all__ = ["continued", "feedback", "policy_poses", "reference_at"]
 
 
 def reference_at(xbar: Any, ops: Ops = NUMPY) -> Any:
@@ -84,3 +87,38 @@ def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.nd
         out[k] = np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
         xk = step(xk, out[k], w)
     return out, xk
+
+
+def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.ndarray | None, tail: Tail,
+                 age: int, flows: np.ndarray, w_ff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""A certified plan's policy continued ``age`` steps after it was made, from ``x`` under each flow.
+
+    The plan's own feedback policy, not a new plan of feedforward inputs: its free steps
+    :math:`k = age .. N-1` apply :math:`\operatorname{sat}(v_k + \kappa(x_k, \bar x_k))` around the nominal
+    it was certified with (``Xbar`` (N+1, 6); open loop :math:`v_k` without one), then its stopping
+    policy tracks every point of ``tail`` with the feedforward ``w_ff``, then holds the last one for the
+    ``age`` steps that keep the length ``N + M``. A shifted plan (:func:`continued`, then the stopping
+    policy's first input as a free step) is the same policy to first order only: where the stopping
+    policy saturates, its first step held as a feedforward input can lose centimetres the policy keeps.
+
+    Returns
+    -------
+    poses : ndarray, shape (n_flows, N + M, 3)
+    u0 : ndarray, shape (3,)
+        The policy's input at ``x`` (the same for every flow).
+    """
+    refs = [*tail.ref, *[tail.ref[-1]] * age]
+    poses = np.empty((len(flows), len(V) - age + len(refs), 3))
+    u0 = None
+    for i, wf in enumerate(np.asarray(flows, dtype=float)):
+        xk = np.asarray(x, dtype=float)
+        for j in range(poses.shape[1]):
+            k = age + j
+            if k < len(V):
+                u = V[k] if Xbar is None else np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
+            else:
+                u = law.track(xk, refs[k - len(V)], w_ff=w_ff)
+            u0 = np.asarray(u, dtype=float).copy() if u0 is None else u0
+            xk = step(xk, u, wf)
+            poses[i, j] = xk[:3]
+    return poses, u0

@@ -34,11 +34,11 @@ import numpy as np
 from .. import limits
 from .._threads import BlasThreads, one_blas_thread
 from ..barriers import BarrierSet
-from ..errors import FallbackWarning
-from ..margins import position_margins
+from ..errors import ConfigError, FallbackWarning
+from ..margins import tightening
 from ..model import CyberShipII
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .fallback import FallbackLadder, SafetyShield, braking_action, through_shield
+from .fallback import FallbackLadder, SafetyShield, braking_action, shield_answer, through_shield
 from .inputs import check_flow, check_step_inputs, implausibility, real_array
 
 FlowPrediction = Callable[[np.ndarray], np.ndarray]
@@ -219,13 +219,6 @@ class Controller(Protocol):
         """Forget warm starts and memories (start of a new episode)."""
 
 
-def tightening(barriers: BarrierSet, x: np.ndarray, cov: np.ndarray | None, kappa: float) -> np.ndarray:
-    """Barrier margins from the position block of the state covariance (zero without one or with ``kappa = 0``)."""
-    if cov is None or kappa == 0.0:
-        return np.zeros(len(barriers))
-    return position_margins(barriers, x[:2], cov[:3, :3], kappa, heading=float(x[2]))
-
-
 class PredictiveController(abc.ABC):
     """Base of every mode: the one control step around a mode's ``plan`` and ``commit``.
 
@@ -250,11 +243,16 @@ class PredictiveController(abc.ABC):
     fallback_shield : SafetyShield, optional
         What the fallback ladder's input passes through before it is applied (none by default: the
         ladder's input as it is).
+    shield_answers : bool
+        The optimizer's answers pass through ``fallback_shield`` too (:func:`shield_answer`).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet, dt: float, u_min: Any, u_max: Any,
                  kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
-                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None) -> None:
+                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None,
+                 shield_answers: bool = False) -> None:
+        if shield_answers and fallback_shield is None:
+            raise ConfigError("shield_answers needs a fallback_shield to pass the answers through")
         self.mode = mode
         self.model = model
         self.barriers = barriers
@@ -267,6 +265,7 @@ class PredictiveController(abc.ABC):
         self.traffic = TrafficModel(0, barriers.hull_radius) if traffic is None else traffic
         self.ladder = FallbackLadder(model, self.u_min, self.u_max)
         self.fallback_shield = fallback_shield
+        self.shield_answers = shield_answers
         self._shielding = False
         self._blas = BlasThreads()  # the step's products on one thread (_threads.py)
 
@@ -302,7 +301,7 @@ class PredictiveController(abc.ABC):
 
     def _forget_shield(self) -> None:
         """Reset the shield if it was used since: its stored plan was made for the states it last saw."""
-        if self._shielding:
+        if self._shielding and not self.shield_answers:
             self.fallback_shield.reset()
         self._shielding = False
 
@@ -367,11 +366,13 @@ class PredictiveController(abc.ABC):
         if fallback is None and late and self.realtime:
             fallback = (FallbackCause.DEADLINE,
                         f"deadline missed ({1e3 * elapsed:.1f} ms > {1e3 * (self.deadline or 0.0):.1f} ms)")
+        record, shielded = None, {}
         if fallback is None and plan.u is not None:
             F = np.clip(plan.u[0], self.u_min, self.u_max)
             self.ladder.accept(plan.u)
             self._forget_shield()
-            record = None
+            if self.shield_answers:  # the certificate's stored plan follows the answers (fallback.shield_answer)
+                F, shielded = shield_answer(self.fallback_shield, x, w, F, plan.u, cov, traffic)
         else:
             cause, detail = fallback or (FallbackCause.SOLVER_ERROR, "no input sequence")
             F, record = self._fall_back(x, w, cause, detail, cov, traffic)
@@ -381,19 +382,17 @@ class PredictiveController(abc.ABC):
         info = StepInfo(status=plan.status, step_time=step_time, binding=plan.binding,
                         binding_value=plan.binding_value, slack_max=plan.slack_max if plan.found else 0.0,
                         fallback=record, deadline_miss=late, plan_u=plan.u, plan_x=plan.x,
-                        extras={**plan.extras, "margin_max": float(np.max(margin, initial=0.0))})
+                        extras={**plan.extras, **shielded, "margin_max": float(np.max(margin, initial=0.0))})
         return F, info
 
     def _brake(self, x: np.ndarray, w: np.ndarray, thrust: float, why: str, t0: float
                ) -> tuple[np.ndarray, StepInfo]:
         """The braking rung for an implausible estimate, computed on the estimate clipped to the bounds."""
-        bounds = np.array([limits.MAX_POSITION, limits.MAX_POSITION, limits.MAX_HEADING, limits.MAX_SPEED,
-                           limits.MAX_SPEED, limits.MAX_YAW_RATE])
-        x_c = np.clip(x, -bounds, bounds)
-        w_c = np.clip(w, -limits.FLOW_THRUST_RATIO * thrust, limits.FLOW_THRUST_RATIO * thrust)
+        x_c, w_c = limits.clip_estimate(x, w, thrust)
         F = braking_action(self.model, x_c, w_c, self.u_min, self.u_max)
         self.ladder.reset()  # the last plan was made for a state this estimate contradicts
-        self._forget_shield()  # and so was the shield's
+        if self.fallback_shield is not None:  # and so was the shield's
+            self.fallback_shield.reset()
         record = Fallback("brake", FallbackCause.IMPLAUSIBLE_INPUT, why)
         self._announce(record)
         self.commit(x_c, F)

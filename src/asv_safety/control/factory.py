@@ -90,7 +90,7 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
                                        traffic.slots)
             problem = ArrivalProblem(problem, arrival, scenario.x_goal, braking_distance(c.cruise_speed))
     return MpcController(mode, model, barriers, reference, c, problem, deadline=None if nominal else c.deadline,
-                         realtime=c.realtime, traffic=traffic,
+                         realtime=c.realtime, traffic=traffic, shield_answers=not nominal and c.shields_answers(mode),
                          fallback_shield=None if nominal else _shield(scenario, mode, model, reference))
 
 
@@ -111,9 +111,10 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
     traffic = traffic_model(scenario)
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
                                  max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
+    shield = _shield(scenario, mode, model, reference)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
-                         deadline=c.deadline, realtime=c.realtime, traffic=traffic,
-                         fallback_shield=_shield(scenario, mode, model, reference))
+                         deadline=c.deadline, realtime=c.realtime, traffic=traffic, fallback_shield=shield,
+                         shield_answers=c.shields_answers(mode))
 
 
 def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> Shield | None:
@@ -127,6 +128,7 @@ def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -
                                                                escape=False)))
         if hasattr(reference, "route"):  # its stops follow the mode's route when the mode's reference re-plans
             shield.controller.route_source = lambda: reference.route
+        shield.controller.mode = f"{mode} shield"  # its own fallbacks' warnings name the mode they serve
         return shield
     except ConfigError as exc:
         raise ConfigError(f"{exc}; the fallback of mode {mode!r} passes through the filter's "

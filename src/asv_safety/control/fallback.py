@@ -12,7 +12,7 @@ from ..model import NU, CyberShipII, flow_in_body
 if TYPE_CHECKING:
     from .base import StepInfo
 
-__all__ = ["CERTIFIED_RUNGS", "FallbackLadder", "SafetyShield", "braking_action", "through_shield"]
+__all__ = ["CERTIFIED_RUNGS", "FallbackLadder", "SafetyShield", "braking_action", "shield_answer", "through_shield"]
 
 CERTIFIED_RUNGS = frozenset({"hard", "backup"})
 """The shield's rungs whose input a fallback applies: a new certified plan, or the last one continued."""
@@ -23,7 +23,7 @@ class SafetyShield(Protocol):
 
     def filter(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
                traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
-        """The safe thrust nearest ``u_desired`` and the shield's own report."""
+        """The safe thrust nearest ``u_desired`` (3,) or a desired sequence (k, 3), and the shield's own report."""
 
     def reset(self) -> None:
         """Forget the shield's memory (its stored certified plan)."""
@@ -139,3 +139,22 @@ def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.nda
     if own not in CERTIFIED_RUNGS:
         return F, rung, f"the certificate found no certified plan ({own}): {rung} as it is"
     return np.asarray(F_safe, dtype=float), "shield", f"{rung} through the certificate ({own})"
+
+
+def shield_answer(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndarray, U: np.ndarray,
+                  cov: np.ndarray | None, traffic: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    """An optimizer's answer through ``shield`` (``controller.shield = "always"``): the input to apply and what
+    the shield did (for :attr:`StepInfo.extras`).
+
+    The answer's whole input sequence ``U`` (k, 3) is what the certificate stays closest to. Its
+    input replaces the answer's first input ``F`` (3,) when it is certified (:data:`CERTIFIED_RUNGS`:
+    a plan near ``U``, or, when none near it certifies, the certificate's last plan continued: the
+    backup that keeps the mode recursively feasible, as in ``filter``). An uncertified answer of the
+    shield (a relaxed plan, stopping here) does not replace ``F``: the optimizer's answer keeps its
+    own constraints. The extras: ``nominal_u`` (``F``, so that a run counts the steps the shield
+    modified, as for ``filter``) and ``shield_rung``.
+    """
+    F_safe, info = shield.filter(x, w, U, state_cov=cov, traffic=traffic)
+    own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
+    applied = np.asarray(F_safe, dtype=float) if own in CERTIFIED_RUNGS else np.asarray(F, dtype=float)
+    return applied, {"nominal_u": np.asarray(F, dtype=float).copy(), "shield_rung": own}

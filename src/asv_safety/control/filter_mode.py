@@ -7,13 +7,15 @@ shifted previous certified plan and its hold point (the candidate that the
 certificate keeps feasible), and applies its first input. When no certified
 answer exists, the fallback is the certified backup itself: the hold policy
 towards the last certified hold point, in feedback at the current state, once
-checked again against the present estimate and traffic (when it no longer keeps
-clear, the relaxed answer or stopping here, whichever keeps more); braking only
-before any plan was certified.
+checked again against the present estimate and traffic (the shifted plan, else the
+certified plan's own feedback policy continued; when neither keeps clear, the
+relaxed answer or stopping here, whichever keeps more); braking only before any
+plan was certified.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from typing import Any
@@ -24,13 +26,13 @@ from ..model import wrap_angle
 from ..planning import Route
 from ..traffic import SharedPlan
 from ..traffic_forecast import TrafficForecast, TrafficModel
-from .ancillary import continued
+from .ancillary import continued, policy_poses
 from .backup import StopPlanner
 from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
-from .rows import corner_rollouts
+from .rows import corner_rollouts, pose_clearance
 
 __all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
 
@@ -48,6 +50,33 @@ def _jumped(x: np.ndarray, expected: np.ndarray) -> bool:
     """The estimate ``x`` is more than :data:`JUMP` from the expected state (position, heading)."""
     e = np.asarray(x, dtype=float) - expected
     return bool(np.hypot(e[0], e[1]) > JUMP[0] or abs(wrap_angle(e[2])) > JUMP[1])
+
+
+def _over_horizon(U: np.ndarray, N: int) -> np.ndarray:
+    """An input sequence (k, 3) cut or extended (its last input held) to ``N`` steps."""
+    return U[:N] if len(U) >= N else np.vstack([U, np.repeat(U[-1:], N - len(U), axis=0)])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Policy:
+    """A certified plan as the feedback policy it was certified as: its free inputs ``V`` (N, 3) around the
+    nominal ``Xbar`` (N+1, 6; ``None`` without ancillary feedback), its stopping ``tail`` with the
+    feedforward ``w_ff``, ``age`` steps after it was made.
+    """
+
+    V: np.ndarray
+    Xbar: np.ndarray | None
+    tail: Tail
+    w_ff: np.ndarray
+    age: int
+
+    def older(self) -> _Policy:
+        """The same policy one step later."""
+        return dataclasses.replace(self, age=self.age + 1)
+
+    def poses(self, f: RobustCbfFilter, x: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Its poses from ``x`` one step after ``age`` (:func:`policy_poses`) and its input there."""
+        return policy_poses(f.law, f.open_loop.step, x, self.V, self.Xbar, self.tail, self.age + 1, flows, self.w_ff)
 
 
 class FilterController(PredictiveController):
@@ -88,6 +117,8 @@ class FilterController(PredictiveController):
         self._xbar: np.ndarray | None = None  # the stored plan's nominal states (its feedback's, with ancillary)
         self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
         self._made: tuple[np.ndarray, np.ndarray] | None = None  # the state and flow estimate the stored plan is from
+        self._checked = True  # the stored plan held on the nonlinear model when it was stored
+        self._policy: _Policy | None = None  # the last certified plan as the policy it was certified as, and its age
 
     def reset(self) -> None:
         """Forget the nominal's warm start, the certified plan and the last result."""
@@ -98,7 +129,8 @@ class FilterController(PredictiveController):
         self._stored = None
         self._backup = None
         self._provenance = "backup"
-        self._expected = self._xbar = self._made = None
+        self._checked = True
+        self._expected = self._xbar = self._made = self._policy = None
 
     def shared_plan(self, applied: np.ndarray) -> SharedPlan | None:
         r"""The plan this controller is committed to, as it tells the other vessels of a fleet.
@@ -158,17 +190,19 @@ class FilterController(PredictiveController):
 
     def shield(self, x_hat: Any, w_hat: Any, u_desired: Any, position_cov: Any = None, state_cov: Any = None,
                traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
-        """Certify ONE desired input from any source (a policy, a joystick, a PID) instead of the nominal MPC.
+        """Certify a desired input from any source (a policy, a joystick, a PID) instead of the nominal MPC.
 
-        The desired input, held over the horizon, is the sequence the certificate stays closest
-        to; the step is otherwise the controller's own (checks, margins, fallback).
+        The desired input held over the horizon (or a desired sequence, its last input held beyond
+        its end) is the sequence the certificate stays closest to; the step is otherwise the
+        controller's own (checks, margins, fallback).
 
         Parameters
         ----------
         x_hat : array_like, shape (6,)
         w_hat : array_like, shape (2,)
-        u_desired : array_like, shape (3,)
-            Thrust wanted over the next period (N); clipped to the bounds.
+        u_desired : array_like, shape (3,) or (k, 3)
+            Thrust wanted over the next period (N), or over the next ``k >= 1`` periods (another
+            controller's plan); clipped to the bounds.
         position_cov : array_like, shape (2, 2), optional
         state_cov : array_like, shape (6, 6), optional
         traffic : TrafficObservation, optional
@@ -177,11 +211,13 @@ class FilterController(PredictiveController):
         Returns
         -------
         F : ndarray, shape (3,)
-            The safe thrust (equal to ``u_desired`` when that is safe).
+            The safe thrust (equal to the first desired input when that is safe).
         info : StepInfo
             ``extras["modified"]`` tells how far it had to move.
         """
-        self._desired = np.clip(real_array("u_desired", u_desired, (3,)), self.u_min, self.u_max)
+        shape = np.shape(u_desired)
+        shape = (shape[0], 3) if len(shape) == 2 and shape[0] >= 1 else (3,)
+        self._desired = np.clip(real_array("u_desired", u_desired, shape), self.u_min, self.u_max)
         try:
             return self.step(x_hat, w_hat, position_cov, state_cov, traffic)
         finally:
@@ -190,20 +226,18 @@ class FilterController(PredictiveController):
     def _nominal(self, x: np.ndarray, w: np.ndarray, forecast: TrafficForecast | None,
                  flow: FlowPrediction | None, candidate: Callable[[], tuple[np.ndarray, Tail]]
                  ) -> tuple[np.ndarray, str, Any]:
-        N = self.filter.N
         if self._desired is not None:
-            return np.tile(self._desired, (N, 1)), "desired", None
+            return _over_horizon(np.atleast_2d(self._desired), self.filter.N), "desired", None
         nom = self.nominal.optimize(x, w, forecast=forecast, flow=flow)
         if nom.found:
-            U = nom.u[:N] if len(nom.u) >= N else np.vstack([nom.u, np.repeat(nom.u[-1:], N - len(nom.u), axis=0)])
-            return U, "mpc", nom
+            return _over_horizon(nom.u, self.filter.N), "mpc", nom
         return candidate()[0], "shifted-plan", nom
 
     def plan(self, x: np.ndarray, w: np.ndarray, margin: np.ndarray, cov: np.ndarray | None = None,
              forecast: TrafficForecast | None = None, flow: FlowPrediction | None = None) -> Plan:
         """Nominal plan (or the shielded desired input), then its certificate."""
         if self._expected is not None and _jumped(x, self._expected):
-            self._stored = self._backup = None  # a plan made for another state certifies nothing here
+            self._stored = self._backup = self._policy = None  # a plan made for another state certifies nothing here
         # the shifted candidate, built once and only when a step needs it: most certify the nominal
         candidate = functools.cache(functools.partial(self._candidate, x, w))
         U_nom, source, nom = self._nominal(x, w, forecast, flow, candidate)
@@ -215,7 +249,7 @@ class FilterController(PredictiveController):
                                  w_hat=w)
         # a relaxed answer or a stop the fallback chose was never checked on the nonlinear model (``checked``)
         fr = self.filter.certify(x, U_nom, w, margin, cov=cov, candidate=None if self._stored is None else candidate,
-                                 stop=stop, forecast=forecast, checked=self._provenance == "backup")
+                                 stop=stop, forecast=forecast, checked=self._provenance == "backup" and self._checked)
         self.last_result = fr
         # a plan that is not certified is applied only while no certified one exists: else the last
         # certified plan continues (the fallback), which is what makes the certificate recursive
@@ -225,8 +259,8 @@ class FilterController(PredictiveController):
         if fr.rung == "hard":
             self._store(x, w, (fr.u.copy(), fr.tail), "backup")
         elif self._stored is not None:
-            plan, rung, why = self._safest(x, w, candidate(), fr, forecast)
-            self._store(x, w, plan, rung, fallback=True)
+            plan, rung, why, checked = self._safest(x, w, candidate(), fr, forecast)
+            self._store(x, w, plan, rung, fallback=True, checked=checked)
             detail = why or detail
         cause = None if found else (FallbackCause.INFEASIBLE if fr.found else FallbackCause.of(fr.status))
         self._extras = extras = self._report(fr, U_nom, source, nom)
@@ -235,13 +269,14 @@ class FilterController(PredictiveController):
                     extras=extras)
 
     def _store(self, x: np.ndarray, w: np.ndarray, plan: tuple[np.ndarray, Tail], rung: str,
-               fallback: bool = False) -> None:
+               fallback: bool = False, checked: bool = True) -> None:
         """Keep ``plan`` (free inputs from now, its stopping reference) as the next step's candidate.
 
         ``rung`` says where it comes from (``"backup"``: a certified plan, continued); with
-        ``fallback``, its first input is also this step's fallback.
+        ``fallback``, its first input is also this step's fallback; ``checked``: it held on the
+        nonlinear model. A new certified plan is also kept as its policy (:func:`policy_poses`).
         """
-        self._stored, self._provenance = plan, rung
+        self._stored, self._provenance, self._checked = plan, rung, checked
         self._made = (np.asarray(x, dtype=float).copy(), np.asarray(w, dtype=float).copy())
         self._backup = plan[0][0].copy() if fallback else None
         if self.filter.ancillary:
@@ -249,32 +284,50 @@ class FilterController(PredictiveController):
             self._expected = self._xbar[1]
         else:
             self._expected = self.filter.open_loop.step(x, plan[0][0], w)
+        if not fallback:
+            tail = plan[1]
+            self._policy = _Policy(plan[0].copy(), self._xbar, tail, w if tail.w_ff is None else tail.w_ff, 0)
+        elif rung == "backup" and self._policy is not None:
+            self._policy = self._policy.older()
+        else:
+            self._policy = None
 
     def _safest(self, x: np.ndarray, w: np.ndarray, candidate: tuple[np.ndarray, Tail], fr: FilterResult,
-                forecast: TrafficForecast | None) -> tuple[tuple[np.ndarray, Tail], str, str | None]:
-        """The fallback plan of a step with no certified answer, its rung, and why it replaced the stored one.
+                forecast: TrafficForecast | None) -> tuple[tuple[np.ndarray, Tail], str, str | None, bool]:
+        """The fallback plan of a step with no certified answer, its rung, why it replaced the stored one, and
+        whether it held on the nonlinear model.
 
         The stored plan continued while it keeps every hull clearance, to within :data:`RECHECK_TOL`,
         on the nonlinear model under every corner of the box, from the present estimate and against
-        the present traffic forecast (its hold too, for the forecast's hold time). New information
-        can break it (a vessel at rest that leaves, an estimate that moved more than its covariance
-        said): then, of that plan, the relaxed answer (``"relaxed-plan"``) and stopping here
-        (``"stop-here"``), the one whose least clearance is largest.
+        the present traffic forecast (its hold too, for the forecast's hold time). When the shifted
+        plan does not, but the last certified plan's own policy, continued from here, does
+        (:func:`policy_poses`: the shift holds the stopping policy's first step as a feedforward
+        input, which loses what the saturating policy keeps), the policy's input is applied, rung
+        ``"backup"``. New information can break both (a vessel at rest that leaves, an estimate that
+        moved more than its covariance said): then, of that plan, the relaxed answer
+        (``"relaxed-plan"``) and stopping here (``"stop-here"``), the one whose least clearance is largest.
         """
         f = self.filter
         tau = self.dt * (f.N + f.M)
 
+        def held(tail: Tail) -> float:  # the hold point against the traffic, for the forecast's hold time
+            if forecast is None or not len(forecast):
+                return float("inf")
+            return float(forecast.hull_distances(f.barriers.hull, tail.p_star[None, :], tail.ref[-1:, 4], tau,
+                                                 hold=True)[0].min())
+
         def clearance(plan: tuple[np.ndarray, Tail]) -> float:
-            V, tail = plan
-            least = f.clearance(x, V, tail, forecast, w)
-            if forecast is not None and len(forecast):
-                held = forecast.hull_distances(f.barriers.hull, tail.p_star[None, :], tail.ref[-1:, 4], tau, hold=True)
-                least = min(least, float(held[0].min()))
-            return least
+            return min(f.clearance(x, plan[0], plan[1], forecast, w), held(plan[1]))
 
         kept = clearance(candidate)
         if kept >= -RECHECK_TOL:
-            return candidate, self._provenance, None
+            return candidate, self._provenance, None, True
+        if self._provenance == "backup" and self._policy is not None:  # the certified policy itself, continued
+            poses, u0 = self._policy.poses(f, x, np.vstack([f.disturbance.vertices(), f.disturbance.center]))
+            policy = min(pose_clearance(f.barriers, poses, forecast, self.dt), held(self._policy.tail))
+            if policy >= -RECHECK_TOL:  # stored with it, the shifted plan is the next linearization, unchecked
+                why = f"the shifted plan no longer keeps clear ({kept:.3f} m); its policy keeps {policy:.3f} m"
+                return (np.vstack([u0, candidate[0][1:]]), candidate[1]), "backup", why, False
         options = [(kept, 2, candidate, self._provenance)]
         if fr.found:
             options.append((clearance((fr.u, fr.tail)), 1, (fr.u.copy(), fr.tail), "relaxed-plan"))
@@ -282,7 +335,7 @@ class FilterController(PredictiveController):
         here = (V_here, tail_here.with_feedforward(w))
         options.append((clearance(here), 0, here, "stop-here"))
         best, _, plan, rung = max(options, key=lambda o: (o[0], o[1]))
-        return plan, rung, f"the stored plan no longer keeps clear ({kept:.3f} m); {rung} keeps {best:.3f} m"
+        return plan, rung, f"the stored plan no longer keeps clear ({kept:.3f} m); {rung} keeps {best:.3f} m", False
 
     @staticmethod
     def _report(fr: FilterResult, U_nom: np.ndarray, source: str, nom: Any) -> dict[str, Any]:

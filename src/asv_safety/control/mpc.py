@@ -60,14 +60,17 @@ class MpcController(PredictiveController):
         The traffic its problem has rows for.
     fallback_shield : SafetyShield, optional
         What the fallback ladder's input passes through (``controller.fallback = "shield"``).
+    shield_answers : bool
+        The optimizer's answers pass through it too (``controller.shield = "always"``).
     """
 
     def __init__(self, mode: str, model: CyberShipII, barriers: BarrierSet,
                  reference: Callable[[np.ndarray], np.ndarray], config: ControllerConfig, problem: NlpProblem,
                  kappa: float = 0.0, deadline: float | None = None, realtime: bool = False,
-                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None) -> None:
+                 traffic: TrafficModel | None = None, fallback_shield: SafetyShield | None = None,
+                 shield_answers: bool = False) -> None:
         super().__init__(mode, model, barriers, config.dt, config.u_min, config.u_max, kappa, deadline,
-                         realtime, traffic, fallback_shield)
+                         realtime, traffic, fallback_shield, shield_answers)
         self.reference = reference
         self.problem = problem
         self.N = config.horizon

@@ -141,6 +141,15 @@ class ControllerConfig:
     keeps every barrier for every flow of the set and ends at rest at a clear hold point), else the
     ladder's input; ``"ladder"``: the ladder's input as it is (the paper's methods alone, which have no
     terminal set and can lose feasibility for good)."""
+    shield: str = "auto"
+    """With ``fallback = "shield"``, which inputs of the optimization modes pass through the certificate:
+    ``"fallback"`` the fallback ladder's only; ``"always"`` every step's, the optimizer's answer too (its
+    plan is the sequence the certificate stays closest to, and the certificate's last plan continues
+    when no plan near the answer certifies): the mode is then recursively feasible as ``filter`` is,
+    for a certificate per step; ``"auto"``: ``"always"`` for ``rmpc-cbf``, the reference mode, whose
+    contract is every barrier for every flow of the set, ``"fallback"`` for the paper's baselines
+    (``mpc``, ``mpc-cbf``, ``rmpc-hard``), which run as the paper's comparisons show them
+    (``docs/decisions.md``, *Fallback ladder*)."""
     realtime: bool = False
     """Enforce the deadline on the wall clock (hardware in the loop): IPOPT stops at it and a later answer
     is replaced by the fallback ladder. Off by default, so that a simulated run depends only on the
@@ -174,6 +183,10 @@ class ControllerConfig:
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "fallback", check.choice("controller.fallback", self.fallback, ("shield", "ladder")))
+        check.set_field(self, "shield", check.choice("controller.shield", self.shield, ("auto", "fallback", "always")))
+        if self.shield == "always" and self.fallback != "shield":
+            raise ConfigError('controller.shield = "always" needs controller.fallback = "shield" (the certificate '
+                              f"the answers pass through), got fallback = {self.fallback!r}", field="controller.shield")
         check.set_field(self, "realtime", check.boolean("controller.realtime", self.realtime))
         check.set_field(self, "share_plans", check.boolean("controller.share_plans", self.share_plans))
         check.set_field(self, "passing", check.choice("controller.passing", self.passing, ("any", "starboard")))
@@ -194,6 +207,10 @@ class ControllerConfig:
     def wall_time_limit(self) -> float | None:
         """The solvers' wall-clock limit (s): the deadline with ``realtime``, else ``None``."""
         return self.deadline if self.realtime else None
+
+    def shields_answers(self, mode: str) -> bool:
+        """Whether the answers of ``mode``'s optimizer pass through the certificate (``shield``)."""
+        return self.fallback == "shield" and (self.shield == "always" or (self.shield == "auto" and mode == "rmpc-cbf"))
 
     def nlp_solver(self, constrained: bool) -> str:
         """``"auto"`` -> sqpmethod for bound-only problems, IPOPT when barrier constraints are present."""

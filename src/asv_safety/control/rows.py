@@ -53,7 +53,8 @@ from ..traffic_forecast import TrafficForecast
 from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "corner_rollouts", "nonlinear_clearance"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "corner_rollouts", "nonlinear_clearance",
+           "pose_clearance"]
 
 _TrafficAt = Callable[[np.ndarray, "float | None"], tuple[np.ndarray, np.ndarray]]
 """``traffic(points, radius) -> (d, g)``: the traffic's clearances of a circle of ours at the points."""
@@ -345,7 +346,11 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
     """
     if not len(barriers) and forecast is None:
         return float("inf")
-    X = corner_rollouts(rollouts, box, x0, V, tail, w_nom)
+    return pose_clearance(barriers, corner_rollouts(rollouts, box, x0, V, tail, w_nom), forecast, rollouts.dt)
+
+
+def pose_clearance(barriers: BarrierSet, X: np.ndarray, forecast: TrafficForecast | None, dt: float) -> float:
+    """The least hull clearance (m) of rollouts' poses ``X`` (n, K, 3), step ``k`` at ``(k + 1) dt`` from now."""
     P = X[..., :2]
     least = float("inf")
     if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")
@@ -353,7 +358,7 @@ def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: Dis
         q = barriers.hull.centres(P, X[..., 2]) if circles else P
         least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
     if forecast is not None:  # each rollout's step k against the traffic k dt ahead, circle by circle
-        tau = np.tile(rollouts.dt * np.arange(1, P.shape[1] + 1), P.shape[0])
+        tau = np.tile(dt * np.arange(1, P.shape[1] + 1), P.shape[0])
         d = forecast.hull_distances(barriers.hull, P.reshape(-1, 2), X[..., 2].reshape(-1), tau)[0]
         least = min(least, float(d.min(initial=np.inf)))
     return least

@@ -1,0 +1,50 @@
+"""The certified plan's own feedback policy as the backup, where its shifted copy no longer keeps clear."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from asv_safety import FallbackWarning, make_controller, simulate
+from asv_safety.campaign import generate_episode
+from asv_safety.control.ancillary import policy_poses
+from asv_safety.control.rows import corner_rollouts
+
+
+def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
+    """The NumPy policy (free steps in feedback around the nominal, then the stopping policy) and the
+    compiled rollouts of the nonlinear check are the same policy: same poses under every corner."""
+    flt = make_controller(paper, "filter").filter
+    x, w = np.array([6.0, 2.6, 0.2, 0.35, -0.05, 0.02]), np.array([0.5, -0.4])
+    V, tail = flt.stop_here(x, w)
+    V = V + np.array([0.3, -0.2, 0.1])  # not a stop: the feedback then has work to do
+    tail = tail.with_feedforward(w)
+    Xbar = flt.open_loop.states(x, V, w) if flt.ancillary else None
+    flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center])
+    poses, u0 = policy_poses(flt.law, flt.open_loop.step, x, V, Xbar, tail, 0, flows, w)
+    np.testing.assert_allclose(poses, corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w), atol=1e-9)
+    np.testing.assert_allclose(u0, V[0], atol=1e-12)  # at the nominal's own start the feedback is zero
+    # one step later, from where the centre flow put the vessel: the same policy, one step on
+    x1 = flt.open_loop.step(x, u0, flows[-1])
+    later, _ = policy_poses(flt.law, flt.open_loop.step, x1, V, Xbar, tail, 1, flows, w)
+    assert later.shape == poses.shape
+    np.testing.assert_allclose(later[-1, :-1], poses[-1, 1:], atol=1e-9)  # the centre's rollout, shifted
+
+def test_with_perfect_information_the_backup_continues_the_certified_policy(paper):
+    """``clutter`` episode 9 with perfect information: at 29.8 s the shifted plan fails its re-check by 6 cm
+    (its first stopping step, held as a feedforward input, loses what the saturating policy keeps) and
+    nothing new certifies. The certified policy itself, continued, keeps clear: every fallback step
+    applies it (rung ``backup``), none is relaxed or a stop, and the true trajectory keeps every barrier."""
+    sc = generate_episode(paper, 9, seed=0, family="clutter")
+    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        res = simulate(sc, mode="filter", t_max=34.0)
+    fallbacks = [i.fallback for i in res.infos if i.fallback is not None]
+    assert fallbacks and {f.rung for f in fallbacks} == {"backup"}, [f.rung for f in fallbacks]
+    assert any("its policy keeps" in f.detail for f in fallbacks)
+    assert res.h.min() >= 0.0
+    bs = sc.barrier_set()
+    assert min(float(bs.clearances(x[:2], x[2]).min()) for x in res.x) >= 0.0
