@@ -26,7 +26,7 @@ NO_FLOW = Variant("mpc-cbf", ("controller.flow_model=none",), label="mpc-cbf-nof
 """The paper's Fig. 3 baseline: a conventional MPC-DCBF whose predictions ignore the flow."""
 
 ALONE = Variant("rmpc-cbf", ('controller.shield="fallback"',), label="rmpc-cbf-alone")
-"""The paper's RMPC-CBF as it is: its answers applied without the certificate (which only its fallback meets)."""
+"""The paper's RMPC-CBF, its answers applied as they are (only its fallback ladder meets the certificate)."""
 
 PAPER_HULL = tuple(Variant(mode, ('vessel.hull="circle"',), label=f"{mode}-circle") for mode in ("rmpc-cbf", "filter"))
 """The paper's RMPC-CBF and the filter with the paper's hull model, one circle of half the diagonal."""
@@ -36,7 +36,7 @@ LABELS = {"mpc": "nominal MPC, no barriers",
           NO_FLOW.label: "non-robust MPC-DCBF that does not know the flow (paper Fig. 3)",
           "rmpc-hard": "RMPC, hard state constraints (paper Fig. 5)",
           "rmpc-cbf": "RMPC-CBF, each answer through the certificate (the default)",
-          ALONE.label: "RMPC-CBF alone, the paper's method (paper Fig. 4)",
+          ALONE.label: "the paper's RMPC-CBF, its answers as they are (paper Fig. 4)",
           "filter": "tracking MPC + robust CBF safety filter (this library)",
           PAPER_HULL[0].label: "RMPC-CBF with the paper's hull, one circle of half the diagonal",
           PAPER_HULL[1].label: "the safety filter with the paper's one circle"}
@@ -69,10 +69,11 @@ def reading(rows: dict[str, dict]) -> list[str]:
                    f"`{NO_FLOW.label}` {_safety(r)} and {_outcome(r)}{known}.")
     if "mpc" in rows:
         out.append(f"- The plain `mpc` without barriers {_safety(rows['mpc'])}.")
-    if "rmpc-hard" in rows and "rmpc-cbf" in rows:
+    paper_cbf = ALONE.label if ALONE.label in rows else "rmpc-cbf"  # the paper's method, for its questions
+    if "rmpc-hard" in rows and paper_cbf in rows:
         out.append("- Does RMPC with hard constraints touch the banks (Fig. 5)? "
                    f"`rmpc-hard` {_safety(rows['rmpc-hard'])}; RMPC-CBF keeps "
-                   f"{_f(rows['rmpc-cbf']['min_clearance_border'])} m from a bank.")
+                   f"{_f(rows[paper_cbf]['min_clearance_border'])} m from a bank.")
     if ALONE.label in rows:
         r = rows[ALONE.label]
         out.append(f"- Is RMPC-CBF safe, as the paper claims (Fig. 4)? `{ALONE.label}` {_safety(r)} and "
@@ -84,8 +85,8 @@ def reading(rows: dict[str, dict]) -> list[str]:
                    f"{r['modified_steps']} of its {r['steps']} inputs.")
     if "filter" in rows:
         r = rows["filter"]
-        faster = (f" ({rows['rmpc-cbf']['solve_ms_median'] / r['solve_ms_median']:.1f}x faster than RMPC-CBF)"
-                  if "rmpc-cbf" in rows else "")
+        faster = (f" ({rows[paper_cbf]['solve_ms_median'] / r['solve_ms_median']:.1f}x faster than RMPC-CBF)"
+                  if paper_cbf in rows else "")
         out.append(f"- The safety filter {_safety(r)}, {_outcome(r)}, at a median {r['solve_ms_median']:.1f} ms "
                    f"per step{faster}.")
     for v in PAPER_HULL:
@@ -160,7 +161,10 @@ def main(argv: list[str] | None = None) -> dict:
     runs = [named.get((v.mode, v.settings), v) for v in (parse_variant(m) for m in args.modes.split(","))]
     results = compare(scenario, runs, seed=args.seed, out_dir=args.out, t_max=args.t_max, jobs=args.jobs,
                       progress=True)
-    rows = {r.name: {**comparison_row(r), **{k: r.summary()[k] for k in ("modified_steps", "steps")}} for r in results}
+    rows = {}
+    for r in results:
+        summary = r.summary()
+        rows[r.name] = {**comparison_row(r), "modified_steps": summary["modified_steps"], "steps": summary["steps"]}
     out_rel = Path(args.out).resolve()
     try:
         out_rel = out_rel.relative_to(ROOT)

@@ -37,6 +37,8 @@ def test_a_desired_sequence_is_certified_and_its_safe_first_input_left_as_it_is(
     for bad in (np.zeros((0, 3)), np.zeros((2, 2)), np.zeros(4)):
         with pytest.raises(DimensionError, match="u_desired"):
             guard.filter(calm, w, bad)
+    with pytest.raises(ConfigError, match="u_desired.*ragged"):
+        guard.filter(calm, w, [[0.0, 1.0, 1.0], [0.0, 1.0]])
 
 
 def test_shield_always_needs_the_certificate_and_a_known_value(paper):
@@ -60,6 +62,10 @@ def _run(scenario, mode, x0, steps):
     """Closed loop on the exact state and flow: the least true hull clearance, and each step's report."""
     plant, flow, bs = CyberShipII(scenario.vessel), scenario.flow_field(), scenario.barrier_set()
     ctrl = make_controller(scenario, mode)
+    resets = []
+    if ctrl.fallback_shield is not None:  # count what forgets the shield's certified plan during the run
+        real = ctrl.fallback_shield.reset
+        ctrl.fallback_shield.reset = lambda: (resets.append(1), real())
     x, least, infos, applied = x0.copy(), np.inf, [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FallbackWarning)
@@ -69,7 +75,7 @@ def _run(scenario, mode, x0, steps):
             applied.append(F)
             x = plant.step(x, F, flow(x[:2]), scenario.controller.dt)
             least = min(least, float(bs.clearances(x[:2], x[2]).min()))
-    return least, infos, np.array(applied)
+    return least, infos, np.array(applied), len(resets)
 
 
 def test_every_answer_of_an_mpc_without_barriers_through_the_shield_keeps_clear(paper):
@@ -79,10 +85,11 @@ def test_every_answer_of_an_mpc_without_barriers_through_the_shield_keeps_clear(
     and the reports say what the optimizer asked (``nominal_u``) and what the shield did."""
     x0 = np.array([13.7, 1.4, 0.19, 0.42, -0.11, 0.0])  # where the barrier-free MPC cuts past obstacle 2
     base = no_budget(paper)
-    alone, _, _ = _run(_with(base, shield="fallback"), "mpc", x0, 40)
+    alone, _, _, _ = _run(_with(base, shield="fallback"), "mpc", x0, 40)
     assert alone < 0.0, "the barrier-free MPC must run into the obstacle for this test to mean anything"
-    least, infos, applied = _run(_with(base, shield="always"), "mpc", x0, 40)
+    least, infos, applied, resets = _run(_with(base, shield="always"), "mpc", x0, 40)
     assert least >= 0.0, least
+    assert resets == 0  # its certified plan is kept from one answer to the next: that is the backup
     rungs = [i.extras["shield_rung"] for i in infos]
     assert set(rungs) <= CERTIFIED_RUNGS, rungs
     asked = np.array([i.extras["nominal_u"] for i in infos])

@@ -101,6 +101,26 @@ def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np
     policy's first input as a free step) is the same policy to first order only: where the stopping
     policy saturates, its first step held as a feedforward input can lose centimetres the policy keeps.
 
+    Parameters
+    ----------
+    law : HoldLaw
+    step : callable
+        ``step(x, u, w) -> x+``, the model's step.
+    x : ndarray, shape (6,)
+        Where the vessel is now.
+    V : ndarray, shape (N, 3)
+        The plan's free feedforward inputs.
+    Xbar : ndarray, shape (N+1, 6) or None
+        Their nominal, with ancillary feedback.
+    tail : Tail
+        The stopping reference (M points).
+    age : int
+        Steps since the plan was made (``>= 0``; beyond ``N`` the policy is in its stopping part).
+    flows : ndarray, shape (n_flows, 2)
+        Each rollout's constant flow.
+    w_ff : ndarray, shape (2,)
+        The stopping policy's feedforward flow.
+
     Returns
     -------
     poses : ndarray, shape (n_flows, N + M, 3)

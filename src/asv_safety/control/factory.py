@@ -132,8 +132,8 @@ def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -
         return shield
     except ConfigError as exc:
         raise ConfigError(f"{exc}; the fallback of mode {mode!r} passes through the filter's "
-                          'certificate (controller.fallback = "shield"): set controller.fallback = "ladder" to '
-                          "run without it", field=exc.field) from exc
+                          'certificate (controller.fallback = "shield"): set controller.fallback = "ladder" '
+                          '(and controller.shield = "fallback") to run without it', field=exc.field) from exc
 
 
 def _filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
@@ -227,7 +227,8 @@ def make_shield(scenario: Scenario, *, model: CyberShipII | None = None) -> Shie
     """A shield for any policy on a scenario: its ``filter`` mode's robust certificate.
 
     ``shield.filter(x_hat, w_hat, u_desired, position_cov=None) -> (F, info)`` returns the safe
-    thrust nearest the desired one; ``shield.reset()`` between episodes.
+    thrust nearest the desired one (``u_desired`` (3,), or a desired sequence (k, 3));
+    ``shield.reset()`` between episodes.
     """
     if not hasattr(scenario, "controller"):
         raise ConfigError(f"shield needs a Scenario, got {type(scenario).__name__}")

@@ -151,8 +151,17 @@ def shield_answer(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndar
     a plan near ``U``, or, when none near it certifies, the certificate's last plan continued: the
     backup that keeps the mode recursively feasible, as in ``filter``). An uncertified answer of the
     shield (a relaxed plan, stopping here) does not replace ``F``: the optimizer's answer keeps its
-    own constraints. The extras: ``nominal_u`` (``F``, so that a run counts the steps the shield
-    modified, as for ``filter``) and ``shield_rung``.
+    own constraints, robust in the rmpc modes (a mode without barrier rows has, at such a step,
+    no guarantee from either). The shield keeps what it stored then as an uncertified plan, which
+    its next step checks on the nonlinear model before applying it as it is.
+
+    Returns
+    -------
+    F : ndarray, shape (3,)
+        The input to apply.
+    extras : dict
+        ``nominal_u`` (``F``, so that a run counts the steps the shield modified, as for ``filter``)
+        and ``shield_rung`` (the shield's rung).
     """
     F_safe, info = shield.filter(x, w, U, state_cov=cov, traffic=traffic)
     own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung

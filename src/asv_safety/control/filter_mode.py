@@ -117,7 +117,7 @@ class FilterController(PredictiveController):
         self._xbar: np.ndarray | None = None  # the stored plan's nominal states (its feedback's, with ancillary)
         self._extras: dict[str, Any] = {}  # the latest plan's report (its "modified" follows the applied input)
         self._made: tuple[np.ndarray, np.ndarray] | None = None  # the state and flow estimate the stored plan is from
-        self._checked = True  # the stored plan held on the nonlinear model when it was stored
+        self._checked = True  # the stored plan is trusted (certified, or its re-check within RECHECK_TOL)
         self._policy: _Policy | None = None  # the last certified plan as the policy it was certified as, and its age
 
     def reset(self) -> None:
@@ -192,9 +192,9 @@ class FilterController(PredictiveController):
                traffic: Any = None) -> tuple[np.ndarray, StepInfo]:
         """Certify a desired input from any source (a policy, a joystick, a PID) instead of the nominal MPC.
 
-        The desired input held over the horizon (or a desired sequence, its last input held beyond
-        its end) is the sequence the certificate stays closest to; the step is otherwise the
-        controller's own (checks, margins, fallback).
+        The desired input held over the horizon (or a desired sequence, cut to the certificate's
+        free steps or its last input held beyond its end) is the sequence the certificate stays
+        closest to; the step is otherwise the controller's own (checks, margins, fallback).
 
         Parameters
         ----------
@@ -215,7 +215,10 @@ class FilterController(PredictiveController):
         info : StepInfo
             ``extras["modified"]`` tells how far it had to move.
         """
-        shape = np.shape(u_desired)
+        try:
+            shape = np.shape(u_desired)
+        except ValueError:  # ragged: real_array names the argument
+            shape = ()
         shape = (shape[0], 3) if len(shape) == 2 and shape[0] >= 1 else (3,)
         self._desired = np.clip(real_array("u_desired", u_desired, shape), self.u_min, self.u_max)
         try:
@@ -273,8 +276,9 @@ class FilterController(PredictiveController):
         """Keep ``plan`` (free inputs from now, its stopping reference) as the next step's candidate.
 
         ``rung`` says where it comes from (``"backup"``: a certified plan, continued); with
-        ``fallback``, its first input is also this step's fallback; ``checked``: it held on the
-        nonlinear model. A new certified plan is also kept as its policy (:func:`policy_poses`).
+        ``fallback``, its first input is also this step's fallback; ``checked``: it may be applied
+        as it is without a new nonlinear check (certified, or its re-check within
+        :data:`RECHECK_TOL`). A new certified plan is also kept as its policy (:func:`policy_poses`).
         """
         self._stored, self._provenance, self._checked = plan, rung, checked
         self._made = (np.asarray(x, dtype=float).copy(), np.asarray(w, dtype=float).copy())
