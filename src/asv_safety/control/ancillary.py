@@ -103,11 +103,10 @@ def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np
 
     Parameters
     ----------
-    law : HoldLaw
-    step : callable
-        ``step(x, u, w) -> x+``, the model's step.
+    law, step : HoldLaw and callable
+        As for :func:`continued`.
     x : ndarray, shape (6,)
-        Where the vessel is now.
+        The state the rollouts start from.
     V : ndarray, shape (N, 3)
         The plan's free feedforward inputs.
     Xbar : ndarray, shape (N+1, 6) or None
