@@ -10,7 +10,7 @@ import numpy as np
 from asv_safety import FallbackWarning, make_controller, simulate
 from asv_safety.campaign import generate_episode
 from asv_safety.control.ancillary import policy_poses
-from asv_safety.control.rows import corner_rollouts
+from asv_safety.control.rows import check_flows, corner_rollouts
 
 
 def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
@@ -22,7 +22,7 @@ def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
     V = V + np.array([0.3, -0.2, 0.1])  # not a stop: the feedback then has work to do
     tail = tail.with_feedforward(w)
     Xbar = flt.open_loop.states(x, V, w) if flt.ancillary else None
-    flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center])
+    flows = check_flows(flt.disturbance)
     poses, u0 = policy_poses(flt.law, flt.open_loop.step, x, V, Xbar, tail, 0, flows, w)
     np.testing.assert_allclose(poses, corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w), atol=1e-9)
     np.testing.assert_allclose(u0, V[0], atol=1e-12)  # at the nominal's own start the feedback is zero

@@ -37,7 +37,7 @@ from .hold import HoldLaw
 if TYPE_CHECKING:
     from .rollout import Tail
 
-__all__ = ["continued", "feedback", "policy_poses", "reference_at"]
+__all__ = ["continued", "fed", "feedback", "policy_poses", "reference_at"]
 
 
 def reference_at(xbar: Any, ops: Ops = NUMPY) -> Any:
@@ -56,6 +56,11 @@ def feedback(law: HoldLaw, x: Any, xbar: Any, ops: Ops = NUMPY) -> Any:
     """
     ref = reference_at(xbar, ops)
     return law.track(x, ref, ops, smooth=True) - law.track(xbar, ref, ops, smooth=True)
+
+
+def fed(law: HoldLaw, x: np.ndarray, v: np.ndarray, xbar: np.ndarray) -> np.ndarray:
+    r"""A free step's input in feedback: :math:`\operatorname{sat}(v + \kappa(x, \bar x))` (3,)."""
+    return np.clip(v + feedback(law, x, xbar), law.u_min, law.u_max)
 
 
 def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.ndarray, w: np.ndarray
@@ -84,7 +89,7 @@ def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.nd
     out = np.empty_like(np.asarray(V, dtype=float))
     xk = np.asarray(x, dtype=float)
     for k in range(len(out)):
-        out[k] = np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
+        out[k] = fed(law, xk, V[k], Xbar[k])
         xk = step(xk, out[k], w)
     return out, xk
 
@@ -134,7 +139,7 @@ def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np
         for j in range(poses.shape[1]):
             k = age + j
             if k < len(V):
-                u = V[k] if Xbar is None else np.clip(V[k] + feedback(law, xk, Xbar[k]), law.u_min, law.u_max)
+                u = V[k] if Xbar is None else fed(law, xk, V[k], Xbar[k])
             else:
                 u = law.track(xk, refs[k - len(V)], w_ff=w_ff)
             u0 = np.asarray(u, dtype=float).copy() if u0 is None else u0

@@ -124,6 +124,11 @@ class FallbackLadder:
         return braking_action(self.model, x, w, self.u_min, self.u_max, anchor=self._anchor), "brake"
 
 
+def _rung(info: StepInfo) -> str:
+    """The rung of the shield's own step: its fallback's, else its certificate's."""
+    return info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
+
+
 def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndarray, rung: str,
                    cov: np.ndarray | None, traffic: Any) -> tuple[np.ndarray, str, str]:
     """The ladder's input ``F`` (3,) of rung ``rung`` through ``shield``: the input to apply, its rung and what
@@ -135,7 +140,7 @@ def through_shield(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.nda
     lost, so ``F`` is then applied as it is, with its own rung.
     """
     F_safe, info = shield.filter(x, w, F, state_cov=cov, traffic=traffic)
-    own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
+    own = _rung(info)
     if own not in CERTIFIED_RUNGS:
         return F, rung, f"the certificate found no certified plan ({own}): {rung} as it is"
     return np.asarray(F_safe, dtype=float), "shield", f"{rung} through the certificate ({own})"
@@ -164,6 +169,6 @@ def shield_answer(shield: SafetyShield, x: np.ndarray, w: np.ndarray, F: np.ndar
         and ``shield_rung`` (the shield's rung).
     """
     F_safe, info = shield.filter(x, w, U, state_cov=cov, traffic=traffic)
-    own = info.extras.get("rung", "hard") if info.fallback is None else info.fallback.rung
+    own = _rung(info)
     applied = np.asarray(F_safe, dtype=float) if own in CERTIFIED_RUNGS else np.asarray(F, dtype=float)
     return applied, {"nominal_u": np.asarray(F, dtype=float).copy(), "shield_rung": own}

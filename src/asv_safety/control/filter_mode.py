@@ -32,7 +32,7 @@ from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, Ste
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
-from .rows import corner_rollouts, pose_clearance
+from .rows import check_flows, corner_rollouts, pose_clearance
 
 __all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
 
@@ -327,7 +327,7 @@ class FilterController(PredictiveController):
         if kept >= -RECHECK_TOL:
             return candidate, self._provenance, None, True
         if self._provenance == "backup" and self._policy is not None:  # the certified policy itself, continued
-            poses, u0 = self._policy.poses(f, x, np.vstack([f.disturbance.vertices(), f.disturbance.center]))
+            poses, u0 = self._policy.poses(f, x, check_flows(f.disturbance))
             policy = min(pose_clearance(f.barriers, poses, forecast, self.dt), held(self._policy.tail))
             if policy >= -RECHECK_TOL:  # stored with it, the shifted plan is the next linearization, unchecked
                 why = f"the shifted plan no longer keeps clear ({kept:.3f} m); its policy keeps {policy:.3f} m"

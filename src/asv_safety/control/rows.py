@@ -53,8 +53,8 @@ from ..traffic_forecast import TrafficForecast
 from .rollout import Linearization, Tail, VertexRollouts
 from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "corner_rollouts", "nonlinear_clearance",
-           "pose_clearance"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "check_flows", "corner_rollouts",
+           "nonlinear_clearance", "pose_clearance"]
 
 _TrafficAt = Callable[[np.ndarray, "float | None"], tuple[np.ndarray, np.ndarray]]
 """``traffic(points, radius) -> (d, g)``: the traffic's clearances of a circle of ours at the points."""
@@ -325,12 +325,17 @@ class _Moving:
         return lambda points, radius: forecast.hold_distances(points, K * self.dt, radius)
 
 
+def check_flows(box: DisturbanceSet) -> np.ndarray:
+    """The flows the nonlinear check holds constant (5, 2): every corner of ``box``, then its centre."""
+    return np.vstack([box.vertices(), box.center[None, :]])
+
+
 def corner_rollouts(rollouts: VertexRollouts, box: DisturbanceSet, x0: np.ndarray, V: np.ndarray, tail: Tail,
                     w_nom: np.ndarray | None = None) -> np.ndarray:
     """A plan's poses (5, N + M, 3) on the nonlinear model under each corner of ``box`` and, last, its centre,
     with the tail's frozen feedforward (the box's centre when none is fixed yet).
     """
-    flows = np.vstack([box.vertices(), box.center[None, :]])
+    flows = check_flows(box)
     return rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center, w_nom)
 
 
