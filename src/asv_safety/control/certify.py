@@ -45,7 +45,11 @@ from .rollout import Linearization, OpenLoop, Prediction, Tail, VertexRollouts
 from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
 from .terminal import TerminalSet
 
-__all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
+__all__ = ["AS_SHIFTED", "FilterConfig", "FilterResult", "RobustCbfFilter"]
+
+AS_SHIFTED = "the candidate (the shifted certified plan)"
+"""The detail of a hard answer that is the shifted certified plan as it is, certified for its linear rows
+alone (it held on the nonlinear model when it was certified, one step before)."""
 
 _VERIFY_TOL = 1e-6
 """A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
@@ -225,7 +229,7 @@ class RobustCbfFilter:
         base = first if self._certified(ctx, first, nonlinear=not checked) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
-            return self._result(ctx, base, "hard", f"the candidate ({what})", None, None)
+            return self._result(ctx, base, "hard", AS_SHIFTED if checked else f"the candidate ({what})", None, None)
         return found
 
     def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:

@@ -29,7 +29,7 @@ from ..traffic_forecast import TrafficForecast, TrafficModel
 from .ancillary import continued, policy_poses
 from .backup import StopPlanner
 from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
-from .certify import FilterResult, RobustCbfFilter
+from .certify import AS_SHIFTED, FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
 from .rows import check_flows, corner_rollouts, pose_clearance
@@ -75,8 +75,13 @@ class _Policy:
         return dataclasses.replace(self, age=self.age + 1)
 
     def poses(self, f: RobustCbfFilter, x: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Its poses from ``x`` one step after ``age`` (:func:`policy_poses`) and its input there."""
-        return policy_poses(f.law, f.open_loop.step, x, self.V, self.Xbar, self.tail, self.age + 1, flows, self.w_ff)
+        """Its poses from ``x`` one step after ``age`` (:func:`policy_poses`) and its input there: while its
+        free inputs last, only the steps its certificate checked (its ``N + M`` steps, less those gone by),
+        since each later step of the rollout holds the hold point longer than the certificate's check did.
+        """
+        a = self.age + 1
+        poses, u0 = policy_poses(f.law, f.open_loop.step, x, self.V, self.Xbar, self.tail, a, flows, self.w_ff)
+        return (poses[:, : poses.shape[1] - a] if a < len(self.V) else poses), u0
 
 
 class FilterController(PredictiveController):
@@ -259,8 +264,8 @@ class FilterController(PredictiveController):
         found = fr.rung == "hard" or (fr.found and self._stored is None)
         self._expected = None
         detail = fr.detail or f"no certified plan ({fr.rung} rung)"
-        if fr.rung == "hard":
-            self._store(x, w, (fr.u.copy(), fr.tail), "backup")
+        if fr.rung == "hard":  # the shifted plan as it is continues the policy it was certified as
+            self._store(x, w, (fr.u.copy(), fr.tail), "backup", policy=fr.detail != AS_SHIFTED)
         elif self._stored is not None:
             plan, rung, why, checked = self._safest(x, w, candidate(), fr, forecast)
             self._store(x, w, plan, rung, fallback=True, checked=checked)
@@ -272,13 +277,15 @@ class FilterController(PredictiveController):
                     extras=extras)
 
     def _store(self, x: np.ndarray, w: np.ndarray, plan: tuple[np.ndarray, Tail], rung: str,
-               fallback: bool = False, checked: bool = True) -> None:
+               fallback: bool = False, checked: bool = True, policy: bool = True) -> None:
         """Keep ``plan`` (free inputs from now, its stopping reference) as the next step's candidate.
 
         ``rung`` says where it comes from (``"backup"``: a certified plan, continued); with
         ``fallback``, its first input is also this step's fallback; ``checked``: it may be applied
         as it is without a new nonlinear check (certified, or its re-check within
-        :data:`RECHECK_TOL`). A new certified plan is also kept as its policy (:func:`policy_poses`).
+        :data:`RECHECK_TOL`). A new certified plan is also kept as its policy (:func:`policy_poses`),
+        unless ``policy`` is false: the shifted plan certified as it is, for its linear rows alone,
+        continues the policy of the plan it was shifted from, the last one checked on the nonlinear model.
         """
         self._stored, self._provenance, self._checked = plan, rung, checked
         self._made = (np.asarray(x, dtype=float).copy(), np.asarray(w, dtype=float).copy())
@@ -288,7 +295,7 @@ class FilterController(PredictiveController):
             self._expected = self._xbar[1]
         else:
             self._expected = self.filter.open_loop.step(x, plan[0][0], w)
-        if not fallback:
+        if not fallback and policy:
             tail = plan[1]
             self._policy = _Policy(plan[0].copy(), self._xbar, tail, w if tail.w_ff is None else tail.w_ff, 0)
         elif rung == "backup" and self._policy is not None:
