@@ -14,15 +14,36 @@ from asv_safety.control.filter_mode import _Policy
 from asv_safety.control.rows import check_flows, corner_rollouts
 
 
-def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
-    """The NumPy policy (free steps in feedback around the nominal, then the stopping policy) and the
-    compiled rollouts of the nonlinear check are the same policy: same poses under every corner."""
+def _plan(paper):
+    """A filter and a plan that is not a stop (the feedback then has work to do) at a state in motion:
+    ``flt, x, w, V, tail, Xbar``."""
     flt = make_controller(paper, "filter").filter
     x, w = np.array([6.0, 2.6, 0.2, 0.35, -0.05, 0.02]), np.array([0.5, -0.4])
     V, tail = flt.stop_here(x, w)
-    V = V + np.array([0.3, -0.2, 0.1])  # not a stop: the feedback then has work to do
+    V = V + np.array([0.3, -0.2, 0.1])
     tail = tail.with_feedforward(w)
     Xbar = flt.open_loop.states(x, V, w) if flt.ancillary else None
+    return flt, x, w, V, tail, Xbar
+
+
+def _exact(paper, episode, family, t_max):
+    """A campaign episode with perfect information, run to ``t_max``: its scenario, result and fallbacks,
+    each of which applied the certified policy (rung ``backup``)."""
+    sc = generate_episode(paper, episode, seed=0, family=family)
+    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        res = simulate(sc, mode="filter", t_max=t_max)
+    fallbacks = [i.fallback for i in res.infos if i.fallback is not None]
+    assert fallbacks and {f.rung for f in fallbacks} == {"backup"}, [f.rung for f in fallbacks]
+    return sc, res, fallbacks
+
+
+
+def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
+    """The NumPy policy (free steps in feedback around the nominal, then the stopping policy) and the
+    compiled rollouts of the nonlinear check are the same policy: same poses under every corner."""
+    flt, x, w, V, tail, Xbar = _plan(paper)
     flows = check_flows(flt.disturbance)
     poses, u0 = policy_poses(flt.law, flt.open_loop.step, x, V, Xbar, tail, 0, flows, w)
     np.testing.assert_allclose(poses, corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w), atol=1e-9)
@@ -33,17 +54,12 @@ def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
     assert later.shape == poses.shape
     np.testing.assert_allclose(later[-1, :-1], poses[-1, 1:], atol=1e-9)  # the centre's rollout, shifted
 
+
 def test_the_policy_is_re_checked_on_the_steps_its_certificate_checked(paper):
     """A backup's re-check at age a rolls out the certified policy's N + M steps less the a gone by: under a
     flow held constant, from where that flow put the vessel, exactly the rest of the certified rollout
     (the later steps would hold the hold point longer than the certificate's check did)."""
-    ctrl = make_controller(paper, "filter")
-    flt = ctrl.filter
-    x, w = np.array([6.0, 2.6, 0.2, 0.35, -0.05, 0.02]), np.array([0.5, -0.4])
-    V, tail = flt.stop_here(x, w)
-    V = V + np.array([0.3, -0.2, 0.1])
-    tail = tail.with_feedforward(w)
-    Xbar = flt.open_loop.states(x, V, w) if flt.ancillary else None
+    flt, x, w, V, tail, Xbar = _plan(paper)
     flows = check_flows(flt.disturbance)
     certified = corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w)
     N, M = flt.N, flt.M
@@ -62,13 +78,7 @@ def test_a_shifted_plan_certified_as_it_is_continues_the_policy_it_came_from(pap
     linear rows alone, and one step later neither it nor the policy it would have started keeps clear.
     The policy stays the last one checked on the nonlinear model, whose re-check holds: every fallback
     step applies it (rung ``backup``)."""
-    sc = generate_episode(paper, 125, seed=0, family="start-state")
-    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FallbackWarning)
-        res = simulate(sc, mode="filter", t_max=23.0)
-    fallbacks = [i.fallback for i in res.infos if i.fallback is not None]
-    assert fallbacks and {f.rung for f in fallbacks} == {"backup"}, [f.rung for f in fallbacks]
+    _, res, _ = _exact(paper, 125, "start-state", 23.0)
     assert res.h.min() >= 0.0
 
 
@@ -77,13 +87,7 @@ def test_with_perfect_information_the_backup_continues_the_certified_policy(pape
     (its first stopping step, held as a feedforward input, loses what the saturating policy keeps) and
     nothing new certifies. The certified policy itself, continued, keeps clear: every fallback step
     applies it (rung ``backup``), none is relaxed or a stop, and the true trajectory keeps every barrier."""
-    sc = generate_episode(paper, 9, seed=0, family="clutter")
-    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FallbackWarning)
-        res = simulate(sc, mode="filter", t_max=34.0)
-    fallbacks = [i.fallback for i in res.infos if i.fallback is not None]
-    assert fallbacks and {f.rung for f in fallbacks} == {"backup"}, [f.rung for f in fallbacks]
+    sc, res, fallbacks = _exact(paper, 9, "clutter", 34.0)
     assert any("its policy keeps" in f.detail for f in fallbacks)
     assert res.h.min() >= 0.0
     bs = sc.barrier_set()

@@ -57,6 +57,9 @@ class FilterResult:
     solution : QpSolution or None
     data_time, solve_time : float
         Seconds in the prediction and rows, and in the solver(s).
+    linear_only : bool
+        A hard answer certified for its linear rows alone: the shifted certified plan as it is, which
+        held on the nonlinear model when it was certified, one step before.
     """
 
     u: np.ndarray
@@ -82,6 +85,7 @@ class FilterResult:
     solution: QpSolution | None
     data_time: float
     solve_time: float
+    linear_only: bool = False
 
     @property
     def found(self) -> bool:

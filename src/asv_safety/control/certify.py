@@ -22,6 +22,7 @@ when no new plan is certified the filter applies the certified plan's next input
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -45,11 +46,7 @@ from .rollout import Linearization, OpenLoop, Prediction, Tail, VertexRollouts
 from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
 from .terminal import TerminalSet
 
-__all__ = ["AS_SHIFTED", "FilterConfig", "FilterResult", "RobustCbfFilter"]
-
-AS_SHIFTED = "the candidate (the shifted certified plan)"
-"""The detail of a hard answer that is the shifted certified plan as it is, certified for its linear rows
-alone (it held on the nonlinear model when it was certified, one step before)."""
+__all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
 
 _VERIFY_TOL = 1e-6
 """A certified answer's first-step rows, linearized at it, may be violated by at most this (m): float noise."""
@@ -229,7 +226,8 @@ class RobustCbfFilter:
         base = first if self._certified(ctx, first, nonlinear=not checked) else None
         found = self._solve_and_verify(ctx, first, base, tries)
         if found is None and base is not None:
-            return self._result(ctx, base, "hard", AS_SHIFTED if checked else f"the candidate ({what})", None, None)
+            found = self._result(ctx, base, "hard", f"the candidate ({what})", None, None)
+            return dataclasses.replace(found, linear_only=checked)  # checked: not rolled out again here
         return found
 
     def stop_here(self, x: np.ndarray, w_hat: np.ndarray) -> tuple[np.ndarray, Tail]:

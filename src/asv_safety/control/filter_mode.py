@@ -29,7 +29,7 @@ from ..traffic_forecast import TrafficForecast, TrafficModel
 from .ancillary import continued, policy_poses
 from .backup import StopPlanner
 from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
-from .certify import AS_SHIFTED, FilterResult, RobustCbfFilter
+from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
 from .rollout import Tail
 from .rows import check_flows, corner_rollouts, pose_clearance
@@ -265,7 +265,7 @@ class FilterController(PredictiveController):
         self._expected = None
         detail = fr.detail or f"no certified plan ({fr.rung} rung)"
         if fr.rung == "hard":  # the shifted plan as it is continues the policy it was certified as
-            self._store(x, w, (fr.u.copy(), fr.tail), "backup", policy=fr.detail != AS_SHIFTED)
+            self._store(x, w, (fr.u.copy(), fr.tail), "backup", policy=not fr.linear_only)
         elif self._stored is not None:
             plan, rung, why, checked = self._safest(x, w, candidate(), fr, forecast)
             self._store(x, w, plan, rung, fallback=True, checked=checked)
