@@ -45,9 +45,12 @@ def record_states(scenario: Scenario, seed: int = 0) -> tuple[np.ndarray, np.nda
     return res.x_hat[: res.steps], res.w_hat[: res.steps]
 
 
-def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: int = 1) -> dict[str, Any]:
-    """Step a fresh controller through the recorded states; per-step wall times (ms) of complete solves."""
-    ctrl = make_controller(scenario, mode)
+def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: int = 1,
+            ctrl: Any = None) -> dict[str, Any]:
+    """Step a fresh controller (or ``ctrl``) through the recorded states; per-step wall times (ms) of complete
+    solves.
+    """
+    ctrl = make_controller(scenario, mode) if ctrl is None else ctrl
     step_ms, nlp_ms, qps = [], [], []
     idx = range(0, len(X), every)
     for k in idx:
@@ -63,6 +66,77 @@ def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: 
                 qp = ctrl.filter.problem(fr.rows, fr.u_nominal, z_lin, relaxed=False)
             qps.append((qp, 1e3 * fr.data_time / fr.iterations))
     return {"step_ms": step_ms, "nlp_ms": nlp_ms, "qps": qps, "states": list(idx)}
+
+
+def _ratios(report: dict[str, Any], dt: float) -> dict[str, float]:
+    """The ratios of medians measured in this run."""
+    f_med = report["filter_step"]["median_ms"]
+    ratios = {
+        "rmpc-cbf_over_filter": report["rmpc-cbf_step"]["median_ms"] / f_med,
+        "rmpc-cbf_nominal-prediction_over_filter": report["rmpc-cbf_nominal-prediction_step"]["median_ms"] / f_med,
+        "filter_over_mpc": f_med / report["mpc_step"]["median_ms"],
+        "converged_nominal_over_rti": report["nominal_mpc_converged"]["median_ms"]
+        / report["nominal_mpc_rti"]["median_ms"],
+        "filter_converged_over_filter_rti": report["filter_converged_step"]["median_ms"]
+        / report["filter_rti_step"]["median_ms"],
+        "control_period_over_filter": 1e3 * dt / f_med,
+    }
+    for form in ("nominal", "vertices"):
+        r = report["rmpc-cbf_rti"][form]
+        ratios[f"rmpc-cbf_{form}_converged_over_rti_solve"] = r["converged_solve"]["median_ms"] / r["solve"][
+            "median_ms"]
+    if "median_ms" in report.get("do_mpc", {}):
+        rmpc_med = report["rmpc-cbf_step"]["median_ms"]
+        ratios["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
+        ratios["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
+        # the peer solves the robust form (one scenario per corner): against the iterations' solve of it
+        ratios["do_mpc_over_rmpc-cbf_robust_rti_solve"] = (report["do_mpc"]["median_ms"]
+                                                           / report["rmpc-cbf_rti"]["vertices"]["solve"]["median_ms"])
+    return ratios
+
+
+class _Beside:
+    """The real-time iterations answer; the converged NLP solves each same problem beside them, not applied.
+
+    Records the relative cost gap ``(J_rti - J*) / |J*|`` of every answer of the iterations (not of their
+    fallback) and the converged solve's wall time.
+    """
+
+    def __init__(self, rti: Any) -> None:
+        self.rti, self.gaps, self.converged_ms = rti, [], []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.rti, name)
+
+    def solve(self, *args: Any, **kwargs: Any) -> Any:
+        res = self.rti.solve(*args, **kwargs)
+        ref = self.rti.converged.solve(*args, **{**kwargs, "warm": True})
+        self.converged_ms.append(1e3 * ref.solve_time)
+        if res.found and ref.found and "SQP step" in res.native_status and "after the RTI" not in res.native_status:
+            self.gaps.append((res.cost - ref.cost) / max(abs(ref.cost), 1e-12))
+        return res
+
+
+def _rmpc_rti(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int) -> dict[str, Any]:
+    """``rmpc-cbf`` with ``controller.method = "rti"``, paper form and robust predictions: its step and solve
+    times, and the converged IPOPT on the very problems the iterations solved, with the cost gap.
+    """
+    out: dict[str, Any] = {"iterations": scenario.controller.rti_iterations}
+    for form in ("nominal", "vertices"):
+        sc = scenario.replace(controller=dataclasses.replace(scenario.controller, method="rti",
+                                                             robust_prediction=form))
+        plain = _replay(sc, "rmpc-cbf", X, W, every)
+        ctrl = make_controller(sc, "rmpc-cbf")
+        beside = _Beside(ctrl.problem)
+        ctrl.problem = beside
+        _replay(sc, "rmpc-cbf", X, W, every, ctrl=ctrl)
+        gaps = np.asarray(beside.gaps)
+        out[form] = {"step": _stats(plain["step_ms"]), "solve": _stats(plain["nlp_ms"]),
+                     "converged_solve": _stats(beside.converged_ms),
+                     "cost_gap": {"median": float(np.median(gaps)), "p95": float(np.percentile(gaps, 95)),
+                                  "max": float(np.max(gaps)), "min": float(np.min(gaps)), "n": int(gaps.size)},
+                     "steps": len(plain["step_ms"])}
+    return out
 
 
 def _time_qp_backends(qps: list[QpProblem], repeats: int = 3) -> dict[str, Any]:
@@ -125,6 +199,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
         report["rmpc-cbf_minmax_subset"] = {**sub, "every": grid_every,
                                             "ratio_grid_over_vertices": sub["grid"]["median_ms"]
                                             / sub["vertices"]["median_ms"]}
+    report["rmpc-cbf_rti"] = _rmpc_rti(scenario, X, W, every)
     if include_peer:
         try:
             from .peer_do_mpc import replay_do_mpc
@@ -132,21 +207,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
             report["do_mpc"] = {"skipped": f"do-mpc not installed ({exc}); pip install 'asv_safety[bench]'"}
         else:
             report["do_mpc"] = _stats(replay_do_mpc(scenario, X, W, every))
-    f_med = report["filter_step"]["median_ms"]
-    report["ratios"] = {
-        "rmpc-cbf_over_filter": report["rmpc-cbf_step"]["median_ms"] / f_med,
-        "rmpc-cbf_nominal-prediction_over_filter": report["rmpc-cbf_nominal-prediction_step"]["median_ms"] / f_med,
-        "filter_over_mpc": f_med / report["mpc_step"]["median_ms"],
-        "converged_nominal_over_rti": report["nominal_mpc_converged"]["median_ms"]
-        / report["nominal_mpc_rti"]["median_ms"],
-        "filter_converged_over_filter_rti": report["filter_converged_step"]["median_ms"]
-        / report["filter_rti_step"]["median_ms"],
-        "control_period_over_filter": 1e3 * scenario.controller.dt / f_med,
-    }
-    if "median_ms" in report.get("do_mpc", {}):
-        rmpc_med = report["rmpc-cbf_step"]["median_ms"]
-        report["ratios"]["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
-        report["ratios"]["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
+    report["ratios"] = _ratios(report, scenario.controller.dt)
     return report
 
 
@@ -195,6 +256,8 @@ def performance_markdown(report: dict[str, Any]) -> str:
               _row("vertices (4 corners)", g["vertices"]), _row("grid (400 points, paper-literal)", g["grid"]), "",
               f"Ratio grid / vertices: {g['ratio_grid_over_vertices']:.1f}. Both give the same optimum; the "
               "test-suite checks cost and first input."]
+    if "rmpc-cbf_rti" in report:
+        L += _rti_section(report["rmpc-cbf_rti"])
     q = report["qp"]
     title = f"## The filter's QP on every backend ({q['variables']} variables, {q['rows']} rows, the replay's QPs)"
     L += ["", title, "", "| backend | median (ms) | p95 (ms) | max (ms) | QPs | max abs diff to daqp |",
@@ -207,6 +270,29 @@ def performance_markdown(report: dict[str, Any]) -> str:
           "OSQP, is not timed. The default backend is `qpsolvers:daqp`, the fastest exact one. "
           "`cvxpy` (DPP + OSQP with tight tolerances and polishing) is the readable reference formulation.", ""]
     return "\n".join(L)
+
+
+def _rti_section(r: dict[str, Any]) -> list[str]:
+    """The rmpc modes' real-time iterations against converged IPOPT on the same problems."""
+    L = ["", f"## `rmpc-cbf` by real-time iterations (`controller.method = \"rti\"`, {r['iterations']} SQP steps)",
+         "", "| form | whole step median / p95 (ms) | iterations' solve median / p95 (ms) | IPOPT on the same "
+         "problems median / p95 (ms) | IPOPT / iterations | cost gap median / p95 / max | answers compared |",
+         "|---|---|---|---|---|---|---|"]
+    names = {"nominal": "paper form (nominal prediction)", "vertices": "robust predictions (the default form)"}
+    for form, name in names.items():
+        f = r[form]
+        g = f["cost_gap"]
+        L.append(f"| {name} | {f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | "
+                 f"{f['solve']['median_ms']:.2f} / {f['solve']['p95_ms']:.2f} | "
+                 f"{f['converged_solve']['median_ms']:.2f} / {f['converged_solve']['p95_ms']:.2f} | "
+                 f"{f['converged_solve']['median_ms'] / f['solve']['median_ms']:.1f} | "
+                 f"{g['median']:.1e} / {g['p95']:.1e} / {g['max']:.1e} | {g['n']} of {f['steps']} |")
+    L += ["", "The cost gap is `(J_rti - J*) / |J*|` of each answer of the iterations, `J*` the converged IPOPT "
+          "optimum of the same problem (the same estimate, reference, previous input and margins), solved beside "
+          "them and not applied; a negative gap is an answer whose rows are met only to the linearization's "
+          "accuracy. The whole step includes the certificate every `rmpc-cbf` answer passes through "
+          "(`controller.shield = \"always\"`)."]
+    return L
 
 
 def _nominal_rows(report: dict[str, Any]) -> list[str]:

@@ -104,6 +104,15 @@ class ControllerConfig:
     solver: str = "auto"
     """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
     (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
+    method: str = "converged"
+    """How the optimization modes solve their NLP at each step: ``"converged"`` (``solver`` to its
+    tolerance: the reference) or ``"rti"`` (real-time iterations: ``rti_iterations`` SQP steps from the
+    shifted last answer, each one dense QP for daqp, with the converged solve as the cold start and the
+    fallback; :mod:`~asv_safety.control.rti_ocp`). ``"rti"`` does not linearize a waterway polygon's
+    or traffic's rows: a scenario with either is refused. The ``filter``'s nominal has its own switch,
+    ``filter.nominal``."""
+    rti_iterations: int = 2
+    """SQP steps per control step with ``method = "rti"``."""
     time_budget: float | None = None
     """Wall-time deadline of one control step (s); ``None`` means the control period. A step that takes
     longer is counted as a deadline miss; only with ``realtime`` is its answer discarded."""
@@ -180,6 +189,9 @@ class ControllerConfig:
         check.set_field(self, "robust_prediction",
                         check.choice("controller.robust_prediction", self.robust_prediction, ("nominal", "vertices")))
         check.set_field(self, "solver", check.choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
+        check.set_field(self, "method", check.choice("controller.method", self.method, ("converged", "rti")))
+        check.set_field(self, "rti_iterations",
+                        check.integer("controller.rti_iterations", self.rti_iterations, 1, 10))
         if self.time_budget is not None:
             check.set_field(self, "time_budget", check.positive("controller.time_budget", self.time_budget))
         check.set_field(self, "fallback", check.choice("controller.fallback", self.fallback, ("shield", "ladder")))

@@ -48,7 +48,7 @@ from .ocp import ControllerConfig
 from .qp_backends import DAQP_STATUS_MAP
 from .rollout import Linearization, Prediction
 
-__all__ = ["RtiProblem"]
+__all__ = ["RtiProblem", "increment_residuals", "input_picks", "shifted", "tracking_residuals"]
 
 
 class RtiProblem:
@@ -90,8 +90,7 @@ class RtiProblem:
         self.lb, self.ub = (np.tile(np.asarray(b, dtype=float), N) for b in (config.u_min, config.u_max))
         self._sense = np.zeros(NU * N, dtype=np.int32)
         self._no_rows = np.zeros((0, NU * N))
-        # d u_{k-1} / dU for the rows of u~ (the first, F_prev, does not move): constant, built once
-        self._picks = np.concatenate([np.zeros((1, NU, NU * N)), np.eye(NU * N).reshape(N, NU, NU * N)])
+        self._picks = input_picks(N)  # constant, built once
         self.reset()
 
     @property
@@ -121,7 +120,7 @@ class RtiProblem:
         """
         if self._last is None:
             return self.converged.predicted_positions(x0, w)
-        X = _shift(self._last[0])
+        X = shifted(self._last[0])
         X[0] = x0
         return X[:-1, :2]
 
@@ -142,7 +141,7 @@ class RtiProblem:
         w = np.asarray(w, dtype=float)
         W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
         lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
-        U = _shift(self._last[1])
+        U = shifted(self._last[1])
         for _ in range(self.iterations):
             lin = self.prediction(x0, U, None, W)
             r, J = self.residuals(lin, ref, F_prev, psi_prev, w)
@@ -210,29 +209,57 @@ class RtiProblem:
             ``J(U) = r @ r``.
         J : ndarray, shape (6(N+1) + 3N, 3N), or None
         """
-        N, X = self.N, lin.X
-        weights = np.vstack([np.tile(self.sq_Q, (N, 1)), self.sq_QT[None, :]])
-        r_x = (weights * (X - np.asarray(ref, dtype=float))).ravel()
-        psi = np.concatenate([[psi_prev], X[:N, 2]])
-        wF = self.model.thrust_equivalent(psi, w)  # (N+1, 3): u~_{k-1} = u_{k-1} - w_F(psi_{k-1})
-        u_tilde = np.vstack([np.asarray(F_prev, dtype=float), lin.V]) - wF
-        r_u = (self.sq_R * np.diff(u_tilde, axis=0)).ravel()
+        r_x, J_x = tracking_residuals(lin, ref, self.sq_Q, self.sq_QT, jacobian)
+        r_u, J_u = increment_residuals(self.model, lin, F_prev, psi_prev, w, self.sq_R, self._picks, jacobian)
         r = np.concatenate([r_x, r_u])
-        if not jacobian:
-            return r, None
-        S = lin.S[:, :, lin.cols_v]  # (N+1, 6, 3N): dx_k / dU
-        J_x = (weights[:, :, None] * S).reshape(NX * (N + 1), NU * N)
-        # d u~_k / dU = e_k (x) I_3 - dw_F/dpsi(psi_k) dpsi_k/dU; psi_prev and psi_0 do not move
-        c, s = np.cos(psi), np.sin(psi)
-        dtau = np.column_stack([-s * w[0] + c * w[1], -c * w[0] - s * w[1], np.zeros_like(psi)])
-        dwF = dtau @ self.model.B_T_inv.T  # (N+1, 3)
-        dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
-        D = self._picks - dwF[:, :, None] * dpsi[:, None, :]
-        J_u = (self.sq_R[None, :, None] * np.diff(D, axis=0)).reshape(NU * N, NU * N)
-        return r, np.vstack([J_x, J_u])
+        return (r, None) if not jacobian else (r, np.vstack([J_x, J_u]))
 
 
-def _shift(U: np.ndarray) -> np.ndarray:
+def input_picks(N: int) -> np.ndarray:
+    """``d u_{k-1} / dU`` for ``k = 0 .. N`` (N+1, 3, 3N): the first, ``F_prev``, does not move."""
+    return np.concatenate([np.zeros((1, NU, NU * N)), np.eye(NU * N).reshape(N, NU, NU * N)])
+
+
+def tracking_residuals(lin: Linearization, ref: np.ndarray, sq_Q: np.ndarray, sq_QT: np.ndarray,
+                       jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    r"""The state residuals :math:`Q^{1/2}(x_k - r_k)`, :math:`Q_T^{1/2}(x_N - r_N)` (6(N+1),) and their
+    Jacobian in ``U`` (6(N+1), 3N) from the prediction ``lin`` (``None`` without ``jacobian``).
+    """
+    N, X = lin.N, lin.X[:lin.N + 1]
+    weights = np.vstack([np.tile(sq_Q, (N, 1)), sq_QT[None, :]])
+    r_x = (weights * (X - np.asarray(ref, dtype=float))).ravel()
+    if not jacobian:
+        return r_x, None
+    S = lin.S[:N + 1, :, lin.cols_v]  # (N+1, 6, 3N): dx_k / dU
+    return r_x, (weights[:, :, None] * S).reshape(NX * (N + 1), NU * N)
+
+
+def increment_residuals(model: CyberShipII, lin: Linearization, F_prev: np.ndarray, psi_prev: float, w: np.ndarray,
+                        sq_R: np.ndarray, picks: np.ndarray, jacobian: bool = True
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+    r"""The increments' residuals :math:`R^{1/2}(\tilde u_k - \tilde u_{k-1})` (3N,) under the flow ``w``
+    (``u~_k = u_k - w_F(psi_k, w)``, ``psi_k`` of the prediction ``lin``) and their Jacobian in ``U``
+    (3N, 3N); ``picks`` is :func:`input_picks`.
+    """
+    N, X = lin.N, lin.X
+    w = np.asarray(w, dtype=float)
+    psi = np.concatenate([[psi_prev], X[:N, 2]])
+    wF = model.thrust_equivalent(psi, w)  # (N+1, 3): u~_{k-1} = u_{k-1} - w_F(psi_{k-1})
+    u_tilde = np.vstack([np.asarray(F_prev, dtype=float), lin.V]) - wF
+    r_u = (sq_R * np.diff(u_tilde, axis=0)).ravel()
+    if not jacobian:
+        return r_u, None
+    S = lin.S[:, :, lin.cols_v]
+    # d u~_k / dU = e_k (x) I_3 - dw_F/dpsi(psi_k) dpsi_k/dU; psi_prev and psi_0 do not move
+    c, s = np.cos(psi), np.sin(psi)
+    dtau = np.column_stack([-s * w[0] + c * w[1], -c * w[0] - s * w[1], np.zeros_like(psi)])
+    dwF = dtau @ model.B_T_inv.T  # (N+1, 3)
+    dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
+    D = picks - dwF[:, :, None] * dpsi[:, None, :]
+    return r_u, (sq_R[None, :, None] * np.diff(D, axis=0)).reshape(NU * N, NU * N)
+
+
+def shifted(U: np.ndarray) -> np.ndarray:
     """``U`` one step on, its last input repeated."""
     return np.concatenate([U[1:], U[-1:]], axis=0)
 

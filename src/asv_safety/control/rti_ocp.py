@@ -1,0 +1,324 @@
+r"""The constrained OCPs (``mpc-cbf``, ``rmpc-hard``, ``rmpc-cbf``) by real-time iterations.
+
+``controller.method = "rti"`` solves the mode's own NLP (:mod:`~asv_safety.control.rmpc`,
+:func:`~asv_safety.control.mpc.build_tracking_problem`) by a few sequential-quadratic-programming
+steps per control step, from the previous answer shifted by one step, instead of IPOPT to
+convergence. Condensed on the inputs :math:`U` (single shooting from :math:`\hat x_0`; the
+predictions and their input sensitivities from the compiled
+:class:`~asv_safety.control.rollout.Prediction`), one step solves, for :math:`\delta` and the
+epigraph variables :math:`t`,
+
+.. math::
+
+    \min_{\delta, t}\; \tfrac12 \delta^\top H \delta + (2 J_x^\top r_x)^\top \delta + \sum_k t_k
+
+    \text{s.t.}\quad t_k \ge q_{k,w} + g_{k,w}^\top \delta \;\; \forall w \in \mathcal W_q, \qquad
+        c_j + G_j \delta \ge 0, \qquad u_{\min} - U \le \delta \le u_{\max} - U,
+
+where :math:`r_x` are the tracking residuals (:func:`~asv_safety.control.rti.tracking_residuals`),
+:math:`q_{k,w} = \lVert r_{u,k}(w)\rVert^2` the increment cost under the disturbance point
+:math:`w` and :math:`g_{k,w}` its gradient (:func:`~asv_safety.control.rti.increment_residuals`),
+and :math:`c_j + G_j\delta` the barrier rows of every prediction, linearized: the DCBF condition
+:math:`h(x_{k+1}) - (1-\gamma) h(x_k) \ge 0` (``rmpc-cbf``, ``mpc-cbf``) or :math:`h(x_{k+1}) \ge 0`
+(``rmpc-hard``), each :math:`h` less its margin, for every hull circle. ``mpc-cbf`` has no
+epigraph: its increments under the flow estimate are residuals of the cost, as in the nominal RTI.
+:math:`H = 2 J_x^\top J_x + \frac{2}{n_w}\sum_{k,w} J_{u,k}(w)^\top J_{u,k}(w)` is the Gauss-Newton
+Hessian of the Lagrangian with the epigraph multipliers spread evenly over the points (they sum
+to one at every stage at a solution). A fixed point of these steps is a KKT point of the NLP
+whatever :math:`H`, which only shapes the way there. The QP is dense, :math:`3N + N` variables,
+and solved by daqp; its Hessian is singular in :math:`t` (the epigraph enters linearly), which
+daqp's automatic proximal regularization handles (its default). A small curvature on :math:`t`
+instead (:math:`10^{-6}`) made daqp cycle on most steps of the paper scenario: it shifts nothing
+and conditions the dual badly.
+
+The converged NLP stays the cold start (the first step, a reset) and the fallback (a QP daqp does
+not solve, a non-finite answer), seeded with the last answer. The answer reports the nonlinear
+rows at the final inputs; a violation above :data:`ROW_TOLERANCE` makes its status
+``OPTIMAL_INACCURATE``, with the violation in ``native_status``. The waterway's half-planes and
+traffic rows are not linearized here: a problem with them is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..barriers import BarrierSet
+from ..errors import SolverError
+from ..model import NU, CyberShipII
+from ..traffic_forecast import TrafficForecast
+from .base import SolveStatus
+from .fastcall import FastFunction
+from .nlp import MpcResult, NlpProblem
+from .ocp import BarrierKind, ControllerConfig
+from .qp_backends import DAQP_STATUS_MAP
+from .rollout import Linearization, Prediction
+from .rti import increment_residuals, input_picks, shifted, tracking_residuals
+
+__all__ = ["ROW_TOLERANCE", "ConstrainedRti"]
+
+ROW_TOLERANCE = 1e-6
+"""Largest violation of a nonlinear row (barrier or epigraph) an answer may have and stay ``OPTIMAL``."""
+
+_BIG = 1e30  # daqp's infinity
+
+
+class ConstrainedRti:
+    """A constrained OCP by real-time iterations, with its converged NLP as the cold start and fallback.
+
+    It answers like :class:`~asv_safety.control.nlp.NlpProblem` (the same :meth:`solve`).
+
+    Parameters
+    ----------
+    model : CyberShipII
+        The controller's model.
+    config : ControllerConfig
+        Horizon, period, weights, thrust bounds and DCBF rates.
+    converged : NlpProblem
+        The same problem with its converged solver.
+    barriers : BarrierSet
+        The barriers of its rows.
+    kind : BarrierKind
+        ``DCBF`` or ``HARD``.
+    points : ndarray, shape (n_w, 2), optional
+        The min-max epigraph's disturbance points (earth frame); ``None`` for the nominal cost.
+    iterations : int
+        SQP steps per control step.
+
+    Raises
+    ------
+    ValueError
+        When ``converged`` has rows the iterations do not know (the waterway's, traffic's) or its
+        epigraph does not match ``points``.
+    """
+
+    solver_name = "rti"
+
+    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem, barriers: BarrierSet,
+                 kind: BarrierKind, points: np.ndarray | None = None, iterations: int = 2) -> None:
+        L = converged.layout
+        if L.n_planes or L.n_traffic:
+            raise ValueError("real-time iterations do not linearize the waterway's half-planes or traffic rows")
+        if kind is BarrierKind.NONE:
+            raise ValueError("the unconstrained tracking problem has its own iterations (RtiProblem)")
+        self.points = None if points is None else np.asarray(points, dtype=float).reshape(-1, 2)
+        if L.n_epigraph != (0 if self.points is None else L.N * len(self.points)):
+            raise ValueError("the epigraph rows of the converged problem do not match the disturbance points")
+        self.model, self.converged, self.iterations = model, converged, int(iterations)
+        self.N = N = config.horizon
+        self.kind = kind
+        self.flows = [np.asarray(f, dtype=float) for f in converged.prediction_flows]  # the extra predictions'
+        self.prediction = Prediction(model, config.dt, N)
+        self.sq_Q, self.sq_QT, self.sq_R = (np.sqrt(np.asarray(v, dtype=float))
+                                            for v in (config.Q, config.QT, config.R))
+        self.lb, self.ub = (np.tile(np.asarray(b, dtype=float), N) for b in (config.u_min, config.u_max))
+        self._picks = input_picks(N)
+        sym = barriers.symbolic
+        self.n_sym, self.n_c = int(np.sum(sym)), L.n_circles
+        self.gammas = np.tile(barriers.gammas[sym], self.n_c)
+        self._rows = _barrier_function(barriers, N) if self.n_sym else None
+        n_t = 0 if self.points is None else N
+        self.n_t = n_t
+        self.reset()
+
+    @property
+    def layout(self) -> Any:
+        """The converged problem's layout."""
+        return self.converged.layout
+
+    def reset(self) -> None:
+        """Forget the last answer (the next solve is the converged one)."""
+        self.converged.reset()
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def has_warm_start(self) -> bool:
+        """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
+        return self._last is not None or self.converged.has_warm_start
+
+    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` at the start of each stage of the next solve's starting point."""
+        if self._last is None:
+            return self.converged.predicted_positions(x0, w)
+        X = shifted(self._last[0])
+        X[0] = x0
+        return X[:-1, :2]
+
+    def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
+              margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
+              traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None) -> MpcResult:
+        """Real-time iterations from the shifted last answer (the converged solve without one).
+
+        Same parameters and result as :meth:`NlpProblem.solve <asv_safety.control.nlp.NlpProblem.solve>`.
+        """
+        if not warm or self._last is None:
+            return self._converged(x0, w, ref, F_prev, psi_prev, margin, warm=warm, forecast=forecast,
+                                   traffic_margin=traffic_margin, flow_ahead=flow_ahead)
+        return self.iterate(shifted(self._last[1]), x0, w, ref, F_prev, psi_prev, margin, forecast=forecast,
+                            traffic_margin=traffic_margin, flow_ahead=flow_ahead)
+
+    def iterate(self, U: np.ndarray, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray,
+                psi_prev: float, margin: np.ndarray | None = None, *, forecast: TrafficForecast | None = None,
+                traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None,
+                iterations: int | None = None) -> MpcResult:
+        """``iterations`` (default: the problem's) SQP steps from the inputs ``U`` (N, 3); the answer becomes
+        the next solve's starting point. Parameters otherwise as :meth:`solve`.
+        """
+        args = (x0, w, ref, F_prev, psi_prev, margin)
+        options = dict(forecast=forecast, traffic_margin=traffic_margin, flow_ahead=flow_ahead)
+        iterations = self.iterations if iterations is None else int(iterations)
+        t0 = time.perf_counter()
+        w = np.asarray(w, dtype=float)
+        W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
+        margin = np.zeros(self.layout.n_barriers) if margin is None else np.asarray(margin, dtype=float)
+        step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin)
+        lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
+        U = np.asarray(U, dtype=float).reshape(self.N, NU)
+        for _ in range(iterations):
+            delta, flag = self._qp(step, U)
+            if delta is None:
+                return self._fall_back(args, options, f"daqp exitflag {flag}", t0)
+            # daqp meets the bounds to its tolerance (1e-8): clip, so the plan never asks for more thrust
+            U = np.clip(U + delta.reshape(self.N, NU), lo, hi)
+        preds = self._predictions(step, U)
+        cost = self._cost(step, preds, jacobian=False)[0]
+        rows = self._barrier_rows(step, preds, jacobian=False)[0]
+        if not (np.all(np.isfinite(preds[0].X)) and np.isfinite(cost)):
+            return self._fall_back(args, options, "a non-finite prediction", t0)
+        self._last = (preds[0].X.copy(), U.copy())
+        worst = max(0.0, -float(np.min(rows))) if rows.size else 0.0
+        status = SolveStatus.OPTIMAL if worst <= ROW_TOLERANCE else SolveStatus.OPTIMAL_INACCURATE
+        return MpcResult(u=U, x=preds[0].X, cost=cost, status=status,
+                         native_status=f"{iterations} SQP step(s), largest row violation {worst:.1e}",
+                         iterations=iterations, solve_time=time.perf_counter() - t0,
+                         constraint_values=self._per_barrier(rows))
+
+    # -- one step's QP --------------------------------------------------------------------------
+    def _predictions(self, step: _Step, U: np.ndarray) -> list[Linearization]:
+        """The nominal prediction (flows ``W``), then one per extra prediction flow (constant)."""
+        nominal = self.prediction(step.x0, U, None, step.W)
+        return [nominal] + [self.prediction(step.x0, U, None, np.tile(f, (self.N, 1))) for f in self.flows]
+
+    def _qp(self, step: _Step, U: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """The step ``delta`` (3N,) of one QP at ``U`` (None when daqp does not solve it) and daqp's exit flag."""
+        import daqp
+
+        n_u = NU * self.N
+        preds = self._predictions(step, U)
+        _, _, H_u, f_u, (E_A, E_b) = self._cost(step, preds, jacobian=True)
+        rows, G = self._barrier_rows(step, preds, jacobian=True)
+        n_t = self.n_t
+        H = np.zeros((n_u + n_t, n_u + n_t))  # no curvature in t: daqp regularizes (see the module docstring)
+        H[:n_u, :n_u] = H_u
+        f = np.concatenate([f_u, np.ones(n_t)])
+        A = np.vstack([E_A, np.hstack([G, np.zeros((len(G), n_t))])])
+        lower = np.concatenate([self.lb - U.ravel(), np.full(n_t, -_BIG), E_b, -rows.ravel()])
+        upper = np.concatenate([self.ub - U.ravel(), np.full(n_t, _BIG), np.full(len(A), _BIG)])
+        try:
+            z, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(A), upper, lower,
+                                       np.zeros(len(upper), dtype=np.int32), primal_tol=1e-8)
+        except Exception as exc:  # adapter boundary: a crash of the third-party solver becomes ours
+            raise SolverError(f"daqp crashed: {exc}") from exc
+        ok = DAQP_STATUS_MAP.get(int(flag)) in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
+        z = np.asarray(z, dtype=float)
+        return (z[:n_u] if ok and np.all(np.isfinite(z)) else None), int(flag)
+
+    def _cost(self, step: _Step, preds: Sequence[Linearization], jacobian: bool) -> tuple[Any, ...]:
+        r"""The NLP's cost at the predictions; with ``jacobian`` also the QP's ``H``, its linear term and the
+        epigraph rows ``[-g_{k,w}^\top, e_k^\top] z \ge q_{k,w}`` (an ``(N n_w, 3N + N)`` matrix and ``q``).
+
+        Returns ``(cost, q (N, n_w) or None, H, f, (A, b))`` (the last three ``None`` without ``jacobian``).
+        """
+        nominal = preds[0]
+        r_x, J_x = tracking_residuals(nominal, step.ref, self.sq_Q, self.sq_QT, jacobian)
+        points = [step.w] if self.points is None else list(self.points)
+        incs = [increment_residuals(self.model, nominal, step.F_prev, step.psi_prev, p, self.sq_R, self._picks,
+                                    jacobian) for p in points]
+        q = np.array([(r_u.reshape(self.N, NU) ** 2).sum(axis=1) for r_u, _ in incs]).T  # (N, n_w)
+        cost = float(r_x @ r_x + (q.sum() if self.points is None else q.max(axis=1).sum()))
+        if not jacobian:
+            return cost, q, None, None, None
+        n_u, N = NU * self.N, self.N
+        H = 2.0 * J_x.T @ J_x + (2.0 / len(incs)) * sum(J_u.T @ J_u for _, J_u in incs)
+        f = 2.0 * J_x.T @ r_x
+        if self.points is None:  # the increments are residuals of the cost itself
+            return cost, None, H, f + sum(2.0 * J_u.T @ r_u for r_u, J_u in incs), (np.zeros((0, n_u)), np.zeros(0))
+        A = np.zeros((N, len(incs), n_u + N))
+        for j, (r_u, J_u) in enumerate(incs):
+            g = 2.0 * np.einsum("kij,ki->kj", J_u.reshape(N, NU, n_u), r_u.reshape(N, NU))  # (N, 3N)
+            A[:, j, :n_u] = -g
+            A[np.arange(N), j, n_u + np.arange(N)] = 1.0
+        return cost, q, H, f, (A.reshape(N * len(incs), n_u + N), q.ravel())
+
+    def _barrier_rows(self, step: _Step, preds: Sequence[Linearization], jacobian: bool
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Every prediction's barrier rows ``c`` (n_pred N, n_c n_sym; >= 0 is safe) and, with ``jacobian``,
+        their Jacobian ``G`` in ``U`` (n_pred N n_c n_sym, 3N).
+        """
+        n_u, N = NU * self.N, self.N
+        if self._rows is None:
+            return np.zeros((len(preds) * N, 0)), np.zeros((0, n_u))
+        m = np.tile(step.margin[:self.n_sym], self.n_c)
+        decay = np.zeros(len(m)) if self.kind is BarrierKind.HARD else 1.0 - self.gammas
+        cs, Gs = [], []
+        for lin in preds:
+            h, dh = self._rows(lin.X[:, :3].T)
+            h = h.T - m  # (N+1, n_h)
+            dh = dh.reshape(len(m), N + 1, 3).transpose(1, 0, 2)  # (N+1, n_h, 3)
+            cs.append(h[1:] - decay * h[:-1])
+            if jacobian:
+                dhdU = dh @ lin.S[:, :3, lin.cols_v]  # (N+1, n_h, 3N)
+                Gs.append((dhdU[1:] - decay[:, None] * dhdU[:-1]).reshape(-1, n_u))
+        rows = np.vstack(cs)
+        return rows, (np.vstack(Gs) if jacobian else np.zeros((0, n_u)))
+
+    def _per_barrier(self, rows: np.ndarray) -> np.ndarray:
+        """Rows (n_pred N, n_c n_sym) -> per barrier, the least over its circles (n_pred N, n_barriers)."""
+        if not rows.size:
+            return np.zeros((self.N, 0))
+        return rows.reshape(len(rows), self.n_c, self.n_sym).min(axis=1)
+
+    # -- the converged problem ------------------------------------------------------------------
+    def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
+        """The converged solve from the last answer (``why`` the iterations stopped); its time counts them too."""
+        if self._last is not None:
+            self.converged.seed(*self._last)
+        res = self._converged(*args, warm=True, **options)
+        return dataclasses.replace(res, native_status=f"{res.native_status} (after the RTI: {why})",
+                                   solve_time=time.perf_counter() - t0)
+
+    def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
+        """The converged solve; its answer becomes the next iteration's starting point."""
+        res = self.converged.solve(*args, warm=warm, **options)
+        self._last = (res.x.copy(), res.u.copy()) if res.found else None
+        return res
+
+
+@dataclasses.dataclass(frozen=True)
+class _Step:
+    """One control step's data: estimate, flow estimate and the nominal prediction's flows, reference,
+    previous input and heading, barrier margins.
+    """
+
+    x0: np.ndarray
+    w: np.ndarray
+    W: np.ndarray
+    ref: np.ndarray
+    F_prev: np.ndarray
+    psi_prev: float
+    margin: np.ndarray
+
+
+def _barrier_function(barriers: BarrierSet, N: int) -> FastFunction:
+    """``poses (3, N+1) -> h (n_h, N+1), dh/dpose (n_h, 3 (N+1))`` of the symbolic barriers of every hull
+    circle (circle-major, as the NLP's rows), from the barriers' own CasADi expressions.
+    """
+    pose = ca.SX.sym("pose", 3)
+    h = barriers.casadi_hull(pose)
+    one = ca.Function("h_dh", [pose], [h, ca.jacobian(h, pose)])
+    return FastFunction(one.map(N + 1), copy=True)

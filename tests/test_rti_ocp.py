@@ -1,0 +1,124 @@
+"""The constrained OCPs by real-time iterations (``controller.method = "rti"``) against the converged NLP."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from asv_safety import ConfigError, SolveStatus, load_scenario, make_controller, simulate
+from asv_safety.control.rti_ocp import ConstrainedRti, _Step
+
+from .conftest import CONFIGS, no_budget
+
+# near the first obstacle, moving: the barrier rows matter
+X0 = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.05])
+F_PREV = np.array([1.0, -0.5, 0.3])
+CASES = [("mpc-cbf", "vertices"), ("rmpc-hard", "vertices"), ("rmpc-cbf", "nominal"), ("rmpc-cbf", "vertices")]
+
+
+def _controller(paper, mode, robust_prediction="vertices"):
+    c = dataclasses.replace(paper.controller, method="rti", robust_prediction=robust_prediction)
+    return make_controller(no_budget(paper).replace(controller=c), mode)
+
+
+@pytest.fixture(scope="module", params=CASES, ids=["-".join(c) for c in CASES])
+def solved(request, paper):
+    """A controller with the iterations, the converged answer at ``X0`` and that solve's arguments."""
+    mode, robust = request.param
+    ctrl = _controller(paper, mode, robust)
+    w = paper.flow_field()(X0[:2])
+    args = (X0, w, ctrl.reference(X0), F_PREV, float(X0[2]))
+    res = ctrl.problem.converged.solve(*args, warm=False)
+    assert res.status is SolveStatus.OPTIMAL
+    return ctrl, res, args
+
+
+def test_the_method_is_chosen_by_one_word(paper):
+    assert paper.controller.method == "converged"
+    assert not isinstance(make_controller(no_budget(paper), "rmpc-cbf").problem, ConstrainedRti)
+    assert isinstance(_controller(paper, "rmpc-cbf").problem, ConstrainedRti)
+
+
+def test_cost_and_rows_at_the_nlp_optimum_are_the_nlps(solved):
+    """The iterations' cost and barrier rows, evaluated at the NLP's inputs (no step), are the NLP's own."""
+    ctrl, res, args = solved
+    at = ctrl.problem.iterate(res.u, *args, iterations=0)
+    assert at.cost == pytest.approx(res.cost, rel=1e-6)
+    np.testing.assert_allclose(at.x, res.x, atol=1e-6)
+    assert at.constraint_values.shape == res.constraint_values.shape
+    np.testing.assert_allclose(at.constraint_values, res.constraint_values, atol=1e-6)
+
+
+def test_the_nlp_optimum_is_a_fixed_point(solved):
+    """A step from the converged answer stays there: the QP's KKT point is the NLP's."""
+    ctrl, res, args = solved
+    step = ctrl.problem.iterate(res.u, *args, iterations=1)
+    assert step.status is SolveStatus.OPTIMAL
+    np.testing.assert_allclose(step.u, res.u, atol=1e-4)
+    assert step.cost == pytest.approx(res.cost, rel=1e-6, abs=1e-9)  # IPOPT stops at its tolerance
+
+
+def test_iterations_from_the_shifted_answer_reach_the_optimum(solved):
+    """From another start (the answer shifted by one step, as in closed loop) the steps converge to it."""
+    ctrl, res, args = solved
+    start = np.concatenate([res.u[1:], res.u[-1:]])
+    out = ctrl.problem.iterate(start, *args, iterations=8)
+    assert out.status is SolveStatus.OPTIMAL
+    assert out.cost == pytest.approx(res.cost, rel=1e-6, abs=1e-9)
+    assert out.constraint_values.min() >= -1e-6
+
+
+def test_the_qp_data_match_finite_differences(solved):
+    """The linearized barrier rows and epigraph rows against central differences of the nonlinear ones."""
+    ctrl, res, args = solved
+    problem = ctrl.problem
+    x0, w, ref, F_prev, psi_prev = args
+    step = _Step(x0, w, np.tile(w, (problem.N, 1)), ref, F_prev, psi_prev, np.zeros(problem.layout.n_barriers))
+    U = res.u + np.random.default_rng(3).uniform(-0.3, 0.3, res.u.shape)
+
+    def values(V):
+        preds = problem._predictions(step, V)
+        rows = problem._barrier_rows(step, preds, jacobian=False)[0].ravel()
+        q = problem._cost(step, preds, jacobian=False)[1].ravel()
+        return np.concatenate([rows, q])
+
+    preds = problem._predictions(step, U)
+    G = problem._barrier_rows(step, preds, jacobian=True)[1]
+    _, _, _, _, (E_A, _) = problem._cost(step, preds, jacobian=True)
+    n_u = U.size
+    # the epigraph rows are -g^T delta + t (mpc-cbf has none: its q carries no row)
+    J = np.vstack([G, -E_A[:, :n_u]]) if len(E_A) else G
+    eps = 1e-6
+    J_fd = np.empty((len(values(U)), n_u))
+    for j in range(n_u):
+        d = np.zeros(n_u)
+        d[j] = eps
+        J_fd[:, j] = (values(U + d.reshape(U.shape)) - values(U - d.reshape(U.shape))) / (2 * eps)
+    J_fd = J_fd[:len(J)]
+    np.testing.assert_allclose(J, J_fd, atol=1e-6 * max(1.0, np.abs(J).max()))
+
+
+def test_refused_where_rows_are_not_linearized():
+    for name in ("bend.toml", "crossing.toml"):  # a waterway polygon; traffic
+        sc = load_scenario(CONFIGS / name)
+        sc = sc.replace(controller=dataclasses.replace(sc.controller, method="rti"))
+        with pytest.raises(ConfigError, match="controller.method"):
+            make_controller(sc, "rmpc-cbf")
+
+
+@pytest.mark.parametrize("field, value", [("method", "fast"), ("rti_iterations", 0), ("rti_iterations", 1.5)])
+def test_bad_settings_are_config_errors(paper, field, value):
+    with pytest.raises(ConfigError, match=f"controller.{field}"):
+        dataclasses.replace(paper.controller, **{field: value})
+
+
+@pytest.mark.slow
+def test_closed_loop_rmpc_cbf_by_iterations_is_safe(paper):
+    """Past the first two obstacles, estimator on: the true trajectory keeps every barrier."""
+    sc = no_budget(paper)
+    sc = sc.replace(controller=dataclasses.replace(sc.controller, method="rti"))
+    res = simulate(sc, mode="rmpc-cbf", t_max=30.0)
+    assert res.x[-1, 0] > 12.0
+    assert res.h.min() >= 0.0, res.summary()
