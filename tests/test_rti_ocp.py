@@ -9,52 +9,64 @@ import pytest
 
 from asv_safety import ConfigError, SolveStatus, load_scenario, make_controller, simulate
 from asv_safety.control.rti_ocp import ConstrainedRti, _Step
+from asv_safety.traffic import observe_traffic
 
 from .conftest import CONFIGS, no_budget
 
-# near the first obstacle, moving: the barrier rows matter
-X0 = np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.05])
 F_PREV = np.array([1.0, -0.5, 0.3])
-CASES = [("mpc-cbf", "vertices"), ("rmpc-hard", "vertices"), ("rmpc-cbf", "nominal"), ("rmpc-cbf", "vertices")]
+# (scenario, mode, robust_prediction, state, time of the traffic's observation): near the paper's first
+# obstacle, moving; beside a bridge pier of the bend's waterway polygon; in front of the crossing ferry
+CASES = [("paper", "mpc-cbf", "vertices", (3.0, 2.9, 0.3, 0.5, 0.0, 0.05), None),
+         ("paper", "rmpc-hard", "vertices", (3.0, 2.9, 0.3, 0.5, 0.0, 0.05), None),
+         ("paper", "rmpc-cbf", "nominal", (3.0, 2.9, 0.3, 0.5, 0.0, 0.05), None),
+         ("paper", "rmpc-cbf", "vertices", (3.0, 2.9, 0.3, 0.5, 0.0, 0.05), None),
+         ("bend", "rmpc-cbf", "vertices", (17.5, 6.2, 0.1, 0.5, 0.0, 0.0), None),
+         ("crossing", "rmpc-cbf", "vertices", (9.0, 2.5, 0.0, 0.5, 0.0, 0.0), 25.0)]
 
 
-def _controller(paper, mode, robust_prediction="vertices"):
-    c = dataclasses.replace(paper.controller, method="rti", robust_prediction=robust_prediction)
-    return make_controller(no_budget(paper).replace(controller=c), mode)
+def _controller(scenario, mode, robust_prediction="vertices"):
+    c = dataclasses.replace(scenario.controller, method="rti", robust_prediction=robust_prediction)
+    return make_controller(no_budget(scenario).replace(controller=c), mode)
 
 
-@pytest.fixture(scope="module", params=CASES, ids=["-".join(c) for c in CASES])
-def solved(request, paper):
-    """A controller with the iterations, the converged answer at ``X0`` and that solve's arguments."""
-    mode, robust = request.param
-    ctrl = _controller(paper, mode, robust)
-    w = paper.flow_field()(X0[:2])
-    args = (X0, w, ctrl.reference(X0), F_PREV, float(X0[2]))
-    res = ctrl.problem.converged.solve(*args, warm=False)
+@pytest.fixture(scope="module", params=CASES, ids=["-".join(c[:3]) for c in CASES])
+def solved(request):
+    """A controller with the iterations, the converged answer at the case's state, that solve's arguments and
+    its traffic forecast."""
+    name, mode, robust, state, t_obs = request.param
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    ctrl = _controller(sc, mode, robust)
+    x0 = np.array(state)
+    w = sc.flow_field()(x0[:2])
+    forecast = None if t_obs is None else ctrl.traffic.forecast(observe_traffic(sc.traffic, t_obs))
+    args = (x0, w, ctrl.reference(x0), F_PREV, float(x0[2]))
+    res = ctrl.problem.converged.solve(*args, warm=False, forecast=forecast)
     assert res.status is SolveStatus.OPTIMAL
-    return ctrl, res, args
+    return ctrl, res, args, forecast
 
 
 def test_the_method_is_chosen_by_one_word(paper):
     assert paper.controller.method == "converged"
     assert not isinstance(make_controller(no_budget(paper), "rmpc-cbf").problem, ConstrainedRti)
     assert isinstance(_controller(paper, "rmpc-cbf").problem, ConstrainedRti)
+    assert isinstance(_controller(paper, "mpc-cbf").problem, ConstrainedRti)
 
 
 def test_cost_and_rows_at_the_nlp_optimum_are_the_nlps(solved):
     """The iterations' cost and barrier rows, evaluated at the NLP's inputs (no step), are the NLP's own."""
-    ctrl, res, args = solved
-    at = ctrl.problem.iterate(res.u, *args, iterations=0)
+    ctrl, res, args, forecast = solved
+    at = ctrl.problem.iterate(res.u, *args, iterations=0, forecast=forecast, planes=res.half_planes)
     assert at.cost == pytest.approx(res.cost, rel=1e-6)
     np.testing.assert_allclose(at.x, res.x, atol=1e-6)
     assert at.constraint_values.shape == res.constraint_values.shape
     np.testing.assert_allclose(at.constraint_values, res.constraint_values, atol=1e-6)
+    np.testing.assert_allclose(at.plane_values, res.plane_values, atol=1e-6)
 
 
 def test_the_nlp_optimum_is_a_fixed_point(solved):
-    """A step from the converged answer stays there: the QP's KKT point is the NLP's."""
-    ctrl, res, args = solved
-    step = ctrl.problem.iterate(res.u, *args, iterations=1)
+    """A step from the converged answer stays there: the QP's KKT point is the NLP's (the same half-planes)."""
+    ctrl, res, args, forecast = solved
+    step = ctrl.problem.iterate(res.u, *args, iterations=1, forecast=forecast, planes=res.half_planes)
     assert step.status is SolveStatus.OPTIMAL
     np.testing.assert_allclose(step.u, res.u, atol=1e-4)
     assert step.cost == pytest.approx(res.cost, rel=1e-6, abs=1e-9)  # IPOPT stops at its tolerance
@@ -62,9 +74,9 @@ def test_the_nlp_optimum_is_a_fixed_point(solved):
 
 def test_iterations_from_the_shifted_answer_reach_the_optimum(solved):
     """From another start (the answer shifted by one step, as in closed loop) the steps converge to it."""
-    ctrl, res, args = solved
+    ctrl, res, args, forecast = solved
     start = np.concatenate([res.u[1:], res.u[-1:]])
-    out = ctrl.problem.iterate(start, *args, iterations=8)
+    out = ctrl.problem.iterate(start, *args, iterations=8, forecast=forecast, planes=res.half_planes)
     assert out.status is SolveStatus.OPTIMAL
     assert out.cost == pytest.approx(res.cost, rel=1e-6, abs=1e-9)
     assert out.constraint_values.min() >= -1e-6
@@ -72,10 +84,13 @@ def test_iterations_from_the_shifted_answer_reach_the_optimum(solved):
 
 def test_the_qp_data_match_finite_differences(solved):
     """The linearized barrier rows and epigraph rows against central differences of the nonlinear ones."""
-    ctrl, res, args = solved
+    ctrl, res, args, forecast = solved
     problem = ctrl.problem
     x0, w, ref, F_prev, psi_prev = args
-    step = _Step(x0, w, np.tile(w, (problem.N, 1)), ref, F_prev, psi_prev, np.zeros(problem.layout.n_barriers))
+    traffic = np.zeros(0) if problem.converged.traffic is None else problem.converged.traffic.values(forecast)
+    planes = np.zeros(0) if res.half_planes is None else res.half_planes
+    step = _Step(x0, w, np.tile(w, (problem.N, 1)), ref, F_prev, psi_prev, np.zeros(problem.layout.n_barriers),
+                 planes, traffic)
     U = res.u + np.random.default_rng(3).uniform(-0.3, 0.3, res.u.shape)
 
     def values(V):
@@ -98,14 +113,6 @@ def test_the_qp_data_match_finite_differences(solved):
         J_fd[:, j] = (values(U + d.reshape(U.shape)) - values(U - d.reshape(U.shape))) / (2 * eps)
     J_fd = J_fd[:len(J)]
     np.testing.assert_allclose(J, J_fd, atol=1e-6 * max(1.0, np.abs(J).max()))
-
-
-def test_refused_where_rows_are_not_linearized():
-    for name in ("bend.toml", "crossing.toml"):  # a waterway polygon; traffic
-        sc = load_scenario(CONFIGS / name)
-        sc = sc.replace(controller=dataclasses.replace(sc.controller, method="rti"))
-        with pytest.raises(ConfigError, match="controller.method"):
-            make_controller(sc, "rmpc-cbf")
 
 
 @pytest.mark.parametrize("field, value", [("method", "fast"), ("rti_iterations", 0), ("rti_iterations", 1.5)])

@@ -83,7 +83,7 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     barriers = scenario.barrier_set()
     traffic = traffic_model(scenario)
     if not nominal:
-        problem = _real_time(scenario, model, barriers, kind, None,
+        problem = _real_time(scenario, model, kind, None,
                              build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=c.wall_time_limit,
                                                     n_traffic=traffic.slots))
     else:
@@ -114,26 +114,22 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
     traffic = traffic_model(scenario)
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
                                  max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
-    problem = _real_time(scenario, model, barriers, RMPC_MODES[mode], minmax_points(scenario.disturbance_set(), c),
-                         problem)
+    problem = _real_time(scenario, model, RMPC_MODES[mode], minmax_points(scenario.disturbance_set(), c), problem)
     shield = _shield(scenario, mode, model, reference)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
                          deadline=c.deadline, realtime=c.realtime, traffic=traffic, fallback_shield=shield,
                          shield_answers=c.shields_answers(mode))
 
 
-def _real_time(scenario: Scenario, model: CyberShipII, barriers: BarrierSet, kind: BarrierKind,
-               points: np.ndarray | None, problem: NlpProblem) -> Any:
+def _real_time(scenario: Scenario, model: CyberShipII, kind: BarrierKind, points: np.ndarray | None,
+               problem: NlpProblem) -> Any:
     """``problem`` as it is (``controller.method = "converged"``), or solved by real-time iterations around it."""
     c = scenario.controller
     if c.method != "rti":
         return problem
     if kind is BarrierKind.NONE:
         return RtiProblem(model, c, problem, c.rti_iterations)
-    if barriers.waterway is not None or scenario.traffic:
-        raise ConfigError('controller.method = "rti" does not linearize the rows of a waterway polygon or of '
-                          'traffic: use method = "converged" for this scenario', field="controller.method")
-    return ConstrainedRti(model, c, problem, barriers, kind, points, c.rti_iterations)
+    return ConstrainedRti(model, c, problem, points, c.rti_iterations)
 
 
 def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> Shield | None:

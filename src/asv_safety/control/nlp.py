@@ -25,8 +25,8 @@ from .banks import BankPlanes
 from .base import SOLUTION_PRESENT, SolveStatus
 from .traffic_ocp import TrafficParameters
 
-__all__ = ["IPOPT_STATUS_MAP", "SQPMETHOD_STATUS_MAP", "MpcResult", "NlpLayout", "NlpProblem", "nlp_options",
-           "nlp_status"]
+__all__ = ["IPOPT_STATUS_MAP", "SQPMETHOD_STATUS_MAP", "MpcResult", "NlpLayout", "NlpProblem", "RowGraph",
+           "nlp_options", "nlp_status"]
 
 IPOPT_STATUS_MAP: dict[str, SolveStatus] = {
     "Solve_Succeeded": SolveStatus.OPTIMAL,
@@ -196,6 +196,30 @@ class NlpLayout:
         return np.column_stack([sym, *water, g[:, w + self.n_planes:]]), planes
 
 
+@dataclass(frozen=True)
+class RowGraph:
+    """The barrier rows ``g[n_eq + n_epigraph:]`` of an NLP as CasADi expressions, with the symbols they depend on.
+
+    What other solvers of the same problem need (:mod:`~asv_safety.control.rti_ocp` linearizes them), so
+    that the rows are written once, by :class:`~asv_safety.control.ocp.OcpBuilder`.
+
+    Attributes
+    ----------
+    states : casadi.SX, shape (6 (N+1) n_predictions, 1)
+        Every prediction's states, ``vec(X)`` each (state index fastest), nominal first.
+    margin, planes, traffic : casadi.SX
+        The barrier margins (n_barriers,), the waterway's half-plane parameters and the traffic's.
+    rows : casadi.SX, shape (n_cbf, 1)
+        The rows (``>= 0``), in the layout's order.
+    """
+
+    states: Any
+    margin: Any
+    planes: Any
+    traffic: Any
+    rows: Any
+
+
 class NlpProblem:
     """A built NLP with its bounds and warm-start memory.
 
@@ -216,13 +240,16 @@ class NlpProblem:
         positions of the initial guess of each prediction.
     traffic : TrafficParameters, optional
         The traffic's parameters (the very last), set from the forecast of each solve.
+    row_graph : RowGraph, optional
+        The barrier rows' expressions (for another solver of the same problem).
     """
 
     def __init__(self, solver: ca.Function, layout: NlpLayout, solver_name: str, model: CyberShipII, dt: float,
                  u_min: Sequence[float], u_max: Sequence[float], prediction_flows: Sequence[np.ndarray],
-                 banks: BankPlanes | None = None, traffic: TrafficParameters | None = None) -> None:
+                 banks: BankPlanes | None = None, traffic: TrafficParameters | None = None,
+                 row_graph: RowGraph | None = None) -> None:
         self.solver, self.layout, self.solver_name, self.banks = solver, layout, solver_name, banks
-        self.traffic = traffic
+        self.traffic, self.row_graph = traffic, row_graph
         self.model, self.dt = model, dt
         self.prediction_flows = list(prediction_flows)
         L, N = layout, layout.N
@@ -311,13 +338,9 @@ class NlpProblem:
         MpcResult
         """
         L = self.layout
-        margin = np.zeros(L.n_barriers) if margin is None else np.asarray(margin, dtype=float)
         z0 = self.initial_guess(x0, w, warm)
         planes = self.planes_at(z0)
-        p = np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin,
-                            planes.ravel() if planes is not None else [],
-                            self.traffic.values(forecast, traffic_margin) if self.traffic is not None else [],
-                            np.zeros(2 * L.N) if flow_ahead is None else (flow_ahead - w).ravel()])
+        p = self.parameters(x0, w, ref, F_prev, psi_prev, margin, planes, forecast, traffic_margin, flow_ahead)
         args: dict[str, Any] = dict(x0=z0, p=p, lbx=self.lbz, ubx=self.ubz, lbg=self.lbg, ubg=self.ubg)
         if warm and self._lam_g is not None:
             args["lam_g0"] = self._lam_g
@@ -341,6 +364,17 @@ class NlpProblem:
                          native_status=str(stats.get("return_status", "")),
                          iterations=int(stats.get("iter_count", -1)), solve_time=elapsed, constraint_values=cbf,
                          half_planes=planes, plane_values=plane_rows)
+
+    def parameters(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
+                   margin: np.ndarray | None, planes: np.ndarray | None, forecast: TrafficForecast | None = None,
+                   traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None) -> np.ndarray:
+        """The NLP's parameter vector ``p`` for :meth:`solve`'s arguments and the waterway's half-planes."""
+        L = self.layout
+        margin = np.zeros(L.n_barriers) if margin is None else np.asarray(margin, dtype=float)
+        return np.concatenate([x0, w, ref.ravel(), F_prev, [psi_prev], margin,
+                               planes.ravel() if planes is not None else [],
+                               self.traffic.values(forecast, traffic_margin) if self.traffic is not None else [],
+                               np.zeros(2 * L.N) if flow_ahead is None else (flow_ahead - w).ravel()])
 
     def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Positions ``(N, 2)`` at the start of each stage of the next solve's initial guess."""

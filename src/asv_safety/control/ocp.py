@@ -44,7 +44,7 @@ from ..barriers import BarrierSet, dcbf_residual
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
 from .banks import BankPlanes
-from .nlp import NlpLayout, NlpProblem, nlp_options
+from .nlp import NlpLayout, NlpProblem, RowGraph, nlp_options
 from .traffic_ocp import TrafficParameters
 
 __all__ = ["MODES", "BarrierKind", "ControllerConfig", "OcpBuilder"]
@@ -108,8 +108,7 @@ class ControllerConfig:
     """How the optimization modes solve their NLP at each step: ``"converged"`` (``solver`` to its
     tolerance: the reference) or ``"rti"`` (real-time iterations: ``rti_iterations`` SQP steps from the
     shifted last answer, each one dense QP for daqp, with the converged solve as the cold start and the
-    fallback; :mod:`~asv_safety.control.rti_ocp`). ``"rti"`` does not linearize a waterway polygon's
-    or traffic's rows: a scenario with either is refused. The ``filter``'s nominal has its own switch,
+    fallback; :mod:`~asv_safety.control.rti_ocp`). The ``filter``'s nominal has its own switch,
     ``filter.nominal``."""
     rti_iterations: int = 2
     """SQP steps per control step with ``method = "rti"``."""
@@ -396,5 +395,7 @@ class OcpBuilder:
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
                            n_planes=banks.n_rows if banks is not None else 0,
                            n_traffic=self.traffic.count if self.traffic is not None else 0, n_circles=self.n_circles)
+        rows = RowGraph(ca.vertcat(*[ca.vec(Xp) for Xp in self.predictions]), self.margin, planes, traffic,
+                        ca.vertcat(*cbf) if cbf else ca.SX(0, 1))
         return NlpProblem(nlp, layout, solver, self.model, self.config.dt, self.config.u_min, self.config.u_max,
-                          self.prediction_flows, banks, self.traffic)
+                          self.prediction_flows, banks, self.traffic, rows)

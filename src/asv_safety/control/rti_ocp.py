@@ -18,9 +18,13 @@ epigraph variables :math:`t`,
 where :math:`r_x` are the tracking residuals (:func:`~asv_safety.control.rti.tracking_residuals`),
 :math:`q_{k,w} = \lVert r_{u,k}(w)\rVert^2` the increment cost under the disturbance point
 :math:`w` and :math:`g_{k,w}` its gradient (:func:`~asv_safety.control.rti.increment_residuals`),
-and :math:`c_j + G_j\delta` the barrier rows of every prediction, linearized: the DCBF condition
+and :math:`c_j + G_j\delta` the NLP's barrier rows, linearized: the DCBF condition
 :math:`h(x_{k+1}) - (1-\gamma) h(x_k) \ge 0` (``rmpc-cbf``, ``mpc-cbf``) or :math:`h(x_{k+1}) \ge 0`
-(``rmpc-hard``), each :math:`h` less its margin, for every hull circle. ``mpc-cbf`` has no
+(``rmpc-hard``) of every prediction, barrier and hull circle, each :math:`h` less its margin, the
+waterway's half-planes (chosen at the step's starting point and held through its iterations, as the
+NLP holds them through its solve) and the traffic's rows. They are the NLP's own expressions
+(:class:`~asv_safety.control.nlp.RowGraph`), evaluated with their sparse state Jacobian times the
+predictions' sensitivities in one CasADi call. ``mpc-cbf`` has no
 epigraph: its increments under the flow estimate are residuals of the cost, as in the nominal RTI.
 :math:`H = 2 J_x^\top J_x + \frac{2}{n_w}\sum_{k,w} J_{u,k}(w)^\top J_{u,k}(w)` is the Gauss-Newton
 Hessian of the Lagrangian with the epigraph multipliers spread evenly over the points (they sum
@@ -34,8 +38,7 @@ and conditions the dual badly.
 The converged NLP stays the cold start (the first step, a reset) and the fallback (a QP daqp does
 not solve, a non-finite answer), seeded with the last answer. The answer reports the nonlinear
 rows at the final inputs; a violation above :data:`ROW_TOLERANCE` makes its status
-``OPTIMAL_INACCURATE``, with the violation in ``native_status``. The waterway's half-planes and
-traffic rows are not linearized here: a problem with them is refused.
+``OPTIMAL_INACCURATE``, with the violation in ``native_status``.
 """
 
 from __future__ import annotations
@@ -48,14 +51,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..barriers import BarrierSet
 from ..errors import SolverError
 from ..model import NU, CyberShipII
 from ..traffic_forecast import TrafficForecast
 from .base import SolveStatus
 from .fastcall import FastFunction
-from .nlp import MpcResult, NlpProblem
-from .ocp import BarrierKind, ControllerConfig
+from .nlp import MpcResult, NlpProblem, RowGraph
+from .ocp import ControllerConfig
 from .qp_backends import DAQP_STATUS_MAP
 from .rollout import Linearization, Prediction
 from .rti import increment_residuals, input_picks, shifted, tracking_residuals
@@ -63,7 +65,7 @@ from .rti import increment_residuals, input_picks, shifted, tracking_residuals
 __all__ = ["ROW_TOLERANCE", "ConstrainedRti"]
 
 ROW_TOLERANCE = 1e-6
-"""Largest violation of a nonlinear row (barrier or epigraph) an answer may have and stay ``OPTIMAL``."""
+"""Largest violation of a nonlinear barrier row an answer may have and stay ``OPTIMAL``."""
 
 _BIG = 1e30  # daqp's infinity
 
@@ -81,10 +83,6 @@ class ConstrainedRti:
         Horizon, period, weights, thrust bounds and DCBF rates.
     converged : NlpProblem
         The same problem with its converged solver.
-    barriers : BarrierSet
-        The barriers of its rows.
-    kind : BarrierKind
-        ``DCBF`` or ``HARD``.
     points : ndarray, shape (n_w, 2), optional
         The min-max epigraph's disturbance points (earth frame); ``None`` for the nominal cost.
     iterations : int
@@ -93,37 +91,29 @@ class ConstrainedRti:
     Raises
     ------
     ValueError
-        When ``converged`` has rows the iterations do not know (the waterway's, traffic's) or its
-        epigraph does not match ``points``.
+        When ``converged`` carries no row expressions or its epigraph does not match ``points``.
     """
 
     solver_name = "rti"
 
-    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem, barriers: BarrierSet,
-                 kind: BarrierKind, points: np.ndarray | None = None, iterations: int = 2) -> None:
+    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
+                 points: np.ndarray | None = None, iterations: int = 2) -> None:
         L = converged.layout
-        if L.n_planes or L.n_traffic:
-            raise ValueError("real-time iterations do not linearize the waterway's half-planes or traffic rows")
-        if kind is BarrierKind.NONE:
-            raise ValueError("the unconstrained tracking problem has its own iterations (RtiProblem)")
+        if converged.row_graph is None:
+            raise ValueError("the converged problem carries no row expressions (build it with OcpBuilder)")
         self.points = None if points is None else np.asarray(points, dtype=float).reshape(-1, 2)
         if L.n_epigraph != (0 if self.points is None else L.N * len(self.points)):
             raise ValueError("the epigraph rows of the converged problem do not match the disturbance points")
         self.model, self.converged, self.iterations = model, converged, int(iterations)
         self.N = N = config.horizon
-        self.kind = kind
         self.flows = [np.asarray(f, dtype=float) for f in converged.prediction_flows]  # the extra predictions'
         self.prediction = Prediction(model, config.dt, N)
         self.sq_Q, self.sq_QT, self.sq_R = (np.sqrt(np.asarray(v, dtype=float))
                                             for v in (config.Q, config.QT, config.R))
         self.lb, self.ub = (np.tile(np.asarray(b, dtype=float), N) for b in (config.u_min, config.u_max))
         self._picks = input_picks(N)
-        sym = barriers.symbolic
-        self.n_sym, self.n_c = int(np.sum(sym)), L.n_circles
-        self.gammas = np.tile(barriers.gammas[sym], self.n_c)
-        self._rows = _barrier_function(barriers, N) if self.n_sym else None
-        n_t = 0 if self.points is None else N
-        self.n_t = n_t
+        self.n_t = 0 if self.points is None else N
+        self._rows = _row_functions(converged.row_graph, NU * N) if L.n_cbf else None
         self.reset()
 
     @property
@@ -165,9 +155,11 @@ class ConstrainedRti:
     def iterate(self, U: np.ndarray, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray,
                 psi_prev: float, margin: np.ndarray | None = None, *, forecast: TrafficForecast | None = None,
                 traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None,
-                iterations: int | None = None) -> MpcResult:
+                iterations: int | None = None, planes: np.ndarray | None = None) -> MpcResult:
         """``iterations`` (default: the problem's) SQP steps from the inputs ``U`` (N, 3); the answer becomes
-        the next solve's starting point. Parameters otherwise as :meth:`solve`.
+        the next solve's starting point. ``planes`` (n_predictions, N, n_planes, 3): the waterway's
+        half-planes to hold (by default chosen at the predictions of ``U``, as the NLP chooses its own at
+        its initial guess). Parameters otherwise as :meth:`solve`.
         """
         args = (x0, w, ref, F_prev, psi_prev, margin)
         options = dict(forecast=forecast, traffic_margin=traffic_margin, flow_ahead=flow_ahead)
@@ -176,9 +168,15 @@ class ConstrainedRti:
         w = np.asarray(w, dtype=float)
         W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
         margin = np.zeros(self.layout.n_barriers) if margin is None else np.asarray(margin, dtype=float)
-        step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin)
-        lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         U = np.asarray(U, dtype=float).reshape(self.N, NU)
+        step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin, np.zeros(0),
+                     np.zeros(0) if self.converged.traffic is None
+                     else self.converged.traffic.values(forecast, traffic_margin))
+        if self.converged.banks is not None:  # chosen at the starting point and held, as the NLP holds them
+            step = dataclasses.replace(step, planes=np.asarray(planes, dtype=float) if planes is not None else
+                                       self.converged.banks.from_predictions([lin.X for lin in
+                                                                              self._predictions(step, U)]))
+        lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         for _ in range(iterations):
             delta, flag = self._qp(step, U)
             if delta is None:
@@ -193,10 +191,11 @@ class ConstrainedRti:
         self._last = (preds[0].X.copy(), U.copy())
         worst = max(0.0, -float(np.min(rows))) if rows.size else 0.0
         status = SolveStatus.OPTIMAL if worst <= ROW_TOLERANCE else SolveStatus.OPTIMAL_INACCURATE
+        cbf, plane_rows = self.layout.barrier_values(rows)
         return MpcResult(u=U, x=preds[0].X, cost=cost, status=status,
                          native_status=f"{iterations} SQP step(s), largest row violation {worst:.1e}",
-                         iterations=iterations, solve_time=time.perf_counter() - t0,
-                         constraint_values=self._per_barrier(rows))
+                         iterations=iterations, solve_time=time.perf_counter() - t0, constraint_values=cbf,
+                         half_planes=step.planes if step.planes.size else None, plane_values=plane_rows)
 
     # -- one step's QP --------------------------------------------------------------------------
     def _predictions(self, step: _Step, U: np.ndarray) -> list[Linearization]:
@@ -257,31 +256,18 @@ class ConstrainedRti:
 
     def _barrier_rows(self, step: _Step, preds: Sequence[Linearization], jacobian: bool
                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Every prediction's barrier rows ``c`` (n_pred N, n_c n_sym; >= 0 is safe) and, with ``jacobian``,
-        their Jacobian ``G`` in ``U`` (n_pred N n_c n_sym, 3N).
+        """The NLP's barrier rows ``c`` at the predictions (n_cbf,; >= 0 is safe) and, with ``jacobian``, their
+        Jacobian ``G`` in ``U`` (n_cbf, 3N): the rows' own state Jacobian times the predictions' sensitivities.
         """
-        n_u, N = NU * self.N, self.N
         if self._rows is None:
-            return np.zeros((len(preds) * N, 0)), np.zeros((0, n_u))
-        m = np.tile(step.margin[:self.n_sym], self.n_c)
-        decay = np.zeros(len(m)) if self.kind is BarrierKind.HARD else 1.0 - self.gammas
-        cs, Gs = [], []
-        for lin in preds:
-            h, dh = self._rows(lin.X[:, :3].T)
-            h = h.T - m  # (N+1, n_h)
-            dh = dh.reshape(len(m), N + 1, 3).transpose(1, 0, 2)  # (N+1, n_h, 3)
-            cs.append(h[1:] - decay * h[:-1])
-            if jacobian:
-                dhdU = dh @ lin.S[:, :3, lin.cols_v]  # (N+1, n_h, 3N)
-                Gs.append((dhdU[1:] - decay[:, None] * dhdU[:-1]).reshape(-1, n_u))
-        rows = np.vstack(cs)
-        return rows, (np.vstack(Gs) if jacobian else np.zeros((0, n_u)))
-
-    def _per_barrier(self, rows: np.ndarray) -> np.ndarray:
-        """Rows (n_pred N, n_c n_sym) -> per barrier, the least over its circles (n_pred N, n_barriers)."""
-        if not rows.size:
-            return np.zeros((self.N, 0))
-        return rows.reshape(len(rows), self.n_c, self.n_sym).min(axis=1)
+            return np.zeros(0), np.zeros((0, NU * self.N))
+        states = np.concatenate([lin.X.ravel() for lin in preds])
+        params = (step.margin, step.planes.ravel(), step.traffic)
+        if not jacobian:
+            return self._rows[0](states, *params)[0], np.zeros((0, NU * self.N))
+        S = np.concatenate([lin.S[:, :, lin.cols_v].reshape(-1, NU * self.N) for lin in preds])
+        rows, G = self._rows[1](states, S, *params)
+        return rows, np.asarray(G).reshape(len(rows), NU * self.N)
 
     # -- the converged problem ------------------------------------------------------------------
     def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
@@ -302,7 +288,7 @@ class ConstrainedRti:
 @dataclasses.dataclass(frozen=True)
 class _Step:
     """One control step's data: estimate, flow estimate and the nominal prediction's flows, reference,
-    previous input and heading, barrier margins.
+    previous input and heading, barrier margins, the waterway's half-planes and the traffic's parameters.
     """
 
     x0: np.ndarray
@@ -312,13 +298,18 @@ class _Step:
     F_prev: np.ndarray
     psi_prev: float
     margin: np.ndarray
+    planes: np.ndarray
+    traffic: np.ndarray
 
 
-def _barrier_function(barriers: BarrierSet, N: int) -> FastFunction:
-    """``poses (3, N+1) -> h (n_h, N+1), dh/dpose (n_h, 3 (N+1))`` of the symbolic barriers of every hull
-    circle (circle-major, as the NLP's rows), from the barriers' own CasADi expressions.
+def _row_functions(graph: RowGraph, n_u: int) -> tuple[FastFunction, FastFunction]:
+    """``(states, margin, planes, traffic) -> rows`` and ``(states, S, margin, planes, traffic) -> (rows, J S)``,
+    ``J`` the rows' (sparse) Jacobian in the states and ``S`` (n_states, n_u) the states' input sensitivities.
     """
-    pose = ca.SX.sym("pose", 3)
-    h = barriers.casadi_hull(pose)
-    one = ca.Function("h_dh", [pose], [h, ca.jacobian(h, pose)])
-    return FastFunction(one.map(N + 1), copy=True)
+    args = [graph.states, graph.margin, graph.planes, graph.traffic]
+    rows = ca.Function("rows", args, [graph.rows])
+    z, S = ca.MX.sym("z", graph.states.shape[0]), ca.MX.sym("S", graph.states.shape[0], n_u)
+    p = [ca.MX.sym(f"p{i}", a.shape[0]) for i, a in enumerate(args[1:])]
+    r = rows(z, *p)
+    lin = ca.Function("rows_lin", [z, S, *p], [r, ca.mtimes(ca.jacobian(r, z), S)])
+    return FastFunction(rows, copy=True), FastFunction(lin, copy=True)
