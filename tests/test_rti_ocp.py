@@ -47,6 +47,9 @@ def solved(request):
 
 def test_the_method_is_chosen_by_one_word(paper):
     assert paper.controller.method == "converged"
+    sqp = make_controller(no_budget(paper).replace(controller=dataclasses.replace(paper.controller, method="sqp")),
+                          "mpc")
+    assert sqp.problem.solver_name == "sqpmethod"  # the tracking MPC's own converged solver is an SQP
     assert not isinstance(make_controller(no_budget(paper), "rmpc-cbf").problem, ConstrainedRti)
     assert isinstance(_controller(paper, "rmpc-cbf").problem, ConstrainedRti)
     assert isinstance(_controller(paper, "mpc-cbf").problem, ConstrainedRti)
@@ -82,6 +85,30 @@ def test_iterations_from_the_shifted_answer_reach_the_optimum(solved):
     assert out.constraint_values.min() >= -1e-6
 
 
+@pytest.mark.parametrize("name", ["paper", "bend"])
+def test_sqp_to_convergence_is_the_nlp_optimum_or_falls_back(name):
+    """``method = "sqp"``: from the shifted answer the steps converge to the NLP's optimum; steps that do not
+    converge within their limit give the converged NLP's answer, and say so."""
+    case = next(c for c in CASES if c[0] == name and c[1] == "rmpc-cbf" and c[2] == "vertices")
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    ctrl = make_controller(no_budget(sc).replace(controller=dataclasses.replace(sc.controller, method="sqp")),
+                           "rmpc-cbf")
+    problem = ctrl.problem
+    assert isinstance(problem, ConstrainedRti) and problem.solver_name == "sqp"
+    x0 = np.array(case[3])
+    args = (x0, sc.flow_field()(x0[:2]), ctrl.reference(x0), F_PREV, float(x0[2]))
+    res = problem.converged.solve(*args, warm=False)
+    out = problem.iterate(np.concatenate([res.u[1:], res.u[-1:]]), *args, planes=res.half_planes)
+    assert "converged" in out.native_status and out.status is SolveStatus.OPTIMAL
+    assert out.iterations < problem.iterations
+    assert out.cost == pytest.approx(res.cost, rel=1e-6)
+    np.testing.assert_allclose(out.u, res.u, atol=1e-3)
+    short = problem.iterate(np.zeros_like(res.u), *args, iterations=1)
+    assert "no convergence in 1 SQP steps" in short.native_status and short.found
+    if res.half_planes is None:  # the same problem (a waterway's planes are chosen again at the seed)
+        assert short.cost == pytest.approx(res.cost, rel=1e-6)
+
+
 def test_the_qp_data_match_finite_differences(solved):
     """The linearized barrier rows and epigraph rows against central differences of the nonlinear ones."""
     ctrl, res, args, forecast = solved
@@ -115,7 +142,8 @@ def test_the_qp_data_match_finite_differences(solved):
     np.testing.assert_allclose(J, J_fd, atol=1e-6 * max(1.0, np.abs(J).max()))
 
 
-@pytest.mark.parametrize("field, value", [("method", "fast"), ("rti_iterations", 0), ("rti_iterations", 1.5)])
+@pytest.mark.parametrize("field, value", [("method", "fast"), ("method", "RTI"), ("rti_iterations", 0),
+                                          ("rti_iterations", 1.5)])
 def test_bad_settings_are_config_errors(paper, field, value):
     with pytest.raises(ConfigError, match=f"controller.{field}"):
         dataclasses.replace(paper.controller, **{field: value})

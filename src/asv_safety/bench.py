@@ -12,6 +12,7 @@ the same run.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import platform
 import time
@@ -81,17 +82,18 @@ def _ratios(report: dict[str, Any], dt: float) -> dict[str, float]:
         / report["filter_rti_step"]["median_ms"],
         "control_period_over_filter": 1e3 * dt / f_med,
     }
-    for form in ("nominal", "vertices"):
-        r = report["rmpc-cbf_rti"][form]
-        ratios[f"rmpc-cbf_{form}_converged_over_rti_solve"] = r["converged_solve"]["median_ms"] / r["solve"][
+    for method, form in itertools.product(("rti", "sqp"), ("nominal", "vertices")):
+        r = report["rmpc-cbf_rti"][f"{method}_{form}"]
+        ratios[f"rmpc-cbf_{form}_ipopt_over_{method}_solve"] = r["converged_solve"]["median_ms"] / r["solve"][
             "median_ms"]
     if "median_ms" in report.get("do_mpc", {}):
         rmpc_med = report["rmpc-cbf_step"]["median_ms"]
         ratios["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
         ratios["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
         # the peer solves the robust form (one scenario per corner): against the iterations' solve of it
-        ratios["do_mpc_over_rmpc-cbf_robust_rti_solve"] = (report["do_mpc"]["median_ms"]
-                                                           / report["rmpc-cbf_rti"]["vertices"]["solve"]["median_ms"])
+        for method in ("rti", "sqp"):
+            ratios[f"do_mpc_over_rmpc-cbf_robust_{method}_solve"] = (
+                report["do_mpc"]["median_ms"] / report["rmpc-cbf_rti"][f"{method}_vertices"]["solve"]["median_ms"])
     return ratios
 
 
@@ -112,18 +114,19 @@ class _Beside:
         res = self.rti.solve(*args, **kwargs)
         ref = self.rti.converged.solve(*args, **{**kwargs, "warm": True})
         self.converged_ms.append(1e3 * ref.solve_time)
-        if res.found and ref.found and "SQP step" in res.native_status and "after the RTI" not in res.native_status:
+        own = "SQP step" in res.native_status and "after the iterations" not in res.native_status
+        if res.found and ref.found and own:
             self.gaps.append((res.cost - ref.cost) / max(abs(ref.cost), 1e-12))
         return res
 
 
 def _rmpc_rti(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int) -> dict[str, Any]:
-    """``rmpc-cbf`` with ``controller.method = "rti"``, paper form and robust predictions: its step and solve
-    times, and the converged IPOPT on the very problems the iterations solved, with the cost gap.
+    """``rmpc-cbf`` with ``controller.method = "rti"`` and ``"sqp"``, paper form and robust predictions: step and
+    solve times, and the converged IPOPT on the very problems the iterations solved, with the cost gap.
     """
     out: dict[str, Any] = {"iterations": scenario.controller.rti_iterations}
-    for form in ("nominal", "vertices"):
-        sc = scenario.replace(controller=dataclasses.replace(scenario.controller, method="rti",
+    for method, form in itertools.product(("rti", "sqp"), ("nominal", "vertices")):
+        sc = scenario.replace(controller=dataclasses.replace(scenario.controller, method=method,
                                                              robust_prediction=form))
         plain = _replay(sc, "rmpc-cbf", X, W, every)
         ctrl = make_controller(sc, "rmpc-cbf")
@@ -131,7 +134,7 @@ def _rmpc_rti(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int) -> d
         ctrl.problem = beside
         _replay(sc, "rmpc-cbf", X, W, every, ctrl=ctrl)
         gaps = np.asarray(beside.gaps)
-        out[form] = {"step": _stats(plain["step_ms"]), "solve": _stats(plain["nlp_ms"]),
+        out[f"{method}_{form}"] = {"step": _stats(plain["step_ms"]), "solve": _stats(plain["nlp_ms"]),
                      "converged_solve": _stats(beside.converged_ms),
                      "cost_gap": {"median": float(np.median(gaps)), "p95": float(np.percentile(gaps, 95)),
                                   "max": float(np.max(gaps)), "min": float(np.min(gaps)), "n": int(gaps.size)},
@@ -274,23 +277,24 @@ def performance_markdown(report: dict[str, Any]) -> str:
 
 def _rti_section(r: dict[str, Any]) -> list[str]:
     """The rmpc modes' real-time iterations against converged IPOPT on the same problems."""
-    L = ["", f"## `rmpc-cbf` by real-time iterations (`controller.method = \"rti\"`, {r['iterations']} SQP steps)",
-         "", "| form | whole step median / p95 (ms) | iterations' solve median / p95 (ms) | IPOPT on the same "
+    L = ["", "## `rmpc-cbf` by real-time iterations and by SQP to convergence (`controller.method`)",
+         "", "| method | form | whole step median / p95 (ms) | iterations' solve median / p95 (ms) | IPOPT on the same "
          "problems median / p95 (ms) | IPOPT / iterations | cost gap median / p95 / max | answers compared |",
-         "|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|"]
     names = {"nominal": "paper form (nominal prediction)", "vertices": "robust predictions (the default form)"}
-    for form, name in names.items():
-        f = r[form]
+    methods = {"rti": f"`\"rti\"` ({r['iterations']} SQP steps)", "sqp": "`\"sqp\"` (to convergence)"}
+    for (method, what), (form, name) in itertools.product(methods.items(), names.items()):
+        f = r[f"{method}_{form}"]
         g = f["cost_gap"]
-        L.append(f"| {name} | {f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | "
+        L.append(f"| {what} | {name} | {f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | "
                  f"{f['solve']['median_ms']:.2f} / {f['solve']['p95_ms']:.2f} | "
                  f"{f['converged_solve']['median_ms']:.2f} / {f['converged_solve']['p95_ms']:.2f} | "
                  f"{f['converged_solve']['median_ms'] / f['solve']['median_ms']:.1f} | "
                  f"{g['median']:.1e} / {g['p95']:.1e} / {g['max']:.1e} | {g['n']} of {f['steps']} |")
-    L += ["", "The cost gap is `(J_rti - J*) / |J*|` of each answer of the iterations, `J*` the converged IPOPT "
-          "optimum of the same problem (the same estimate, reference, previous input and margins), solved beside "
-          "them and not applied; a negative gap is an answer whose rows are met only to the linearization's "
-          "accuracy. The whole step includes the certificate every `rmpc-cbf` answer passes through "
+    L += ["", "The cost gap is `(J - J*) / |J*|` of each answer of the iterations (not of their IPOPT fallback), "
+          "`J*` the converged IPOPT optimum of the same problem (the same estimate, reference, previous input and "
+          "margins), solved beside them and not applied; a negative gap is an answer whose rows are met only to the "
+          "linearization's accuracy. The whole step includes the certificate every `rmpc-cbf` answer passes through "
           "(`controller.shield = \"always\"`)."]
     return L
 

@@ -31,7 +31,7 @@ from .nlp import NlpProblem
 from .ocp import MODES, BarrierKind, ControllerConfig
 from .rmpc import RMPC_MODES, build_rmpc_problem, minmax_points
 from .rti import RtiProblem
-from .rti_ocp import ConstrainedRti
+from .rti_ocp import SQP_ITERATIONS, SQP_TOLERANCE, ConstrainedRti
 from .terminal import TerminalSet
 
 if TYPE_CHECKING:
@@ -123,12 +123,16 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
 
 def _real_time(scenario: Scenario, model: CyberShipII, kind: BarrierKind, points: np.ndarray | None,
                problem: NlpProblem) -> Any:
-    """``problem`` as it is (``controller.method = "converged"``), or solved by real-time iterations around it."""
+    """``problem`` as it is (``controller.method = "converged"``), or solved by real-time iterations (``"rti"``)
+    or an SQP to convergence (``"sqp"``) around it.
+    """
     c = scenario.controller
-    if c.method != "rti":
-        return problem
+    if c.method == "converged" or (c.method == "sqp" and kind is BarrierKind.NONE):
+        return problem  # the tracking MPC's own converged solver is an SQP (sqpmethod) by default
     if kind is BarrierKind.NONE:
         return RtiProblem(model, c, problem, c.rti_iterations)
+    if c.method == "sqp":
+        return ConstrainedRti(model, c, problem, points, SQP_ITERATIONS, SQP_TOLERANCE)
     return ConstrainedRti(model, c, problem, points, c.rti_iterations)
 
 

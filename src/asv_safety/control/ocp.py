@@ -105,11 +105,10 @@ class ControllerConfig:
     """NLP solver: ``"ipopt"``, ``"sqpmethod"`` (CasADi SQP with qrqp) or ``"auto"``
     (sqpmethod for the bound-constrained nominal MPC, IPOPT where DCBF constraints make the NLP non-convex)."""
     method: str = "converged"
-    """How the optimization modes solve their NLP at each step: ``"converged"`` (``solver`` to its
-    tolerance: the reference) or ``"rti"`` (real-time iterations: ``rti_iterations`` SQP steps from the
-    shifted last answer, each one dense QP for daqp, with the converged solve as the cold start and the
-    fallback; :mod:`~asv_safety.control.rti_ocp`). The ``filter``'s nominal has its own switch,
-    ``filter.nominal``."""
+    """How the optimization modes solve their NLP each step: ``"converged"`` (``solver`` to its tolerance,
+    the reference), ``"rti"`` (``rti_iterations`` SQP steps from the shifted last answer, one dense QP
+    for daqp each, the converged solve their cold start and fallback) or ``"sqp"`` (those steps to
+    convergence); :mod:`~asv_safety.control.rti_ocp`. Not the ``filter``'s nominal (``filter.nominal``)."""
     rti_iterations: int = 2
     """SQP steps per control step with ``method = "rti"``."""
     time_budget: float | None = None
@@ -188,7 +187,7 @@ class ControllerConfig:
         check.set_field(self, "robust_prediction",
                         check.choice("controller.robust_prediction", self.robust_prediction, ("nominal", "vertices")))
         check.set_field(self, "solver", check.choice("controller.solver", self.solver, ("auto", "ipopt", "sqpmethod")))
-        check.set_field(self, "method", check.choice("controller.method", self.method, ("converged", "rti")))
+        check.set_field(self, "method", check.choice("controller.method", self.method, ("converged", "rti", "sqp")))
         check.set_field(self, "rti_iterations",
                         check.integer("controller.rti_iterations", self.rti_iterations, 1, 10))
         if self.time_budget is not None:

@@ -35,8 +35,13 @@ daqp's automatic proximal regularization handles (its default). A small curvatur
 instead (:math:`10^{-6}`) made daqp cycle on most steps of the paper scenario: it shifts nothing
 and conditions the dual badly.
 
+``controller.method = "sqp"`` takes the same steps until they converge (no input moves by more than
+:data:`SQP_TOLERANCE`, at most :data:`SQP_ITERATIONS` steps): a converged SQP on the compiled
+prediction, whose answer is the NLP's optimum to that tolerance.
+
 The converged NLP stays the cold start (the first step, a reset) and the fallback (a QP daqp does
-not solve, a non-finite answer), seeded with the last answer. The answer reports the nonlinear
+not solve, a non-finite answer, and with ``"sqp"`` steps that do not converge), seeded with the last
+answer. The answer reports the nonlinear
 rows at the final inputs; a violation above :data:`ROW_TOLERANCE` makes its status
 ``OPTIMAL_INACCURATE``, with the violation in ``native_status``.
 """
@@ -62,10 +67,16 @@ from .qp_backends import DAQP_STATUS_MAP
 from .rollout import Linearization, Prediction
 from .rti import increment_residuals, input_picks, shifted, tracking_residuals
 
-__all__ = ["ROW_TOLERANCE", "ConstrainedRti"]
+__all__ = ["ROW_TOLERANCE", "SQP_ITERATIONS", "SQP_TOLERANCE", "ConstrainedRti"]
 
 ROW_TOLERANCE = 1e-6
 """Largest violation of a nonlinear barrier row an answer may have and stay ``OPTIMAL``."""
+
+SQP_ITERATIONS = 30
+"""``method = "sqp"``: the most SQP steps of one control step before the converged NLP takes over."""
+
+SQP_TOLERANCE = 1e-6
+"""``method = "sqp"``: converged when no input moves by more than this (N) in a step."""
 
 _BIG = 1e30  # daqp's infinity
 
@@ -86,7 +97,10 @@ class ConstrainedRti:
     points : ndarray, shape (n_w, 2), optional
         The min-max epigraph's disturbance points (earth frame); ``None`` for the nominal cost.
     iterations : int
-        SQP steps per control step.
+        SQP steps per control step (with ``tolerance``: at most).
+    tolerance : float, optional
+        Iterate to convergence instead: stop when no input moves by more than this (N) in a step, and
+        fall back to the converged NLP when ``iterations`` steps do not get there (``method = "sqp"``).
 
     Raises
     ------
@@ -94,10 +108,8 @@ class ConstrainedRti:
         When ``converged`` carries no row expressions or its epigraph does not match ``points``.
     """
 
-    solver_name = "rti"
-
     def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
-                 points: np.ndarray | None = None, iterations: int = 2) -> None:
+                 points: np.ndarray | None = None, iterations: int = 2, tolerance: float | None = None) -> None:
         L = converged.layout
         if converged.row_graph is None:
             raise ValueError("the converged problem carries no row expressions (build it with OcpBuilder)")
@@ -105,6 +117,8 @@ class ConstrainedRti:
         if L.n_epigraph != (0 if self.points is None else L.N * len(self.points)):
             raise ValueError("the epigraph rows of the converged problem do not match the disturbance points")
         self.model, self.converged, self.iterations = model, converged, int(iterations)
+        self.tolerance = None if tolerance is None else float(tolerance)
+        self.solver_name = "rti" if tolerance is None else "sqp"
         self.N = N = config.horizon
         self.flows = [np.asarray(f, dtype=float) for f in converged.prediction_flows]  # the extra predictions'
         self.prediction = Prediction(model, config.dt, N)
@@ -177,12 +191,17 @@ class ConstrainedRti:
                                        self.converged.banks.from_predictions([lin.X for lin in
                                                                               self._predictions(step, U)]))
         lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
-        for _ in range(iterations):
+        done, converged = 0, self.tolerance is None  # real-time iterations take their steps and stop
+        while done < iterations and not (converged and self.tolerance is not None):
             delta, flag = self._qp(step, U)
             if delta is None:
                 return self._fall_back(args, options, f"daqp exitflag {flag}", t0)
             # daqp meets the bounds to its tolerance (1e-8): clip, so the plan never asks for more thrust
             U = np.clip(U + delta.reshape(self.N, NU), lo, hi)
+            done += 1
+            converged = converged or float(np.max(np.abs(delta))) <= self.tolerance
+        if not converged:
+            return self._fall_back(args, options, f"no convergence in {iterations} SQP steps", t0)
         preds = self._predictions(step, U)
         cost = self._cost(step, preds, jacobian=False)[0]
         rows = self._barrier_rows(step, preds, jacobian=False)[0]
@@ -193,8 +212,9 @@ class ConstrainedRti:
         status = SolveStatus.OPTIMAL if worst <= ROW_TOLERANCE else SolveStatus.OPTIMAL_INACCURATE
         cbf, plane_rows = self.layout.barrier_values(rows)
         return MpcResult(u=U, x=preds[0].X, cost=cost, status=status,
-                         native_status=f"{iterations} SQP step(s), largest row violation {worst:.1e}",
-                         iterations=iterations, solve_time=time.perf_counter() - t0, constraint_values=cbf,
+                         native_status=f"{done} SQP step(s){'' if self.tolerance is None else ', converged'}, "
+                                       f"largest row violation {worst:.1e}",
+                         iterations=done, solve_time=time.perf_counter() - t0, constraint_values=cbf,
                          half_planes=step.planes if step.planes.size else None, plane_values=plane_rows)
 
     # -- one step's QP --------------------------------------------------------------------------
@@ -275,7 +295,7 @@ class ConstrainedRti:
         if self._last is not None:
             self.converged.seed(*self._last)
         res = self._converged(*args, warm=True, **options)
-        return dataclasses.replace(res, native_status=f"{res.native_status} (after the RTI: {why})",
+        return dataclasses.replace(res, native_status=f"{res.native_status} (after the iterations: {why})",
                                    solve_time=time.perf_counter() - t0)
 
     def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
