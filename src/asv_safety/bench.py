@@ -69,6 +69,21 @@ def _replay(scenario: Scenario, mode: str, X: np.ndarray, W: np.ndarray, every: 
     return {"step_ms": step_ms, "nlp_ms": nlp_ms, "qps": qps, "states": list(idx)}
 
 
+def _grid_vs_vertices(scenario: Scenario, X: np.ndarray, W: np.ndarray, every: int) -> dict[str, Any]:
+    """The min-max over the 400-point grid against its 4 corners (same optimum): step and solve times, with
+    IPOPT and with the SQP to convergence; the ratios are of the solves (the certificate is in both steps).
+    """
+    out: dict[str, Any] = {"every": every}
+    for method, minmax in itertools.product(("converged", "sqp"), ("vertices", "grid")):
+        c = dataclasses.replace(scenario.controller, minmax=minmax, method=method)
+        run = _replay(scenario.replace(controller=c), "rmpc-cbf", X, W, every)
+        out[f"{method}_{minmax}"] = {"step": _stats(run["step_ms"]), "solve": _stats(run["nlp_ms"])}
+    for method in ("converged", "sqp"):
+        out[f"ratio_grid_over_vertices_{method}"] = (out[f"{method}_grid"]["solve"]["median_ms"]
+                                                     / out[f"{method}_vertices"]["solve"]["median_ms"])
+    return out
+
+
 def _ratios(report: dict[str, Any], dt: float) -> dict[str, float]:
     """The ratios of medians measured in this run."""
     f_med = report["filter_step"]["median_ms"]
@@ -91,9 +106,10 @@ def _ratios(report: dict[str, Any], dt: float) -> dict[str, float]:
         ratios["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
         ratios["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
         # the peer solves the robust form (one scenario per corner): against the iterations' solve of it
-        for method in ("rti", "sqp"):
-            ratios[f"do_mpc_over_rmpc-cbf_robust_{method}_solve"] = (
-                report["do_mpc"]["median_ms"] / report["rmpc-cbf_rti"][f"{method}_vertices"]["solve"]["median_ms"])
+        for method, form in itertools.product(("rti", "sqp"), ("nominal", "vertices")):
+            name = "paper-form" if form == "nominal" else "robust"
+            ratios[f"do_mpc_over_rmpc-cbf_{name}_{method}_solve"] = (
+                report["do_mpc"]["median_ms"] / report["rmpc-cbf_rti"][f"{method}_{form}"]["solve"]["median_ms"])
     return ratios
 
 
@@ -195,13 +211,7 @@ def run_benchmark(scenario: Scenario, *, every: int = 2, grid_every: int = 20, i
     nominal_pred = scenario.replace(controller=dataclasses.replace(scenario.controller, robust_prediction="nominal"))
     report["rmpc-cbf_nominal-prediction_step"] = _stats(_replay(nominal_pred, "rmpc-cbf", X, W, every)["step_ms"])
     if include_grid:
-        sub = {}
-        for minmax in ("vertices", "grid"):
-            sc = nominal_pred.replace(controller=dataclasses.replace(nominal_pred.controller, minmax=minmax))
-            sub[minmax] = _stats(_replay(sc, "rmpc-cbf", X, W, grid_every)["step_ms"])
-        report["rmpc-cbf_minmax_subset"] = {**sub, "every": grid_every,
-                                            "ratio_grid_over_vertices": sub["grid"]["median_ms"]
-                                            / sub["vertices"]["median_ms"]}
+        report["rmpc-cbf_minmax_subset"] = _grid_vs_vertices(nominal_pred, X, W, grid_every)
     report["rmpc-cbf_rti"] = _rmpc_rti(scenario, X, W, every)
     if include_peer:
         try:
@@ -255,10 +265,17 @@ def performance_markdown(report: dict[str, Any]) -> str:
     if "rmpc-cbf_minmax_subset" in report:
         g = report["rmpc-cbf_minmax_subset"]
         L += ["", f"## Grid vs vertices min-max (`rmpc-cbf`, nominal prediction, every {g['every']}. state)",
-              "", "| minmax | median (ms) | p95 (ms) | max (ms) | steps |", "|---|---|---|---|---|",
-              _row("vertices (4 corners)", g["vertices"]), _row("grid (400 points, paper-literal)", g["grid"]), "",
-              f"Ratio grid / vertices: {g['ratio_grid_over_vertices']:.1f}. Both give the same optimum; the "
-              "test-suite checks cost and first input."]
+              "", "| solver | minmax | solve median / p95 (ms) | whole step median / p95 (ms) | steps |",
+              "|---|---|---|---|---|"]
+        for method, name in (("converged", "IPOPT"), ("sqp", "SQP to convergence (`method = \"sqp\"`)")):
+            for minmax, what in (("vertices", "vertices (4 corners)"), ("grid", "grid (400 points, paper-literal)")):
+                f = g[f"{method}_{minmax}"]
+                L.append(f"| {name} | {what} | {f['solve']['median_ms']:.2f} / {f['solve']['p95_ms']:.2f} | "
+                         f"{f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | {f['solve']['n']} |")
+        L += ["", f"Ratio grid / vertices of the solves' medians: IPOPT "
+              f"{g['ratio_grid_over_vertices_converged']:.1f}, SQP {g['ratio_grid_over_vertices_sqp']:.1f}. Both "
+              "sets give the same optimum; the test-suite checks cost and first input. The whole step adds the "
+              "certificate, the same for both."]
     if "rmpc-cbf_rti" in report:
         L += _rti_section(report["rmpc-cbf_rti"])
     q = report["qp"]
