@@ -24,6 +24,15 @@ def test_custom_loop_drives_the_controller():
     assert log[-1]["x"][0] > log[0]["x"][0] + 0.5  # it moved down the channel
 
 
+def test_custom_loop_swaps_the_solver_with_one_word():
+    """The same loop with the rmpc-cbf NLP solved by real-time iterations: bounded, safe, moving."""
+    log = _load("custom_loop").main(["--mode", "rmpc-cbf", "--method", "rti", "--t-max", "4"])
+    assert len(log) == 20
+    assert all(np.all(np.abs(row["F"]) <= 8.0 + 1e-9) for row in log)
+    assert min(row["h_min"] for row in log) >= 0.0
+    assert log[-1]["x"][0] > log[0]["x"][0] + 0.2
+
+
 def test_run_scenario_writes_files(tmp_path):
     summary = _load("run_scenario").main(["--mode", "mpc", "--t-max", "2", "--out", str(tmp_path)])
     assert summary["steps"] == 10
