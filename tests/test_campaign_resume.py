@@ -53,6 +53,23 @@ def test_the_manifest_records_what_the_episodes_depend_on(finished, paper):
     assert scenario_hash(paper.replace(name="other")) != scenario_hash(paper)
 
 
+def test_a_setting_added_later_leaves_older_campaigns_resumable(paper):
+    """``controller.method`` and ``rti_iterations`` came after the first campaigns: at the values that behave as
+    before, the hash is that of the scenario without them (what those campaigns' manifests hold); away from
+    them, another scenario."""
+    import dataclasses
+    import hashlib
+
+    from asv_safety.scenario import scenario_to_dict
+
+    data = scenario_to_dict(paper)
+    del data["controller"]["method"], data["controller"]["rti_iterations"]
+    before = hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    assert scenario_hash(paper) == before
+    for change in ({"method": "rti"}, {"method": "sqp"}, {"rti_iterations": 3}):
+        assert scenario_hash(paper.replace(controller=dataclasses.replace(paper.controller, **change))) != before
+
+
 @pytest.mark.parametrize("change", ["seed", "mode", "scenario content", "estimator", "flow offset", "t_max"])
 def test_resume_with_a_different_setting_is_refused_and_changes_nothing(change, finished, tmp_path, capsys):
     out = tmp_path / "copy"

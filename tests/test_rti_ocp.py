@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from asv_safety import ConfigError, SolveStatus, load_scenario, make_controller, simulate
+from asv_safety.control.rti import RtiProblem
 from asv_safety.control.rti_ocp import ConstrainedRti, _Step
 from asv_safety.traffic import observe_traffic
 
@@ -53,6 +54,8 @@ def test_the_method_is_chosen_by_one_word(paper):
     assert not isinstance(make_controller(no_budget(paper), "rmpc-cbf").problem, ConstrainedRti)
     assert isinstance(_controller(paper, "rmpc-cbf").problem, ConstrainedRti)
     assert isinstance(_controller(paper, "mpc-cbf").problem, ConstrainedRti)
+    assert isinstance(_controller(paper, "rmpc-hard").problem, ConstrainedRti)
+    assert isinstance(_controller(paper, "mpc").problem, RtiProblem)  # the nominal iterations, no rows
 
 
 def test_cost_and_rows_at_the_nlp_optimum_are_the_nlps(solved):
@@ -109,6 +112,26 @@ def test_sqp_to_convergence_is_the_nlp_optimum_or_falls_back(name):
         assert short.cost == pytest.approx(res.cost, rel=1e-6)
 
 
+def test_solve_starts_converged_then_iterates_and_falls_back_when_its_qp_fails(paper):
+    """The closed-loop entry: the first solve is IPOPT's, the next the iterations' from its shifted answer, a
+    reset starts over; a QP daqp cannot solve (every barrier tightened by 50 m) gives IPOPT's answer, which
+    says why."""
+    ctrl = _controller(paper, "rmpc-cbf")
+    problem = ctrl.problem
+    x0 = np.array(CASES[3][3])
+    args = (x0, paper.flow_field()(x0[:2]), ctrl.reference(x0), F_PREV, float(x0[2]))
+    assert not problem.has_warm_start
+    first = problem.solve(*args)
+    assert "SQP step" not in first.native_status and first.found and problem.has_warm_start
+    second = problem.solve(*args)
+    assert second.native_status.startswith(f"{problem.iterations} SQP step(s)") and second.found
+    problem.reset()
+    assert not problem.has_warm_start and "SQP step" not in problem.solve(*args).native_status
+    problem.solve(*args)
+    tight = problem.solve(*args[:5], np.full(problem.layout.n_barriers, 50.0))
+    assert "(after the iterations: daqp exitflag" in tight.native_status and not tight.found
+
+
 def test_the_qp_data_match_finite_differences(solved):
     """The linearized barrier rows and epigraph rows against central differences of the nonlinear ones."""
     ctrl, res, args, forecast = solved
@@ -123,12 +146,13 @@ def test_the_qp_data_match_finite_differences(solved):
     def values(V):
         preds = problem._predictions(step, V)
         rows = problem._barrier_rows(step, preds, jacobian=False)[0].ravel()
-        q = problem._cost(step, preds, jacobian=False)[1].ravel()
-        return np.concatenate([rows, q])
+        cost, q = problem._cost(step, preds, jacobian=False)[:2]
+        smooth = cost - (q.max(axis=1).sum() if problem.points is not None else 0.0)  # the QP's linear term's
+        return np.concatenate([rows, q.ravel(), [smooth]])
 
     preds = problem._predictions(step, U)
     G = problem._barrier_rows(step, preds, jacobian=True)[1]
-    _, _, _, _, (E_A, _) = problem._cost(step, preds, jacobian=True)
+    _, _, _, f, (E_A, _) = problem._cost(step, preds, jacobian=True)
     n_u = U.size
     # the epigraph rows are -g^T delta + t (mpc-cbf has none: its q carries no row)
     J = np.vstack([G, -E_A[:, :n_u]]) if len(E_A) else G
@@ -138,8 +162,8 @@ def test_the_qp_data_match_finite_differences(solved):
         d = np.zeros(n_u)
         d[j] = eps
         J_fd[:, j] = (values(U + d.reshape(U.shape)) - values(U - d.reshape(U.shape))) / (2 * eps)
-    J_fd = J_fd[:len(J)]
-    np.testing.assert_allclose(J, J_fd, atol=1e-6 * max(1.0, np.abs(J).max()))
+    np.testing.assert_allclose(J, J_fd[:len(J)], atol=1e-6 * max(1.0, np.abs(J).max()))
+    np.testing.assert_allclose(f, J_fd[-1], atol=1e-5 * max(1.0, np.abs(f).max()))  # the cost's gradient
 
 
 @pytest.mark.parametrize("field, value", [("method", "fast"), ("method", "RTI"), ("rti_iterations", 0),

@@ -105,7 +105,7 @@ def _ratios(report: dict[str, Any], dt: float) -> dict[str, float]:
         rmpc_med = report["rmpc-cbf_step"]["median_ms"]
         ratios["do_mpc_over_rmpc-cbf"] = report["do_mpc"]["median_ms"] / rmpc_med
         ratios["do_mpc_over_filter"] = report["do_mpc"]["median_ms"] / f_med
-        # the peer solves the robust form (one scenario per corner): against the iterations' solve of it
+        # the peer's multi-stage problem has one scenario per corner: closest to the robust form
         for method, form in itertools.product(("rti", "sqp"), ("nominal", "vertices")):
             name = "paper-form" if form == "nominal" else "robust"
             ratios[f"do_mpc_over_rmpc-cbf_{name}_{method}_solve"] = (
@@ -263,19 +263,7 @@ def performance_markdown(report: dict[str, Any]) -> str:
     if "do_mpc" in report and "skipped" in report["do_mpc"]:
         L.append(f"- do-mpc peer: {report['do_mpc']['skipped']}")
     if "rmpc-cbf_minmax_subset" in report:
-        g = report["rmpc-cbf_minmax_subset"]
-        L += ["", f"## Grid vs vertices min-max (`rmpc-cbf`, nominal prediction, every {g['every']}. state)",
-              "", "| solver | minmax | solve median / p95 (ms) | whole step median / p95 (ms) | steps |",
-              "|---|---|---|---|---|"]
-        for method, name in (("converged", "IPOPT"), ("sqp", "SQP to convergence (`method = \"sqp\"`)")):
-            for minmax, what in (("vertices", "vertices (4 corners)"), ("grid", "grid (400 points, paper-literal)")):
-                f = g[f"{method}_{minmax}"]
-                L.append(f"| {name} | {what} | {f['solve']['median_ms']:.2f} / {f['solve']['p95_ms']:.2f} | "
-                         f"{f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | {f['solve']['n']} |")
-        L += ["", f"Ratio grid / vertices of the solves' medians: IPOPT "
-              f"{g['ratio_grid_over_vertices_converged']:.1f}, SQP {g['ratio_grid_over_vertices_sqp']:.1f}. Both "
-              "sets give the same optimum; the test-suite checks cost and first input. The whole step adds the "
-              "certificate, the same for both."]
+        L += _grid_section(report["rmpc-cbf_minmax_subset"])
     if "rmpc-cbf_rti" in report:
         L += _rti_section(report["rmpc-cbf_rti"])
     q = report["qp"]
@@ -290,6 +278,24 @@ def performance_markdown(report: dict[str, Any]) -> str:
           "OSQP, is not timed. The default backend is `qpsolvers:daqp`, the fastest exact one. "
           "`cvxpy` (DPP + OSQP with tight tolerances and polishing) is the readable reference formulation.", ""]
     return "\n".join(L)
+
+
+def _grid_section(g: dict[str, Any]) -> list[str]:
+    """The grid-vs-vertices table: solve and step times of both sets, with IPOPT and with the SQP."""
+    L: list[str] = []
+    L += ["", f"## Grid vs vertices min-max (`rmpc-cbf`, nominal prediction, every {g['every']}. state)",
+          "", "| solver | minmax | solve median / p95 (ms) | whole step median / p95 (ms) | steps |",
+          "|---|---|---|---|---|"]
+    for method, name in (("converged", "IPOPT"), ("sqp", "SQP to convergence (`method = \"sqp\"`)")):
+        for minmax, what in (("vertices", "vertices (4 corners)"), ("grid", "grid (400 points, paper-literal)")):
+            f = g[f"{method}_{minmax}"]
+            L.append(f"| {name} | {what} | {f['solve']['median_ms']:.2f} / {f['solve']['p95_ms']:.2f} | "
+                     f"{f['step']['median_ms']:.2f} / {f['step']['p95_ms']:.2f} | {f['solve']['n']} |")
+    L += ["", f"Ratio grid / vertices of the solves' medians: IPOPT "
+          f"{g['ratio_grid_over_vertices_converged']:.1f}, SQP {g['ratio_grid_over_vertices_sqp']:.1f}. Both "
+          "sets give the same optimum; the test-suite checks cost and first input. The whole step adds the "
+          "certificate, the same for both."]
+    return L
 
 
 def _rti_section(r: dict[str, Any]) -> list[str]:
@@ -312,7 +318,9 @@ def _rti_section(r: dict[str, Any]) -> list[str]:
           "`J*` the converged IPOPT optimum of the same problem (the same estimate, reference, previous input and "
           "margins), solved beside them and not applied; a negative gap is an answer whose rows are met only to the "
           "linearization's accuracy. The whole step includes the certificate every `rmpc-cbf` answer passes through "
-          "(`controller.shield = \"always\"`)."]
+          "(`controller.shield`, by default). IPOPT's times here are those of the iterations' own problems, "
+          "warm-started from its previous solve of them; the control-step table above runs IPOPT's own closed "
+          "loop over the states, whose problems (previous inputs, warm starts) differ."]
     return L
 
 

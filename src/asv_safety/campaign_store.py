@@ -35,6 +35,10 @@ _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed
                     ("estimator", "[estimator] enabled"), ("scenario_sha256", "the scenario's content"),
                     ("version", "the asv_safety version"))
 
+# Settings added after campaigns of format 1 were first written, with the value that behaves as before
+# they existed. At that value they are left out of the scenario's hash, so such a campaign still resumes.
+_LATER_SETTINGS = (("controller", "method", "converged"), ("controller", "rti_iterations", 2))
+
 
 def read_episodes(path: str | Path) -> list[dict[str, Any]]:
     """Finished episodes of a campaign file, first record of each episode.
@@ -68,10 +72,17 @@ def read_episodes(path: str | Path) -> list[dict[str, Any]]:
 def scenario_hash(sc: Scenario) -> str:
     """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON.
 
+    A setting added since campaigns were first written counts only away from the value that behaves as
+    before it existed (``controller.method = "converged"``, ``controller.rti_iterations = 2``): a campaign
+    begun before it resumes.
+
     A waterway read from a GeoJSON file counts with its rings, not only its path: an edited file
     is another scenario.
     """
     data = scenario_to_dict(sc)
+    for table, key, before in _LATER_SETTINGS:
+        if data.get(table, {}).get(key) == before:
+            del data[table][key]
     if sc.waterway is not None and sc.waterway.geojson is not None:
         data["waterway"]["rings"] = [sc.waterway.exterior, *sc.waterway.interiors]
     text = json.dumps(data, sort_keys=True, separators=(",", ":"))

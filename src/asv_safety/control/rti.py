@@ -48,10 +48,64 @@ from .ocp import ControllerConfig
 from .qp_backends import DAQP_STATUS_MAP
 from .rollout import Linearization, Prediction
 
-__all__ = ["RtiProblem", "increment_residuals", "input_picks", "shifted", "tracking_residuals"]
+__all__ = ["IterationsAround", "RtiProblem", "increment_residuals", "input_picks", "shifted", "tracking_residuals"]
 
 
-class RtiProblem:
+class IterationsAround:
+    """What real-time iterations around a converged NLP share: the last answer they start from, and the
+    converged solve as the cold start (no answer yet) and the fallback (``_fall_back``).
+
+    A subclass sets ``converged`` (the :class:`~asv_safety.control.nlp.NlpProblem`), ``N`` and
+    ``fallback_label`` (how its fallback's status names the iterations), then calls :meth:`reset`.
+    """
+
+    converged: NlpProblem
+    N: int
+    fallback_label = "the iterations"
+
+    @property
+    def layout(self) -> Any:
+        """The converged problem's layout."""
+        return self.converged.layout
+
+    def reset(self) -> None:
+        """Forget the last answer (the next solve is the converged one)."""
+        self.converged.reset()
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def has_warm_start(self) -> bool:
+        """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
+        return self._last is not None or self.converged.has_warm_start
+
+    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` at the start of each stage of the next solve's starting point: the last answer's
+        states shifted by one step, the first one ``x0`` (as the NLP's warm start; its guess without one).
+        """
+        if self._last is None:
+            return self.converged.predicted_positions(x0, w)
+        X = shifted(self._last[0])
+        X[0] = x0
+        return X[:-1, :2]
+
+    def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
+        """The converged solve from the last answer (``why`` the iterations stopped); its status says so and
+        its time counts the iterations too.
+        """
+        if self._last is not None:
+            self.converged.seed(*self._last)
+        res = self._converged(*args, warm=True, **options)
+        return dataclasses.replace(res, native_status=f"{res.native_status} (after {self.fallback_label}: {why})",
+                                   solve_time=time.perf_counter() - t0)
+
+    def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
+        """The converged solve; its answer becomes the next iteration's starting point."""
+        res = self.converged.solve(*args, warm=warm, **options)
+        self._last = (res.x.copy(), res.u.copy()) if res.found else None
+        return res
+
+
+class RtiProblem(IterationsAround):
     """The nominal tracking MPC by real-time iterations, with the converged NLP as cold start and fallback.
 
     It answers like :class:`~asv_safety.control.nlp.NlpProblem` (the same :meth:`solve`), so the
@@ -76,6 +130,7 @@ class RtiProblem:
     """
 
     solver_name = "rti"
+    fallback_label = "the RTI"
 
     def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
                  iterations: int = 2) -> None:
@@ -93,36 +148,11 @@ class RtiProblem:
         self._picks = input_picks(N)  # constant, built once
         self.reset()
 
-    @property
-    def layout(self) -> Any:
-        """The converged problem's layout (the nominal prediction's blocks)."""
-        return self.converged.layout
-
-    def reset(self) -> None:
-        """Forget the last answer (the next solve is the converged one)."""
-        self.converged.reset()
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
-
     def seed(self, X: np.ndarray, U: np.ndarray) -> None:
         """Take states ``X`` (N+1, 6) and inputs ``U`` (N, 3) as the last answer (the next iteration shifts them)."""
         X = np.asarray(X, dtype=float).reshape(self.N + 1, NX)
         self._last = (X.copy(), np.asarray(U, dtype=float).reshape(self.N, NU).copy())
         self.converged.seed(X, U)
-
-    @property
-    def has_warm_start(self) -> bool:
-        """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
-        return self._last is not None or self.converged.has_warm_start
-
-    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Positions ``(N, 2)`` at the start of each stage of the next solve's starting point: the last answer's
-        states shifted by one step, the first one ``x0`` (as the NLP's warm start; its guess without one).
-        """
-        if self._last is None:
-            return self.converged.predicted_positions(x0, w)
-        X = shifted(self._last[0])
-        X[0] = x0
-        return X[:-1, :2]
 
     def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
               margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
@@ -158,22 +188,6 @@ class RtiProblem:
         return MpcResult(u=U, x=lin.X, cost=float(r @ r), status=SolveStatus.OPTIMAL,
                          native_status=f"{self.iterations} Gauss-Newton step(s)", iterations=self.iterations,
                          solve_time=time.perf_counter() - t0, constraint_values=np.zeros((self.N, 0)))
-
-    def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
-        """The converged solve from the last answer (``why`` the iterations stopped); its status says so and
-        its time counts the iterations too.
-        """
-        if self._last is not None:
-            self.converged.seed(*self._last)
-        res = self._converged(*args, warm=True, **options)
-        return dataclasses.replace(res, native_status=f"{res.native_status} (after the RTI: {why})",
-                                   solve_time=time.perf_counter() - t0)
-
-    def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
-        """The converged solve; its answer becomes the next iteration's starting point."""
-        res = self.converged.solve(*args, warm=warm, **options)
-        self._last = (res.x.copy(), res.u.copy()) if res.found else None
-        return res
 
     def _box_qp(self, H: np.ndarray, f: np.ndarray, u: np.ndarray) -> tuple[np.ndarray | None, int]:
         """The step ``delta`` of the box QP (None when daqp does not solve it) and daqp's exit flag."""

@@ -36,8 +36,10 @@ instead (:math:`10^{-6}`) made daqp cycle on most steps of the paper scenario: i
 and conditions the dual badly.
 
 ``controller.method = "sqp"`` takes the same steps until they converge (no input moves by more than
-:data:`SQP_TOLERANCE`, at most :data:`SQP_ITERATIONS` steps): a converged SQP on the compiled
-prediction, whose answer is the NLP's optimum to that tolerance.
+:data:`SQP_TOLERANCE`, at most :data:`SQP_ITERATIONS` steps, and every row then holds to
+:data:`ROW_TOLERANCE`): a converged SQP on the compiled prediction. Its convergence is linear (the
+Gauss-Newton Hessian), so the last step bounds the distance to the optimum only up to the rate; the
+benchmark measures the cost gap to IPOPT's optimum of the same problem.
 
 The converged NLP stays the cold start (the first step, a reset) and the fallback (a QP daqp does
 not solve, a non-finite answer, and with ``"sqp"`` steps that do not converge), seeded with the last
@@ -65,7 +67,7 @@ from .nlp import MpcResult, NlpProblem, RowGraph
 from .ocp import ControllerConfig
 from .qp_backends import DAQP_STATUS_MAP
 from .rollout import Linearization, Prediction
-from .rti import increment_residuals, input_picks, shifted, tracking_residuals
+from .rti import IterationsAround, increment_residuals, input_picks, shifted, tracking_residuals
 
 __all__ = ["ROW_TOLERANCE", "SQP_ITERATIONS", "SQP_TOLERANCE", "ConstrainedRti"]
 
@@ -81,7 +83,7 @@ SQP_TOLERANCE = 1e-6
 _BIG = 1e30  # daqp's infinity
 
 
-class ConstrainedRti:
+class ConstrainedRti(IterationsAround):
     """A constrained OCP by real-time iterations, with its converged NLP as the cold start and fallback.
 
     It answers like :class:`~asv_safety.control.nlp.NlpProblem` (the same :meth:`solve`).
@@ -130,29 +132,6 @@ class ConstrainedRti:
         self._rows = _row_functions(converged.row_graph, NU * N) if L.n_cbf else None
         self.reset()
 
-    @property
-    def layout(self) -> Any:
-        """The converged problem's layout."""
-        return self.converged.layout
-
-    def reset(self) -> None:
-        """Forget the last answer (the next solve is the converged one)."""
-        self.converged.reset()
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
-
-    @property
-    def has_warm_start(self) -> bool:
-        """Whether a previous answer is stored (the iterations', or the converged problem's own)."""
-        return self._last is not None or self.converged.has_warm_start
-
-    def predicted_positions(self, x0: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Positions ``(N, 2)`` at the start of each stage of the next solve's starting point."""
-        if self._last is None:
-            return self.converged.predicted_positions(x0, w)
-        X = shifted(self._last[0])
-        X[0] = x0
-        return X[:-1, :2]
-
     def solve(self, x0: np.ndarray, w: np.ndarray, ref: np.ndarray, F_prev: np.ndarray, psi_prev: float,
               margin: np.ndarray | None = None, warm: bool = True, forecast: TrafficForecast | None = None,
               traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None) -> MpcResult:
@@ -170,26 +149,33 @@ class ConstrainedRti:
                 psi_prev: float, margin: np.ndarray | None = None, *, forecast: TrafficForecast | None = None,
                 traffic_margin: float = 0.0, flow_ahead: np.ndarray | None = None,
                 iterations: int | None = None, planes: np.ndarray | None = None) -> MpcResult:
-        """``iterations`` (default: the problem's) SQP steps from the inputs ``U`` (N, 3); the answer becomes
-        the next solve's starting point. ``planes`` (n_predictions, N, n_planes, 3): the waterway's
-        half-planes to hold (by default chosen at the predictions of ``U``, as the NLP chooses its own at
-        its initial guess). Parameters otherwise as :meth:`solve`.
+        """SQP steps from the inputs ``U``; the answer becomes the next solve's starting point.
+
+        Parameters
+        ----------
+        U : ndarray, shape (N, 3)
+            The starting inputs.
+        x0, w, ref, F_prev, psi_prev, margin, forecast, traffic_margin, flow_ahead
+            As :meth:`solve`.
+        iterations : int, optional
+            Steps to take (with a tolerance: at most); the problem's by default. 0 evaluates ``U``.
+        planes : ndarray, shape (n_predictions, N, n_planes, 3), optional
+            The waterway's half-planes to hold; by default chosen at the predictions of ``U``, as the NLP
+            chooses its own at its initial guess.
+
+        Returns
+        -------
+        MpcResult
+            The last step's inputs, the nominal prediction, the NLP's cost and rows there; the converged
+            solve's answer (its status saying why) when a QP fails, a value is not finite, or with a
+            tolerance the steps do not converge or stop off the rows.
         """
         args = (x0, w, ref, F_prev, psi_prev, margin)
         options = dict(forecast=forecast, traffic_margin=traffic_margin, flow_ahead=flow_ahead)
         iterations = self.iterations if iterations is None else int(iterations)
         t0 = time.perf_counter()
-        w = np.asarray(w, dtype=float)
-        W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
-        margin = np.zeros(self.layout.n_barriers) if margin is None else np.asarray(margin, dtype=float)
         U = np.asarray(U, dtype=float).reshape(self.N, NU)
-        step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin, np.zeros(0),
-                     np.zeros(0) if self.converged.traffic is None
-                     else self.converged.traffic.values(forecast, traffic_margin))
-        if self.converged.banks is not None:  # chosen at the starting point and held, as the NLP holds them
-            step = dataclasses.replace(step, planes=np.asarray(planes, dtype=float) if planes is not None else
-                                       self.converged.banks.from_predictions([lin.X for lin in
-                                                                              self._predictions(step, U)]))
+        step = self._step_data(U, args, forecast, traffic_margin, flow_ahead, planes)
         lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         done, converged = 0, self.tolerance is None  # real-time iterations take their steps and stop
         while done < iterations and not (converged and self.tolerance is not None):
@@ -205,10 +191,12 @@ class ConstrainedRti:
         preds = self._predictions(step, U)
         cost = self._cost(step, preds, jacobian=False)[0]
         rows = self._barrier_rows(step, preds, jacobian=False)[0]
-        if not (np.all(np.isfinite(preds[0].X)) and np.isfinite(cost)):
+        if not (np.all(np.isfinite(preds[0].X)) and np.isfinite(cost) and np.all(np.isfinite(rows))):
             return self._fall_back(args, options, "a non-finite prediction", t0)
-        self._last = (preds[0].X.copy(), U.copy())
         worst = max(0.0, -float(np.min(rows))) if rows.size else 0.0
+        if self.tolerance is not None and worst > ROW_TOLERANCE:  # converged, but not onto the rows
+            return self._fall_back(args, options, f"a row violated by {worst:.1e} where the steps stopped", t0)
+        self._last = (preds[0].X.copy(), U.copy())
         status = SolveStatus.OPTIMAL if worst <= ROW_TOLERANCE else SolveStatus.OPTIMAL_INACCURATE
         cbf, plane_rows = self.layout.barrier_values(rows)
         return MpcResult(u=U, x=preds[0].X, cost=cost, status=status,
@@ -216,6 +204,24 @@ class ConstrainedRti:
                                        f"largest row violation {worst:.1e}",
                          iterations=done, solve_time=time.perf_counter() - t0, constraint_values=cbf,
                          half_planes=step.planes if step.planes.size else None, plane_values=plane_rows)
+
+    def _step_data(self, U: np.ndarray, args: tuple, forecast: TrafficForecast | None, traffic_margin: float,
+                   flow_ahead: np.ndarray | None, planes: np.ndarray | None) -> _Step:
+        """The control step's data for :meth:`iterate`; the waterway's half-planes chosen at ``U``'s predictions
+        unless given, and held through the steps, as the NLP holds them through its solve.
+        """
+        x0, w, ref, F_prev, psi_prev, margin = args
+        w = np.asarray(w, dtype=float)
+        W = np.tile(w, (self.N, 1)) if flow_ahead is None else np.asarray(flow_ahead, dtype=float)
+        margin = np.zeros(self.layout.n_barriers) if margin is None else np.asarray(margin, dtype=float)
+        traffic = np.zeros(0) if self.converged.traffic is None else self.converged.traffic.values(forecast,
+                                                                                                  traffic_margin)
+        step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin, np.zeros(0), traffic)
+        if self.converged.banks is None:
+            return step
+        if planes is None:
+            planes = self.converged.banks.from_predictions([lin.X for lin in self._predictions(step, U)])
+        return dataclasses.replace(step, planes=np.asarray(planes, dtype=float))
 
     # -- one step's QP --------------------------------------------------------------------------
     def _predictions(self, step: _Step, U: np.ndarray) -> list[Linearization]:
@@ -288,21 +294,6 @@ class ConstrainedRti:
         S = np.concatenate([lin.S[:, :, lin.cols_v].reshape(-1, NU * self.N) for lin in preds])
         rows, G = self._rows[1](states, S, *params)
         return rows, np.asarray(G).reshape(len(rows), NU * self.N)
-
-    # -- the converged problem ------------------------------------------------------------------
-    def _fall_back(self, args: tuple, options: dict[str, Any], why: str, t0: float) -> MpcResult:
-        """The converged solve from the last answer (``why`` the iterations stopped); its time counts them too."""
-        if self._last is not None:
-            self.converged.seed(*self._last)
-        res = self._converged(*args, warm=True, **options)
-        return dataclasses.replace(res, native_status=f"{res.native_status} (after the iterations: {why})",
-                                   solve_time=time.perf_counter() - t0)
-
-    def _converged(self, *args: Any, warm: bool, **options: Any) -> MpcResult:
-        """The converged solve; its answer becomes the next iteration's starting point."""
-        res = self.converged.solve(*args, warm=warm, **options)
-        self._last = (res.x.copy(), res.u.copy()) if res.found else None
-        return res
 
 
 @dataclasses.dataclass(frozen=True)
