@@ -29,7 +29,7 @@ from .give_way import GiveWay
 from .mpc import MpcController, build_tracking_problem
 from .nlp import NlpProblem
 from .ocp import MODES, BarrierKind, ControllerConfig
-from .rmpc import RMPC_MODES, build_rmpc_problem, minmax_points
+from .rmpc import RMPC_MODES, build_rmpc_problem
 from .rti import RtiProblem
 from .rti_ocp import SQP_ITERATIONS, SQP_TOLERANCE, ConstrainedRti
 from .terminal import TerminalSet
@@ -83,7 +83,7 @@ def _mpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any, nomi
     barriers = scenario.barrier_set()
     traffic = traffic_model(scenario)
     if not nominal:
-        problem = _real_time(scenario, model, kind, None,
+        problem = _real_time(scenario, model, kind,
                              build_tracking_problem(model, barriers, c, kind, mode, max_wall_time=c.wall_time_limit,
                                                     n_traffic=traffic.slots))
     else:
@@ -114,15 +114,15 @@ def _rmpc(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> 
     traffic = traffic_model(scenario)
     problem = build_rmpc_problem(mode, model, barriers, scenario.disturbance_set(), c,
                                  max_wall_time=c.wall_time_limit, n_traffic=traffic.slots)
-    problem = _real_time(scenario, model, RMPC_MODES[mode], minmax_points(scenario.disturbance_set(), c), problem)
+    problem = _real_time(scenario, model, RMPC_MODES[mode], problem)
     shield = _shield(scenario, mode, model, reference)
     return MpcController(mode, model, barriers, reference, c, problem, kappa=scenario.estimator.tightening_kappa,
                          deadline=c.deadline, realtime=c.realtime, traffic=traffic, fallback_shield=shield,
                          shield_answers=c.shields_answers(mode))
 
 
-def _real_time(scenario: Scenario, model: CyberShipII, kind: BarrierKind, points: np.ndarray | None,
-               problem: NlpProblem) -> Any:
+def _real_time(scenario: Scenario, model: CyberShipII, kind: BarrierKind, problem: NlpProblem
+               ) -> NlpProblem | RtiProblem | ConstrainedRti:
     """``problem`` as it is (``controller.method = "converged"``), or solved by real-time iterations (``"rti"``)
     or an SQP to convergence (``"sqp"``) around it.
     """
@@ -132,8 +132,8 @@ def _real_time(scenario: Scenario, model: CyberShipII, kind: BarrierKind, points
     if kind is BarrierKind.NONE:
         return RtiProblem(model, c, problem, c.rti_iterations)
     if c.method == "sqp":
-        return ConstrainedRti(model, c, problem, points, SQP_ITERATIONS, SQP_TOLERANCE)
-    return ConstrainedRti(model, c, problem, points, c.rti_iterations)
+        return ConstrainedRti(model, c, problem, SQP_ITERATIONS, SQP_TOLERANCE)
+    return ConstrainedRti(model, c, problem, c.rti_iterations)
 
 
 def _shield(scenario: Scenario, mode: str, model: CyberShipII, reference: Any) -> Shield | None:

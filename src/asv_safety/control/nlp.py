@@ -242,6 +242,12 @@ class NlpProblem:
         The traffic's parameters (the very last), set from the forecast of each solve.
     row_graph : RowGraph, optional
         The barrier rows' expressions (for another solver of the same problem).
+
+    Attributes
+    ----------
+    epigraph_points : ndarray, shape (n_w, 2), or None
+        The min-max epigraph's disturbance points (earth frame), set by
+        :func:`~asv_safety.control.rmpc.build_rmpc_problem`; ``None`` without an epigraph.
     """
 
     def __init__(self, solver: ca.Function, layout: NlpLayout, solver_name: str, model: CyberShipII, dt: float,
@@ -250,6 +256,7 @@ class NlpProblem:
                  row_graph: RowGraph | None = None) -> None:
         self.solver, self.layout, self.solver_name, self.banks = solver, layout, solver_name, banks
         self.traffic, self.row_graph = traffic, row_graph
+        self.epigraph_points: np.ndarray | None = None  # the min-max's disturbance points (rmpc modes set them)
         self.model, self.dt = model, dt
         self.prediction_flows = list(prediction_flows)
         L, N = layout, layout.N

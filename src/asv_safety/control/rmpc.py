@@ -43,7 +43,7 @@ from ..model import CyberShipII
 from .nlp import NlpProblem
 from .ocp import BarrierKind, ControllerConfig, OcpBuilder
 
-__all__ = ["RMPC_MODES", "add_minmax_epigraph", "add_robust_predictions", "build_rmpc_problem", "minmax_points"]
+__all__ = ["RMPC_MODES", "add_minmax_epigraph", "add_robust_predictions", "build_rmpc_problem"]
 
 RMPC_MODES = {"rmpc-cbf": BarrierKind.DCBF, "rmpc-hard": BarrierKind.HARD}
 """The rmpc modes and the barrier kind of each."""
@@ -72,17 +72,17 @@ def add_robust_predictions(builder: OcpBuilder, points: np.ndarray) -> None:
         builder.add_prediction(wv)
 
 
-def minmax_points(disturbance: DisturbanceSet, config: ControllerConfig) -> np.ndarray:
-    """The min-max epigraph's disturbance points (n_w, 2), earth frame (the predictions take earth-frame flows)."""
-    return np.asarray(disturbance.earth_cover().points(config.minmax), dtype=float).reshape(-1, 2)
-
-
 def build_rmpc_problem(mode: str, model: CyberShipII, barriers: BarrierSet, disturbance: DisturbanceSet,
                        config: ControllerConfig, max_wall_time: float | None = None, n_traffic: int = 0
                        ) -> NlpProblem:
     """The NLP of ``rmpc-cbf`` or ``rmpc-hard`` with rows for ``n_traffic`` traffic vessels, built once."""
     builder = OcpBuilder(model, barriers, config, RMPC_MODES[mode], n_traffic)
-    cost = add_minmax_epigraph(builder, minmax_points(disturbance, config))
+    disturbance = disturbance.earth_cover()  # the predictions take earth-frame flows
+    minmax = np.asarray(disturbance.points(config.minmax), dtype=float).reshape(-1, 2)
+    cost = add_minmax_epigraph(builder, minmax)
     if config.robust_prediction == "vertices":
-        add_robust_predictions(builder, disturbance.earth_cover().vertices())
-    return builder.build(cost, f"{mode.replace('-', '_')}_nlp", config.nlp_solver(constrained=True), max_wall_time)
+        add_robust_predictions(builder, disturbance.vertices())
+    problem = builder.build(cost, f"{mode.replace('-', '_')}_nlp", config.nlp_solver(constrained=True),
+                            max_wall_time)
+    problem.epigraph_points = minmax  # what real-time iterations of this problem linearize
+    return problem

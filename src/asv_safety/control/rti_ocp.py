@@ -95,9 +95,8 @@ class ConstrainedRti(IterationsAround):
     config : ControllerConfig
         Horizon, period, weights, thrust bounds and DCBF rates.
     converged : NlpProblem
-        The same problem with its converged solver.
-    points : ndarray, shape (n_w, 2), optional
-        The min-max epigraph's disturbance points (earth frame); ``None`` for the nominal cost.
+        The same problem with its converged solver; its ``epigraph_points`` (the min-max's disturbance
+        points, ``None`` for the nominal cost) and ``row_graph`` are what the iterations linearize.
     iterations : int
         SQP steps per control step (with ``tolerance``: at most).
     tolerance : float, optional
@@ -110,14 +109,15 @@ class ConstrainedRti(IterationsAround):
         When ``converged`` carries no row expressions or its epigraph does not match ``points``.
     """
 
-    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem,
-                 points: np.ndarray | None = None, iterations: int = 2, tolerance: float | None = None) -> None:
+    def __init__(self, model: CyberShipII, config: ControllerConfig, converged: NlpProblem, iterations: int = 2,
+                 tolerance: float | None = None) -> None:
         L = converged.layout
         if converged.row_graph is None:
             raise ValueError("the converged problem carries no row expressions (build it with OcpBuilder)")
+        points = converged.epigraph_points
         self.points = None if points is None else np.asarray(points, dtype=float).reshape(-1, 2)
         if L.n_epigraph != (0 if self.points is None else L.N * len(self.points)):
-            raise ValueError("the epigraph rows of the converged problem do not match the disturbance points")
+            raise ValueError("the epigraph rows of the converged problem do not match its disturbance points")
         self.model, self.converged, self.iterations = model, converged, int(iterations)
         self.tolerance = None if tolerance is None else float(tolerance)
         self.solver_name = "rti" if tolerance is None else "sqp"
