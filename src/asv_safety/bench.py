@@ -262,6 +262,7 @@ def performance_markdown(report: dict[str, Any]) -> str:
         L.append(f"- `{k}`: {v:.2f}")
     if "do_mpc" in report and "skipped" in report["do_mpc"]:
         L.append(f"- do-mpc peer: {report['do_mpc']['skipped']}")
+    L += _budget_section(report)
     if "rmpc-cbf_minmax_subset" in report:
         L += _grid_section(report["rmpc-cbf_minmax_subset"])
     if "rmpc-cbf_rti" in report:
@@ -278,6 +279,32 @@ def performance_markdown(report: dict[str, Any]) -> str:
           "OSQP, is not timed. The default backend is `qpsolvers:daqp`, the fastest exact one. "
           "`cvxpy` (DPP + OSQP with tight tolerances and polishing) is the readable reference formulation.", ""]
     return "\n".join(L)
+
+
+def _budget_section(r: dict[str, Any]) -> list[str]:
+    """The step-time budgets the project holds itself to, against this run (medians unless said)."""
+    if "rmpc-cbf_rti" not in r or "median_ms" not in r.get("do_mpc", {}):
+        return []
+    t = r["rmpc-cbf_rti"]
+    paper = min(t["sqp_nominal"]["solve"]["median_ms"], t["sqp_nominal"]["converged_solve"]["median_ms"])
+    robust = min(t["sqp_vertices"]["solve"]["median_ms"], t["sqp_vertices"]["converged_solve"]["median_ms"])
+    rows = [("`filter` whole step (ms)", r["filter_step"]["median_ms"], "<=", 2.0),
+            ("`filter` whole step, p95 (ms)", r["filter_step"]["p95_ms"], "<=", 3.0),
+            ("do-mpc / `filter`", r["do_mpc"]["median_ms"] / r["filter_step"]["median_ms"], ">=", 40.0),
+            ("`rmpc-cbf` paper form, fastest converged solve (ms)", paper, "<=", 10.0),
+            ("`rmpc-cbf` paper form by `\"rti\"` (ms)", t["rti_nominal"]["solve"]["median_ms"], "<=", 5.0),
+            ("... its largest relative cost gap", t["rti_nominal"]["cost_gap"]["max"], "<=", 1e-3),
+            ("do-mpc / `rmpc-cbf` paper form, fastest converged", r["do_mpc"]["median_ms"] / paper, ">=", 10.0),
+            ("`rmpc-cbf` robust predictions, fastest converged solve (ms)", robust, "<=", 20.0)]
+    if "rmpc-cbf_minmax_subset" in r:
+        rows.append(("grid / vertices, the fastest converged solver (SQP)",
+                     r["rmpc-cbf_minmax_subset"]["ratio_grid_over_vertices_sqp"], ">=", 30.0))
+    L = ["", "## Against the step-time budgets", "", "| what | budget | this run | met |", "|---|---|---|---|"]
+    for what, value, sense, bound in rows:
+        met = value <= bound if sense == "<=" else value >= bound
+        L.append(f"| {what} | {sense.replace('<=', '≤').replace('>=', '≥')} {bound:g} | {value:.3g} | "
+                 f"{'yes' if met else '**no**'} |")
+    return L
 
 
 def _grid_section(g: dict[str, Any]) -> list[str]:
