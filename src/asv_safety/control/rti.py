@@ -251,26 +251,42 @@ def tracking_residuals(lin: Linearization, ref: np.ndarray, sq_Q: np.ndarray, sq
 def increment_residuals(model: CyberShipII, lin: Linearization, F_prev: np.ndarray, psi_prev: float, w: np.ndarray,
                         sq_R: np.ndarray, picks: np.ndarray, jacobian: bool = True
                         ) -> tuple[np.ndarray, np.ndarray | None]:
-    r"""The increments' residuals :math:`R^{1/2}(\tilde u_k - \tilde u_{k-1})` (3N,) under the flow ``w``
-    (``u~_k = u_k - w_F(psi_k, w)``, ``psi_k`` of the prediction ``lin``) and their Jacobian in ``U``
-    (3N, 3N); ``picks`` is :func:`input_picks`.
+    r"""The increments' residuals :math:`R^{1/2}(\tilde u_k - \tilde u_{k-1})` under the flow ``w``
+    (``u~_k = u_k - w_F(psi_k, w)``, ``psi_k`` of the prediction ``lin``) and their Jacobian in ``U``.
+
+    Parameters
+    ----------
+    w : ndarray, shape (2,) or (n_w, 2)
+        One flow, or several (the min-max's points), evaluated together.
+    picks : ndarray
+        :func:`input_picks`.
+
+    Returns
+    -------
+    r_u : ndarray, shape (3N,) or (n_w, 3N)
+    J_u : ndarray, shape (3N, 3N) or (n_w, 3N, 3N), or None without ``jacobian``
     """
     N, X = lin.N, lin.X
     w = np.asarray(w, dtype=float)
+    Wp = w.reshape(-1, 2)
     psi = np.concatenate([[psi_prev], X[:N, 2]])
-    wF = model.thrust_equivalent(psi, w)  # (N+1, 3): u~_{k-1} = u_{k-1} - w_F(psi_{k-1})
-    u_tilde = np.vstack([np.asarray(F_prev, dtype=float), lin.V]) - wF
-    r_u = (sq_R * np.diff(u_tilde, axis=0)).ravel()
-    if not jacobian:
-        return r_u, None
-    S = lin.S[:, :, lin.cols_v]
-    # d u~_k / dU = e_k (x) I_3 - dw_F/dpsi(psi_k) dpsi_k/dU; psi_prev and psi_0 do not move
-    c, s = np.cos(psi), np.sin(psi)
-    dtau = np.column_stack([-s * w[0] + c * w[1], -c * w[0] - s * w[1], np.zeros_like(psi)])
-    dwF = dtau @ model.B_T_inv.T  # (N+1, 3)
-    dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
-    D = picks - dwF[:, :, None] * dpsi[:, None, :]
-    return r_u, (sq_R[None, :, None] * np.diff(D, axis=0)).reshape(NU * N, NU * N)
+    wF = model.thrust_equivalent(psi[None, :], Wp[:, None, :])  # (n_w, N+1, 3): u~_{k-1} = u_{k-1} - w_F(psi_{k-1})
+    u_tilde = np.vstack([np.asarray(F_prev, dtype=float), lin.V])[None] - wF
+    r_u = (sq_R * np.diff(u_tilde, axis=1)).reshape(len(Wp), NU * N)
+    J_u = None
+    if jacobian:
+        S = lin.S[:, :, lin.cols_v]
+        # d u~_k / dU = e_k (x) I_3 - dw_F/dpsi(psi_k) dpsi_k/dU; psi_prev and psi_0 do not move
+        c, s = np.cos(psi), np.sin(psi)
+        wx, wy = Wp[:, 0:1], Wp[:, 1:2]
+        dtau = np.stack(np.broadcast_arrays(-s * wx + c * wy, -c * wx - s * wy, 0.0 * wx), axis=-1)
+        dwF = dtau @ model.B_T_inv.T  # (n_w, N+1, 3)
+        dpsi = np.vstack([np.zeros((1, NU * N)), S[:N, 2, :]])  # (N+1, 3N), row k+1 for psi_k
+        D = picks[None] - dwF[..., None] * dpsi[None, :, None, :]
+        J_u = (sq_R[None, None, :, None] * np.diff(D, axis=1)).reshape(len(Wp), NU * N, NU * N)
+    if w.ndim == 1:
+        return r_u[0], None if J_u is None else J_u[0]
+    return r_u, J_u
 
 
 def shifted(U: np.ndarray) -> np.ndarray:

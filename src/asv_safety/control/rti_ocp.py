@@ -261,24 +261,23 @@ class ConstrainedRti(IterationsAround):
         """
         nominal = preds[0]
         r_x, J_x = tracking_residuals(nominal, step.ref, self.sq_Q, self.sq_QT, jacobian)
-        points = [step.w] if self.points is None else list(self.points)
-        incs = [increment_residuals(self.model, nominal, step.F_prev, step.psi_prev, p, self.sq_R, self._picks,
-                                    jacobian) for p in points]
-        q = np.array([(r_u.reshape(self.N, NU) ** 2).sum(axis=1) for r_u, _ in incs]).T  # (N, n_w)
+        points = step.w[None, :] if self.points is None else self.points
+        r_u, J_u = increment_residuals(self.model, nominal, step.F_prev, step.psi_prev, points, self.sq_R,
+                                       self._picks, jacobian)  # (n_w, 3N), (n_w, 3N, 3N)
+        n_w, n_u, N = len(points), NU * self.N, self.N
+        q = (r_u.reshape(n_w, N, NU) ** 2).sum(axis=2).T  # (N, n_w)
         cost = float(r_x @ r_x + (q.sum() if self.points is None else q.max(axis=1).sum()))
         if not jacobian:
             return cost, q, None, None, None
-        n_u, N = NU * self.N, self.N
-        H = 2.0 * J_x.T @ J_x + (2.0 / len(incs)) * sum(J_u.T @ J_u for _, J_u in incs)
+        H = 2.0 * J_x.T @ J_x + (2.0 / n_w) * np.einsum("vij,vik->jk", J_u, J_u)
         f = 2.0 * J_x.T @ r_x
         if self.points is None:  # the increments are residuals of the cost itself
-            return cost, None, H, f + sum(2.0 * J_u.T @ r_u for r_u, J_u in incs), (np.zeros((0, n_u)), np.zeros(0))
-        A = np.zeros((N, len(incs), n_u + N))
-        for j, (r_u, J_u) in enumerate(incs):
-            g = 2.0 * np.einsum("kij,ki->kj", J_u.reshape(N, NU, n_u), r_u.reshape(N, NU))  # (N, 3N)
-            A[:, j, :n_u] = -g
-            A[np.arange(N), j, n_u + np.arange(N)] = 1.0
-        return cost, q, H, f, (A.reshape(N * len(incs), n_u + N), q.ravel())
+            return cost, None, H, f + 2.0 * J_u[0].T @ r_u[0], (np.zeros((0, n_u)), np.zeros(0))
+        g = 2.0 * np.einsum("vkij,vki->kvj", J_u.reshape(n_w, N, NU, n_u), r_u.reshape(n_w, N, NU))  # (N, n_w, 3N)
+        A = np.zeros((N, n_w, n_u + N))
+        A[:, :, :n_u] = -g
+        A[np.arange(N), :, n_u + np.arange(N)] = 1.0
+        return cost, q, H, f, (A.reshape(N * n_w, n_u + N), q.ravel())
 
     def _barrier_rows(self, step: _Step, preds: Sequence[Linearization], jacobian: bool
                       ) -> tuple[np.ndarray, np.ndarray]:
