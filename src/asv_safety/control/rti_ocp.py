@@ -175,20 +175,20 @@ class ConstrainedRti(IterationsAround):
         iterations = self.iterations if iterations is None else int(iterations)
         t0 = time.perf_counter()
         U = np.asarray(U, dtype=float).reshape(self.N, NU)
-        step = self._step_data(U, args, forecast, traffic_margin, flow_ahead, planes)
+        step, preds = self._step_data(U, args, forecast, traffic_margin, flow_ahead, planes)
         lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         done, converged = 0, self.tolerance is None  # real-time iterations take their steps and stop
         while done < iterations and not (converged and self.tolerance is not None):
-            delta, flag = self._qp(step, U)
+            delta, flag = self._qp(step, U, preds)
             if delta is None:
                 return self._fall_back(args, options, f"daqp exitflag {flag}", t0)
             # daqp meets the bounds to its tolerance (1e-8): clip, so the plan never asks for more thrust
             U = np.clip(U + delta.reshape(self.N, NU), lo, hi)
+            preds = self._predictions(step, U)  # the next step's linearization, or the answer's evaluation
             done += 1
             converged = converged or float(np.max(np.abs(delta))) <= self.tolerance
         if not converged:
             return self._fall_back(args, options, f"no convergence in {iterations} SQP steps", t0)
-        preds = self._predictions(step, U)
         cost = self._cost(step, preds, jacobian=False)[0]
         rows = self._barrier_rows(step, preds, jacobian=False)[0]
         if not (np.all(np.isfinite(preds[0].X)) and np.isfinite(cost) and np.all(np.isfinite(rows))):
@@ -206,9 +206,10 @@ class ConstrainedRti(IterationsAround):
                          half_planes=step.planes if step.planes.size else None, plane_values=plane_rows)
 
     def _step_data(self, U: np.ndarray, args: tuple, forecast: TrafficForecast | None, traffic_margin: float,
-                   flow_ahead: np.ndarray | None, planes: np.ndarray | None) -> _Step:
-        """The control step's data for :meth:`iterate`; the waterway's half-planes chosen at ``U``'s predictions
-        unless given, and held through the steps, as the NLP holds them through its solve.
+                   flow_ahead: np.ndarray | None, planes: np.ndarray | None
+                   ) -> tuple[_Step, list[Linearization]]:
+        """The control step's data for :meth:`iterate` and the predictions at ``U``; the waterway's half-planes
+        chosen at those predictions unless given, and held through the steps, as the NLP holds them.
         """
         x0, w, ref, F_prev, psi_prev, margin = args
         w = np.asarray(w, dtype=float)
@@ -217,11 +218,12 @@ class ConstrainedRti(IterationsAround):
         traffic = np.zeros(0) if self.converged.traffic is None else self.converged.traffic.values(forecast,
                                                                                                   traffic_margin)
         step = _Step(x0, w, W, ref, np.asarray(F_prev, dtype=float), float(psi_prev), margin, np.zeros(0), traffic)
+        preds = self._predictions(step, U)  # the flows only: the planes do not enter them
         if self.converged.banks is None:
-            return step
+            return step, preds
         if planes is None:
-            planes = self.converged.banks.from_predictions([lin.X for lin in self._predictions(step, U)])
-        return dataclasses.replace(step, planes=np.asarray(planes, dtype=float))
+            planes = self.converged.banks.from_predictions([lin.X for lin in preds])
+        return dataclasses.replace(step, planes=np.asarray(planes, dtype=float)), preds
 
     # -- one step's QP --------------------------------------------------------------------------
     def _predictions(self, step: _Step, U: np.ndarray) -> list[Linearization]:
@@ -229,12 +231,13 @@ class ConstrainedRti(IterationsAround):
         nominal = self.prediction(step.x0, U, None, step.W)
         return [nominal] + [self.prediction(step.x0, U, None, np.tile(f, (self.N, 1))) for f in self.flows]
 
-    def _qp(self, step: _Step, U: np.ndarray) -> tuple[np.ndarray | None, int]:
-        """The step ``delta`` (3N,) of one QP at ``U`` (None when daqp does not solve it) and daqp's exit flag."""
+    def _qp(self, step: _Step, U: np.ndarray, preds: Sequence[Linearization]) -> tuple[np.ndarray | None, int]:
+        """The step ``delta`` (3N,) of one QP at ``U``, linearized at its predictions ``preds`` (None when daqp
+        does not solve it), and daqp's exit flag.
+        """
         import daqp
 
         n_u = NU * self.N
-        preds = self._predictions(step, U)
         _, _, H_u, f_u, (E_A, E_b) = self._cost(step, preds, jacobian=True)
         rows, G = self._barrier_rows(step, preds, jacobian=True)
         n_t = self.n_t
