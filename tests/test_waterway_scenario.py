@@ -66,14 +66,16 @@ def test_result_h_and_metrics_include_the_waterway():
     assert r.summary()["min_h_border"] == pytest.approx(r.h.min())
 
 
-@pytest.mark.parametrize("start, match", [
-    ([-1.0, 0.0, 0.0], r"start.pose \[-1.0, 0.0\] is not inside the waterway"),
-    ([5.0, 3.85, 0.0], r"start.pose \[5.0, 3.85\] is not inside the waterway \(h = -0.1"),  # a circle on the bank
-    ([14.0, 0.0, 0.0], "is not inside the waterway"),  # on the island
+@pytest.mark.parametrize("start, hull, match", [
+    ([-1.0, 0.0, 0.0], "circle", r"start.pose \[-1.0, 0.0\] is not inside the waterway"),
+    # 0.15 m from the bank: a circle of the three (0.255 m) on it, and the paper's one (0.644 m) far more
+    ([5.0, 3.85, 0.0], "circles", r"start.pose \[5.0, 3.85\] is not inside the waterway \(h = -0.105"),
+    ([5.0, 3.85, 0.0], "circle", r"start.pose \[5.0, 3.85\] is not inside the waterway \(h = -0.494"),
+    ([14.0, 0.0, 0.0], "circle", "is not inside the waterway"),  # on the island
 ])
-def test_start_must_be_in_the_water_with_the_hull_radius(start, match):
+def test_start_must_be_in_the_water_with_the_hull_radius(start, hull, match):
     with pytest.raises(ConfigError, match=match):
-        _scenario(start={"pose": start})
+        _scenario(start={"pose": start}, vessel={"hull": hull})
 
 
 def test_river_and_channel_frame_need_their_geometry():

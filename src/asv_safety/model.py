@@ -119,9 +119,10 @@ class VesselParams:
     """Hull length l (m)."""
     beam: float = 0.29
     """Hull beam w (m)."""
-    hull: str = "circles"
-    """How the barriers see the hull: ``"circle"`` (one around it, the paper's) or ``"circles"`` (three along its
-    centre line); :mod:`asv_safety.hull`."""
+    hull: str = "circle"
+    """How the barriers see the hull: ``"circle"`` (one of radius ``r_a`` around it, the paper's, and what
+    ``safe`` and ``min_h_*`` mean when a scenario names no hull) or ``"circles"`` (three along its centre line,
+    what the shipped scenarios name); :mod:`asv_safety.hull`."""
     lx: float = 0.5
     """Longitudinal thruster offset (m); not given in the paper."""
     ly: float = 0.1
