@@ -106,6 +106,13 @@ class StopPlanner:
         if np.any(off) and len(barriers):
             self.shift[off], self.ok[off] = self._shifted_holds(off)
 
+    @property
+    def goal_hold(self) -> np.ndarray:
+        """The goal's hold point (2,): the route's end moved away from the barriers until its hold disk fits
+        (or as far as it gets), the last point of :attr:`route`.
+        """
+        return self.route.waypoints[-1].copy()
+
     def along(self, route: Route) -> StopPlanner:
         """The same planner along another route (a re-planned one: :mod:`~asv_safety.control.give_way`)."""
         return StopPlanner(route, **self._settings)

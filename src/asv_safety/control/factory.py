@@ -37,7 +37,44 @@ from .terminal import TerminalSet
 if TYPE_CHECKING:
     from ..scenario import Scenario
 
-__all__ = ["make_controller", "make_reference", "make_shield", "traffic_model"]
+__all__ = ["AIM_FRACTION", "aimed_goal", "make_controller", "make_reference", "make_shield", "traffic_model"]
+
+AIM_FRACTION = 0.5
+"""A goal whose hold point lies beyond its tolerance is aimed at this fraction of the tolerance toward that point:
+the position's share of the 6-state error norm, the rest left to the heading and the speeds at arrival."""
+
+
+def aimed_goal(scenario: Scenario, goal_hold: np.ndarray) -> np.ndarray | None:
+    r"""Where the filter steers when the goal's hold point lies outside the goal's tolerance, or ``None``.
+
+    Near a bank (or an obstacle) the goal may be closer to it than a certified hold disk allows; its hold
+    point :math:`p_h` is then moved away (:attr:`~asv_safety.control.backup.StopPlanner.goal_hold`).
+    When :math:`\lVert p_h - p_g\rVert` exceeds the tolerance :math:`\epsilon`, no certified plan can
+    end at the goal, and one that reaches it must pass through the goal's region and go on to
+    :math:`p_h`. The point of that region where it is widest from the barriers, toward :math:`p_h`, is
+
+    .. math::
+
+        p_a = p_g + f \epsilon \, \frac{p_h - p_g}{\lVert p_h - p_g \rVert}, \qquad f = \text{AIM\_FRACTION},
+
+    and the controller's route and reference end there. The goal itself is unchanged: arrival is judged
+    at the scenario's goal.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    goal_hold : ndarray, shape (2,)
+
+    Returns
+    -------
+    ndarray, shape (2,), or None when the hold point lies within the tolerance.
+    """
+    goal = np.asarray(scenario.goal.pose[:2], dtype=float)
+    gap = float(np.hypot(*(np.asarray(goal_hold, dtype=float) - goal)))
+    tol = scenario.goal.tolerance
+    if gap <= tol:
+        return None
+    return goal + AIM_FRACTION * tol * (np.asarray(goal_hold, dtype=float) - goal) / gap
 
 
 def make_reference(scenario: Scenario, route: Route | None = None, clearance: float = 0.3, margin: float = 0.1,
@@ -227,6 +264,11 @@ def make_controller(scenario: Scenario, mode: str | None = None, *, model: Cyber
     ------
     ConfigError
         On an unknown mode or an invalid scenario.
+
+    Notes
+    -----
+    A ``filter`` whose goal is too close to a barrier for a certified hold there steers to
+    :func:`aimed_goal` instead: its route's last point (the goal) is replaced by the aim.
     """
     if not hasattr(scenario, "controller") or not hasattr(scenario, "barrier_set"):
         raise ConfigError(f"make_controller needs a Scenario, got {type(scenario).__name__}")
@@ -238,8 +280,24 @@ def make_controller(scenario: Scenario, mode: str | None = None, *, model: Cyber
     if mode in RMPC_MODES:
         return _rmpc(scenario, mode, model, reference)
     if mode == "filter":
-        return _filter(scenario, model, reference)
+        return _aimed_filter(scenario, model, reference)
     return _mpc(scenario, mode, model, reference)
+
+
+def _aimed_filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
+    """The filter of ``scenario``, built again toward :func:`aimed_goal` when its goal's hold point lies beyond
+    the tolerance: its route's last point (the goal) replaced by the aim, its reference and stops ending there.
+    The simulation still judges the scenario's goal.
+    """
+    controller = _filter(scenario, model, reference)
+    aim = aimed_goal(scenario, controller.stops.goal_hold)
+    if aim is None:
+        return controller
+    pose = (float(aim[0]), float(aim[1]), scenario.goal.pose[2])
+    aimed = scenario.replace(goal=dataclasses.replace(scenario.goal, pose=pose))
+    planned = getattr(reference, "route", None)
+    to_aim = None if planned is None else Route(np.vstack([planned.waypoints[:-1], aim[None, :]]))
+    return _filter(aimed, model, make_reference(aimed, to_aim, escape=True))
 
 
 def make_shield(scenario: Scenario, *, model: CyberShipII | None = None) -> Shield:
