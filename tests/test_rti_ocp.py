@@ -88,6 +88,23 @@ def test_iterations_from_the_shifted_answer_reach_the_optimum(solved):
     assert out.constraint_values.min() >= -1e-6
 
 
+def test_a_qp_started_from_an_active_set_has_the_cold_answer(solved):
+    """daqp started from the last QP's active set, from a wrong one (every row active), or cold: one answer."""
+    ctrl, res, args, forecast = solved
+    P = ctrl.problem
+    U = np.concatenate([res.u[1:], res.u[-1:]])
+    step, preds = P._step_data(U, (*args, None), forecast, 0.0, None, res.half_planes)
+    cold, _, active = P._qp(step, U, preds)
+    assert cold is not None and active is not None
+    U2 = np.clip(U + cold.reshape(U.shape), P.lb.reshape(U.shape), P.ub.reshape(U.shape))
+    preds2 = P._predictions(step, U2)
+    again_cold, _, _ = P._qp(step, U2, preds2)
+    warm, _, _ = P._qp(step, U2, preds2, active)
+    wrong, _, _ = P._qp(step, U2, preds2, np.ones_like(active))
+    np.testing.assert_allclose(warm, again_cold, atol=1e-6)
+    np.testing.assert_allclose(wrong, again_cold, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ["paper", "bend"])
 def test_sqp_to_convergence_is_the_nlp_optimum_or_falls_back(name):
     """``method = "sqp"``: from the shifted answer the steps converge to the NLP's optimum; steps that do not

@@ -178,8 +178,9 @@ class ConstrainedRti(IterationsAround):
         step, preds = self._step_data(U, args, forecast, traffic_margin, flow_ahead, planes)
         lo, hi = self.lb.reshape(self.N, NU), self.ub.reshape(self.N, NU)
         done, converged = 0, self.tolerance is None  # real-time iterations take their steps and stop
+        active = None  # each QP starts from the last one's active set; the first of a control step cold
         while done < iterations and not (converged and self.tolerance is not None):
-            delta, flag = self._qp(step, U, preds)
+            delta, flag, active = self._qp(step, U, preds, active)
             if delta is None:
                 return self._fall_back(args, options, f"daqp exitflag {flag}", t0)
             # daqp meets the bounds to its tolerance (1e-8): clip, so the plan never asks for more thrust
@@ -231,12 +232,17 @@ class ConstrainedRti(IterationsAround):
         nominal = self.prediction(step.x0, U, None, step.W)
         return [nominal] + [self.prediction(step.x0, U, None, np.tile(f, (self.N, 1))) for f in self.flows]
 
-    def _qp(self, step: _Step, U: np.ndarray, preds: Sequence[Linearization]) -> tuple[np.ndarray | None, int]:
+    def _qp(self, step: _Step, U: np.ndarray, preds: Sequence[Linearization], active: np.ndarray | None = None
+            ) -> tuple[np.ndarray | None, int, np.ndarray | None]:
         """The step ``delta`` (3N,) of one QP at ``U``, linearized at its predictions ``preds`` (None when daqp
-        does not solve it), and daqp's exit flag.
-        """
-        import daqp
+        does not solve it), daqp's exit flag and the active set it ended on (daqp's ``sense`` flags).
 
+        ``active`` (the previous QP's, of the same rows) starts daqp's active-set iterations there: between
+        SQP steps the active set barely moves, and the solve takes a few iterations instead of some twenty.
+        The QP's solution is unique (``H`` is positive definite in ``delta`` and ``t`` is fixed by it), so
+        the start changes the path, not the answer beyond daqp's tolerance. A warm solve that fails is
+        repeated cold.
+        """
         n_u = NU * self.N
         _, _, H_u, f_u, (E_A, E_b) = self._cost(step, preds, jacobian=True)
         rows, G = self._barrier_rows(step, preds, jacobian=True)
@@ -247,14 +253,12 @@ class ConstrainedRti(IterationsAround):
         A = np.vstack([E_A, np.hstack([G, np.zeros((len(G), n_t))])])
         lower = np.concatenate([self.lb - U.ravel(), np.full(n_t, -_BIG), E_b, -rows.ravel()])
         upper = np.concatenate([self.ub - U.ravel(), np.full(n_t, _BIG), np.full(len(A), _BIG)])
-        try:
-            z, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(A), upper, lower,
-                                       np.zeros(len(upper), dtype=np.int32), primal_tol=1e-8)
-        except Exception as exc:  # adapter boundary: a crash of the third-party solver becomes ours
-            raise SolverError(f"daqp crashed: {exc}") from exc
-        ok = DAQP_STATUS_MAP.get(int(flag)) in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
-        z = np.asarray(z, dtype=float)
-        return (z[:n_u] if ok and np.all(np.isfinite(z)) else None), int(flag)
+        A = np.ascontiguousarray(A)
+        warm = active is not None and len(active) == len(upper)
+        z, flag, lam = _daqp(H, f, A, upper, lower, active if warm else None)
+        if warm and z is None:
+            z, flag, lam = _daqp(H, f, A, upper, lower, None)
+        return (None if z is None else z[:n_u]), flag, _active_set(lam)
 
     def _cost(self, step: _Step, preds: Sequence[Linearization], jacobian: bool) -> tuple[Any, ...]:
         r"""The NLP's cost at the predictions; with ``jacobian`` also the QP's ``H``, its linear term and the
@@ -297,6 +301,39 @@ class ConstrainedRti(IterationsAround):
         S = np.concatenate([lin.S[:, :, lin.cols_v].reshape(-1, NU * self.N) for lin in preds])
         rows, G = self._rows[1](states, S, *params)
         return rows, np.asarray(G).reshape(len(rows), NU * self.N)
+
+
+def _daqp(H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray,
+          sense: np.ndarray | None) -> tuple[np.ndarray | None, int, np.ndarray | None]:
+    """Solve ``lower <= [I; A] z <= upper`` (the first ``len(f)`` bounds simple) by daqp from the active set
+    ``sense`` (daqp's flags; empty by default): the solution (None when daqp does not solve it), the exit flag and the
+    multipliers.
+    """
+    import daqp
+
+    start = np.zeros(len(upper), dtype=np.int32) if sense is None else sense.copy()
+    try:
+        z, _, flag, info = daqp.solve(H, f, A, upper, lower, start, primal_tol=1e-8)
+    except Exception as exc:  # adapter boundary: a crash of the third-party solver becomes ours
+        raise SolverError(f"daqp crashed: {exc}") from exc
+    ok = DAQP_STATUS_MAP.get(int(flag)) in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
+    z = np.asarray(z, dtype=float)
+    if not (ok and np.all(np.isfinite(z))):
+        return None, int(flag), None
+    return z, int(flag), np.asarray(info["lam"], dtype=float)
+
+
+def _active_set(lam: np.ndarray | None) -> np.ndarray | None:
+    """The ``sense`` flags (daqp's) of the constraints active at the multipliers ``lam``: ``ACTIVE`` (1), with
+    ``LOWER`` (2) where the lower bound holds (a negative multiplier).
+    """
+    if lam is None:
+        return None
+    sense = np.zeros(len(lam), dtype=np.int32)
+    on = lam != 0.0
+    sense[on] = 1
+    sense[on & (lam < 0.0)] |= 2
+    return sense
 
 
 @dataclasses.dataclass(frozen=True)
