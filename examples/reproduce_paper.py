@@ -120,8 +120,9 @@ def page(rows: dict[str, dict], scenario_name: str, estimator: bool, seed: int, 
         "",
         "Safe means every barrier satisfies `h >= 0` at every sample of the true (plant) trajectory; a run is a "
         "`success` only when it is safe and reaches the goal. Clearances are in metres: from the hull model the "
-        "barriers use (the default's three circles of radius 0.255 m along the centre line; for the `-circle` "
-        "runs the paper's one circle of radius `r_a`, half the diagonal) to an obstacle's edge and to a bank. "
+        "barriers use (the three circles of radius 0.255 m along the centre line `configs/paper.toml` names; "
+        "for the `-circle` runs the paper's one circle of radius `r_a`, half the diagonal) to an obstacle's edge "
+        "and to a bank. "
         "`min_h_obstacle` is the obstacle barrier `|q - c|^2 / (r + rho)^2 - 1` (dimensionless; `q` a circle's "
         "centre, `rho` its radius, the least over the circles), `min_h_border` the border barrier (m). Control "
         "effort is `sum |F|^2 dt` (N^2 s), input roughness `sum |F_k+1 - F_k|^2` (N^2). Solve times are the "

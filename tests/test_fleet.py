@@ -69,7 +69,7 @@ def test_a_fleet_runs_together_and_reports_every_pair(tmp_path):
     sc = fleet(B, mode="mpc-cbf")
     fr = simulate_fleet(sc, t_max=3.0)
     assert [len(r.t) for r in fr.results] == [16, 16]
-    hull = sc.barrier_set().hull  # the default three circles, or each vessel's enclosing circle
+    hull = sc.barrier_set().hull  # the three circles the file names, or each vessel's enclosing circle
     assert not hull.rotation_invariant
 
     def covers(x):

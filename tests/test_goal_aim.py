@@ -12,6 +12,8 @@ import pytest
 
 from asv_safety import make_controller, scenario_from_dict, simulate
 from asv_safety.control.factory import AIM_FRACTION, aimed_goal
+from asv_safety.errors import RobustnessWarning
+from asv_safety.scenario_tables import goal_error
 
 # the paper's channel and one circle; the goal 0.8 m from the lower bank leaves the half-diagonal 0.156 m, and
 # the flow pushes toward that bank. Steering to the goal itself, the filter stops 0.9 m short of it for good.
@@ -61,6 +63,20 @@ def test_the_filter_reaches_a_goal_beside_the_bank_safely(bank_goal):
     res = simulate(bank_goal, mode="filter")
     assert res.safe
     assert res.reached_goal, f"stopped {np.hypot(*(res.x[res.steps, :2] - bank_goal.goal.pose[:2])):.2f} m short"
-    # the true trajectory keeps the paper's border barrier (half-diagonal) at every sample
-    y, r_a = res.x[: res.steps + 1, 1], bank_goal.vessel.hull_radius
-    assert float(np.min(np.minimum(y - r_a, 5.0 - y - r_a))) >= 0.0
+    # arrival is judged at the scenario's goal, not at the aim
+    assert goal_error(res.x[res.steps], bank_goal.x_goal) < bank_goal.goal.tolerance
+
+
+def test_a_start_near_the_aim_steers_to_the_goal_and_says_so():
+    data = {**BANK_GOAL, "start": {"pose": [10.0, 1.2, 0.0]}}  # 0.4 from the goal, 0.25 from the aim
+    sc = scenario_from_dict(data)
+    with pytest.warns(RobustnessWarning, match="steering to the goal itself"):
+        ctrl = make_controller(sc, "filter")
+    np.testing.assert_allclose(ctrl.stops.source.waypoints[-1], sc.goal.pose[:2])
+
+
+def test_a_hold_point_that_is_not_a_point_is_an_error(paper):
+    with pytest.raises(ValueError, match="two finite numbers"):
+        aimed_goal(paper, np.array([1.0, 2.0, 3.0]))
+    with pytest.raises(ValueError, match="two finite numbers"):
+        aimed_goal(paper, np.array([np.nan, 2.0]))

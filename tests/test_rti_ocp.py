@@ -105,6 +105,43 @@ def test_a_qp_started_from_an_active_set_has_the_cold_answer(solved):
     np.testing.assert_allclose(wrong, again_cold, atol=1e-6)
 
 
+def test_the_iterations_start_each_qp_from_the_last_active_set_and_retry_cold(paper, monkeypatch):
+    """Within a control step every QP after the first gets the previous one's active set, and daqp needs fewer
+    iterations from it; a warm solve that fails is repeated cold, with the cold answer."""
+    import daqp
+
+    from asv_safety.control import rti_ocp
+
+    sc = paper.replace(controller=dataclasses.replace(paper.controller, robust_prediction="nominal"))
+    ctrl = _controller(sc, "rmpc-cbf")
+    P, x0 = ctrl.problem, np.array([3.0, 2.9, 0.3, 0.5, 0.0, 0.05])
+    args = (x0, sc.flow_field()(x0[:2]), ctrl.reference(x0), F_PREV, float(x0[2]))
+    res = P.converged.solve(*args, warm=False)
+    calls, solve = [], daqp.solve
+
+    def spy(H, f, A, upper, lower, sense, **kw):
+        out = solve(H, f, A, upper, lower, sense, **kw)
+        calls.append((sense.copy(), out[3]["iterations"]))
+        return out
+
+    monkeypatch.setattr(daqp, "solve", spy)
+    P.iterate(np.concatenate([res.u[1:], res.u[-1:]]), *args, iterations=3, planes=res.half_planes)
+    assert len(calls) == 3 and not calls[0][0].any()  # the first QP of the control step starts cold
+    assert calls[1][0].any() and calls[2][0].any()  # the others from an active set
+    assert calls[2][1] < calls[0][1]
+    cold = rti_ocp._daqp
+    fails = iter([True])
+    monkeypatch.setattr(rti_ocp, "_daqp", lambda H, f, A, up, lo, sense: (None, -1, None) if sense is not None
+                        and next(fails, False) else cold(H, f, A, up, lo, sense))
+    U = np.concatenate([res.u[1:], res.u[-1:]])
+    step, preds = P._step_data(U, (*args, None), None, 0.0, None, res.half_planes)
+    reference, _, active = P._qp(step, U, preds)
+    retried, flag, _ = P._qp(step, U, preds, active)
+    assert next(fails, "spent") == "spent"  # the warm solve was made, and failed
+    assert retried is not None and flag == 1
+    np.testing.assert_allclose(retried, reference, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ["paper", "bend"])
 def test_sqp_to_convergence_is_the_nlp_optimum_or_falls_back(name):
     """``method = "sqp"``: from the shifted answer the steps converge to the NLP's optimum; steps that do not

@@ -40,8 +40,9 @@ if TYPE_CHECKING:
 __all__ = ["AIM_FRACTION", "aimed_goal", "make_controller", "make_reference", "make_shield", "traffic_model"]
 
 AIM_FRACTION = 0.5
-"""A goal whose hold point lies beyond its tolerance is aimed at this fraction of the tolerance toward that point:
-the position's share of the 6-state error norm, the rest left to the heading and the speeds at arrival."""
+"""A goal whose hold point lies beyond its tolerance is aimed at this fraction of the tolerance toward that point.
+A compromise: the further in, the more room from the barrier, but the less of the 6-state error norm is left to
+the heading, the speeds and the hover at arrival (at one half, sqrt(3)/2 of the tolerance)."""
 
 
 def aimed_goal(scenario: Scenario, goal_hold: np.ndarray) -> np.ndarray | None:
@@ -51,30 +52,41 @@ def aimed_goal(scenario: Scenario, goal_hold: np.ndarray) -> np.ndarray | None:
     point :math:`p_h` is then moved away (:attr:`~asv_safety.control.backup.StopPlanner.goal_hold`).
     When :math:`\lVert p_h - p_g\rVert` exceeds the tolerance :math:`\epsilon`, no certified plan can
     end at the goal, and one that reaches it must pass through the goal's region and go on to
-    :math:`p_h`. The point of that region where it is widest from the barriers, toward :math:`p_h`, is
+    :math:`p_h`. The aim lies inside that region, toward :math:`p_h`,
 
     .. math::
 
         p_a = p_g + f \epsilon \, \frac{p_h - p_g}{\lVert p_h - p_g \rVert}, \qquad f = \text{AIM\_FRACTION},
 
-    and the controller's route and reference end there. The goal itself is unchanged: arrival is judged
-    at the scenario's goal.
+    and the controller's route and reference end there (its stops go on to the aim's own hold point).
+    The goal itself is unchanged: arrival is judged at the scenario's goal.
 
     Parameters
     ----------
     scenario : Scenario
+        Its goal pose and tolerance.
     goal_hold : ndarray, shape (2,)
+        The goal's hold point (m).
 
     Returns
     -------
-    ndarray, shape (2,), or None when the hold point lies within the tolerance.
+    aim : ndarray, shape (2,) or None
+        The aim (m); None when the hold point lies within the tolerance.
+
+    Raises
+    ------
+    ValueError
+        When ``goal_hold`` is not two finite numbers.
     """
     goal = np.asarray(scenario.goal.pose[:2], dtype=float)
-    gap = float(np.hypot(*(np.asarray(goal_hold, dtype=float) - goal)))
+    hold = np.asarray(goal_hold, dtype=float)
+    if hold.shape != (2,) or not np.all(np.isfinite(hold)):
+        raise ValueError(f"goal_hold must be two finite numbers (m), got {goal_hold!r}")
+    gap = float(np.hypot(*(hold - goal)))
     tol = scenario.goal.tolerance
     if gap <= tol:
         return None
-    return goal + AIM_FRACTION * tol * (np.asarray(goal_hold, dtype=float) - goal) / gap
+    return goal + AIM_FRACTION * tol * (hold - goal) / gap
 
 
 def make_reference(scenario: Scenario, route: Route | None = None, clearance: float = 0.3, margin: float = 0.1,
@@ -286,15 +298,22 @@ def make_controller(scenario: Scenario, mode: str | None = None, *, model: Cyber
 
 def _aimed_filter(scenario: Scenario, model: CyberShipII, reference: Any) -> FilterController:
     """The filter of ``scenario``, built again toward :func:`aimed_goal` when its goal's hold point lies beyond
-    the tolerance: its route's last point (the goal) replaced by the aim, its reference and stops ending there.
-    The simulation still judges the scenario's goal.
+    the tolerance: its route's last point (the goal) replaced by the aim, its reference ending there (its stops
+    go on to the aim's hold point). The simulation still judges the scenario's goal. Such a goal costs a second
+    build.
     """
     controller = _filter(scenario, model, reference)
     aim = aimed_goal(scenario, controller.stops.goal_hold)
     if aim is None:
         return controller
     pose = (float(aim[0]), float(aim[1]), scenario.goal.pose[2])
-    aimed = scenario.replace(goal=dataclasses.replace(scenario.goal, pose=pose))
+    try:
+        aimed = scenario.replace(goal=dataclasses.replace(scenario.goal, pose=pose))
+    except ConfigError as exc:  # the aimed scenario may be invalid, e.g. its start within the tolerance of the aim
+        warnings.warn(f"{scenario.name}: the goal's hold point lies {np.hypot(*(controller.stops.goal_hold - aim)):.2f}"
+                      f" m beyond the aim, which is no goal here ({exc}); steering to the goal itself: the vessel "
+                      "may stop, safe, short of it", RobustnessWarning, stacklevel=4)
+        return controller
     planned = getattr(reference, "route", None)
     to_aim = None if planned is None else Route(np.vstack([planned.waypoints[:-1], aim[None, :]]))
     return _filter(aimed, model, make_reference(aimed, to_aim, escape=True))

@@ -276,7 +276,7 @@ class ConstrainedRti(IterationsAround):
         cost = float(r_x @ r_x + (q.sum() if self.points is None else q.max(axis=1).sum()))
         if not jacobian:
             return cost, q, None, None, None
-        J_all = J_u.reshape(n_w * n_u, n_u)  # the points' Jacobians stacked: one product, not an einsum (8x)
+        J_all = J_u.reshape(n_w * n_u, n_u)  # the points' Jacobians stacked: one BLAS product, not an einsum
         H = 2.0 * J_x.T @ J_x + (2.0 / n_w) * (J_all.T @ J_all)
         f = 2.0 * J_x.T @ r_x
         if self.points is None:  # the increments are residuals of the cost itself
