@@ -17,6 +17,11 @@ settings.register_profile("ci", derandomize=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
+# the suite builds the nominal NLP of some forty scenarios, each its own compiled library (the
+# weights are constants of the NLP), 10 to 20 s apiece on a clean machine; the interpreted solvers
+# give the same answers to the last bit (tests/test_codegen.py builds and compares the compiled one)
+os.environ.setdefault("ASV_SAFETY_COMPILE_NLP", "0")
+
 
 @pytest.fixture(scope="session")
 def paper():

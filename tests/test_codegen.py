@@ -24,11 +24,13 @@ from asv_safety.control.codegen import (
     cache_directory,
     compile_enabled,
     compiled,
+    compiled_nlpsol,
     find_compiler,
     generate_source,
 )
 from asv_safety.control.fastcall import FastFunction
-from asv_safety.control.rollout import OpenLoop
+from asv_safety.control.nlp import nlp_options
+from asv_safety.control.nonlinear_rollouts import OpenLoop
 from asv_safety.errors import ConfigError, DimensionError
 from asv_safety.model import CyberShipII
 
@@ -306,3 +308,92 @@ def test_fast_function_inputs_shapes_and_sparse_inputs():
         f(np.eye(3), 1.0, [1.0, 2.0, 3.0])
     with pytest.raises(DimensionError, match="g takes 3 inputs, got 2"):
         f(np.eye(3), 1.0)
+
+
+# -- compiled NLP solvers ------------------------------------------------------------------------------------
+
+def tiny_nlp(weight=1.0):
+    """A small parametric NLP with an active nonlinear constraint (Rosenbrock inside a disk)."""
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
+    f = weight * (1.0 - x[0] + p[0]) ** 2 + 100.0 * (x[1] - x[0] ** 2) ** 2
+    return {"x": x, "p": p, "f": f, "g": ca.sumsqr(x) - p[1]}
+
+
+def solutions(solver, params):
+    return [np.concatenate([np.asarray(v).ravel() for v in solver(x0=[0.1, 0.1], p=q, lbg=-np.inf, ubg=0.0).values()])
+            for q in params]
+
+
+@needs_cc
+def test_a_compiled_nlp_solver_answers_as_the_interpreted_one_and_builds_once(tmp_path, caplog):
+    cc, log = counting_compiler(tmp_path)
+    cache, opts = tmp_path / "cache", nlp_options("sqpmethod")
+    params = [[0.0, 0.5], [0.3, 2.0], [-0.2, 0.8]]
+    reference = solutions(ca.nlpsol("tiny", "sqpmethod", tiny_nlp(), opts), params)
+    first = compiled_nlpsol("tiny", "sqpmethod", tiny_nlp(), opts, compiler=cc, cache_dir=cache,
+                            memo=FunctionMemo(), enabled=True)
+    assert runs(log) == 1 and len(list(cache.glob("nlp_tiny-*.so"))) == 1
+    assert_agree(solutions(first, params), reference)
+    # a new process finds the library: no compiler run, no C generated, the same answers
+    again = compiled_nlpsol("tiny", "sqpmethod", tiny_nlp(), opts, compiler=cc, cache_dir=cache,
+                            memo=FunctionMemo(), enabled=True)
+    assert runs(log) == 1
+    assert_agree(solutions(again, params), reference)
+    # another NLP (a constant changed) is another library
+    compiled_nlpsol("tiny", "sqpmethod", tiny_nlp(2.0), opts, compiler=cc, cache_dir=cache, enabled=True)
+    assert runs(log) == 2 and len(list(cache.glob("nlp_tiny-*.so"))) == 2
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="shell compiler wrapper")
+def test_a_broken_compiler_leaves_the_interpreted_nlp_solver(tmp_path, caplog):
+    cc, log = counting_compiler(tmp_path, broken=True)
+    opts, params = nlp_options("sqpmethod"), [[0.3, 2.0]]
+    with caplog.at_level(logging.WARNING, logger="asv_safety"):
+        solver = compiled_nlpsol("tiny_b", "sqpmethod", tiny_nlp(), opts, compiler=cc, cache_dir=tmp_path / "c",
+                                 enabled=True)
+    assert runs(log) == 1 and not list((tmp_path / "c").glob("*.so"))
+    assert any("NLP tiny_b failed, using the interpreted solver" in r.getMessage() for r in caplog.records)
+    np.testing.assert_array_equal(solutions(solver, params)[0],
+                                  solutions(ca.nlpsol("tiny_b", "sqpmethod", tiny_nlp(), opts), params)[0])
+    assert compiled_nlpsol("tiny_b", "sqpmethod", tiny_nlp(), opts, enabled=False).name() == "tiny_b"
+
+
+@needs_cc
+def test_the_filters_compiled_nominal_and_its_last_state_agree_with_the_interpreted_ones(monkeypatch):
+    """The filter's nominal SQP on compiled functions gives the interpreted solver's plans, and the
+    prediction's last state alone (asked before each linearization) is that linearization's last state."""
+    from asv_safety import load_scenario
+    from asv_safety.control.backup import hold_tail
+    from asv_safety.control.factory import make_controller
+
+    paper = load_scenario(ROOT / "configs" / "paper.toml")
+    monkeypatch.setenv("ASV_SAFETY_COMPILE_NLP", "1")
+    fast = make_controller(paper, "filter")
+    monkeypatch.setenv("ASV_SAFETY_COMPILE", "0")
+    slow = make_controller(paper, "filter")
+    rng = np.random.default_rng(4)
+    pred = fast.filter.prediction
+    for _ in range(8):
+        x = np.array([rng.uniform(1, 20), rng.uniform(1, 4), rng.uniform(-0.5, 0.5), rng.uniform(0, 0.4), 0.0, 0.0])
+        w = rng.uniform(-1.4, 1.4, 2)
+        a = fast.nominal.optimize(x, w, np.zeros(len(fast.nominal.barriers)))
+        b = slow.nominal.optimize(x, w, np.zeros(len(slow.nominal.barriers)))
+        assert a.status == b.status
+        assert_agree([a.u, a.x], [b.u, b.x])
+        V, tail = rng.uniform(-8, 8, (pred.N, 3)), hold_tail(x + [2.0, 0, 0, 0, 0, 0], pred.M, 0.0)
+        W = np.tile(w, (pred.K, 1))
+        assert_agree([pred.final(x, V, tail.p_star, W, tail, w_ff=w)], [pred(x, V, tail.p_star, W, tail, w_ff=w).X[-1]])
+
+
+def test_the_nlp_switch_leaves_the_interpreted_solver_without_running_the_compiler(tmp_path, monkeypatch):
+    cc, log = counting_compiler(tmp_path)
+    monkeypatch.setenv("ASV_SAFETY_COMPILE_NLP", "off")
+    opts = nlp_options("sqpmethod")
+    solver = compiled_nlpsol("tiny_s", "sqpmethod", tiny_nlp(), opts, compiler=cc, cache_dir=tmp_path / "c")
+    assert runs(log) == 0 and not (tmp_path / "c").exists()
+    np.testing.assert_array_equal(solutions(solver, [[0.3, 2.0]])[0],
+                                  solutions(ca.nlpsol("tiny_s", "sqpmethod", tiny_nlp(), opts), [[0.3, 2.0]])[0])
+    monkeypatch.setenv("ASV_SAFETY_COMPILE_NLP", "perhaps")
+    with pytest.raises(ConfigError, match="ASV_SAFETY_COMPILE_NLP must be 0 or 1"):
+        compiled_nlpsol("tiny_s", "sqpmethod", tiny_nlp(), opts, compiler=cc)

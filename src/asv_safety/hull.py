@@ -87,7 +87,7 @@ class Hull:
         r"""Circle centres :math:`q_c = p + o_c e(\psi)`; ``positions`` (..., 2), ``headings`` (...) -> (..., n, 2)."""
         p = np.asarray(positions, dtype=float)
         psi = np.asarray(headings, dtype=float)[..., None]
-        e = np.stack(np.broadcast_arrays(np.cos(psi), np.sin(psi)), axis=-1)  # (..., 1, 2)
+        e = np.stack((np.cos(psi), np.sin(psi)), axis=-1)  # (..., 1, 2)
         return p[..., None, :] + np.asarray(self.offsets)[:, None] * e
 
     def casadi_centres(self, pose: Any) -> list[Any]:
@@ -104,7 +104,7 @@ class Hull:
         ``headings`` (...) -> (..., n, 2).
         """
         psi = np.asarray(headings, dtype=float)[..., None]
-        return np.asarray(self.offsets)[:, None] * np.stack(np.broadcast_arrays(-np.sin(psi), np.cos(psi)), axis=-1)
+        return np.asarray(self.offsets)[:, None] * np.stack((-np.sin(psi), np.cos(psi)), axis=-1)
 
     def centre_sensitivities(self, S: np.ndarray, headings: Any) -> np.ndarray:
         r"""Sensitivities of the centres, from a state's: :math:`S_{q_c} = S_p + o_c\, e'(\psi) S_\psi`.

@@ -39,10 +39,11 @@ from .certificate_qp import CertificateQp
 from .certificate_result import FilterResult, Step, Try, binding_row
 from .filter_config import FilterConfig
 from .hold import STOP_GAINS, HoldLaw
+from .nonlinear_rollouts import OpenLoop, VertexRollouts
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
-from .rollout import Linearization, OpenLoop, Prediction, Tail, VertexRollouts
+from .rollout import Linearization, Prediction, Tail
 from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
 from .terminal import TerminalSet
 
@@ -120,10 +121,10 @@ class RobustCbfFilter:
         the vessel has not settled when the plan ends; moving the hold point to the plan's last
         position (the reference follows) makes the plan end at rest where it can.
         """
-        for _ in range(rounds):
-            lin = self.prediction(x, V, tail.p_star, np.tile(w_hat, (self.N + self.M, 1)), tail,
-                                  w_ff=w_hat if tail.w_ff is None else tail.w_ff)
-            gap = lin.X[-1, :2] - tail.p_star
+        for _ in range(rounds):  # the last state alone: the same as the linearization's, a fifteenth of its cost
+            x_end = self.prediction.final(x, V, tail.p_star, np.tile(w_hat, (self.N + self.M, 1)), tail,
+                                          w_ff=w_hat if tail.w_ff is None else tail.w_ff)
+            gap = x_end[:2] - tail.p_star
             if float(np.hypot(*gap)) < 0.01:
                 break
             tail = tail.moved(tail.p_star + gap)

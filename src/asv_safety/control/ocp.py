@@ -44,6 +44,7 @@ from ..barriers import BarrierSet, dcbf_residual
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
 from .banks import BankPlanes
+from .codegen import compiled_nlpsol
 from .nlp import NlpLayout, NlpProblem, RowGraph, nlp_options
 from .traffic_ocp import TrafficParameters
 
@@ -377,19 +378,18 @@ class OcpBuilder:
         max_wall_time : float, optional
             IPOPT's wall-time limit (s).
         """
-        N, nb = self.N, len(self.barriers)
-        banks = self.bank_planes()
+        N, nb, banks = self.N, len(self.barriers), self.bank_planes()
         cbf = self.barrier_rows(banks)
-        n_eq = sum(int(g.shape[0]) for g in self.equalities)
-        n_cbf = sum(int(c.shape[0]) for c in cbf)
-        g_all = ca.vertcat(*self.equalities, *self.inequalities, *cbf)
-        z = ca.vertcat(*self.blocks)
+        n_eq, n_cbf = sum(int(g.shape[0]) for g in self.equalities), sum(int(c.shape[0]) for c in cbf)
+        g_all, z = ca.vertcat(*self.equalities, *self.inequalities, *cbf), ca.vertcat(*self.blocks)
         planes = banks.symbol if banks is not None else ca.SX(0, 1)
         traffic = self.traffic.symbol if self.traffic is not None else ca.SX(0, 1)
         p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes, traffic,
                        ca.vec(self.dw))
-        nlp = ca.nlpsol(name, solver, {"x": z, "p": p, "f": cost, "g": g_all},
-                        nlp_options(solver, max_wall_time=max_wall_time))
+        problem, options = {"x": z, "p": p, "f": cost, "g": g_all}, nlp_options(solver, max_wall_time=max_wall_time)
+        # the SQP's function evaluations are half its time, so it runs on compiled ones (the same answers to
+        # the last bit); IPOPT's own work dominates its solves, which stay interpreted (docs/decisions.md)
+        nlp = compiled_nlpsol(name, solver, problem, options, enabled=None if solver == "sqpmethod" else False)
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
                            n_planes=banks.n_rows if banks is not None else 0,

@@ -50,7 +50,8 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..model import NU
 from ..traffic_forecast import TrafficForecast
-from .rollout import Linearization, Tail, VertexRollouts
+from .nonlinear_rollouts import VertexRollouts
+from .rollout import Linearization, Tail
 from .terminal import TerminalSet
 
 __all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "check_flows", "corner_rollouts",
