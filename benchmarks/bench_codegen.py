@@ -29,7 +29,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from asv_safety._files import atomic_write_text
+from asv_safety._files import write_section
 from asv_safety.control.codegen import FunctionMemo, compiled, find_compiler, generate_source
 from asv_safety.control.fastcall import FastFunction
 from asv_safety.model import CyberShipII
@@ -178,16 +178,6 @@ def markdown(rows: list[dict], graph_ext: tuple[float, float], horizon: int, cal
     return "\n".join(lines)
 
 
-def replace_section(text: str, section: str) -> str:
-    """``text`` with its "Compiled functions" section replaced by ``section`` (appended if absent)."""
-    start = text.find(SECTION)
-    if start < 0:
-        return text.rstrip("\n") + "\n\n" + section
-    end = text.find("\n## ", start + len(SECTION))
-    rest = "" if end < 0 else text[end + 1:]
-    return text[:start] + section + ("\n" + rest if rest else "")
-
-
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", type=int, default=30)
@@ -207,8 +197,7 @@ def main(argv: list[str] | None = None) -> str:
     section = markdown(rows, measure_graph_over_compiled_step(step, args.horizon, rng, args.calls),
                        args.horizon, args.calls, args.dt, load)
     if args.docs:
-        path = ROOT / "docs" / "performance.md"
-        atomic_write_text(path, replace_section(path.read_text(encoding="utf-8"), section))
+        write_section(ROOT / "docs" / "performance.md", section)
     print(section)
     return section
 

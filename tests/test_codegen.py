@@ -1,7 +1,8 @@
-"""Compiled CasADi functions (codegen) and the buffered caller (fastcall).
+"""Compiled CasADi functions (codegen), compiled NLP solvers (nlp_codegen) and the buffered caller (fastcall).
 
-The vessel step and rollout use the default on-disk cache, so only the first run of the suite
-compiles them; tests that need an empty cache use tiny functions in a temporary directory.
+The vessel step and rollout, and the paper filter's two nominal NLPs (the one test that compiles
+them, 20 to 40 s on a clean machine), use the default on-disk cache, so only the first run of the
+suite compiles them; tests that need an empty cache use tiny functions in a temporary directory.
 """
 
 from __future__ import annotations
@@ -24,12 +25,12 @@ from asv_safety.control.codegen import (
     cache_directory,
     compile_enabled,
     compiled,
-    compiled_nlpsol,
     find_compiler,
     generate_source,
 )
 from asv_safety.control.fastcall import FastFunction
 from asv_safety.control.nlp import nlp_options
+from asv_safety.control.nlp_codegen import compiled_nlpsol
 from asv_safety.control.nonlinear_rollouts import OpenLoop
 from asv_safety.errors import ConfigError, DimensionError
 from asv_safety.model import CyberShipII
@@ -360,7 +361,7 @@ def test_a_broken_compiler_leaves_the_interpreted_nlp_solver(tmp_path, caplog):
 
 
 @needs_cc
-def test_the_filters_compiled_nominal_and_its_last_state_agree_with_the_interpreted_ones(monkeypatch):
+def test_the_filters_compiled_nominal_and_its_last_state_agree_with_the_interpreted_ones(monkeypatch, caplog):
     """The filter's nominal SQP on compiled functions gives the interpreted solver's plans, and the
     prediction's last state alone (asked before each linearization) is that linearization's last state."""
     from asv_safety import load_scenario
@@ -369,7 +370,13 @@ def test_the_filters_compiled_nominal_and_its_last_state_agree_with_the_interpre
 
     paper = load_scenario(ROOT / "configs" / "paper.toml")
     monkeypatch.setenv("ASV_SAFETY_COMPILE_NLP", "1")
-    fast = make_controller(paper, "filter")
+    with caplog.at_level(logging.INFO, logger="asv_safety"):
+        fast = make_controller(paper, "filter")
+    # the compiled path was taken: no build failed, and the solver's functions are the library's
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    for problem in (fast.nominal.problem.cruise, fast.nominal.problem.arrival):
+        names = problem.solver.get_function()
+        assert names and all(problem.solver.get_function(f).class_name() == "External" for f in names)
     monkeypatch.setenv("ASV_SAFETY_COMPILE", "0")
     slow = make_controller(paper, "filter")
     rng = np.random.default_rng(4)
@@ -386,6 +393,7 @@ def test_the_filters_compiled_nominal_and_its_last_state_agree_with_the_interpre
         assert_agree([pred.final(x, V, tail.p_star, W, tail, w_ff=w)], [pred(x, V, tail.p_star, W, tail, w_ff=w).X[-1]])
 
 
+@needs_cc
 def test_the_nlp_switch_leaves_the_interpreted_solver_without_running_the_compiler(tmp_path, monkeypatch):
     cc, log = counting_compiler(tmp_path)
     monkeypatch.setenv("ASV_SAFETY_COMPILE_NLP", "off")

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ["atomic_write_text", "check_output_dir", "irregular_kind", "publish", "read_text_file", "safe_file_name"]
+__all__ = ["atomic_write_text", "check_output_dir", "irregular_kind", "publish", "read_text_file", "replace_section",
+           "safe_file_name", "write_section"]
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 _KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
@@ -161,3 +162,22 @@ def check_output_dir(path: str | Path, option: str = "--out", files: Iterable[st
         raise ConfigError(f"{option} {shown} is not writable: {getattr(exc, 'strerror', None) or exc}",
                           field=option) from None
     return p
+
+
+def replace_section(text: str, section: str) -> str:
+    """``text`` (markdown) with the ``## `` section that ``section``'s first line heads replaced by
+    ``section``, up to the next ``## `` heading (appended when the page has no such section).
+    """
+    heading = section.splitlines()[0]
+    start = text.find(heading)
+    if start < 0:
+        return text.rstrip("\n") + "\n\n" + section
+    end = text.find("\n## ", start + len(heading))
+    rest = "" if end < 0 else text[end + 1:]
+    return text[:start] + section + ("\n" + rest if rest else "")
+
+
+def write_section(path: str | Path, section: str) -> None:
+    """Replace (or append) ``section`` in the markdown page at ``path`` (:func:`replace_section`), atomically."""
+    page = Path(path)
+    atomic_write_text(page, replace_section(page.read_text(encoding="utf-8"), section))

@@ -3,6 +3,7 @@ r"""Compiled CasADi functions: C generated once per structure, cached on disk, l
 :func:`compiled` turns a :class:`casadi.Function` into an equivalent Function loaded from a shared
 library. The library is built from the C source CasADi generates for the function
 (:class:`casadi.CodeGenerator`), with the system C compiler, and loaded with :func:`casadi.external`.
+NLP solvers on compiled functions, keyed by their constants, are :mod:`~asv_safety.control.nlp_codegen`'s.
 
 Where the libraries live and when they are rebuilt
 ---------------------------------------------------
@@ -30,10 +31,9 @@ rollout agree with the interpreted functions bit for bit (``tests/test_codegen.p
 
 Switches and failures
 ---------------------
-``ASV_SAFETY_COMPILE=0`` (or ``false``/``no``/``off``) selects the interpreted functions everywhere;
-``ASV_SAFETY_COMPILE_NLP=0`` only the interpreted NLP solvers (:func:`compiled_nlpsol`: an NLP's
-library is keyed by its constants, weights included, and takes 10 to 20 s to build, where a
-function's takes about one); an explicit ``enabled=`` argument overrides both. Without a C
+``ASV_SAFETY_COMPILE=0`` (or ``false``/``no``/``off``) selects the interpreted functions everywhere
+(the NLP solvers of :mod:`~asv_safety.control.nlp_codegen` too); an explicit ``enabled=``
+argument overrides it. Without a C
 compiler the interpreted function is returned (logged at INFO level). A failing compiler, a
 compiler timeout, an unwritable cache or an unloadable library never raises: it is logged as a
 WARNING on the ``asv_safety`` logger and the interpreted function is returned, which gives the
@@ -57,7 +57,6 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
 import casadi as ca
 
@@ -70,10 +69,8 @@ except ImportError:  # pragma: no cover - Windows
 
 __all__ = [
     "COMPILE_ENV",
-    "COMPILE_NLP_ENV",
     "CACHE_ENV",
     "DEFAULT_FLAGS",
-    "NLP_FLAGS",
     "MEMO",
     "CompileError",
     "FunctionMemo",
@@ -81,7 +78,7 @@ __all__ = [
     "cache_directory",
     "compile_enabled",
     "compiled",
-    "compiled_nlpsol",
+    "build_and_load",
     "find_compiler",
     "generate_source",
 ]
@@ -90,14 +87,10 @@ logger = logging.getLogger(__name__)
 
 COMPILE_ENV = "ASV_SAFETY_COMPILE"
 """Environment variable: ``0``/``false``/``no``/``off`` disables compilation."""
-COMPILE_NLP_ENV = "ASV_SAFETY_COMPILE_NLP"
-"""Environment variable: ``0``/``false``/``no``/``off`` disables the compiled NLP solvers only."""
 CACHE_ENV = "ASV_SAFETY_CACHE"
 """Environment variable: the cache's root directory."""
 DEFAULT_FLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 """Compiler flags; ``-ffp-contract=off`` keeps the VM's rounding (no fused multiply-add)."""
-NLP_FLAGS: tuple[str, ...] = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
-"""Flags of :func:`compiled_nlpsol`: an expanded NLP's megabytes of C build in half the time of ``-O2``."""
 # Linked after the source. ``-z defs`` turns an unresolved symbol (a graph that calls an
 # already-compiled external function) into a link error instead of a crash at the first call.
 _LINK: tuple[str, ...] = ("-lm", "-Wl,-z,defs") if sys.platform.startswith("linux") else ("-lm",)
@@ -154,7 +147,12 @@ MEMO = FunctionMemo()
 
 
 def compile_enabled(variable: str = COMPILE_ENV) -> bool:
-    """Whether the environment ``variable`` (``$ASV_SAFETY_COMPILE``) allows compilation (unset: yes).
+    """Whether an environment switch allows compilation (unset: yes).
+
+    Parameters
+    ----------
+    variable : str
+        Its name: ``ASV_SAFETY_COMPILE`` by default (``ASV_SAFETY_COMPILE_NLP`` for the NLP solvers).
 
     Raises
     ------
@@ -277,17 +275,21 @@ def compiled(fn: ca.Function, *, enabled: bool | None = None, compiler: str | Se
         if hit is not None:
             return hit
         directory = Path(cache_dir) if cache_dir is not None else cache_directory()
-        loaded = _build_and_load(lambda lib: _load(fn, lib), source, directory / f"{fn.name()}-{key[:32]}.so",
-                                 command, flags, timeout, memo)
+        loaded = build_and_load(lambda lib: _load(fn, lib), source, directory / f"{fn.name()}-{key[:32]}.so",
+                                command, flags, timeout, memo)
     except (OSError, RuntimeError, subprocess.SubprocessError, CompileError) as exc:
         logger.warning("compiling CasADi function %s failed, using the interpreted function: %s", fn.name(), exc)
         return fn
     return memo.put(key, loaded)
 
 
-def _build_and_load(load: Callable[[Path], ca.Function], source: str | Callable[[], str], lib: Path,
-                    command: Sequence[str], flags: Sequence[str], timeout: float, memo: FunctionMemo) -> ca.Function:
-    """``load(lib)``, compiling ``lib`` first when it is missing (or rebuilding it once when it is unusable)."""
+def build_and_load(load: Callable[[Path], ca.Function], source: str | Callable[[], str], lib: Path,
+                   command: Sequence[str], flags: Sequence[str], timeout: float, memo: FunctionMemo) -> ca.Function:
+    """``load(lib)``, compiling ``source`` (a string, or a callable giving it) into ``lib`` first when the
+    library is missing, under ``lib``'s lock; a cached library that does not load is rebuilt once, a
+    fresh one that does not load is removed (so the next process does not try it again) and the error
+    raised.
+    """
     lib.parent.mkdir(parents=True, exist_ok=True)
     with _exclusive(lib.with_name(lib.name + ".lock")):
         fresh = not lib.exists()
@@ -298,62 +300,13 @@ def _build_and_load(load: Callable[[Path], ca.Function], source: str | Callable[
             return load(lib)
         except (RuntimeError, CompileError) as exc:
             if fresh:
+                lib.unlink(missing_ok=True)
                 raise
             logger.warning("cached library %s is unusable (%s); rebuilding it", lib, exc)
             lib.unlink()
             _compile(source() if callable(source) else source, lib, command, flags, timeout)
             memo.count_compile()
             return load(lib)
-
-
-def compiled_nlpsol(name: str, solver: str, nlp: dict[str, ca.SX], options: dict[str, Any], *,
-                    enabled: bool | None = None, compiler: str | Sequence[str] | None = None,
-                    flags: Sequence[str] = NLP_FLAGS, cache_dir: str | Path | None = None, timeout: float = 900.0,
-                    memo: FunctionMemo = MEMO) -> ca.Function:
-    """``casadi.nlpsol(name, solver, nlp, options)`` with its NLP's functions compiled and cached.
-
-    The objective and constraints, their derivatives and the Lagrangian's Hessian (the solver's
-    dependencies, as ``generate_dependencies`` would write them) are one library, loaded by
-    ``nlpsol(name, solver, library, options)``. The library is keyed by the NLP itself (its
-    serialized expression graph), the solver, its options, the CasADi version, the compiler and
-    the flags, so a cache hit builds no interpreted solver and generates no C; the answers are
-    those of the interpreted solver to the last bit (``-ffp-contract=off``). Where :func:`compiled`
-    would return the interpreted function, this returns the interpreted solver.
-
-    Parameters
-    ----------
-    name, solver, nlp, options
-        As for :func:`casadi.nlpsol`; ``nlp`` holds ``x``, ``p``, ``f`` and ``g`` (SX).
-    enabled, compiler, flags, cache_dir, timeout, memo
-        As for :func:`compiled` (``enabled=None`` follows ``$ASV_SAFETY_COMPILE`` and
-        ``$ASV_SAFETY_COMPILE_NLP``; ``flags`` :data:`NLP_FLAGS` by default; ``memo`` counts the compiler
-        runs, the solver itself is built afresh: it holds its own statistics).
-    """
-    command = find_compiler() if compiler is None else tuple(
-        shlex.split(compiler) if isinstance(compiler, str) else compiler)
-    if enabled is None:
-        enabled = compile_enabled() and compile_enabled(COMPILE_NLP_ENV)
-    if not enabled or not command:
-        return ca.nlpsol(name, solver, nlp, options)
-    oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]], ["x", "p"], ["f", "g"])
-    built: list[ca.Function] = []
-
-    def source() -> str:  # the interpreted solver's dependencies, generated only when the library is missing
-        built.append(ca.nlpsol(name, solver, nlp, options))
-        gen = ca.CodeGenerator("nlp_deps", {"with_header": False})
-        gen.add(oracle)
-        for dep in built[0].get_function():
-            gen.add(built[0].get_function(dep))
-        return gen.dump()
-
-    try:
-        key = build_key("\x1f".join([solver, repr(sorted(options.items())), oracle.serialize()]), command, flags)
-        directory = Path(cache_dir) if cache_dir is not None else cache_directory()
-        return _build_and_load(lambda lib: ca.nlpsol(name, solver, str(lib), options), source,
-                               directory / f"nlp_{name}-{key[:32]}.so", command, flags, timeout, memo)
-    except (OSError, RuntimeError, subprocess.SubprocessError, CompileError) as exc:
-        logger.warning("compiling the NLP %s failed, using the interpreted solver: %s", name, exc)
-        return built[0] if built else ca.nlpsol(name, solver, nlp, options)
 
 
 @contextmanager

@@ -44,8 +44,8 @@ from ..barriers import BarrierSet, dcbf_residual
 from ..errors import ConfigError
 from ..model import NU, NW, NX, CyberShipII
 from .banks import BankPlanes
-from .codegen import compiled_nlpsol
 from .nlp import NlpLayout, NlpProblem, RowGraph, nlp_options
+from .nlp_codegen import compiled_nlpsol
 from .traffic_ocp import TrafficParameters
 
 __all__ = ["MODES", "BarrierKind", "ControllerConfig", "OcpBuilder"]
@@ -366,15 +366,14 @@ class OcpBuilder:
 
     # -- the solver ----------------------------------------------------------------------------
     def build(self, cost: Any, name: str, solver: str, max_wall_time: float | None = None) -> NlpProblem:
-        """Make the NLP solver (once) and its layout.
+        """Make the NLP solver (once; a bound-constrained sqpmethod on compiled functions, ``nlp_codegen``).
 
         Parameters
         ----------
         cost : casadi.SX
             The objective (:meth:`nominal_cost`, or the min-max one).
-        name : str
-            The solver's name.
-        solver : {"ipopt", "sqpmethod"}
+        name, solver : str
+            The solver's name; ``"ipopt"`` or ``"sqpmethod"``.
         max_wall_time : float, optional
             IPOPT's wall-time limit (s).
         """
@@ -387,9 +386,10 @@ class OcpBuilder:
         p = ca.vertcat(self.x0, self.w, ca.vec(self.ref), self.F_prev, self.psi_prev, self.margin, planes, traffic,
                        ca.vec(self.dw))
         problem, options = {"x": z, "p": p, "f": cost, "g": g_all}, nlp_options(solver, max_wall_time=max_wall_time)
-        # the SQP's function evaluations are half its time, so it runs on compiled ones (the same answers to
-        # the last bit); IPOPT's own work dominates its solves, which stay interpreted (docs/decisions.md)
-        nlp = compiled_nlpsol(name, solver, problem, options, enabled=None if solver == "sqpmethod" else False)
+        # the bound-constrained SQP spends half its time in function evaluations: compiled (the same answers
+        # to the last bit); IPOPT's own work dominates its solves, and a constrained NLP's C is large (decisions)
+        bounds_only = solver == "sqpmethod" and self.barrier is BarrierKind.NONE and not self.inequalities
+        nlp = compiled_nlpsol(name, solver, problem, options, enabled=None if bounds_only else False)
         layout = NlpLayout(N=N, n_barriers=nb, n_z=int(z.shape[0]), n_eq=n_eq, n_epigraph=self.n_epigraph,
                            n_cbf=n_cbf, n_t=self.n_t, n_predictions=len(self.predictions),
                            n_planes=banks.n_rows if banks is not None else 0,

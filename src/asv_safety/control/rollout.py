@@ -12,7 +12,8 @@ MPC), under one flow :math:`w_k` per step:
 One CasADi graph (``mapaccum`` over the free step, then over the hold step; both
 step functions carry their Jacobians) returns every state and every step Jacobian
 in one call; it is compiled once per structure (:mod:`asv_safety.control.codegen`)
-and called through :class:`~asv_safety.control.fastcall.FastFunction`. The
+and called through :class:`~asv_safety.control.fastcall.FastFunction`. A second graph, the
+same states without the sensitivities, gives the last state alone (:meth:`Prediction.final`). The
 condensing is NumPy: with :math:`K = N + M` and the sensitivity matrix of step
 :math:`k`
 
@@ -274,6 +275,8 @@ class Prediction:
     def final(self, x0: np.ndarray, V: np.ndarray, p_star: np.ndarray, W: np.ndarray, tail: Tail,
               w_ff: np.ndarray | None = None) -> np.ndarray:
         """The prediction's last state (6,), as :meth:`__call__`'s ``X[K]`` (with hold steps only)."""
+        if self._final is None:
+            raise ValueError("the last state alone is computed for a prediction with hold steps (M > 0)")
         V = np.asarray(V, dtype=float).reshape(self.N, NU)
         W = np.asarray(W, dtype=float).reshape(self.K, NW)
         return self._final(x0, V.T, W[:self.N].T, p_star, W[self.N:].T, tail.ref.T, tail.alpha[None, :],
