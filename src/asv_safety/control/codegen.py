@@ -78,6 +78,7 @@ __all__ = [
     "cache_directory",
     "compile_enabled",
     "compiled",
+    "compiler_command",
     "build_and_load",
     "find_compiler",
     "generate_source",
@@ -196,6 +197,13 @@ def find_compiler() -> tuple[str, ...] | None:
     return None
 
 
+def compiler_command(compiler: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    """``compiler`` as a command (a string is split like a shell would), or :func:`find_compiler` for None."""
+    if compiler is None:
+        return find_compiler()
+    return tuple(shlex.split(compiler) if isinstance(compiler, str) else compiler)
+
+
 def generate_source(fn: ca.Function) -> str:
     """The C source CasADi generates for ``fn`` (one translation unit, no header)."""
     gen = ca.CodeGenerator(fn.name(), {"with_header": False})
@@ -263,8 +271,7 @@ def compiled(fn: ca.Function, *, enabled: bool | None = None, compiler: str | Se
     if not (compile_enabled() if enabled is None else enabled):
         logger.debug("compilation disabled; %s stays interpreted", fn.name())
         return fn
-    command = find_compiler() if compiler is None else tuple(
-        shlex.split(compiler) if isinstance(compiler, str) else compiler)
+    command = compiler_command(compiler)
     if not command:
         logger.info("no C compiler found (set CC); %s stays interpreted", fn.name())
         return fn

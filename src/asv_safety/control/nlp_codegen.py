@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shlex
 import subprocess
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,7 +44,7 @@ from .codegen import (
     build_key,
     cache_directory,
     compile_enabled,
-    find_compiler,
+    compiler_command,
 )
 
 logger = logging.getLogger(__name__)
@@ -92,8 +91,7 @@ def compiled_nlpsol(name: str, solver: str, nlp: dict[str, ca.SX], options: dict
     """
     if not (compile_enabled() and compile_enabled(COMPILE_NLP_ENV) if enabled is None else enabled):
         return ca.nlpsol(name, solver, nlp, options)
-    command = find_compiler() if compiler is None else tuple(
-        shlex.split(compiler) if isinstance(compiler, str) else compiler)
+    command = compiler_command(compiler)
     if not command:
         logger.info("no C compiler found (set CC); the NLP %s stays interpreted", name)
         return ca.nlpsol(name, solver, nlp, options)

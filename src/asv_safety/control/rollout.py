@@ -149,6 +149,11 @@ class Linearization:
         return slice(start, start + NX)
 
 
+def _hold_target(ref: ca.SX, alpha: ca.SX, p_star: ca.SX, p_bar: ca.SX) -> ca.SX:
+    """The hold steps' reference, shifted by ``alpha`` times the hold point's move from ``p_bar``."""
+    return ca.vertcat(ref[0:2] + alpha * (p_star - p_bar), ref[2:7])
+
+
 class Prediction:
     """The free-then-hold prediction of a controller, built and compiled once.
 
@@ -215,7 +220,7 @@ class Prediction:
         # the tail tracks a reference that the hold point shifts (by alpha): the nominal step applies
         # the policy, disturbances propagate through its smooth part
         ref, alpha, pbar, what = ca.SX.sym("ref", 7), ca.SX.sym("alpha"), ca.SX.sym("pbar", 2), ca.SX.sym("what", 2)
-        target = ca.vertcat(ref[0:2] + alpha * (ps - pbar), ref[2:7])
+        target = _hold_target(ref, alpha, ps, pbar)
         uh = self.law.track(x, target, CASADI, w_ff=what)
         # disturbances propagate through the unsaturated policy: a thruster at its bound for the nominal
         # still answers a deviation that asks for less, and the tube is an estimate of the deviations'
@@ -257,13 +262,12 @@ class Prediction:
         """The last state alone, the same expressions as :meth:`_graph`'s states (without the sensitivities,
         a fifteenth of the work): the state a plan comes to rest at, asked before linearizing it.
         """
-        p, N, M = self.model.params, self.N, self.M
-        x, u, w, ps = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW), ca.SX.sym("p", 2)
+        N, M = self.N, self.M
+        x, w, ps = ca.SX.sym("x", NX), ca.SX.sym("w", NW), ca.SX.sym("p", 2)
         ref, alpha, pbar, what = ca.SX.sym("ref", 7), ca.SX.sym("alpha"), ca.SX.sym("pbar", 2), ca.SX.sym("what", 2)
-        free = ca.Function("free_x", [x, u, w], [rk4(lambda z: vessel_rhs(z, u, w, p, CASADI), x, self.dt, 1)])
-        target = ca.vertcat(ref[0:2] + alpha * (ps - pbar), ref[2:7])
+        free = self.model.discrete(self.dt)  # the RK4 step of _steps, without its Jacobians
         hold = ca.Function("hold_x", [x, ps, w, ref, alpha, pbar, what],
-                           [free(x, self.law.track(x, target, CASADI, w_ff=what), w)])
+                           [free(x, self.law.track(x, _hold_target(ref, alpha, ps, pbar), CASADI, w_ff=what), w)])
         x0, V, Wf, P = ca.MX.sym("x0", NX), ca.MX.sym("V", NU, N), ca.MX.sym("Wf", NW, N), ca.MX.sym("p", 2)
         Wh, R, Al = ca.MX.sym("Wh", NW, M), ca.MX.sym("R", 7, M), ca.MX.sym("alpha", 1, M)
         Pb, Wff = ca.MX.sym("pb", 2), ca.MX.sym("wff", 2)
