@@ -87,12 +87,16 @@ def test_free_step_sensitivities_are_closed_loop_and_match_finite_differences(ct
 
 def test_the_nonlinear_check_rolls_the_feedback_out_with_saturation(ctrl):
     """The compiled rollouts under every corner equal a NumPy rollout: the free steps in saturated feedback
-    around the nominal under the estimate, then the stopping policy."""
+    around the nominal under the estimate, the stopping policy, then its hold of the last point."""
+    from asv_safety.control.nonlinear_rollouts import VertexRollouts
+
     flt = ctrl.filter
     V, tail = _plan(flt, ctrl.stops)
     tail = tail.with_feedforward(W_HAT)
     flows = np.vstack([flt.disturbance.vertices(), flt.disturbance.center[None, :]])
-    P = flt.rollouts(X0, V, tail, flows, W_HAT, W_HAT)
+    rollouts = VertexRollouts(flt.model, flt.law, flt.dt, flt.N, flt.M, len(flows), flt.ancillary, settle=25)
+    P = rollouts(X0, V, tail, flows, W_HAT, W_HAT)
+    np.testing.assert_allclose(P[:, : flt.N + flt.M], flt.rollouts(X0, V, tail, flows, W_HAT, W_HAT), atol=1e-12)
     Xbar = flt.open_loop.states(X0, V, W_HAT)
     for w, poses in zip(flows, P, strict=True):
         X = _free(flt, X0, V, Xbar, np.tile(w, (flt.N, 1)), clip=True)
@@ -100,6 +104,10 @@ def test_the_nonlinear_check_rolls_the_feedback_out_with_saturation(ctrl):
         for j in range(flt.M):
             x = flt.model.step(x, flt.law.track(x, tail.ref[j], w_ff=W_HAT), w, flt.dt)
         np.testing.assert_allclose(poses[: flt.N], X[1:, :3], atol=1e-9)
+        np.testing.assert_allclose(poses[flt.N + flt.M - 1], x[:3], atol=1e-9)
+        assert len(poses) == flt.N + flt.M + 25
+        for _ in range(25):
+            x = flt.model.step(x, flt.law.track(x, tail.ref[-1], w_ff=W_HAT), w, flt.dt)
         np.testing.assert_allclose(poses[-1], x[:3], atol=1e-9)
 
 

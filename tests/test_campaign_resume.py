@@ -54,18 +54,19 @@ def test_the_manifest_records_what_the_episodes_depend_on(finished, paper):
 
 
 def test_a_setting_added_later_leaves_older_campaigns_resumable(paper):
-    """``controller.method`` and ``rti_iterations`` came after the first campaigns: at the values that behave as
-    before, the hash is that of the scenario without them (what those campaigns' manifests hold); away from
-    them, another scenario."""
+    """``controller.method``, ``rti_iterations`` and ``filter.settle_time`` came after the first campaigns: at
+    the values that behave as before, the hash is that of the scenario without them (what those campaigns'
+    manifests hold); away from them, another scenario."""
     import dataclasses
     import hashlib
 
     from asv_safety.scenario import scenario_to_dict
 
     data = scenario_to_dict(paper)
-    del data["controller"]["method"], data["controller"]["rti_iterations"]
+    del data["controller"]["method"], data["controller"]["rti_iterations"], data["filter"]["settle_time"]
     before = hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     assert scenario_hash(paper) == before
+    assert scenario_hash(paper.replace(filter=dataclasses.replace(paper.filter, settle_time=5.0))) != before
     for change in ({"method": "rti"}, {"method": "sqp"}, {"rti_iterations": 3}):
         assert scenario_hash(paper.replace(controller=dataclasses.replace(paper.controller, **change))) != before
 

@@ -200,3 +200,51 @@ def test_a_candidate_never_checked_on_the_nonlinear_model_is_not_applied_as_it_i
     trusted = f.certify(x, U, w, candidate=plan, checked=True)
     assert trusted.rung == "hard" and trusted.detail == "the candidate (the shifted certified plan)"
     assert f.certify(x, U, w, candidate=plan, checked=False).rung != "hard"
+
+
+def test_the_hold_after_a_plan_is_measured_exactly_or_bounded_from_below(ctrl):
+    """``settled_clearance``: asked for more than its bound, the least clearance of the hold's poses, circle by
+    circle; otherwise a lower bound of it (a clearance is a signed distance, 1-Lipschitz in each centre)."""
+    from asv_safety.control.nonlinear_check import settled_clearance
+
+    bs = ctrl.filter.barriers
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        start = np.array([rng.uniform(2.0, 22.0), rng.uniform(1.0, 4.0), rng.uniform(-0.5, 0.5)])
+        X = start + np.cumsum(rng.normal(0.0, [0.02, 0.02, 0.01], (5, 40, 3)), axis=1)
+        X[:, 0] = start
+        q = bs.hull.centres(X[:, 1:, :2], X[:, 1:, 2])
+        exact = float(bs.distances(q.reshape(-1, 2), True)[0].min())
+        assert settled_clearance(bs, X, np.inf) == pytest.approx(exact, abs=1e-12)
+        assert settled_clearance(bs, X, -np.inf) <= exact + 1e-12
+
+
+def _narrows_77(paper, settle_time=None):
+    """``narrows`` episode 77 of campaign seed 101, with perfect information (and another settling hold)."""
+    from asv_safety.campaign import generate_episode
+
+    sc = generate_episode(paper, 77, seed=101, family="narrows")
+    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
+    return sc if settle_time is None else sc.replace(filter=dataclasses.replace(sc.filter, settle_time=settle_time))
+
+
+def test_a_plan_whose_hold_strays_after_its_end_is_not_certified(paper):
+    """At 32.2 s the plan checked over its own 50 steps only keeps 4 mm under a corner of the box; held on,
+    its stopping policy (its sway thruster at the bound) strays from the hold point into obstacle 1, by
+    0.22 m within 5 s. A settling hold of 5 s in the check sees it, and the same run then keeps the hard
+    rung (with the default, none, it falls below the backup for 6 steps from 33.2 s)."""
+    from asv_safety import simulate
+
+    short = _narrows_77(paper, settle_time=0.0)
+    ctl = make_controller(short, "filter")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FallbackWarning)
+        simulate(short, controller=ctl, t_max=32.4)
+    (x, w), (V, tail) = ctl._made, ctl._stored
+    assert ctl.last_result.rung == "hard" and ctl.filter.clearance(x, V, tail, None, w) >= 0.0
+    sc = _narrows_77(paper, settle_time=5.0)
+    checked = make_controller(sc, "filter")
+    assert checked.filter.clearance(x, V, tail, None, w) < -0.1
+    res = simulate(sc, controller=checked, t_max=36.0)
+    assert all(i.fallback is None and i.extras["rung"] == "hard" for i in res.infos)
+    assert res.h.min() >= 0.0

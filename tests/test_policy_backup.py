@@ -11,7 +11,7 @@ from asv_safety import FallbackWarning, make_controller, simulate
 from asv_safety.campaign import generate_episode
 from asv_safety.control.ancillary import fed, policy_poses
 from asv_safety.control.filter_mode import _Policy
-from asv_safety.control.rows import check_flows, corner_rollouts
+from asv_safety.control.nonlinear_check import check_flows, corner_rollouts
 
 
 def _plan(paper):
@@ -28,9 +28,12 @@ def _plan(paper):
 
 def _exact(paper, episode, family, t_max):
     """A campaign episode with perfect information, run to ``t_max``: its scenario, result and fallbacks,
-    each of which applied the certified policy (rung ``backup``)."""
+    each of which applied the certified policy (rung ``backup``). The nonlinear check stops at the plan's
+    end (``settle_time = 0``, the default), as when these episodes were found: with the hold after the
+    plan checked, their plans no longer need the backup."""
     sc = generate_episode(paper, episode, seed=0, family=family)
-    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False))
+    sc = sc.replace(estimator=dataclasses.replace(sc.estimator, enabled=False),
+                    filter=dataclasses.replace(sc.filter, settle_time=0.0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FallbackWarning)
         res = simulate(sc, mode="filter", t_max=t_max)
@@ -45,20 +48,20 @@ def test_the_policy_at_age_zero_is_the_plan_the_certificate_rolled_out(paper):
     compiled rollouts of the nonlinear check are the same policy: same poses under every corner."""
     flt, x, w, V, tail, Xbar = _plan(paper)
     flows = check_flows(flt.disturbance)
-    poses, u0 = policy_poses(flt.law, flt.open_loop.step, x, V, Xbar, tail, 0, flows, w)
+    poses, u0 = policy_poses(flt.law, flt.open_loop.step, x, V, Xbar, tail, 0, flows, w, flt.rollouts.settle)
     np.testing.assert_allclose(poses, corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w), atol=1e-9)
     np.testing.assert_allclose(u0, V[0], atol=1e-12)  # at the nominal's own start the feedback is zero
     # one step later, from where the centre flow put the vessel: the same policy, one step on
     x1 = flt.open_loop.step(x, u0, flows[-1])
-    later, _ = policy_poses(flt.law, flt.open_loop.step, x1, V, Xbar, tail, 1, flows, w)
+    later, _ = policy_poses(flt.law, flt.open_loop.step, x1, V, Xbar, tail, 1, flows, w, flt.rollouts.settle)
     assert later.shape == poses.shape
     np.testing.assert_allclose(later[-1, :-1], poses[-1, 1:], atol=1e-9)  # the centre's rollout, shifted
 
 
 def test_the_policy_is_re_checked_on_the_steps_its_certificate_checked(paper):
-    """A backup's re-check at age a rolls out the certified policy's N + M steps less the a gone by: under a
-    flow held constant, from where that flow put the vessel, exactly the rest of the certified rollout
-    (the later steps would hold the hold point longer than the certificate's check did)."""
+    """A backup's re-check at age a rolls out the certified policy's N + M steps and its settling hold, less
+    the a gone by: under a flow held constant, from where that flow put the vessel, exactly the rest of the
+    certified rollout (the later steps would hold the hold point longer than the certificate's check did)."""
     flt, x, w, V, tail, Xbar = _plan(paper)
     flows = check_flows(flt.disturbance)
     certified = corner_rollouts(flt.rollouts, flt.disturbance, x, V, tail, w)
@@ -69,7 +72,7 @@ def test_the_policy_is_re_checked_on_the_steps_its_certificate_checked(paper):
             u = V[age - 1] if Xbar is None else fed(flt.law, xk, V[age - 1], Xbar[age - 1])
             xk = flt.open_loop.step(xk, u, flow)
             poses, _ = _Policy(V, Xbar, tail, w, age - 1).poses(flt, xk, flow[None, :])
-            assert poses.shape[1] == N + M - age
+            assert poses.shape[1] == N + M + flt.rollouts.settle - age
             np.testing.assert_allclose(poses[0], certified[i, age:], atol=1e-9)
 
 

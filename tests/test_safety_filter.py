@@ -11,8 +11,9 @@ import pytest
 from asv_safety import CyberShipII, FallbackWarning, SolverError, make_controller, simulate
 from asv_safety.control import FilterConfig, RobustCbfFilter
 from asv_safety.control.ancillary import feedback
+from asv_safety.control.nonlinear_check import nonlinear_clearance
 from asv_safety.control.rollout import Prediction
-from asv_safety.control.rows import BARRIER, TERMINAL, nonlinear_clearance
+from asv_safety.control.rows import BARRIER, TERMINAL
 
 from .conftest import CONFIGS, no_budget
 

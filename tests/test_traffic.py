@@ -16,7 +16,7 @@ from asv_safety import ConfigError, load_scenario, simulate
 from asv_safety.control import make_controller
 from asv_safety.control.factory import make_reference
 from asv_safety.control.filter_mode import RECHECK_TOL
-from asv_safety.control.rows import nonlinear_clearance
+from asv_safety.control.nonlinear_check import nonlinear_clearance
 from asv_safety.control.traffic_ocp import TrafficParameters
 from asv_safety.scenario import read_scenario_data, scenario_from_dict
 from asv_safety.traffic import TrafficObservation, TrafficVessel, observe_traffic, traffic_clearances, traffic_poses

@@ -37,7 +37,8 @@ _MANIFEST_CHECKS = (("mode", "--mode"), ("family", "--family"), ("seed", "--seed
 
 # Settings added after campaigns of format 1 were first written, with the value that behaves as before
 # they existed. At that value they are left out of the scenario's hash, so such a campaign still resumes.
-_LATER_SETTINGS = (("controller", "method", "converged"), ("controller", "rti_iterations", 2))
+_LATER_SETTINGS = (("controller", "method", "converged"), ("controller", "rti_iterations", 2),
+                   ("filter", "settle_time", 0.0))
 
 
 def read_episodes(path: str | Path) -> list[dict[str, Any]]:
@@ -73,8 +74,8 @@ def scenario_hash(sc: Scenario) -> str:
     """SHA-256 of the resolved scenario (every value, defaults included), as canonical JSON.
 
     A setting added since campaigns were first written counts only away from the value that behaves as
-    before it existed (``controller.method = "converged"``, ``controller.rti_iterations = 2``): a campaign
-    begun before it resumes.
+    before it existed (``controller.method = "converged"``, ``controller.rti_iterations = 2``,
+    ``filter.settle_time = 0``): a campaign begun before it resumes.
 
     A waterway read from a GeoJSON file counts with its rings, not only its path: an edited file
     is another scenario.

@@ -95,16 +95,17 @@ def continued(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.nd
 
 
 def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np.ndarray | None, tail: Tail,
-                 age: int, flows: np.ndarray, w_ff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 age: int, flows: np.ndarray, w_ff: np.ndarray, settle: int = 0) -> tuple[np.ndarray, np.ndarray]:
     r"""A certified plan's policy continued ``age`` steps after it was made, from ``x`` under each flow.
 
     The plan's own feedback policy, not a new plan of feedforward inputs: its free steps
     :math:`k = age .. N-1` apply :math:`\operatorname{sat}(v_k + \kappa(x_k, \bar x_k))` around the nominal
     it was certified with (``Xbar`` (N+1, 6); open loop :math:`v_k` without one), then its stopping
     policy tracks every point of ``tail`` with the feedforward ``w_ff``, then holds the last one for the
-    ``age`` steps that keep the length ``N + M``. A shifted plan (:func:`continued`, then the stopping
-    policy's first input as a free step) is the same policy to first order only: where the stopping
-    policy saturates, its first step held as a feedforward input can lose centimetres the policy keeps.
+    ``age`` steps that keep the length ``N + M``, and ``settle`` more (the hold the certificate checked).
+    A shifted plan (:func:`continued`, then the stopping policy's first input as a free step) is the
+    same policy to first order only: where the stopping policy saturates, its first step held as a
+    feedforward input can lose centimetres the policy keeps.
 
     Parameters
     ----------
@@ -127,11 +128,11 @@ def policy_poses(law: HoldLaw, step: Any, x: np.ndarray, V: np.ndarray, Xbar: np
 
     Returns
     -------
-    poses : ndarray, shape (n_flows, N + M, 3)
+    poses : ndarray, shape (n_flows, N + M + settle, 3)
     u0 : ndarray, shape (3,)
         The policy's input at ``x`` (the same for every flow).
     """
-    refs = [*tail.ref, *[tail.ref[-1]] * age]
+    refs = [*tail.ref, *[tail.ref[-1]] * (age + settle)]
     poses = np.empty((len(flows), len(V) - age + len(refs), 3))
     u0 = None
     for i, wf in enumerate(np.asarray(flows, dtype=float)):

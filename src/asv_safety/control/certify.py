@@ -39,12 +39,13 @@ from .certificate_qp import CertificateQp
 from .certificate_result import FilterResult, Step, Try, binding_row
 from .filter_config import FilterConfig
 from .hold import STOP_GAINS, HoldLaw
+from .nonlinear_check import nonlinear_clearance
 from .nonlinear_rollouts import OpenLoop, VertexRollouts
 from .ocp import ControllerConfig
 from .qp import QpBackend, QpProblem, QpSolution
 from .qp_backends import make_backend
 from .rollout import Linearization, Prediction, Tail
-from .rows import TERMINAL, RowSet, certificate_rows, nonlinear_clearance
+from .rows import TERMINAL, RowSet, certificate_rows
 from .terminal import TerminalSet
 
 __all__ = ["FilterConfig", "FilterResult", "RobustCbfFilter"]
@@ -99,7 +100,7 @@ class RobustCbfFilter:
         self.prediction = Prediction(model, self.dt, self.N, self.M, self.law, self.ancillary)
         self.open_loop = OpenLoop(model, self.dt)
         self.rollouts = VertexRollouts(model, self.law, self.dt, self.N, self.M, len(disturbance.vertices()) + 1,
-                                       self.ancillary)
+                                       self.ancillary, settle=int(round(settings.settle_time / self.dt)))
         self.builder = CertificateQp(self.N, self.u_min, self.u_max, settings.first_step_weight,
                                      settings.slack_penalty, settings.trust_region, settings.input_trust)
         self.build_time = time.perf_counter() - t0
@@ -272,8 +273,8 @@ class RobustCbfFilter:
 
     def clearance(self, x: np.ndarray, V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None,
                   w_hat: np.ndarray | None = None) -> float:
-        """The plan's least hull clearance (m) on the nonlinear model (:func:`~.rows.nonlinear_clearance`; the
-        free steps' nominal, with ancillary feedback, under ``w_hat``, by default the tail's feedforward).
+        """The plan's least hull clearance (m) on the nonlinear model (:func:`~.nonlinear_check.nonlinear_clearance`;
+        the free steps' nominal, with ancillary feedback, under ``w_hat``, by default the tail's feedforward).
         """
         return nonlinear_clearance(self.rollouts, self.barriers, self.disturbance, x, V, tail, forecast, w_hat)
 

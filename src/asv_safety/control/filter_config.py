@@ -30,6 +30,11 @@ class FilterConfig:
     """The most steps of the hold policy (``None``: 100, or ``backup_steps`` if more): where the route has
     a stretch without a hold point (a narrow passage) that ``backup_steps`` cannot cross from the cruise
     speed, the stop is lengthened to the steps it takes, up to this (equal to ``backup_steps``: fixed)."""
+    settle_time: float = 0.0
+    """How long (s) after a plan's end its check on the nonlinear model keeps holding the hold point, under
+    every corner of the box: a plan that arrives with a thruster at its bound may stray far beyond its
+    linear tube once it stops (``docs/filter.md``). ``0`` (the default): the plan's steps only; 5 s
+    closes the last gap of the campaigns with exact information, but costs the goal beside a bank."""
     first_step_weight: float = 10.0
     """Weight of the first input in the least-squares objective (later steps weigh 1)."""
     slack_penalty: float = 1.0e5
@@ -105,6 +110,7 @@ class FilterConfig:
         if self.steps_cap < self.backup_steps:
             raise ConfigError(f"filter.backup_steps_max = {self.backup_steps_max} is below filter.backup_steps = "
                               f"{self.backup_steps}", field="filter.backup_steps_max")
+        check.set_field(self, "settle_time", check.nonnegative("filter.settle_time", self.settle_time))
         check.set_field(self, "first_step_weight", check.positive("filter.first_step_weight", self.first_step_weight))
         check.set_field(self, "slack_penalty", check.positive("filter.slack_penalty", self.slack_penalty))
         check.set_field(self, "iterations", check.integer("filter.iterations", self.iterations, 1, 10))

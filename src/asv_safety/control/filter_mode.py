@@ -31,8 +31,8 @@ from .backup import StopPlanner
 from .base import FallbackCause, FlowPrediction, Plan, PredictiveController, StepInfo, real_array
 from .certify import FilterResult, RobustCbfFilter
 from .mpc import MpcController
+from .nonlinear_check import check_flows, corner_rollouts, plan_clearance
 from .rollout import Tail
-from .rows import check_flows, corner_rollouts, pose_clearance
 
 __all__ = ["JUMP", "RECHECK_TOL", "FilterController", "Shield"]
 
@@ -76,11 +76,13 @@ class _Policy:
 
     def poses(self, f: RobustCbfFilter, x: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Its poses from ``x`` one step after ``age`` (:func:`policy_poses`) and its input there: while its
-        free inputs last, only the steps its certificate checked (its ``N + M`` steps, less those gone by),
-        since each later step of the rollout holds the hold point longer than the certificate's check did.
+        free inputs last, only the steps its certificate checked (its ``N + M`` steps and the settling hold,
+        less those gone by), since each later step of the rollout holds the hold point longer than the
+        certificate's check did.
         """
         a = self.age + 1
-        poses, u0 = policy_poses(f.law, f.open_loop.step, x, self.V, self.Xbar, self.tail, a, flows, self.w_ff)
+        poses, u0 = policy_poses(f.law, f.open_loop.step, x, self.V, self.Xbar, self.tail, a, flows, self.w_ff,
+                                 f.rollouts.settle)
         return (poses[:, : poses.shape[1] - a] if a < len(self.V) else poses), u0
 
 
@@ -156,7 +158,7 @@ class FilterController(PredictiveController):
         (x, w), (V, tail), f = self._made, self._stored, self.filter
         if np.max(np.abs(np.asarray(applied, dtype=float) - V[0])) > 1e-9:
             return None
-        P = corner_rollouts(f.rollouts, f.disturbance, x, V, tail, w)[..., :2]
+        P = corner_rollouts(f.rollouts, f.disturbance, x, V, tail, w)[:, : f.N + f.M, :2]  # the hold it keeps
         spread = np.linalg.norm(P[:-1] - P[-1][None], axis=-1).max(axis=0)
         return SharedPlan(self.dt, np.vstack([x[None, :2], P[-1]]), np.concatenate([[0.0], spread]))
 
@@ -335,7 +337,8 @@ class FilterController(PredictiveController):
             return candidate, self._provenance, None, True
         if self._provenance == "backup" and self._policy is not None:  # the certified policy itself, continued
             poses, u0 = self._policy.poses(f, x, check_flows(f.disturbance))
-            policy = min(pose_clearance(f.barriers, poses, forecast, self.dt), held(self._policy.tail))
+            K = poses.shape[1] - f.rollouts.settle  # the plan's steps, then the hold it settles in
+            policy = min(plan_clearance(f.barriers, poses, K, forecast, self.dt), held(self._policy.tail))
             if policy >= -RECHECK_TOL:  # stored with it, the shifted plan is the next linearization, unchecked
                 why = f"the shifted plan no longer keeps clear ({kept:.3f} m); its policy keeps {policy:.3f} m"
                 return (np.vstack([u0, candidate[0][1:]]), candidate[1]), "backup", why, False

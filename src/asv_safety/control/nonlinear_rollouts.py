@@ -66,7 +66,9 @@ class VertexRollouts:
 
     The free inputs ``V`` (N, 3) (with ``ancillary``, in feedback around their nominal under the
     nominal flow), then the stopping policy tracking the tail's reference with its
-    feedforward, from ``x0`` under each of ``n_flows`` flows held constant. Built once per filter.
+    feedforward, from ``x0`` under each of ``n_flows`` flows held constant, then ``settle`` more
+    steps of the same policy holding the reference's last point: the hold the plan promises, on
+    the nonlinear model until it has settled. Built once per filter.
 
     Parameters
     ----------
@@ -78,10 +80,12 @@ class VertexRollouts:
     n_flows : int
     ancillary : bool
         Free steps in feedback (:mod:`~asv_safety.control.ancillary`).
+    settle : int
+        Steps of the hold after the plan's ``N + M``.
     """
 
     def __init__(self, model: CyberShipII, law: HoldLaw, dt: float, N: int, M: int, n_flows: int,
-                 ancillary: bool = False) -> None:
+                 ancillary: bool = False, settle: int = 0) -> None:
         p = model.params
         x, u, w = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("w", NW)
         ref, wff = ca.SX.sym("ref", 7), ca.SX.sym("wff", 2)
@@ -101,14 +105,20 @@ class VertexRollouts:
         else:
             Xf = free.mapaccum("free_roll", N)(X0, Vs, ca.repmat(Wv, 1, N))
         Xh = hold.mapaccum("hold_roll", M)(Xf[:, N - 1], ca.repmat(Wv, 1, M), R, ca.repmat(Wff, 1, M))
-        name = "vertex_rollout" + ("_fb" if ancillary else "")
-        one = ca.Function(name, ins, [ca.horzcat(Xf[0:3, :], Xh[0:3, :])])
+        poses = [Xf[0:3, :], Xh[0:3, :]]
+        if settle > 0:  # the hold point kept, as the plan promises for ever after its end
+            Xs = hold.mapaccum("settle_roll", settle)(Xh[:, M - 1], ca.repmat(Wv, 1, settle),
+                                                      ca.repmat(R[:, M - 1], 1, settle), ca.repmat(Wff, 1, settle))
+            poses.append(Xs[0:3, :])
+        name = "vertex_rollout" + ("_fb" if ancillary else "") + (f"_s{settle}" if settle > 0 else "")
+        one = ca.Function(name, ins, [ca.horzcat(*poses)])
         self.N, self.M, self.n_flows, self.dt, self.ancillary = N, M, n_flows, float(dt), bool(ancillary)
+        self.settle = int(settle)
         self._fn = FastFunction(compiled(one.map(n_flows)))
 
     def __call__(self, x0: np.ndarray, V: np.ndarray, tail: Tail, flows: np.ndarray, w_ff: np.ndarray,
                  w_nom: np.ndarray | None = None) -> np.ndarray:
-        """Poses ``(x, y, psi)``, shape (n_flows, N + M, 3); ``w_nom`` (by default ``w_ff``) is the flow of the
+        """Poses ``(x, y, psi)``, shape (n_flows, N + M + settle, 3); ``w_nom`` (by default ``w_ff``) is the flow of the
         nominal the free steps' feedback tracks (with ``ancillary``).
         """
         n = self.n_flows
@@ -119,4 +129,4 @@ class VertexRollouts:
         if self.ancillary:
             args.append(np.tile(np.asarray(w_ff if w_nom is None else w_nom, dtype=float)[:, None], (1, n)))
         (P,) = self._fn(*args)
-        return P.reshape(3, self.n_flows, self.N + self.M).transpose(1, 2, 0)
+        return P.reshape(3, self.n_flows, self.N + self.M + self.settle).transpose(1, 2, 0)

@@ -50,12 +50,10 @@ from ..barriers import BarrierSet
 from ..disturbance import DisturbanceSet
 from ..model import NU
 from ..traffic_forecast import TrafficForecast
-from .nonlinear_rollouts import VertexRollouts
-from .rollout import Linearization, Tail
+from .rollout import Linearization
 from .terminal import TerminalSet
 
-__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows", "check_flows", "corner_rollouts",
-           "nonlinear_clearance", "pose_clearance"]
+__all__ = ["BARRIER", "KINDS", "TERMINAL", "RowSet", "certificate_rows"]
 
 _TrafficAt = Callable[[np.ndarray, "float | None"], tuple[np.ndarray, np.ndarray]]
 """``traffic(points, radius) -> (d, g)``: the traffic's clearances of a circle of ours at the points."""
@@ -324,47 +322,3 @@ class _Moving:
         if forecast is None:
             return None
         return lambda points, radius: forecast.hold_distances(points, K * self.dt, radius)
-
-
-def check_flows(box: DisturbanceSet) -> np.ndarray:
-    """The flows the nonlinear check holds constant (5, 2): every corner of ``box``, then its centre."""
-    return np.vstack([box.vertices(), box.center[None, :]])
-
-
-def corner_rollouts(rollouts: VertexRollouts, box: DisturbanceSet, x0: np.ndarray, V: np.ndarray, tail: Tail,
-                    w_nom: np.ndarray | None = None) -> np.ndarray:
-    """A plan's poses (5, N + M, 3) on the nonlinear model under each corner of ``box`` and, last, its centre,
-    with the tail's frozen feedforward (the box's centre when none is fixed yet).
-    """
-    flows = check_flows(box)
-    return rollouts(x0, V, tail, flows, tail.w_ff if tail.w_ff is not None else box.center, w_nom)
-
-
-def nonlinear_clearance(rollouts: VertexRollouts, barriers: BarrierSet, box: DisturbanceSet, x0: np.ndarray,
-                        V: np.ndarray, tail: Tail, forecast: TrafficForecast | None = None,
-                        w_nom: np.ndarray | None = None) -> float:
-    """The least hull clearance (m) of a plan on the nonlinear model, under every corner of the box and its centre.
-
-    The rows are the plan linearized; where the stopping policy saturates a thruster for long
-    (braking a sideways drift against the flow) its true path leaves that linear tube. This is
-    the check at the plan itself, with the saturating policy and its frozen feedforward (and, with
-    ancillary feedback, the free steps' feedback around their nominal under ``w_nom``).
-    """
-    if not len(barriers) and forecast is None:
-        return float("inf")
-    return pose_clearance(barriers, corner_rollouts(rollouts, box, x0, V, tail, w_nom), forecast, rollouts.dt)
-
-
-def pose_clearance(barriers: BarrierSet, X: np.ndarray, forecast: TrafficForecast | None, dt: float) -> float:
-    """The least hull clearance (m) of rollouts' poses ``X`` (n, K, 3), step ``k`` at ``(k + 1) dt`` from now."""
-    P = X[..., :2]
-    least = float("inf")
-    if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")
-        circles = not barriers.hull.rotation_invariant
-        q = barriers.hull.centres(P, X[..., 2]) if circles else P
-        least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
-    if forecast is not None:  # each rollout's step k against the traffic k dt ahead, circle by circle
-        tau = np.tile(dt * np.arange(1, P.shape[1] + 1), P.shape[0])
-        d = forecast.hull_distances(barriers.hull, P.reshape(-1, 2), X[..., 2].reshape(-1), tau)[0]
-        least = min(least, float(d.min(initial=np.inf)))
-    return least
