@@ -4,9 +4,9 @@ The rows (:mod:`~asv_safety.control.rows`) are the plan linearized; where the st
 saturates a thruster for long (braking a sideways drift against the flow) its true path leaves
 that linear tube. So a plan is also rolled out (:class:`~.nonlinear_rollouts.VertexRollouts`)
 under every corner of the flow box held constant and under its centre, through its free steps,
-its stop, and a hold of its last point after it, and every hull clearance is measured along
-those rollouts (:func:`nonlinear_clearance`), against the traffic too over the plan's steps.
-``docs/filter.md`` says why the hold after the plan is part of it.
+its stop and (``filter.settle_time``, none by default) a hold of its last point after it, and every
+hull clearance is measured along those rollouts (:func:`nonlinear_clearance`), against the traffic
+too over the plan's steps. ``docs/filter.md`` says what the hold after the plan checks and costs.
 """
 
 from __future__ import annotations
@@ -74,22 +74,28 @@ def settled_clearance(barriers: BarrierSet, X: np.ndarray, enough: float) -> flo
     """
     if not len(barriers):
         return float("inf")
-    circles = not barriers.hull.rotation_invariant
-    q = barriers.hull.centres(X[..., :2], X[..., 2]) if circles else X[..., None, :2]  # (n, 1 + S, c, 2)
+    q, circles = _centres(barriers, X)  # (n, 1 + S, c, 2)
     last = barriers.distances(q[:, 0].reshape(-1, 2), circles)[0].min(axis=1).reshape(q.shape[0], -1)
-    moved = np.linalg.norm(q[:, 1:] - q[:, :1], axis=-1).max(axis=1)  # (n, c)
-    if float(np.min(last - moved)) >= enough:
-        return float(np.min(last - moved))
+    bound = float(np.min(last - np.linalg.norm(q[:, 1:] - q[:, :1], axis=-1).max(axis=1)))
+    if bound >= enough:
+        return bound
     return float(barriers.distances(q[:, 1:].reshape(-1, 2), circles)[0].min(initial=np.inf))
+
+
+def _centres(barriers: BarrierSet, X: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The hull's circle centres at poses ``X`` (..., 3), shape (..., c, 2), and whether they are circles
+    (else the one circle at the reference point, ``"circle"``: c = 1).
+    """
+    circles = not barriers.hull.rotation_invariant
+    return (barriers.hull.centres(X[..., :2], X[..., 2]) if circles else X[..., None, :2]), circles
 
 
 def pose_clearance(barriers: BarrierSet, X: np.ndarray, forecast: TrafficForecast | None, dt: float) -> float:
     """The least hull clearance (m) of rollouts' poses ``X`` (n, K, 3), step ``k`` at ``(k + 1) dt`` from now."""
     P = X[..., :2]
     least = float("inf")
-    if len(barriers):  # the hull's circles at each pose (the one circle at the reference point for "circle")
-        circles = not barriers.hull.rotation_invariant
-        q = barriers.hull.centres(P, X[..., 2]) if circles else P
+    if len(barriers):  # the hull's circles at each pose
+        q, circles = _centres(barriers, X)
         least = float(barriers.distances(q.reshape(-1, 2), circles)[0].min(initial=np.inf))
     if forecast is not None:  # each rollout's step k against the traffic k dt ahead, circle by circle
         tau = np.tile(dt * np.arange(1, P.shape[1] + 1), P.shape[0])
